@@ -1,0 +1,25 @@
+"""The ``vitadrake`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="vitadrake", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    bench = sub.add_parser("bench", help="time the feasibility check and the refinement on seeded cases")
+    bench.add_argument("--output", help="write the figures as JSON to this file")
+    bench.add_argument("--cases", type=int, default=60, help="number of seeded cases (default 60)")
+    bench.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.command == "bench":
+        from vitadrake.eval.bench import run_bench
+
+        return run_bench(output=args.output, n_cases=args.cases, seed=args.seed)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
