@@ -19,6 +19,12 @@ the file, the element and the attribute; nothing is changed silently):
   ``package://`` URIs, see :func:`resolve_urdf_uri`), converted to OBJ with normals in the cache
   (:func:`vitadrake.geometry.mesh_io.drake_obj_path`) and rewritten to that OBJ's absolute path; a
   ``scale`` attribute is kept, Drake applies it. (A mesh change is not warned about: it is the purpose.)
+- a collision mesh that is its own convex hull up to rounding (volume within 1 % of its hull's, like
+  the manufacturer's ``*-hull.STL`` files) gets ``<drake:declare_convex/>``. Point contact treats a
+  ``Mesh`` as its hull anyway, but Drake's ``ComputeSignedDistanceToPoint`` on a ``Mesh`` evaluates
+  the triangles and throws on some exported hulls ("FeatureNormalSet: Cannot compute an edge normal
+  because the two triangles sharing the edge make a very sharp edge", PSYONIC's ``idx-F1-hull.STL``,
+  which is also not watertight); as a ``Convex`` it answers.
 - an ``<origin>`` attribute other than ``xyz``/``rpy`` is not URDF. ``rrpy`` (the slip in PSYONIC's
   right-hand file, joint ``fsr29``) is read as ``rpy``; any other unknown attribute is dropped. ROS
   parsers and Drake both ignore such attributes silently, which leaves that frame unrotated.
@@ -48,6 +54,7 @@ converts nothing (the source is still parsed, so its warnings are raised again).
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import re
@@ -65,7 +72,7 @@ import numpy as np
 from pydrake.common.yaml import yaml_dump_typed
 
 from vitadrake.geometry.descriptions import CoupledJoint, HandDescription
-from vitadrake.geometry.mesh_io import drake_obj_path, file_sha256
+from vitadrake.geometry.mesh_io import drake_obj_path, file_sha256, load_mesh
 from vitadrake.geometry.taxel_layout import TaxelLayout, TaxelSpec, save_taxel_layout
 from vitadrake.paths import cache_dir
 
@@ -78,13 +85,16 @@ __all__ = [
 ]
 
 # Bump when the importer's output changes, so that old cache folders are not reused.
-_IMPORTER_VERSION = 1
+_IMPORTER_VERSION = 2
 
 # The Ability Hand's command order (ICD: index, middle, ring, pinky, thumb flexor, thumb rotator).
 ABILITY_HAND_COMMAND_ORDER = ("index_q1", "middle_q1", "ring_q1", "pinky_q1", "thumb_q2", "thumb_q1")
 
 _ORIGIN_ATTRIBUTES = ("xyz", "rpy")
 _MOVING_JOINT_TYPES = ("revolute", "continuous")
+DRAKE_NS = "http://drake.mit.edu"
+# A collision mesh whose volume is within this share of its convex hull's is declared convex.
+_CONVEX_VOLUME_TOLERANCE = 0.01
 
 
 class UrdfImportWarning(UserWarning):
@@ -101,6 +111,7 @@ class _MeshRef:
     where: str          # "link 'index_L2' collision 'index_mesh_coll_2'"
     filename: str       # as written in the file
     source: Path        # resolved file
+    kind: str = "visual"  # or "collision"
 
 
 @dataclass
@@ -116,6 +127,7 @@ class _Parsed:
     coupled: List[CoupledJoint] = field(default_factory=list)
     actuated: List[str] = field(default_factory=list)
     root_link: str = ""
+    namespaces: Dict[str, str] = field(default_factory=dict)  # prefix -> URI, as the source declares them
 
 
 def import_hand_urdf(
@@ -263,13 +275,14 @@ def _parse(urdf_path: Path, pattern: "re.Pattern[str]") -> _Parsed:
     data = urdf_path.read_bytes()
     try:
         root = ET.fromstring(data)
+        namespaces = dict(ns for _, ns in ET.iterparse(io.BytesIO(data), events=("start-ns",)))
     except ET.ParseError as e:
         raise ValueError(f"hand URDF file {src!r} is not well-formed XML: {e}") from e
     if root.tag != "robot":
         raise ValueError(f"hand URDF file {src!r} is not a URDF: its root element is <{root.tag}>, "
                          "expected <robot>")
     parsed = _Parsed(urdf_path=urdf_path, data=data, tree=ET.ElementTree(root),
-                     robot_name=root.get("name", "").strip())
+                     robot_name=root.get("name", "").strip(), namespaces=namespaces)
 
     links = root.findall("link")
     joints = root.findall("joint")
@@ -315,7 +328,7 @@ def _parse(urdf_path: Path, pattern: "re.Pattern[str]") -> _Parsed:
     # Taxel links, ordered by the captured number.
     matches = [(n, m) for n in link_names for m in [pattern.search(n)] if m]
     if not matches:
-        raise ValueError(f"{src!r}: no link name matches taxel_link_pattern {pattern.pattern!r} "
+        raise ValueError(f"{src!r}: no link name matches taxel_link_pattern '{pattern.pattern}' "
                          f"(links: {link_names})")
     if pattern.groups >= 1:
         numbered = []
@@ -439,7 +452,8 @@ def _collect_meshes(parsed: _Parsed, links: List[ET.Element]) -> None:
                         raise FileNotFoundError(
                             f"hand URDF {src!r}: {where} references mesh {filename!r}, which does not "
                             f"exist (looked at {looked})")
-                    parsed.meshes.append(_MeshRef(element=mesh, where=where, filename=filename, source=found))
+                    parsed.meshes.append(_MeshRef(element=mesh, where=where, filename=filename, source=found,
+                                                  kind=kind))
 
 
 def _resolve_textures(parsed: _Parsed, root: ET.Element) -> None:
@@ -507,6 +521,16 @@ def _cache_complete(out_dir: Path, files: Dict[str, str]) -> bool:
     return all(Path(m.get("filename", "")).is_file() for m in root.iter("mesh"))
 
 
+def _is_convex(obj_path: Path) -> bool:
+    """A mesh that is its own convex hull, up to rounding (hull meshes as CAD tools export them)."""
+    try:
+        mesh = load_mesh(obj_path)
+        hull_volume = mesh.convex_hull.volume
+    except Exception:  # qhull fails on flat or degenerate meshes: those are not solids to declare convex
+        return False
+    return hull_volume > 0 and abs(hull_volume - abs(mesh.volume)) <= _CONVEX_VOLUME_TOLERANCE * hull_volume
+
+
 def _write_output(parsed: _Parsed, out_dir: Path, files: Dict[str, str], description: HandDescription,
                   layout: TaxelLayout, name: Optional[str]) -> None:
     converted: Dict[Path, Path] = {}
@@ -517,6 +541,9 @@ def _write_output(parsed: _Parsed, out_dir: Path, files: Dict[str, str], descrip
             except (ValueError, FileNotFoundError) as e:
                 raise type(e)(f"hand URDF {str(parsed.urdf_path)!r}: {ref.where}: mesh {ref.filename!r}: {e}") from e
         ref.element.set("filename", str(converted[ref.source]))
+        if ref.kind == "collision" and not ref.element.findall(f"{{{DRAKE_NS}}}declare_convex") \
+                and _is_convex(converted[ref.source]):
+            ET.SubElement(ref.element, f"{{{DRAKE_NS}}}declare_convex")
 
     root = parsed.tree.getroot()
     if name is not None:
@@ -526,6 +553,10 @@ def _write_output(parsed: _Parsed, out_dir: Path, files: Dict[str, str], descrip
     note += [" Repair: " + r for r in parsed.repairs]
     root.insert(0, ET.Comment(("\n".join(note) + "\n").replace("--", "- -")))
     ET.indent(parsed.tree, space="  ")
+    # Keep the source's namespace prefixes (Drake matches "drake:" literally) instead of ns0, ns1, ...
+    for prefix, uri in {**parsed.namespaces, "drake": DRAKE_NS}.items():
+        if prefix and not re.fullmatch(r"ns\d+", prefix):
+            ET.register_namespace(prefix, uri)
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
