@@ -1,0 +1,496 @@
+"""Test-time optimization of ViTa-Zero: the spring energies and the solvers (no Systems here; the
+System is tactile_refiner.py).
+
+The unknown is the relative pose ``X_delta`` around the visual estimate ``X_WO`` in six parameters
+``x = [w, t]`` (see ``vitadrake.geometry.pose``). The energy, with signed distance ``phi`` to the object
+surface (negative inside), is
+
+    E(x) = 1/2 sum_j (phi(S_j) / s_c)^2                  attractive springs: active taxels S_j onto the surface
+         + 1/2 sum_i (min(phi(R_i), 0) / s_r)^2          repulsive springs: robot points R_i out of the object
+         + 1/2 (|w| / s_w)^2 + 1/2 (|t| / s_t)^2         L2 regularizer on the six pose parameters
+
+Differences from the paper, and why:
+
+* The paper's attractive energy is a single min over all (taxel, model point) pairs, which is at rest as
+  soon as *one* taxel touches; its text says the spring rests only when the object touches *every*
+  active taxel, so here each active taxel has its own spring, measured by the signed distance (exact
+  to the surface, not to the nearest sampled model point).
+* The paper's penetration term squares the mean signed distance over *all* robot points, which the many
+  robot points far outside the object drive negative, so it vanishes exactly when it matters; here each
+  penetrating robot point has its own spring that grows with its penetration depth.
+* Weights are written as scales ``s`` (energy = sum of squared residuals in units of their scale), so
+  the default solve is a maximum a-posteriori estimate: contacts to about 1 mm (``s_c``), penetration to
+  0.5 mm (``s_r``), and the visual pose trusted to about 2 cm / 0.2 rad (``s_t``, ``s_w``). The paper's
+  weights (k_a 1, k_r 1000, lambda 1000) assume ten Adam steps of lr 1e-3, where the step size, not the
+  weights, bounds the motion; solved to convergence they would pin the pose to the visual estimate
+  (lambda/k_a = 1000 m^-2 against contact errors of millimetres). In the scale form k_a = 1/s_c^2,
+  k_r = 1/s_r^2, lambda = 1/s^2. The ``paper`` method keeps the paper's weights and ten Adam steps
+  for the ablation tables.
+
+Methods:
+
+* ``converged`` (default): multi-start Levenberg-Marquardt screening in numpy (Drake has no LM), batched
+  over starts (the visual pose, the motion-initialized poses and seeded perturbations around the visual
+  pose), then a converged solve of the full energy on Drake's ``MathematicalProgram`` (SNOPT by default)
+  from the best start. Starts are ranked by energy plus a normal-consistency penalty: a taxel presses on
+  the surface from outside, so the object's outward normal must oppose the taxel's outward normal. This
+  rejects the wrong-side minima that thin walls create (a taxel latched onto the inside of a mug wall).
+  The final pose is checked with Drake's exact signed-distance query.
+* ``paper``: ten Adam steps of lr 1e-3 on the same energy terms with the paper's weights, started
+  from the motion initialization.
+* ``icp``: point-to-point ICP of the active taxels onto the surface (the paper's Table III baseline).
+"""
+
+import dataclasses
+import time
+from typing import List, Optional, Sequence
+
+import numpy as np
+from pydrake.math import RigidTransform, RotationMatrix
+
+from vitadrake.geometry.object_model import ObjectModel
+from vitadrake.geometry.pose import apply_delta, delta_between, rotation_exp, transform_points
+
+METHODS = ("converged", "paper", "icp")
+SOLVERS = ("clarabel", "osqp")
+
+
+@dataclasses.dataclass
+class RefinerParams:
+    method: str = "converged"
+    # Energy terms, each switchable for the ablations.
+    attraction: bool = True
+    repulsion: bool = True
+    regularization: bool = True
+    motion_initialization: bool = True
+    # Scales of the converged solve (see the module docstring).
+    contact_scale_m: float = 0.001
+    penetration_scale_m: float = 0.0005
+    prior_translation_scale_m: float = 0.02
+    prior_rotation_scale_rad: float = 0.2
+    # Multi-start screening.
+    num_starts: int = 8
+    start_translation_m: float = 0.01
+    start_rotation_rad: float = 0.09
+    screen_iterations: int = 8
+    screen_robot_point_spacing_m: float = 0.008
+    normal_consistency_weight: float = 4.0
+    # Depth of the oriented probes behind and in front of each taxel (0 turns them off).
+    probe_depth_m: float = 0.0015
+    seed: int = 0
+    # Final solve: trust-region Gauss-Newton, each step a MathematicalProgram QP solved by this solver.
+    solver: str = "clarabel"
+    max_solver_iterations: int = 50
+    # Robot points farther outside the object than this at the visual pose cannot come into contact
+    # within the search range and are dropped before optimizing.
+    cull_distance_m: float = 0.02
+    # The robot cloud is thinned to one point per cube of this size before optimizing.
+    robot_point_spacing_m: float = 0.005
+    # The paper preset.
+    paper_k_a: float = 1.0
+    paper_k_r: float = 1000.0
+    paper_lambda: float = 1000.0
+    adam_learning_rate: float = 1e-3
+    adam_iterations: int = 10
+    # ICP baseline.
+    icp_iterations: int = 30
+
+    @classmethod
+    def paper(cls, **overrides) -> "RefinerParams":
+        return cls(method="paper", **overrides)
+
+    @classmethod
+    def icp(cls, **overrides) -> "RefinerParams":
+        return cls(method="icp", **overrides)
+
+    def validate(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"refiner method {self.method!r} is unknown; expected one of {METHODS}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"refiner solver {self.solver!r} is unknown; expected one of {SOLVERS}")
+        for name in ("contact_scale_m", "penetration_scale_m", "prior_translation_scale_m",
+                     "prior_rotation_scale_rad"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"refiner parameter {name} must be positive, got {getattr(self, name)}")
+        if self.num_starts < 1:
+            raise ValueError(f"refiner num_starts must be at least 1, got {self.num_starts}")
+
+
+@dataclasses.dataclass
+class RefinementResult:
+    X_WO: RigidTransform
+    x: np.ndarray                       # the six parameters of X_delta around the visual pose
+    method: str
+    energy_initial: float
+    energy_final: float
+    num_starts: int = 1
+    chosen_start: str = "visual"
+    iterations: int = 0
+    solver: str = ""
+    solver_success: bool = True
+    exact_contact_max_m: float = 0.0    # max |phi| over active taxels, Drake's exact query
+    exact_penetration_max_m: float = 0.0  # deepest checked robot point, exact query (>= 0)
+    time_ms: float = 0.0
+    notes: List[str] = dataclasses.field(default_factory=list)
+
+
+class RefinementProblem:
+    """The energy of one frame, evaluated for a batch of candidate poses at once."""
+
+    def __init__(self, model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS: np.ndarray,
+                 p_WR: np.ndarray, params: RefinerParams, weights: Optional[tuple] = None,
+                 robot_point_spacing_m: Optional[float] = None, presorted: bool = False):
+        self.model = model
+        self.X0 = X_WO
+        self.params = params
+        self.p_WS = np.asarray(p_WS, dtype=float).reshape(-1, 3) if params.attraction else np.zeros((0, 3))
+        self.n_WS = np.asarray(n_WS, dtype=float).reshape(-1, 3)[: len(self.p_WS)]
+        p_WR = np.asarray(p_WR, dtype=float).reshape(-1, 3) if params.repulsion else np.zeros((0, 3))
+        if len(p_WR) and not presorted:
+            p_WR = cull_robot_points(model, X_WO, p_WR, params.cull_distance_m)
+        spacing = params.robot_point_spacing_m if robot_point_spacing_m is None else robot_point_spacing_m
+        self.p_WR = _voxel_subsample(p_WR, spacing)
+        # Oriented probes: a pad presses from outside, so a point just behind the taxel (along its
+        # normal) must be inside the object and one just in front of it outside. They tell the
+        # right side of a thin wall from the wrong one, which the taxel alone cannot.
+        delta = params.probe_depth_m
+        if delta > 0 and len(self.p_WS):
+            probes = [self.p_WS + delta * self.n_WS, self.p_WS - delta * self.n_WS]
+            targets = [np.zeros(len(self.p_WS)), np.full(len(self.p_WS), -delta), np.full(len(self.p_WS), delta)]
+        else:
+            probes, targets = [], [np.zeros(len(self.p_WS))]
+        self.points_W = np.concatenate([self.p_WS, *probes, self.p_WR])
+        self.targets = np.concatenate(targets)
+        self.num_taxels = len(self.targets)
+        if weights is None:  # (attraction, repulsion, rotation prior, translation prior), as 1/scale^2
+            weights = (1.0 / params.contact_scale_m**2, 1.0 / params.penetration_scale_m**2,
+                       1.0 / params.prior_rotation_scale_rad**2, 1.0 / params.prior_translation_scale_m**2)
+        k_a, k_r, k_w, k_t = weights
+        if not params.regularization:
+            k_w = k_t = 0.0
+        self.sqrt_k_a, self.sqrt_k_r = np.sqrt(k_a), np.sqrt(k_r)
+        self.prior_weights = np.array([k_w] * 3 + [k_t] * 3)
+
+    def evaluate(self, R: np.ndarray, p: np.ndarray, x: np.ndarray, jacobian: bool = True):
+        """Energies (K,) of poses (R (K,3,3), p (K,3)) whose parameters around the visual pose are
+        ``x`` (K, 6); with ``jacobian`` also the gradient (K, 6), the Gauss-Newton Hessian (K, 6, 6)
+        and the normal-consistency penalty (K,)."""
+        K = len(R)
+        d = self.points_W[None, :, :] - p[:, None, :]                  # (K, P, 3) lever arms in W
+        p_O = np.matmul(d, R)                                           # rows R^T d
+        phi, g_O = self.model.signed_distance(p_O.reshape(-1, 3))
+        phi = phi.reshape(K, -1)
+        n = self.num_taxels
+        r = np.empty_like(phi)
+        r[:, :n] = self.sqrt_k_a * (phi[:, :n] - self.targets)
+        r[:, n:] = self.sqrt_k_r * np.minimum(phi[:, n:], 0.0)
+        prior = x * self.prior_weights
+        energy = 0.5 * ((r * r).sum(axis=1) + (prior * x).sum(axis=1))
+        if not jacobian:
+            return energy
+        g_W = np.matmul(g_O.reshape(K, -1, 3), R.transpose(0, 2, 1))
+        scale = np.empty_like(phi)
+        scale[:, :n] = self.sqrt_k_a
+        scale[:, n:] = self.sqrt_k_r * (phi[:, n:] < 0.0)
+        J = np.empty(phi.shape + (6,))
+        J[..., :3] = np.cross(g_W, d)                                   # d phi / d w
+        J[..., 3:] = -g_W                                               # d phi / d t
+        J *= scale[..., None]
+        Jt = J.transpose(0, 2, 1)
+        grad = np.matmul(Jt, r[..., None])[..., 0] + prior
+        H = np.matmul(Jt, J) + np.diag(self.prior_weights)[None]
+        # A taxel presses from outside: the object's outward normal must oppose the taxel's normal.
+        m = len(self.n_WS)
+        if m:
+            g_unit = g_W[:, :m] / np.maximum(np.linalg.norm(g_W[:, :m], axis=2, keepdims=True), 1e-12)
+            mismatch = np.maximum(0.0, (g_unit * self.n_WS[None]).sum(axis=2))
+            penalty = 0.5 * np.sum(mismatch**2, axis=1)
+        else:
+            penalty = np.zeros(K)
+        return energy, grad, H, penalty
+
+    def quadratic_terms(self, R: np.ndarray, p: np.ndarray, x: np.ndarray):
+        """Gauss-Newton models (H, g, c) of the attractive, repulsive and L2 terms at one pose, each
+        1/2 dx^T H dx + g^T dx + c, and the total energy."""
+        d = self.points_W - p[0]
+        p_O = d @ R[0]
+        phi, g_O = self.model.signed_distance(p_O)
+        g_W = g_O @ R[0].T
+        J = np.concatenate([np.cross(g_W, d), -g_W], axis=1)
+        n = self.num_taxels
+        r_a = self.sqrt_k_a * (phi[:n] - self.targets)
+        J_a = self.sqrt_k_a * J[:n]
+        pen = phi[n:] < 0.0
+        r_r = self.sqrt_k_r * phi[n:][pen]
+        J_r = self.sqrt_k_r * J[n:][pen]
+        Wp = np.diag(self.prior_weights)
+        terms = [(J_a.T @ J_a, J_a.T @ r_a, 0.5 * r_a @ r_a),
+                 (J_r.T @ J_r, J_r.T @ r_r, 0.5 * r_r @ r_r),
+                 (Wp, self.prior_weights * x[0], 0.5 * x[0] @ (self.prior_weights * x[0]))]
+        return terms, float(sum(c for _, _, c in terms))
+
+    def energy_and_gradient(self, dx: np.ndarray, X_base: Optional[RigidTransform] = None,
+                            x_base: Optional[np.ndarray] = None) -> tuple[float, np.ndarray]:
+        """Energy and gradient at the pose ``apply_delta(X_base, dx)``, whose parameters around the
+        visual pose are taken as ``x_base + dx`` (first order in the rotation, ample for the small
+        rotations of a refinement). Defaults: ``X_base`` the visual pose, ``x_base`` zero."""
+        X_base = self.X0 if X_base is None else X_base
+        x_base = np.zeros(6) if x_base is None else x_base
+        X = apply_delta(X_base, dx)
+        e, g, _, _ = self.evaluate(X.rotation().matrix()[None], X.translation()[None], (x_base + dx)[None])
+        # The Jacobian is for rotation increments on the left of the current rotation: exact at
+        # dx = 0, and the optimizers re-linearize around their iterates.
+        return float(e[0]), g[0]
+
+
+def cull_robot_points(model: ObjectModel, X_WO: RigidTransform, p_WR: np.ndarray, distance: float) -> np.ndarray:
+    """The robot points closer to the object surface than ``distance`` at pose ``X_WO``."""
+    phi, _ = model.signed_distance(transform_points(X_WO.inverse(), p_WR))
+    return p_WR[phi < distance]
+
+
+def _voxel_subsample(points: np.ndarray, spacing: float) -> np.ndarray:
+    """One point per occupied cube of side ``spacing`` (the first in input order, so deterministic)."""
+    if len(points) == 0 or spacing <= 0:
+        return points
+    keys = np.floor(points / spacing).astype(np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, first = np.unique(flat, return_index=True)
+    return points[np.sort(first)]
+
+
+def _poses_from(X_list: Sequence[RigidTransform]):
+    R = np.stack([X.rotation().matrix() for X in X_list])
+    p = np.stack([X.translation() for X in X_list])
+    return R, p
+
+
+def _levenberg_marquardt(problem: RefinementProblem, R, p, x, iterations: int):
+    """Batched LM on all candidates; returns the updated (R, p, x, energy, penalty)."""
+    K = len(R)
+    mu = np.full(K, 1e-3)
+    energy, grad, H, penalty = problem.evaluate(R, p, x)
+    for _ in range(iterations):
+        A = H + mu[:, None, None] * (np.eye(6)[None] * (np.einsum("kii->ki", H)[:, :, None] + 1e-9))
+        step = -np.linalg.solve(A, grad[..., None])[..., 0]
+        R_new = rotation_exp(step[:, :3]) @ R
+        p_new = p + step[:, 3:]
+        x_new = x + step
+        e_new, g_new, H_new, pen_new = problem.evaluate(R_new, p_new, x_new)
+        better = e_new < energy
+        R = np.where(better[:, None, None], R_new, R)
+        p = np.where(better[:, None], p_new, p)
+        x = np.where(better[:, None], x_new, x)
+        energy = np.where(better, e_new, energy)
+        grad = np.where(better[:, None], g_new, grad)
+        H = np.where(better[:, None, None], H_new, H)
+        penalty = np.where(better, pen_new, penalty)
+        mu = np.where(better, mu / 3.0, mu * 4.0)
+    return R, p, x, energy, penalty
+
+
+def motion_initialization(X_WO: RigidTransform, p_WS_now: np.ndarray, p_WS_prev: np.ndarray) -> RigidTransform:
+    """The paper's initialization: the pose shifted by the mean motion of the taxels active in both frames."""
+    if len(p_WS_now) == 0:
+        return X_WO
+    shift = np.mean(np.asarray(p_WS_now) - np.asarray(p_WS_prev), axis=0)
+    return RigidTransform(X_WO.rotation(), X_WO.translation() + shift)
+
+
+def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS: np.ndarray,
+                p_WR: np.ndarray, params: RefinerParams = RefinerParams(),
+                extra_starts: Sequence[RigidTransform] = (), exact_check: bool = True) -> RefinementResult:
+    """Refine the visual pose ``X_WO`` against active taxels (positions ``p_WS``, outward normals
+    ``n_WS``, both (N, 3) in W) and the robot cloud ``p_WR`` (M, 3).
+
+    ``extra_starts`` are further initial poses (the motion initialization); they are used only when
+    ``params.motion_initialization`` is set.
+    """
+    params.validate()
+    start = time.perf_counter()
+    extra = list(extra_starts) if params.motion_initialization else []
+    if params.method == "icp":
+        result = _refine_icp(model, X_WO, p_WS, params, extra)
+    elif params.method == "paper":
+        result = _refine_paper(model, X_WO, p_WS, n_WS, p_WR, params, extra)
+    else:
+        result = _refine_converged(model, X_WO, p_WS, n_WS, p_WR, params, extra)
+    if exact_check:
+        _exact_check(model, result, p_WS, p_WR)
+    result.time_ms = (time.perf_counter() - start) * 1e3
+    return result
+
+
+def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra):
+    near = cull_robot_points(model, X0, np.asarray(p_WR, dtype=float).reshape(-1, 3), params.cull_distance_m)
+    problem = RefinementProblem(model, X0, p_WS, n_WS, near, params, presorted=True)
+    # Coarse to fine: starts are screened against a thinner robot cloud.
+    screening = RefinementProblem(model, X0, p_WS, n_WS, near, params, presorted=True,
+                                  robot_point_spacing_m=params.screen_robot_point_spacing_m)
+    e0 = problem.evaluate(*_poses_from([X0]), np.zeros((1, 6)), jacobian=False)[0]
+    if len(problem.points_W) == 0:
+        return RefinementResult(X0, np.zeros(6), "converged", float(e0), float(e0), notes=["nothing to refine against"])
+    # Candidate starts: the visual pose, the motion-initialized poses, seeded perturbations of both.
+    labels = ["visual"] + [f"motion{i}" for i in range(len(extra))]
+    starts = [X0] + extra
+    rng = np.random.default_rng(params.seed)
+    n_random = max(0, params.num_starts - len(starts))
+    for i in range(n_random):
+        base = starts[i % len(starts)]
+        w = rng.normal(size=3)
+        w *= params.start_rotation_rad * rng.uniform(0.3, 1.0) / np.linalg.norm(w)
+        t = rng.normal(size=3)
+        t *= params.start_translation_m * rng.uniform(0.3, 1.0) / np.linalg.norm(t)
+        starts.append(apply_delta(base, np.concatenate([w, t])))
+        labels.append(f"{labels[i % (1 + len(extra))]}+perturbation{i}")
+    R, p = _poses_from(starts)
+    x = np.stack([delta_between(X0, X) for X in starts])
+    R, p, x, energy, penalty = _levenberg_marquardt(screening, R, p, x, params.screen_iterations)
+    score = energy + params.normal_consistency_weight * penalty
+    best = int(np.argmin(score))
+    X_best = RigidTransform(RotationMatrix(R[best]), p[best])
+    # Converged solve of the full energy on MathematicalProgram, from the best start.
+    X_opt, solver_name, success, iterations = _solve_program(problem, X_best, x[best], model.radius, params)
+    e_opt = problem.evaluate(*_poses_from([X_opt]), delta_between(X0, X_opt)[None], jacobian=False)[0]
+    notes = [] if success else [f"{solver_name} stopped after {iterations} iterations without converging"]
+    return RefinementResult(X_opt, delta_between(X0, X_opt), "converged", float(e0), float(e_opt),
+                            num_starts=len(starts), chosen_start=labels[best], iterations=iterations,
+                            solver=solver_name, solver_success=success, notes=notes)
+
+
+class _TrustRegionProgram:
+    """Trust-region Gauss-Newton on Drake's MathematicalProgram.
+
+    Each iteration is one MathematicalProgram over the six parameters of the pose increment, with one
+    quadratic cost per energy term (the Gauss-Newton model 1/2 |J dx + r|^2 of the attractive springs,
+    of the repulsive springs and of the L2 regularizer) and a bounding-box trust region, solved by a QP
+    solver (Clarabel). The program is built once and its coefficients updated each iteration; steps are
+    accepted on the true energy and the trust region grows or shrinks with the agreement. This is the
+    least-squares structure that Drake's general NLP solvers cannot exploit: SNOPT or IPOPT on the same
+    energy (piecewise-smooth through the signed-distance grid) need hundreds of evaluations, this needs
+    ten to twenty.
+    """
+
+    def __init__(self, solver_name: str):
+        from pydrake.solvers import ClarabelSolver, MathematicalProgram, OsqpSolver
+
+        self.prog = MathematicalProgram()
+        self.dx = self.prog.NewContinuousVariables(6, "dx")
+        zeros = np.zeros((6, 6))
+        self.costs = [self.prog.AddQuadraticCost(zeros, np.zeros(6), self.dx, is_convex=True) for _ in range(3)]
+        self.box = self.prog.AddBoundingBoxConstraint(-np.ones(6), np.ones(6), self.dx)
+        self.solver = OsqpSolver() if solver_name == "osqp" else ClarabelSolver()
+
+    def step(self, terms, radius_vector: np.ndarray):
+        for cost, (H, g, c) in zip(self.costs, terms):
+            cost.evaluator().UpdateCoefficients(H, g, c, True)
+        self.box.evaluator().set_bounds(-radius_vector, radius_vector)
+        result = self.solver.Solve(self.prog)
+        if not result.is_success():
+            return None
+        return result.GetSolution(self.dx)
+
+
+def _solve_program(problem: RefinementProblem, X_start: RigidTransform, x_start: np.ndarray, radius: float,
+                   params: RefinerParams):
+    """Minimize the energy over increments around ``X_start``; returns (pose, solver, success, iterations)."""
+    program = _TrustRegionProgram(params.solver)
+    # Trust region in millimetres at the object's surface for all six parameters.
+    unit = np.array([1.0 / max(radius, 0.01)] * 3 + [1.0] * 3)
+    trust = 0.005
+    X = X_start
+    x = x_start.copy()
+    R, p = X.rotation().matrix()[None], X.translation()[None]
+    terms, energy = problem.quadratic_terms(R, p, x[None])
+    iterations = 0
+    converged = False
+    for iterations in range(1, params.max_solver_iterations + 1):
+        dx = program.step(terms, trust * unit)
+        if dx is None:
+            break
+        predicted = -sum(0.5 * dx @ H @ dx + g @ dx for H, g, _ in terms)
+        R_new = rotation_exp(dx[:3]) @ R[0]
+        p_new = p[0] + dx[3:]
+        terms_new, energy_new = problem.quadratic_terms(R_new[None], p_new[None], (x + dx)[None])
+        actual = energy - energy_new
+        if actual > 0:
+            R, p, x = R_new[None], p_new[None], x + dx
+            terms, energy = terms_new, energy_new
+            if actual > 0.75 * predicted and np.max(np.abs(dx) / unit) > 0.9 * trust:
+                trust *= 2.0
+            elif actual < 0.25 * predicted:
+                trust *= 0.5
+        else:
+            trust *= 0.25
+        if np.max(np.abs(dx) / unit) < 1e-6 or trust < 1e-7 or (0 <= actual < 1e-10 * max(energy, 1.0)):
+            converged = True
+            break
+    return RigidTransform(RotationMatrix(R[0]), p[0]), f"MathematicalProgram/{program.solver.solver_id().name()}", \
+        converged, iterations
+
+
+def _refine_paper(model, X0, p_WS, n_WS, p_WR, params, extra):
+    weights = (params.paper_k_a, params.paper_k_r, params.paper_lambda, params.paper_lambda)
+    problem = RefinementProblem(model, X0, p_WS, n_WS, p_WR, params, weights=weights)
+    x = delta_between(X0, extra[0]) if extra else np.zeros(6)
+    e0, _ = problem.energy_and_gradient(np.zeros(6))
+    m = np.zeros(6)
+    v = np.zeros(6)
+    beta1, beta2, eps = 0.9, 0.999, 1e-8
+    for k in range(1, params.adam_iterations + 1):
+        _, g = problem.energy_and_gradient(x)
+        m = beta1 * m + (1 - beta1) * g
+        v = beta2 * v + (1 - beta2) * g * g
+        x = x - params.adam_learning_rate * (m / (1 - beta1**k)) / (np.sqrt(v / (1 - beta2**k)) + eps)
+    e, _ = problem.energy_and_gradient(x)
+    return RefinementResult(apply_delta(X0, x), x, "paper", e0, e, chosen_start="motion" if extra else "visual",
+                            iterations=params.adam_iterations, solver="adam")
+
+
+def _refine_icp(model, X0, p_WS, params, extra):
+    p_WS = np.asarray(p_WS, dtype=float).reshape(-1, 3)
+    X = extra[0] if extra else X0
+
+    def mean_sq(Xc):
+        return float(np.mean(model.signed_distance(transform_points(Xc.inverse(), p_WS))[0] ** 2)) if len(p_WS) else 0.0
+
+    e0 = mean_sq(X0)
+    iterations = 0
+    for iterations in range(1, params.icp_iterations + 1):
+        if len(p_WS) == 0:
+            break
+        q_W = transform_points(X, model.closest_surface_points(transform_points(X.inverse(), p_WS)))
+        T = _kabsch(q_W, p_WS) if len(p_WS) >= 3 else RigidTransform(p_WS.mean(0) - q_W.mean(0))
+        X = T @ X
+        if np.linalg.norm(T.translation()) < 1e-7 and T.rotation().ToAngleAxis().angle() < 1e-7:
+            break
+    return RefinementResult(X, delta_between(X0, X), "icp", e0, mean_sq(X), iterations=iterations, solver="icp")
+
+
+def _kabsch(a: np.ndarray, b: np.ndarray) -> RigidTransform:
+    """The rigid transform T minimizing sum |T a_i - b_i|^2."""
+    ca, cb = a.mean(0), b.mean(0)
+    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return RigidTransform(RotationMatrix(R), cb - R @ ca)
+
+
+def _exact_check(model: ObjectModel, result: RefinementResult, p_WS, p_WR, num_robot_points: int = 4):
+    """Re-measure the final pose with Drake's exact query: all active taxels, and the robot points the
+    grid finds deepest."""
+    X_OW = result.X_WO.inverse()
+    p_OS = transform_points(X_OW, p_WS)
+    if len(p_OS):
+        result.exact_contact_max_m = float(np.max(np.abs(model.exact_signed_distance(p_OS)[0])))
+    p_OR = transform_points(X_OW, p_WR)
+    if len(p_OR):
+        phi, _ = model.signed_distance(p_OR)
+        k = min(num_robot_points, len(phi))
+        deepest = np.argpartition(phi, k - 1)[:k]
+        deepest = deepest[phi[deepest] < 0.002]
+        if len(deepest):
+            exact, _ = model.exact_signed_distance(p_OR[deepest])
+            result.exact_penetration_max_m = float(max(0.0, -exact.min()))

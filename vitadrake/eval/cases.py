@@ -1,0 +1,158 @@
+"""Constructed grasp configurations with known ground truth, for tests and ``vitadrake bench``.
+
+A case places fingertip-like capsules on the object's surface at its true pose: each finger's distal
+phalanx touches the surface at a chosen contact point, a proximal phalanx leads away from the object,
+and a palm block sits behind them, so the robot cloud has the density and extent of a real hand's.
+Six taxels sit on each distal pad around the contact point (30 for five fingers, like the Ability
+Hand); the ones within ``contact_tolerance_m`` of the surface read as active. Contact points are
+chosen greedily so that the contacts constrain all six pose parameters (largest log-determinant of the
+contact normals' 6x6 information matrix), which is what a real grasp does and what makes the true
+pose the unique rest state of the energy. Every finger is checked not to penetrate the object at the
+true pose.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import trimesh
+from pydrake.math import RigidTransform, RotationMatrix
+
+from vitadrake.geometry.object_model import ObjectModel
+from vitadrake.geometry.pose import apply_delta, rotation_exp, transform_points
+
+
+@dataclasses.dataclass
+class GraspCase:
+    X_WO_true: RigidTransform
+    p_WS: np.ndarray          # (30, 3) every taxel position in W
+    n_WS: np.ndarray          # (30, 3) taxel outward normals in W
+    active: np.ndarray        # (30,) bool: taxels touching the object at the true pose
+    taxel_values: np.ndarray  # (30,) raw 12-bit readings consistent with ``active``
+    p_WR: np.ndarray          # (M, 3) robot point cloud in W
+    threshold: float = 150.0
+
+    @property
+    def active_indices(self) -> np.ndarray:
+        return np.flatnonzero(self.active)
+
+
+def _capsule_points(a: np.ndarray, b: np.ndarray, radius: float, spacing: float, rng) -> np.ndarray:
+    length = float(np.linalg.norm(b - a))
+    mesh = trimesh.creation.capsule(height=length, radius=radius, count=[16, 8])
+    n = max(16, int(4 * mesh.area / spacing**2))
+    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=rng)
+    pts = np.asarray(pts) + [0, 0, length / 2]  # capsule from z = 0 to z = length
+    z = (b - a) / length
+    R = _frame_with_z(z)
+    return pts @ R.T + a
+
+
+def _frame_with_z(z: np.ndarray) -> np.ndarray:
+    z = z / np.linalg.norm(z)
+    helper = np.array([1.0, 0, 0]) if abs(z[0]) < 0.9 else np.array([0, 1.0, 0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def _voxel_downsample(points: np.ndarray, spacing: float) -> np.ndarray:
+    from pydrake.perception import PointCloud
+
+    cloud = PointCloud(len(points))
+    cloud.mutable_xyzs()[:] = points.T
+    return np.asarray(cloud.VoxelizedDownSample(spacing).xyzs()).T.copy()
+
+
+def _information(c: np.ndarray, n: np.ndarray) -> np.ndarray:
+    w = np.concatenate([np.cross(c, n) / 0.05, n])  # rotation part in units of a 5 cm lever
+    return np.outer(w, w)
+
+
+def make_grasp_case(model: ObjectModel, seed: int = 0, num_fingers: int = 5, finger_radius: float = 0.008,
+                    pad_length: float = 0.022, point_spacing: float = 0.003, contact_tolerance_m: float = 0.0015,
+                    max_active: int = 12, X_WO_true: RigidTransform | None = None) -> GraspCase:
+    """A seeded grasp of ``model``: see the module docstring."""
+    rng = np.random.default_rng(seed)
+    if X_WO_true is None:
+        w = rng.normal(size=3)
+        X_WO_true = RigidTransform(RotationMatrix(rotation_exp(w / np.linalg.norm(w) * rng.uniform(0, np.pi))),
+                                   rng.uniform(-0.05, 0.05, 3) + [0.0, 0.0, 0.3])
+    candidates = rng.permutation(len(model.points_O))[:400]
+    info = np.eye(6) * 1e-6
+    fingers = []   # (contact point, normal, tangent) in O
+    robot_O, taxels_O, normals_O = [], [], []
+    for c_idx in _greedy_order(model, candidates, info, num_fingers * 8):
+        if len(fingers) == num_fingers:
+            break
+        c, n = model.points_O[c_idx], model.normals_O[c_idx]
+        if any(np.linalg.norm(c - f[0]) < 2.5 * finger_radius for f in fingers):
+            continue
+        t1 = np.cross(n, rng.normal(size=3))
+        t1 /= np.linalg.norm(t1)
+        t2 = np.cross(n, t1)
+        axis_centre = c + n * finger_radius
+        a, b = axis_centre - t1 * pad_length / 2, axis_centre + t1 * pad_length / 2
+        # Proximal phalanx: from the pad's far end, leaning away from the surface.
+        lean = t1 + 1.2 * n
+        c_end = b + lean / np.linalg.norm(lean) * 0.04
+        pts = np.concatenate([_capsule_points(a, b, finger_radius, point_spacing, rng),
+                              _capsule_points(b, c_end, finger_radius * 1.1, point_spacing, rng)])
+        phi, _ = model.signed_distance(pts)
+        if phi.min() < -0.0005:  # this finger would pass through the object elsewhere: pick another
+            continue
+        offsets = [(-0.007, -1), (0.0, -1), (0.007, -1), (-0.007, 1), (0.0, 1), (0.007, 1)]
+        for along, side in offsets:
+            ang = side * 0.35  # radians around the pad's axis, either side of the contact line
+            radial = -n * np.cos(ang) + t2 * np.sin(ang)
+            taxels_O.append(axis_centre + t1 * along + radial * finger_radius)
+            normals_O.append(radial)
+        robot_O.append(pts)
+        fingers.append((c, n, t1))
+        info = info + _information(c, n)
+    if len(fingers) < num_fingers:
+        raise ValueError(f"could not place {num_fingers} non-penetrating fingers on {model.name!r}")
+    # A palm block behind the fingers' centroid, clear of the object.
+    centre = np.mean([f[0] + f[1] * 0.05 for f in fingers], axis=0)
+    out = centre / max(np.linalg.norm(centre), 1e-9)
+    palm = trimesh.creation.box(extents=[0.08, 0.07, 0.02])
+    palm_pts, _ = trimesh.sample.sample_surface(palm, 3000, seed=rng)
+    palm_pts = np.asarray(palm_pts) @ _frame_with_z(out).T + centre + out * (model.radius + 0.03)
+    keep = model.signed_distance(palm_pts)[0] > 0.005
+    robot_O.append(palm_pts[keep])
+    p_OR = _voxel_downsample(np.concatenate(robot_O), point_spacing)
+    taxels_O = np.array(taxels_O)
+    normals_O = np.array(normals_O)
+    phi_taxel, _ = model.signed_distance(taxels_O)
+    active = np.abs(phi_taxel) < contact_tolerance_m
+    if active.sum() > max_active:  # keep the closest ones, as a light touch would
+        order = np.argsort(np.abs(phi_taxel))
+        active = np.zeros_like(active)
+        active[order[:max_active]] = True
+    values = np.where(active, rng.integers(400, 3500, len(active)), rng.integers(0, 60, len(active))).astype(float)
+    R = X_WO_true.rotation().matrix()
+    return GraspCase(X_WO_true, transform_points(X_WO_true, taxels_O), normals_O @ R.T, active, values,
+                     transform_points(X_WO_true, p_OR))
+
+
+def _greedy_order(model: ObjectModel, candidates: np.ndarray, info: np.ndarray, count: int):
+    """Candidate contact indices, best-first by the gain in log det of the information matrix."""
+    chosen = []
+    info = info.copy()
+    remaining = list(candidates)
+    for _ in range(min(count, len(remaining))):
+        gains = [np.linalg.slogdet(info + _information(model.points_O[i], model.normals_O[i]))[1] for i in remaining]
+        best = remaining.pop(int(np.argmax(gains)))
+        chosen.append(best)
+        info = info + _information(model.points_O[best], model.normals_O[best])
+        yield best
+    return chosen
+
+
+def perturb_pose(X: RigidTransform, rng, translation_m: float, rotation_rad: float) -> RigidTransform:
+    """X moved by exactly ``translation_m`` in a random direction and rotated by exactly
+    ``rotation_rad`` about a random axis through its origin."""
+    t = rng.normal(size=3)
+    w = rng.normal(size=3)
+    return apply_delta(X, np.concatenate([w / np.linalg.norm(w) * rotation_rad, t / np.linalg.norm(t) * translation_m]))

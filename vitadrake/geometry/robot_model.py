@@ -1,0 +1,234 @@
+"""The robot model: a MultibodyPlant of every arm and hand, its point cloud P_R and its taxels at q.
+
+No Systems here: the estimator's LeafSystems call these functions. The plant holds only the robots
+(no object, no table), so ``num_positions()`` is the length of the estimator's ``robot_positions``
+input and its order is the plant's position order.
+
+The robot point cloud is sampled once per body from the body's collision geometry (primitives, convex
+pieces or meshes), evened out with Drake's ``PointCloud.VoxelizedDownSample``, and moved rigidly with
+the body's pose at q, so evaluating it costs one small matrix product per body.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import trimesh
+from pydrake.geometry import Box, Capsule, Convex, Cylinder, Ellipsoid, Mesh, Role, Sphere
+from pydrake.math import RigidTransform
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
+from pydrake.multibody.tree import BodyIndex
+from pydrake.perception import PointCloud
+from pydrake.systems.framework import DiagramBuilder
+
+from vitadrake.geometry.descriptions import (ArmDescription, HandDescription, load_arm_description,
+                                             load_hand_description)
+from vitadrake.geometry.taxel_layout import TaxelLayout, load_taxel_layout
+
+
+@dataclasses.dataclass
+class RobotSpec:
+    """One arm (optional) carrying one hand. Without an arm the hand base is welded at ``X_WB``."""
+
+    hand: HandDescription
+    arm: ArmDescription | None = None
+    X_WB: RigidTransform = dataclasses.field(default_factory=RigidTransform)   # arm base (or hand base) in W
+    X_FH: RigidTransform = dataclasses.field(default_factory=RigidTransform)   # hand base in the arm flange
+    name: str = ""
+
+    @classmethod
+    def from_files(cls, hand: str | Path | HandDescription, arm: str | Path | ArmDescription | None = None,
+                   **kwargs) -> "RobotSpec":
+        if not isinstance(hand, HandDescription):
+            hand = load_hand_description(hand)
+        if arm is not None and not isinstance(arm, ArmDescription):
+            arm = load_arm_description(arm)
+        return cls(hand=hand, arm=arm, **kwargs)
+
+
+@dataclasses.dataclass
+class _Taxels:
+    body_index: np.ndarray   # (N,) index into RobotModel.bodies
+    p_BT: np.ndarray         # (N, 3) taxel centres in their bodies
+    n_B: np.ndarray          # (N, 3) normals in their bodies
+    thresholds: np.ndarray   # (N,)
+    names: list
+
+
+class RobotModel:
+    """Kinematics, point cloud and taxels of the robots in a scenario."""
+
+    def __init__(self, specs: Sequence[RobotSpec], point_spacing: float = 0.004, seed: int = 0):
+        if not specs:
+            raise ValueError("RobotModel needs at least one RobotSpec (a hand, with or without an arm)")
+        if not point_spacing > 0:
+            raise ValueError(f"point_spacing must be positive, got {point_spacing}")
+        self.specs = list(specs)
+        builder = DiagramBuilder()
+        # Discrete SAP so that the hands' <mimic> tags are honoured rather than warned about; only
+        # kinematics is used here.
+        self.plant, self.scene_graph = AddMultibodyPlant(
+            MultibodyPlantConfig(time_step=0.001, discrete_contact_approximation="sap"), builder)
+        parser = Parser(self.plant)
+        parser.SetAutoRenaming(True)
+        self.hand_instances = []
+        self.arm_instances = []
+        self.layouts: list[TaxelLayout] = []
+        for k, spec in enumerate(self.specs):
+            prefix = spec.name or f"robot{k}"
+            hand = _add_model(parser, spec.hand.model_path(), f"{prefix}_hand")
+            hand_base = self.plant.GetFrameByName(spec.hand.base_frame, hand)
+            if spec.arm is not None:
+                arm = _add_model(parser, spec.arm.model_path(), f"{prefix}_arm")
+                self.plant.WeldFrames(self.plant.world_frame(), self.plant.GetFrameByName(spec.arm.base_frame, arm),
+                                      spec.X_WB)
+                self.plant.WeldFrames(self.plant.GetFrameByName(spec.arm.flange_frame, arm), hand_base, spec.X_FH)
+                self.arm_instances.append(arm)
+            else:
+                self.plant.WeldFrames(self.plant.world_frame(), hand_base, spec.X_WB)
+                self.arm_instances.append(None)
+            self.hand_instances.append(hand)
+            self.layouts.append(load_taxel_layout(spec.hand.taxels_path()))
+        self.plant.Finalize()
+        self._diagram = builder.Build()
+        self._diagram_context = self._diagram.CreateDefaultContext()
+        self._context = self.plant.GetMyMutableContextFromRoot(self._diagram_context)
+        # Every body but the world, in body-index order.
+        self.bodies = [self.plant.get_body(BodyIndex(i)) for i in range(1, self.plant.num_bodies())]
+        self._body_pos = {b.index(): i for i, b in enumerate(self.bodies)}
+        self.taxels = self._resolve_taxels()
+        self.point_spacing = point_spacing
+        self._points_B, self._point_body = self._sample_points(point_spacing, seed)
+
+    # --- sizes and names -------------------------------------------------------------------------
+    def num_positions(self) -> int:
+        return self.plant.num_positions()
+
+    def position_names(self) -> list[str]:
+        return list(self.plant.GetPositionNames(add_model_instance_prefix=True))
+
+    def num_taxels(self) -> int:
+        return len(self.taxels.names)
+
+    def default_positions(self) -> np.ndarray:
+        return self.plant.GetPositions(self.plant.CreateDefaultContext())
+
+    def check_positions(self, q, name: str = "robot_positions") -> np.ndarray:
+        q = np.asarray(q, dtype=float).reshape(-1)
+        if q.shape != (self.num_positions(),):
+            raise ValueError(f"{name}: expected {self.num_positions()} joint positions "
+                             f"(the plant's order: {self.position_names()}), got {q.size}")
+        if not np.all(np.isfinite(q)):
+            raise ValueError(f"{name}: joint positions must be finite, got NaN or inf at "
+                             f"{[self.position_names()[i] for i in np.flatnonzero(~np.isfinite(q))]}")
+        return q
+
+    # --- kinematics ------------------------------------------------------------------------------
+    def body_poses(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """Rotations (B, 3, 3) and translations (B, 3) of every robot body in W at q."""
+        self.plant.SetPositions(self._context, self.check_positions(q))
+        R = np.empty((len(self.bodies), 3, 3))
+        p = np.empty((len(self.bodies), 3))
+        for i, body in enumerate(self.bodies):
+            X = self.plant.EvalBodyPoseInWorld(self._context, body)
+            R[i] = X.rotation().matrix()
+            p[i] = X.translation()
+        return R, p
+
+    def robot_points_W(self, q, poses=None) -> np.ndarray:
+        """The robot point cloud P_R at q, in W, shape (M, 3)."""
+        R, p = poses if poses is not None else self.body_poses(q)
+        out = np.empty_like(self._points_B)
+        for i, (start, stop) in enumerate(self._point_body):
+            if stop > start:
+                out[start:stop] = self._points_B[start:stop] @ R[i].T + p[i]
+        return out
+
+    def taxels_W(self, q, poses=None) -> tuple[np.ndarray, np.ndarray]:
+        """Positions p_WS and unit normals n_WS of every taxel at q, each (N, 3), in layout order."""
+        R, p = poses if poses is not None else self.body_poses(q)
+        Rb = R[self.taxels.body_index]
+        p_WS = np.einsum("nij,nj->ni", Rb, self.taxels.p_BT) + p[self.taxels.body_index]
+        n_WS = np.einsum("nij,nj->ni", Rb, self.taxels.n_B)
+        return p_WS, n_WS
+
+    # --- construction helpers --------------------------------------------------------------------
+    def _resolve_taxels(self) -> _Taxels:
+        body_index, p_BT, n_B, thresholds, names = [], [], [], [], []
+        for spec, instance, layout in zip(self.specs, self.hand_instances, self.layouts):
+            for t in layout.taxels:
+                if not self.plant.HasFrameNamed(t.frame, instance):
+                    raise ValueError(f"taxel {t.name!r} of hand {spec.hand.name!r}: frame {t.frame!r} is not in the "
+                                     f"hand model {str(spec.hand.model_path())!r}")
+                frame = self.plant.GetFrameByName(t.frame, instance)
+                X_BF = frame.GetFixedPoseInBodyFrame()
+                body_index.append(self._body_pos[frame.body().index()])
+                p_BT.append(X_BF @ np.asarray(t.position, dtype=float))
+                n_B.append(X_BF.rotation() @ np.asarray(t.normal, dtype=float))
+                thresholds.append(t.threshold)
+                names.append(f"{spec.hand.name}/{t.name}")
+        return _Taxels(np.array(body_index, dtype=int), np.array(p_BT), np.array(n_B), np.array(thresholds), names)
+
+    def _sample_points(self, spacing: float, seed: int):
+        inspector = self.scene_graph.model_inspector()
+        rng = np.random.default_rng(seed)
+        chunks, ranges, start = [], [], 0
+        for body in self.bodies:
+            pts = []
+            for gid in self.plant.GetCollisionGeometriesForBody(body):
+                mesh = _shape_to_trimesh(inspector.GetShape(gid))
+                if mesh is None:
+                    continue
+                n = max(8, int(np.ceil(4.0 * mesh.area / spacing**2)))
+                sample, _ = trimesh.sample.sample_surface(mesh, n, seed=rng)
+                X_BG = inspector.GetPoseInFrame(gid)
+                pts.append(np.asarray(sample) @ X_BG.rotation().matrix().T + X_BG.translation())
+            if pts:
+                cloud = PointCloud(sum(len(x) for x in pts))
+                cloud.mutable_xyzs()[:] = np.concatenate(pts).T
+                down = np.asarray(cloud.VoxelizedDownSample(spacing).xyzs()).T.copy()
+            else:
+                down = np.zeros((0, 3))
+            chunks.append(down)
+            ranges.append((start, start + len(down)))
+            start += len(down)
+        return np.concatenate(chunks) if chunks else np.zeros((0, 3)), ranges
+
+    @property
+    def num_points(self) -> int:
+        return len(self._points_B)
+
+
+def _add_model(parser: Parser, path: Path, instance_name: str):
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"robot model file {str(path)!r} does not exist")
+    instances = parser.AddModels(str(path))
+    if len(instances) != 1:
+        raise ValueError(f"robot model {str(path)!r} holds {len(instances)} models; expected exactly one")
+    parser.plant().RenameModelInstance(instances[0], instance_name)
+    return instances[0]
+
+
+def _shape_to_trimesh(shape) -> trimesh.Trimesh | None:
+    if isinstance(shape, Box):
+        return trimesh.creation.box(extents=[shape.width(), shape.depth(), shape.height()])
+    if isinstance(shape, Sphere):
+        return trimesh.creation.icosphere(subdivisions=2, radius=shape.radius())
+    if isinstance(shape, Cylinder):
+        return trimesh.creation.cylinder(radius=shape.radius(), height=shape.length(), sections=24)
+    if isinstance(shape, Capsule):
+        return trimesh.creation.capsule(height=shape.length(), radius=shape.radius(), count=[24, 12])
+    if isinstance(shape, Ellipsoid):
+        m = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+        m.apply_scale([shape.a(), shape.b(), shape.c()])
+        return m
+    if isinstance(shape, (Mesh, Convex)):
+        m = trimesh.load(shape.filename(), force="mesh")
+        m.apply_scale(shape.scale3() if hasattr(shape, "scale3") else shape.scale())
+        return m.convex_hull if isinstance(shape, Convex) else m
+    return None
