@@ -227,8 +227,14 @@ def _shape_to_trimesh(shape) -> trimesh.Trimesh | None:
         m = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
         m.apply_scale([shape.a(), shape.b(), shape.c()])
         return m
-    if isinstance(shape, (Mesh, Convex)):
-        m = trimesh.load(shape.filename(), force="mesh")
-        m.apply_scale(shape.scale3() if hasattr(shape, "scale3") else shape.scale())
-        return m.convex_hull if isinstance(shape, Convex) else m
+    if isinstance(shape, Convex):
+        hull = shape.GetConvexHull()  # Drake's own hull, already scaled
+        vertices = np.array([hull.vertex(i) for i in range(hull.num_vertices())])
+        return trimesh.convex.convex_hull(vertices)
+    if isinstance(shape, Mesh):
+        if not shape.source().is_path():
+            return None
+        m = trimesh.load(str(shape.source().path()), force="mesh")
+        m.apply_scale(shape.scale3())
+        return m
     return None

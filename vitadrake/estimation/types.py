@@ -1,0 +1,69 @@
+"""Values that travel on the estimator's abstract-valued ports."""
+
+import dataclasses
+from typing import List, Optional
+
+import numpy as np
+from pydrake.math import RigidTransform
+
+
+@dataclasses.dataclass
+class ActiveTaxels:
+    """Taxels reading above their threshold, by forward kinematics at the measured joint angles."""
+
+    indices: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))  # into the layout
+    p_WS: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))            # (N, 3) in W
+    n_WS: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))            # (N, 3) outward normals
+    valid: bool = True
+    problems: List[str] = dataclasses.field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+@dataclasses.dataclass
+class RobotCloud:
+    """The robot point cloud P_R in W at the measured joint angles."""
+
+    p_WR: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    valid: bool = True
+    problems: List[str] = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass
+class FrameMemory:
+    """What the estimator remembers from the previous frame (held in the Context's state)."""
+
+    has_pose: bool = False
+    X_WO: RigidTransform = dataclasses.field(default_factory=RigidTransform)   # last good output pose
+    refined: bool = False                                                      # did the last frame refine?
+    contact_indices: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))
+    contact_points_O: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    taxel_indices: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))
+    p_WS: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    frame: int = 0
+
+
+@dataclasses.dataclass
+class Reseed:
+    """The pose the backbone should track from on the next frame, when the estimator refined."""
+
+    valid: bool = False
+    X_WO: RigidTransform = dataclasses.field(default_factory=RigidTransform)
+
+
+@dataclasses.dataclass
+class FrameResult:
+    """Everything the estimator decided on one frame (the Diagram's outputs read this)."""
+
+    X_WO_visual: RigidTransform = dataclasses.field(default_factory=RigidTransform)
+    X_WO_refined: RigidTransform = dataclasses.field(default_factory=RigidTransform)
+    pose_valid: bool = False
+    refined: bool = False
+    feasibility: Optional[object] = None          # FeasibilityReport of the visual pose
+    feasibility_refined: Optional[object] = None  # FeasibilityReport of the output pose, when refined
+    refinement: Optional[object] = None           # RefinementResult, when refined
+    active_taxels: ActiveTaxels = dataclasses.field(default_factory=ActiveTaxels)
+    timings_ms: dict = dataclasses.field(default_factory=dict)
+    problems: List[str] = dataclasses.field(default_factory=list)
+    frame: int = 0
