@@ -13,11 +13,12 @@ def main(argv: list[str] | None = None) -> int:
     bench.add_argument("--output", help="write the figures as JSON to this file")
     bench.add_argument("--cases", type=int, default=60, help="number of seeded cases (default 60)")
     bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--starts", type=int, default=200, help="robustness starts (default 200)")
     args = parser.parse_args(argv)
     if args.command == "bench":
         from vitadrake.eval.bench import run_bench
 
-        return run_bench(output=args.output, n_cases=args.cases, seed=args.seed)
+        return run_bench(output=args.output, n_cases=args.cases, seed=args.seed, starts=args.starts)
     return 2
 
 

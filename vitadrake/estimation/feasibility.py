@@ -8,8 +8,10 @@ feasibility_checker.py).
 * penetration: the share of the object's voxels V_O occupied by robot points P_R is at most ``theta_p``.
 * kinematic: the contact patch on the object (the surface points nearest to the active taxels, in the
   object frame) moves at most ``theta_d`` between frames. Only taxels active in both frames are
-  compared, so a finger that makes or breaks contact is not a jump; the value is the distance between
-  the centroids of the two patches over those taxels.
+  compared, so a finger that makes or breaks contact is not a jump; the value is the mean over those
+  taxels of how far each one's contact point moved on the object. (The distance between the patches'
+  centroids would miss the flips the constraint is for: half a turn of a mug held all round moves
+  every contact to the other side and leaves the centroid where it was.)
 """
 
 import dataclasses
@@ -74,11 +76,11 @@ def contact_distance(model: ObjectModel, p_OS: np.ndarray) -> float:
 
 def patch_motion(indices: np.ndarray, points_O: np.ndarray, previous_indices: np.ndarray,
                  previous_points_O: np.ndarray) -> float:
-    """Distance between the centroids of the contact patches of the taxels active in both frames."""
+    """Mean motion on the object of the contact points of the taxels active in both frames."""
     common, now_pos, prev_pos = np.intersect1d(indices, previous_indices, return_indices=True)
     if len(common) == 0:
         return 0.0
-    return float(np.linalg.norm(points_O[now_pos].mean(axis=0) - previous_points_O[prev_pos].mean(axis=0)))
+    return float(np.mean(np.linalg.norm(points_O[now_pos] - previous_points_O[prev_pos], axis=1)))
 
 
 def check_feasibility(model: ObjectModel, X_WO, p_WS: np.ndarray, active_indices: np.ndarray,

@@ -49,7 +49,7 @@ import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
 from vitadrake.geometry.object_model import ObjectModel
-from vitadrake.geometry.pose import apply_delta, delta_between, rotation_exp, transform_points
+from vitadrake.geometry.pose import delta_between, perturb_about, rotation_exp, rotation_log, transform_points
 
 METHODS = ("converged", "paper", "icp")
 SOLVERS = ("clarabel", "osqp")
@@ -131,6 +131,7 @@ class RefinementResult:
     exact_contact_max_m: float = 0.0    # max |phi| over active taxels, Drake's exact query
     exact_penetration_max_m: float = 0.0  # deepest checked robot point, exact query (>= 0)
     time_ms: float = 0.0
+    exact_check_ms: float = 0.0
     notes: List[str] = dataclasses.field(default_factory=list)
 
 
@@ -143,6 +144,9 @@ class RefinementProblem:
         self.model = model
         self.X0 = X_WO
         self.params = params
+        # Rotations act about the object's centre (the centre of its bounding box), not the mesh
+        # origin, which may sit at a corner or the base: a degree then moves every point alike.
+        self.c_O = model.center_O
         self.p_WS = np.asarray(p_WS, dtype=float).reshape(-1, 3) if params.attraction else np.zeros((0, 3))
         self.n_WS = np.asarray(n_WS, dtype=float).reshape(-1, 3)[: len(self.p_WS)]
         p_WR = np.asarray(p_WR, dtype=float).reshape(-1, 3) if params.repulsion else np.zeros((0, 3))
@@ -177,7 +181,7 @@ class RefinementProblem:
         and the normal-consistency penalty (K,)."""
         K = len(R)
         d = self.points_W[None, :, :] - p[:, None, :]                  # (K, P, 3) lever arms in W
-        p_O = np.matmul(d, R)                                           # rows R^T d
+        p_O = np.matmul(d, R) + self.c_O                                # rows R^T d, from the centre
         phi, g_O = self.model.signed_distance(p_O.reshape(-1, 3))
         phi = phi.reshape(K, -1)
         n = self.num_taxels
@@ -209,11 +213,26 @@ class RefinementProblem:
             penalty = np.zeros(K)
         return energy, grad, H, penalty
 
+    def pivot_poses(self, X_list: Sequence[RigidTransform]):
+        """Rotations (K, 3, 3) and centre positions (K, 3) in W of object poses."""
+        R = np.stack([X.rotation().matrix() for X in X_list])
+        return R, np.stack([X.translation() for X in X_list]) + R @ self.c_O
+
+    def pose_from_pivot(self, R: np.ndarray, p: np.ndarray) -> RigidTransform:
+        return RigidTransform(RotationMatrix(R), p - R @ self.c_O)
+
+    def delta(self, X: RigidTransform) -> np.ndarray:
+        """Parameters (rotation about the centre, motion of the centre) of X around the visual pose."""
+        w = rotation_log(X.rotation().matrix() @ self.X0.rotation().matrix().T)
+        R0 = self.X0.rotation().matrix()
+        return np.concatenate([w, X.translation() + X.rotation().matrix() @ self.c_O
+                               - self.X0.translation() - R0 @ self.c_O])
+
     def quadratic_terms(self, R: np.ndarray, p: np.ndarray, x: np.ndarray):
         """Gauss-Newton models (H, g, c) of the attractive, repulsive and L2 terms at one pose, each
         1/2 dx^T H dx + g^T dx + c, and the total energy."""
         d = self.points_W - p[0]
-        p_O = d @ R[0]
+        p_O = d @ R[0] + self.c_O
         phi, g_O = self.model.signed_distance(p_O)
         g_W = g_O @ R[0].T
         J = np.concatenate([np.cross(g_W, d), -g_W], axis=1)
@@ -231,13 +250,14 @@ class RefinementProblem:
 
     def energy_and_gradient(self, dx: np.ndarray, X_base: Optional[RigidTransform] = None,
                             x_base: Optional[np.ndarray] = None) -> tuple[float, np.ndarray]:
-        """Energy and gradient at the pose ``apply_delta(X_base, dx)``, whose parameters around the
-        visual pose are taken as ``x_base + dx`` (first order in the rotation, ample for the small
+        """Energy and gradient at ``X_base`` rotated by ``dx[:3]`` about the object centre and moved
+        by ``dx[3:]``, whose parameters around the visual pose are taken as ``x_base + dx`` (first order in the rotation, ample for the small
         rotations of a refinement). Defaults: ``X_base`` the visual pose, ``x_base`` zero."""
         X_base = self.X0 if X_base is None else X_base
         x_base = np.zeros(6) if x_base is None else x_base
-        X = apply_delta(X_base, dx)
-        e, g, _, _ = self.evaluate(X.rotation().matrix()[None], X.translation()[None], (x_base + dx)[None])
+        R, p = self.pivot_poses([X_base])
+        R = rotation_exp(dx[:3]) @ R[0]
+        e, g, _, _ = self.evaluate(R[None], p + dx[3:], (x_base + dx)[None])
         # The Jacobian is for rotation increments on the left of the current rotation: exact at
         # dx = 0, and the optimizers re-linearize around their iterates.
         return float(e[0]), g[0]
@@ -245,8 +265,11 @@ class RefinementProblem:
 
 def cull_robot_points(model: ObjectModel, X_WO: RigidTransform, p_WR: np.ndarray, distance: float) -> np.ndarray:
     """The robot points closer to the object surface than ``distance`` at pose ``X_WO``."""
-    phi, _ = model.signed_distance(transform_points(X_WO.inverse(), p_WR))
-    return p_WR[phi < distance]
+    p_OR = transform_points(X_WO.inverse(), p_WR)
+    # A bounding-sphere test first: most of an arm and hand is nowhere near the object.
+    p_OR = p_OR[np.einsum("ij,ij->i", p_OR, p_OR) < (model.radius + distance) ** 2]
+    phi, _ = model.signed_distance(p_OR)
+    return transform_points(X_WO, p_OR[phi < distance])
 
 
 def _voxel_subsample(points: np.ndarray, spacing: float) -> np.ndarray:
@@ -259,12 +282,6 @@ def _voxel_subsample(points: np.ndarray, spacing: float) -> np.ndarray:
     flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
     _, first = np.unique(flat, return_index=True)
     return points[np.sort(first)]
-
-
-def _poses_from(X_list: Sequence[RigidTransform]):
-    R = np.stack([X.rotation().matrix() for X in X_list])
-    p = np.stack([X.translation() for X in X_list])
-    return R, p
 
 
 def _levenberg_marquardt(problem: RefinementProblem, R, p, x, iterations: int):
@@ -318,7 +335,9 @@ def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS
     else:
         result = _refine_converged(model, X_WO, p_WS, n_WS, p_WR, params, extra)
     if exact_check:
+        check_start = time.perf_counter()
         _exact_check(model, result, p_WS, p_WR)
+        result.exact_check_ms = (time.perf_counter() - check_start) * 1e3
     result.time_ms = (time.perf_counter() - start) * 1e3
     return result
 
@@ -329,7 +348,7 @@ def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra):
     # Coarse to fine: starts are screened against a thinner robot cloud.
     screening = RefinementProblem(model, X0, p_WS, n_WS, near, params, presorted=True,
                                   robot_point_spacing_m=params.screen_robot_point_spacing_m)
-    e0 = problem.evaluate(*_poses_from([X0]), np.zeros((1, 6)), jacobian=False)[0]
+    e0 = problem.evaluate(*problem.pivot_poses([X0]), np.zeros((1, 6)), jacobian=False)[0]
     if len(problem.points_W) == 0:
         return RefinementResult(X0, np.zeros(6), "converged", float(e0), float(e0), notes=["nothing to refine against"])
     # Candidate starts: the visual pose, the motion-initialized poses, seeded perturbations of both.
@@ -343,19 +362,19 @@ def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra):
         w *= params.start_rotation_rad * rng.uniform(0.3, 1.0) / np.linalg.norm(w)
         t = rng.normal(size=3)
         t *= params.start_translation_m * rng.uniform(0.3, 1.0) / np.linalg.norm(t)
-        starts.append(apply_delta(base, np.concatenate([w, t])))
+        starts.append(perturb_about(base, model.center_O, w, t))
         labels.append(f"{labels[i % (1 + len(extra))]}+perturbation{i}")
-    R, p = _poses_from(starts)
-    x = np.stack([delta_between(X0, X) for X in starts])
+    R, p = problem.pivot_poses(starts)
+    x = np.stack([problem.delta(X) for X in starts])
     R, p, x, energy, penalty = _levenberg_marquardt(screening, R, p, x, params.screen_iterations)
     score = energy + params.normal_consistency_weight * penalty
     best = int(np.argmin(score))
-    X_best = RigidTransform(RotationMatrix(R[best]), p[best])
+    X_best = problem.pose_from_pivot(R[best], p[best])
     # Converged solve of the full energy on MathematicalProgram, from the best start.
     X_opt, solver_name, success, iterations = _solve_program(problem, X_best, x[best], model.radius, params)
-    e_opt = problem.evaluate(*_poses_from([X_opt]), delta_between(X0, X_opt)[None], jacobian=False)[0]
+    e_opt = problem.evaluate(*problem.pivot_poses([X_opt]), problem.delta(X_opt)[None], jacobian=False)[0]
     notes = [] if success else [f"{solver_name} stopped after {iterations} iterations without converging"]
-    return RefinementResult(X_opt, delta_between(X0, X_opt), "converged", float(e0), float(e_opt),
+    return RefinementResult(X_opt, problem.delta(X_opt), "converged", float(e0), float(e_opt),
                             num_starts=len(starts), chosen_start=labels[best], iterations=iterations,
                             solver=solver_name, solver_success=success, notes=notes)
 
@@ -400,9 +419,8 @@ def _solve_program(problem: RefinementProblem, X_start: RigidTransform, x_start:
     # Trust region in millimetres at the object's surface for all six parameters.
     unit = np.array([1.0 / max(radius, 0.01)] * 3 + [1.0] * 3)
     trust = 0.005
-    X = X_start
     x = x_start.copy()
-    R, p = X.rotation().matrix()[None], X.translation()[None]
+    R, p = problem.pivot_poses([X_start])
     terms, energy = problem.quadratic_terms(R, p, x[None])
     iterations = 0
     converged = False
@@ -427,14 +445,14 @@ def _solve_program(problem: RefinementProblem, X_start: RigidTransform, x_start:
         if np.max(np.abs(dx) / unit) < 1e-6 or trust < 1e-7 or (0 <= actual < 1e-10 * max(energy, 1.0)):
             converged = True
             break
-    return RigidTransform(RotationMatrix(R[0]), p[0]), f"MathematicalProgram/{program.solver.solver_id().name()}", \
+    return problem.pose_from_pivot(R[0], p[0]), f"MathematicalProgram/{program.solver.solver_id().name()}", \
         converged, iterations
 
 
 def _refine_paper(model, X0, p_WS, n_WS, p_WR, params, extra):
     weights = (params.paper_k_a, params.paper_k_r, params.paper_lambda, params.paper_lambda)
     problem = RefinementProblem(model, X0, p_WS, n_WS, p_WR, params, weights=weights)
-    x = delta_between(X0, extra[0]) if extra else np.zeros(6)
+    x = problem.delta(extra[0]) if extra else np.zeros(6)
     e0, _ = problem.energy_and_gradient(np.zeros(6))
     m = np.zeros(6)
     v = np.zeros(6)
@@ -445,7 +463,9 @@ def _refine_paper(model, X0, p_WS, n_WS, p_WR, params, extra):
         v = beta2 * v + (1 - beta2) * g * g
         x = x - params.adam_learning_rate * (m / (1 - beta1**k)) / (np.sqrt(v / (1 - beta2**k)) + eps)
     e, _ = problem.energy_and_gradient(x)
-    return RefinementResult(apply_delta(X0, x), x, "paper", e0, e, chosen_start="motion" if extra else "visual",
+    R0, p0 = problem.pivot_poses([X0])
+    X = problem.pose_from_pivot(rotation_exp(x[:3]) @ R0[0], p0[0] + x[3:])
+    return RefinementResult(X, x, "paper", e0, e, chosen_start="motion" if extra else "visual",
                             iterations=params.adam_iterations, solver="adam")
 
 
@@ -478,19 +498,20 @@ def _kabsch(a: np.ndarray, b: np.ndarray) -> RigidTransform:
     return RigidTransform(RotationMatrix(R), cb - R @ ca)
 
 
-def _exact_check(model: ObjectModel, result: RefinementResult, p_WS, p_WR, num_robot_points: int = 4):
-    """Re-measure the final pose with Drake's exact query: all active taxels, and the robot points the
-    grid finds deepest."""
+def _exact_check(model: ObjectModel, result: RefinementResult, p_WS, p_WR, num_points: int = 3):
+    """Re-measure the final pose with Drake's exact query at the points the grid finds worst: the
+    ``num_points`` taxels farthest from the surface and the deepest robot point (each exact query
+    costs tens of microseconds, so the check is kept to the points that decide the verdict)."""
     X_OW = result.X_WO.inverse()
     p_OS = transform_points(X_OW, p_WS)
     if len(p_OS):
-        result.exact_contact_max_m = float(np.max(np.abs(model.exact_signed_distance(p_OS)[0])))
+        phi, _ = model.signed_distance(p_OS)
+        worst = np.argsort(-np.abs(phi))[:num_points]
+        result.exact_contact_max_m = float(np.max(np.abs(model.exact_signed_distance(p_OS[worst])[0])))
     p_OR = transform_points(X_OW, p_WR)
     if len(p_OR):
         phi, _ = model.signed_distance(p_OR)
-        k = min(num_robot_points, len(phi))
-        deepest = np.argpartition(phi, k - 1)[:k]
-        deepest = deepest[phi[deepest] < 0.002]
-        if len(deepest):
-            exact, _ = model.exact_signed_distance(p_OR[deepest])
-            result.exact_penetration_max_m = float(max(0.0, -exact.min()))
+        deepest = int(np.argmin(phi))
+        if phi[deepest] < 0.002:
+            exact, _ = model.exact_signed_distance(p_OR[deepest:deepest + 1])
+            result.exact_penetration_max_m = float(max(0.0, -exact[0]))

@@ -20,7 +20,7 @@ import trimesh
 from pydrake.math import RigidTransform, RotationMatrix
 
 from vitadrake.geometry.object_model import ObjectModel
-from vitadrake.geometry.pose import apply_delta, rotation_exp, transform_points
+from vitadrake.geometry.pose import perturb_about, rotation_exp, transform_points
 
 
 @dataclasses.dataclass
@@ -32,6 +32,8 @@ class GraspCase:
     taxel_values: np.ndarray  # (30,) raw 12-bit readings consistent with ``active``
     p_WR: np.ndarray          # (M, 3) robot point cloud in W
     threshold: float = 150.0
+    capsules_W: list = dataclasses.field(default_factory=list)   # (a, b, radius) of each phalanx, in W
+    palm_W: tuple = ()                                           # (X_W_palm, extents) of the palm block
 
     @property
     def active_indices(self) -> np.ndarray:
@@ -82,7 +84,7 @@ def make_grasp_case(model: ObjectModel, seed: int = 0, num_fingers: int = 5, fin
     candidates = rng.permutation(len(model.points_O))[:400]
     info = np.eye(6) * 1e-6
     fingers = []   # (contact point, normal, tangent) in O
-    robot_O, taxels_O, normals_O = [], [], []
+    robot_O, taxels_O, normals_O, capsules_O = [], [], [], []
     for c_idx in _greedy_order(model, candidates, info, num_fingers * 8):
         if len(fingers) == num_fingers:
             break
@@ -100,7 +102,12 @@ def make_grasp_case(model: ObjectModel, seed: int = 0, num_fingers: int = 5, fin
         pts = np.concatenate([_capsule_points(a, b, finger_radius, point_spacing, rng),
                               _capsule_points(b, c_end, finger_radius * 1.1, point_spacing, rng)])
         phi, _ = model.signed_distance(pts)
-        if phi.min() < -0.0005:  # this finger would pass through the object elsewhere: pick another
+        if phi.min() < -0.0003:  # this finger would pass through the object elsewhere: pick another
+            continue
+        # A pad rests on a face, not on an edge: just behind the contact the object must be solid,
+        # just in front of it free.
+        probe, _ = model.signed_distance(np.array([c - 0.0015 * n, c + 0.0015 * n]))
+        if not (probe[0] < -0.0012 and probe[1] > 0.0012):
             continue
         offsets = [(-0.007, -1), (0.0, -1), (0.007, -1), (-0.007, 1), (0.0, 1), (0.007, 1)]
         for along, side in offsets:
@@ -109,6 +116,8 @@ def make_grasp_case(model: ObjectModel, seed: int = 0, num_fingers: int = 5, fin
             taxels_O.append(axis_centre + t1 * along + radial * finger_radius)
             normals_O.append(radial)
         robot_O.append(pts)
+        capsules_O.append((a, b, finger_radius))
+        capsules_O.append((b, c_end, finger_radius * 1.1))
         fingers.append((c, n, t1))
         info = info + _information(c, n)
     if len(fingers) < num_fingers:
@@ -118,9 +127,11 @@ def make_grasp_case(model: ObjectModel, seed: int = 0, num_fingers: int = 5, fin
     out = centre / max(np.linalg.norm(centre), 1e-9)
     palm = trimesh.creation.box(extents=[0.08, 0.07, 0.02])
     palm_pts, _ = trimesh.sample.sample_surface(palm, 3000, seed=rng)
-    palm_pts = np.asarray(palm_pts) @ _frame_with_z(out).T + centre + out * (model.radius + 0.03)
-    keep = model.signed_distance(palm_pts)[0] > 0.005
-    robot_O.append(palm_pts[keep])
+    X_O_palm = RigidTransform(RotationMatrix(_frame_with_z(out)), centre + out * (model.radius + 0.03))
+    palm_pts = transform_points(X_O_palm, palm_pts)
+    if model.signed_distance(palm_pts)[0].min() < 0.002:
+        raise ValueError(f"the palm block of this grasp would touch {model.name!r}; try another seed")
+    robot_O.append(palm_pts)
     p_OR = _voxel_downsample(np.concatenate(robot_O), point_spacing)
     taxels_O = np.array(taxels_O)
     normals_O = np.array(normals_O)
@@ -132,8 +143,47 @@ def make_grasp_case(model: ObjectModel, seed: int = 0, num_fingers: int = 5, fin
         active[order[:max_active]] = True
     values = np.where(active, rng.integers(400, 3500, len(active)), rng.integers(0, 60, len(active))).astype(float)
     R = X_WO_true.rotation().matrix()
+    capsules_W = [(X_WO_true @ a, X_WO_true @ b, r) for a, b, r in capsules_O]
     return GraspCase(X_WO_true, transform_points(X_WO_true, taxels_O), normals_O @ R.T, active, values,
-                     transform_points(X_WO_true, p_OR))
+                     transform_points(X_WO_true, p_OR), capsules_W=capsules_W,
+                     palm_W=(X_WO_true @ X_O_palm, (0.08, 0.07, 0.02)))
+
+
+def write_case_robot(case: GraspCase, folder) -> "HandDescription":
+    """Write the grasp's fingers and palm as a rigid robot (URDF, one link welded to the world, no
+    joints) with its 30-taxel layout, so the whole estimator Diagram can run on the case."""
+    from pathlib import Path
+
+    from vitadrake.geometry.descriptions import HandDescription
+    from vitadrake.geometry.taxel_layout import TaxelLayout, TaxelSpec, save_taxel_layout
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    geometry = []
+    for k, (a, b, r) in enumerate(case.capsules_W):
+        length = float(np.linalg.norm(b - a))
+        X = RigidTransform(RotationMatrix(_frame_with_z(b - a)), (a + b) / 2)
+        rpy = X.rotation().ToRollPitchYaw().vector()
+        geometry.append(f'<collision name="phalanx{k}"><origin xyz="{_fmt(X.translation())}" rpy="{_fmt(rpy)}"/>'
+                        f'<geometry><capsule radius="{r:.9g}" length="{length:.9g}"/></geometry></collision>')
+    X_palm, extents = case.palm_W
+    geometry.append(f'<collision name="palm"><origin xyz="{_fmt(X_palm.translation())}" '
+                    f'rpy="{_fmt(X_palm.rotation().ToRollPitchYaw().vector())}"/>'
+                    f'<geometry><box size="{_fmt(extents)}"/></geometry></collision>')
+    urdf = ('<?xml version="1.0"?>\n<robot name="grasp_case">\n<link name="base">\n'
+            '<inertial><mass value="0.5"/><inertia ixx="1e-3" iyy="1e-3" izz="1e-3" ixy="0" ixz="0" iyz="0"/></inertial>\n'
+            + "\n".join(geometry) + "\n</link>\n</robot>\n")
+    (folder / "grasp_case.urdf").write_text(urdf)
+    layout = TaxelLayout(sensor="grasp_case", units="raw_12bit", taxels=[
+        TaxelSpec(name=f"taxel{i}", frame="base", position=[float(v) for v in p], normal=[float(v) for v in n],
+                  threshold=case.threshold) for i, (p, n) in enumerate(zip(case.p_WS, case.n_WS))])
+    save_taxel_layout(layout, folder / "grasp_case_taxels.yaml")
+    return HandDescription(name="grasp_case", model="grasp_case.urdf", taxels="grasp_case_taxels.yaml",
+                           base_frame="base", source_dir=str(folder))
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{float(x):.9g}" for x in v)
 
 
 def _greedy_order(model: ObjectModel, candidates: np.ndarray, info: np.ndarray, count: int):
@@ -150,9 +200,12 @@ def _greedy_order(model: ObjectModel, candidates: np.ndarray, info: np.ndarray, 
     return chosen
 
 
-def perturb_pose(X: RigidTransform, rng, translation_m: float, rotation_rad: float) -> RigidTransform:
-    """X moved by exactly ``translation_m`` in a random direction and rotated by exactly
-    ``rotation_rad`` about a random axis through its origin."""
+def perturb_pose(X: RigidTransform, rng, translation_m: float, rotation_rad: float,
+                 center_O=(0.0, 0.0, 0.0)) -> RigidTransform:
+    """X rotated by exactly ``rotation_rad`` about a random axis through the object point ``center_O``
+    (pass the model's ``center_O`` so that the rotation moves the object evenly) and then moved by
+    exactly ``translation_m`` in a random direction."""
     t = rng.normal(size=3)
     w = rng.normal(size=3)
-    return apply_delta(X, np.concatenate([w / np.linalg.norm(w) * rotation_rad, t / np.linalg.norm(t) * translation_m]))
+    return perturb_about(X, np.asarray(center_O, dtype=float), w / np.linalg.norm(w) * rotation_rad,
+                         t / np.linalg.norm(t) * translation_m)

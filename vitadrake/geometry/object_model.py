@@ -112,6 +112,11 @@ class ObjectModel:
         return float(np.max(np.linalg.norm(self.mesh.vertices, axis=1)))
 
     @property
+    def center_O(self) -> np.ndarray:
+        """Centre of the mesh's bounding box, in O."""
+        return self.mesh.bounds.mean(axis=0)
+
+    @property
     def diameter(self) -> float:
         return float(np.linalg.norm(self.mesh.bounds[1] - self.mesh.bounds[0]))
 

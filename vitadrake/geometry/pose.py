@@ -84,6 +84,13 @@ def apply_delta(X_WO: RigidTransform, x: np.ndarray) -> RigidTransform:
     return RigidTransform(RotationMatrix(_orthonormalize(R)), X_WO.translation() + x[3:])
 
 
+def perturb_about(X_WO: RigidTransform, c_O: np.ndarray, w: np.ndarray, t: np.ndarray) -> RigidTransform:
+    """X_WO rotated by angle-axis ``w`` (in W) about the point ``c_O`` of the object and then moved by ``t``."""
+    R = rotation_exp(np.asarray(w, dtype=float)) @ X_WO.rotation().matrix()
+    c_W = X_WO @ np.asarray(c_O, dtype=float)
+    return RigidTransform(RotationMatrix(_orthonormalize(R)), c_W + np.asarray(t, dtype=float) - R @ c_O)
+
+
 def delta_transform(X_WO: RigidTransform, x: np.ndarray) -> RigidTransform:
     """``X_delta`` itself: the transform that maps ``X_WO`` to ``apply_delta(X_WO, x)``."""
     return apply_delta(X_WO, x) @ X_WO.inverse()

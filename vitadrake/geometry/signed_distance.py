@@ -131,11 +131,14 @@ class SignedDistanceGrid:
     def __call__(self, p_O: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distance (N,) and its gradient (N, 3) at points ``p_O`` (N, 3), vectorized."""
         p = np.asarray(p_O, dtype=float).reshape(-1, 3)
-        clamped = np.clip(p, self.origin, self.upper)
-        outside = p - clamped
-        out_dist = np.sqrt(np.einsum("ij,ij->i", outside, outside))
-        u = (clamped - self.origin) / self.spacing
-        i0 = np.minimum(np.floor(u).astype(np.intp), self.shape - 2)
+        u = (p - self.origin) * (1.0 / self.spacing)
+        any_outside = len(p) > 0 and (u.min() < 0.0 or np.any(u > self.shape - 1))
+        if any_outside:
+            clamped = np.clip(p, self.origin, self.upper)
+            outside = p - clamped
+            out_dist = np.sqrt(np.einsum("ij,ij->i", outside, outside))
+            u = (clamped - self.origin) * (1.0 / self.spacing)
+        i0 = np.minimum(u.astype(np.intp), self.shape - 2)  # u >= 0 here, so truncation is floor
         f = u - i0
         base = i0 @ self._strides
         sx, sy, sz = self._strides
@@ -156,7 +159,7 @@ class SignedDistanceGrid:
         d_x1 = (c101 - c001) + ((c111 - c101) - (c011 - c001)) * fy
         gx = d_x0 + (d_x1 - d_x0) * fz
         grad = np.stack([gx, gy, gz], axis=1) / self.spacing
-        if np.any(out_dist > 0):
+        if any_outside and np.any(out_dist > 0):
             far = out_dist > 0
             phi = phi.copy()
             phi[far] += out_dist[far]

@@ -1,0 +1,105 @@
+"""Shared fixtures: a cache folder for the session and two object models (a box and a mug).
+
+Baking an object's signed-distance grid costs seconds per mesh (Drake's exact point query in a Python
+loop), so the object models are session-scoped and every test reuses them. The meshes are made here
+with trimesh, written as OBJ with normals (what Drake loads), and built with ``progress=False``.
+
+``VITADRAKE_CACHE`` points at a temporary folder for the session unless it is already set: CI sets it
+to a persistent folder so that baked grids are kept between runs (the cache is keyed by the mesh
+bytes, and these generators are deterministic).
+"""
+
+import os
+
+import numpy as np
+import pytest
+import trimesh
+
+from vitadrake.geometry.mesh_io import write_obj_with_normals
+from vitadrake.geometry.object_model import ObjectModel
+
+# The box: 6 x 4 x 10 cm, centred on its frame's origin, long axis z.
+BOX_EXTENTS = (0.06, 0.04, 0.10)
+BOX_VOXEL_SIZE = 0.005
+BOX_SDF_SPACING = 0.002
+
+# The mug: an open cup of revolution about z, bottom at z = 0, plus a ring handle on +x.
+MUG_OUTER_RADIUS = 0.04
+MUG_WALL = 0.004           # side wall and bottom thickness
+MUG_HEIGHT = 0.09
+MUG_HANDLE_MAJOR = 0.025   # the handle is a torus in the xz-plane ...
+MUG_HANDLE_MINOR = 0.005
+MUG_HANDLE_CENTER = (MUG_OUTER_RADIUS + 0.005, 0.0, MUG_HEIGHT / 2)  # ... crossing the wall twice
+
+
+@pytest.fixture(scope="session", autouse=True)
+def vitadrake_cache(tmp_path_factory):
+    """The cache folder of the session: $VITADRAKE_CACHE if set, else a fresh temporary folder."""
+    if os.environ.get("VITADRAKE_CACHE"):
+        yield os.environ["VITADRAKE_CACHE"]
+        return
+    mp = pytest.MonkeyPatch()
+    path = tmp_path_factory.mktemp("vitadrake_cache")
+    mp.setenv("VITADRAKE_CACHE", str(path))
+    yield str(path)
+    mp.undo()
+
+
+def make_box_mesh(extents=BOX_EXTENTS) -> trimesh.Trimesh:
+    return trimesh.creation.box(extents=extents)
+
+
+def make_mug_mesh() -> trimesh.Trimesh:
+    """A watertight mug of about 2.4k triangles (frame: cup axis z, bottom centre at the origin).
+
+    1. The cup: a closed profile (outer wall, rim, inner wall, 4 mm bottom) revolved about z in 64
+       sections; the walls are split into 15 mm rings so the boolean cuts below stay local.
+    2. The handle: a torus (major radius 25 mm, tube radius 5 mm) in the xz-plane, centred 5 mm outside
+       the wall at mid-height, unioned with the cup (manifold3d through trimesh).
+    3. The part of the torus that went through the wall into the cavity is removed by subtracting the
+       cavity cylinder (radius 36 mm, from the bottom's top face up past the rim).
+    4. Clean-up: trimesh hands manifold3d float32 vertices, and its output has a few near-coincident
+       vertices whose triangles have zero area; Drake's exact point query rejects those ("FeatureNormalSet:
+       ... very sharp edge"). Vertices closer than 0.1 um are welded and collapsed triangles dropped.
+    """
+    r, w, h = MUG_OUTER_RADIUS, MUG_WALL, MUG_HEIGHT
+    rings = 7
+    profile = ([[0.0, 0.0]] + [[r, z] for z in np.linspace(0.0, h, rings)]
+               + [[r - w, z] for z in np.linspace(h, w, rings)] + [[0.0, w]])
+    cup = trimesh.creation.revolve(np.array(profile), sections=64)
+    handle = trimesh.creation.torus(major_radius=MUG_HANDLE_MAJOR, minor_radius=MUG_HANDLE_MINOR,
+                                    major_sections=48, minor_sections=16)
+    handle.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))  # axis z -> y
+    handle.apply_translation(MUG_HANDLE_CENTER)
+    mug = trimesh.boolean.union([cup, handle], engine="manifold")
+    cavity = trimesh.creation.cylinder(radius=r - w, height=h, sections=64)
+    cavity.apply_translation([0.0, 0.0, w + h / 2])  # z from w to h + w: open top, bottom kept
+    mug = trimesh.boolean.difference([mug, cavity], engine="manifold")
+    mug.merge_vertices(digits_vertex=7)
+    mug.update_faces(mug.nondegenerate_faces(height=1e-9))
+    mug.remove_unreferenced_vertices()
+    assert mug.is_watertight and mug.is_winding_consistent and mug.volume > 0, "mug generator broke"
+    assert len(mug.faces) >= 2000, len(mug.faces)
+    return mug
+
+
+@pytest.fixture(scope="session")
+def box_obj(vitadrake_cache, tmp_path_factory):
+    return write_obj_with_normals(make_box_mesh(), tmp_path_factory.mktemp("objects") / "box.obj")
+
+
+@pytest.fixture(scope="session")
+def box_model(box_obj):
+    """ObjectModel of the 6 x 4 x 10 cm box: 5 mm voxels (1920 of them), 2 mm signed-distance grid."""
+    return ObjectModel.from_mesh(box_obj, voxel_size=BOX_VOXEL_SIZE, sdf_spacing=BOX_SDF_SPACING, progress=False)
+
+
+@pytest.fixture(scope="session")
+def mug_obj(vitadrake_cache, tmp_path_factory):
+    return write_obj_with_normals(make_mug_mesh(), tmp_path_factory.mktemp("objects") / "mug.obj")
+
+
+@pytest.fixture(scope="session")
+def mug_model(mug_obj):
+    """ObjectModel of the mug, default parameters (2 mm grid with a 3 cm margin)."""
+    return ObjectModel.from_mesh(mug_obj, progress=False)

@@ -1,0 +1,139 @@
+"""``vitadrake bench``: times the estimator's stages on a fixed, seeded set of realistic cases.
+
+Cases are constructed grasps (vitadrake.eval.cases) of the shipped mug (a non-convex mesh of more
+than 2000 triangles with a 4 mm wall and a handle): five fingers with six taxels each (30), 3 to 12
+of them active, a robot cloud of several thousand points, and a visual pose perturbed by 1 cm and 5
+degrees from the truth. Reported per stage: median and 90th percentile in milliseconds, with the
+machine. The robustness figure is the share of 200 seeded starts (1 cm, 5 degrees around the true
+pose of one grasp) that the refiner brings within 2 mm and 2 degrees of the truth.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vitadrake.paths import model_path
+
+ROBUSTNESS_STARTS = 200
+ROBUSTNESS_TRANSLATION_M = 0.01
+ROBUSTNESS_ROTATION_DEG = 5.0
+SUCCESS_TRANSLATION_M = 0.002
+SUCCESS_ROTATION_DEG = 2.0
+
+
+def machine_description() -> dict:
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "system": platform.platform()}
+
+
+def _stats(samples_ms: list[float]) -> dict:
+    a = np.asarray(samples_ms, dtype=float)
+    return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)), "n": int(len(a))}
+
+
+def _progress(label: str, done: int, total: int) -> None:
+    end = "\n" if done == total else ""
+    print(f"\r{label}: {done}/{total}", end=end, file=sys.stderr, flush=True)
+
+
+def robustness(model, params=None, starts: int = ROBUSTNESS_STARTS, seed: int = 0, case_seed: int = 1,
+               progress: bool = False) -> dict:
+    """Share of seeded perturbed starts around one grasp that refine to within 2 mm / 2 degrees."""
+    from vitadrake.estimation.refinement import RefinerParams, refine_pose
+    from vitadrake.eval.cases import make_grasp_case, perturb_pose
+    from vitadrake.geometry.pose import pose_error
+
+    params = params or RefinerParams()
+    case = make_grasp_case(model, seed=case_seed)
+    a = case.active_indices
+    rng = np.random.default_rng(seed)
+    hits, times, errors = 0, [], []
+    for k in range(starts):
+        X0 = perturb_pose(case.X_WO_true, rng, ROBUSTNESS_TRANSLATION_M, np.radians(ROBUSTNESS_ROTATION_DEG),
+                          model.center_O)
+        result = refine_pose(model, X0, case.p_WS[a], case.n_WS[a], case.p_WR, params)
+        dt, angle = pose_error(result.X_WO, case.X_WO_true)
+        hits += dt <= SUCCESS_TRANSLATION_M and angle <= np.radians(SUCCESS_ROTATION_DEG)
+        times.append(result.time_ms)
+        errors.append((dt, angle))
+        if progress:
+            _progress("robustness", k + 1, starts)
+    errors = np.array(errors)
+    return {"success_rate": hits / starts, "starts": starts, "active_taxels": int(len(a)),
+            "median_translation_error_m": float(np.median(errors[:, 0])),
+            "median_rotation_error_deg": float(np.degrees(np.median(errors[:, 1]))), "time": _stats(times)}
+
+
+def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, starts: int = ROBUSTNESS_STARTS) -> int:
+    from vitadrake.estimation.feasibility import check_feasibility
+    from vitadrake.estimation.refinement import RefinerParams, refine_pose
+    from vitadrake.eval.cases import make_grasp_case, perturb_pose
+    from vitadrake.geometry.object_model import load_object_model
+    from vitadrake.geometry.pose import pose_error
+
+    if n_cases < 1 or starts < 1:
+        print("vitadrake bench: --cases and --starts must be at least 1", file=sys.stderr)
+        return 2
+    mug = load_object_model(model_path("objects/mug/mug.yaml"))
+    machine = machine_description()
+    print(f"vitadrake bench on {machine['cpu']} ({machine['cores']} cores), object {mug.name!r} "
+          f"({len(mug.mesh.faces)} triangles)", file=sys.stderr)
+    rng = np.random.default_rng(seed)
+    cases = []
+    for k in range(n_cases):
+        case = make_grasp_case(mug, seed=seed * 1000 + k, max_active=int(rng.integers(3, 13)))
+        X0 = perturb_pose(case.X_WO_true, rng, ROBUSTNESS_TRANSLATION_M, np.radians(ROBUSTNESS_ROTATION_DEG),
+                          mug.center_O)
+        cases.append((case, X0))
+        _progress("building cases", k + 1, n_cases)
+    params = RefinerParams()
+    refine_pose(mug, cases[0][1], cases[0][0].p_WS[:3], cases[0][0].n_WS[:3], cases[0][0].p_WR, params)  # warm-up
+    feas_ms, refine_ms, improved = [], [], 0
+    for k, (case, X0) in enumerate(cases):
+        a = case.active_indices
+        start = time.perf_counter()
+        check_feasibility(mug, X0, case.p_WS[a], a, case.p_WR)
+        feas_ms.append((time.perf_counter() - start) * 1e3)
+        start = time.perf_counter()
+        result = refine_pose(mug, X0, case.p_WS[a], case.n_WS[a], case.p_WR, params)
+        refine_ms.append((time.perf_counter() - start) * 1e3)
+        improved += pose_error(result.X_WO, case.X_WO_true)[0] < pose_error(X0, case.X_WO_true)[0]
+        _progress("timing", k + 1, n_cases)
+    robust = robustness(mug, params, starts=starts, seed=seed, progress=True)
+    report = {
+        "machine": machine,
+        "stages": {"feasibility": _stats(feas_ms), "refinement": _stats(refine_ms)},
+        "cases": {"n": n_cases, "active_taxels": [int(c.active.sum()) for c, _ in cases],
+                  "robot_points": int(np.median([len(c.p_WR) for c, _ in cases])),
+                  "object_triangles": int(len(mug.mesh.faces)), "refinement_reduced_position_error": improved},
+        "robustness": robust,
+    }
+    print(f"{'stage':<14}{'median ms':>11}{'p90 ms':>9}{'n':>6}")
+    for name, s in report["stages"].items():
+        print(f"{name:<14}{s['median_ms']:>11.3f}{s['p90_ms']:>9.3f}{s['n']:>6d}")
+    print(f"robustness: {100 * robust['success_rate']:.1f}% of {robust['starts']} starts within "
+          f"{SUCCESS_TRANSLATION_M * 1e3:.0f} mm / {SUCCESS_ROTATION_DEG:.0f} deg "
+          f"(perturbed {ROBUSTNESS_TRANSLATION_M * 1e2:.0f} cm / {ROBUSTNESS_ROTATION_DEG:.0f} deg)")
+    print(f"machine: {machine['cpu']}, {machine['cores']} cores, Python {machine['python']}")
+    if output:
+        path = Path(output)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(report, indent=2))
+        tmp.replace(path)
+        print(f"wrote {path}")
+    return 0
