@@ -160,6 +160,24 @@ def test_flipping_the_box_about_its_long_axis_moves_the_patch(box_model):
     assert "kinematic FAIL" in report.summary()
 
 
+def test_half_turn_of_a_box_held_on_both_sides_is_flagged(box_model):
+    """Taxels on two opposite faces, point-symmetric about the long axis: half a turn swaps the two sides,
+    which leaves the patch's centroid where it was but moves every contact point 6 cm or more."""
+    p_OS = np.vstack([_on_face_x(PATCH_Y, PATCH_Z), -_on_face_x(PATCH_Y, -PATCH_Z)])
+    p_WS = transform_points(X_WO, p_OS)
+    indices = np.arange(8)
+    first = check_feasibility(box_model, X_WO, p_WS, indices, NO_ROBOT)
+    np.testing.assert_allclose(first.contact_points_O.mean(axis=0), [0.0, 0.0, PATCH_Z.mean()], atol=5e-4)
+    X_WO_turned = X_WO @ RigidTransform(RotationMatrix.MakeZRotation(np.pi))
+    report = check_feasibility(box_model, X_WO_turned, p_WS, indices, NO_ROBOT,
+                               previous_indices=first.active_taxel_indices,
+                               previous_contacts_O=first.contact_points_O)
+    np.testing.assert_allclose(report.contact_points_O.mean(axis=0), first.contact_points_O.mean(axis=0), atol=5e-4)
+    assert report.contact_ok
+    assert report.kinematic_motion_m >= 2 * HALF[0] - 5e-4
+    assert not report.kinematic_ok and not report.feasible
+
+
 # ------------------------------------------------------------------ report fields
 
 def test_report_fields(box_model):
