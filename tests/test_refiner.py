@@ -73,18 +73,15 @@ def test_true_pose_is_a_rest_state(mug_model, mug_case):
 
 
 def test_robustness_of_the_converged_solve(mug_model):
-    """200 seeded starts, 1 cm and 5 degrees around the truth of a mug grasped by five fingers.
-
-    The issue's target is 90% within 2 mm and 2 degrees; the solver reaches about 55-70% on these
-    grasps today (see ``vitadrake bench``). This guards the level reached so far against regression;
-    raising it to the target is open work."""
+    """200 seeded starts, 1 cm and 5 degrees around the truth of a mug grasped by five fingers:
+    at least 90% land within 2 mm and 2 degrees."""
     report = robustness(mug_model, starts=200)
-    assert report["success_rate"] >= 0.45, report
+    assert report["success_rate"] >= 0.90, report
 
 
 def test_a_single_local_solve_is_not_enough(mug_model):
     """The multi-start is what buys the robustness above: one start and no screening lands far less often."""
-    single = robustness(mug_model, RefinerParams(num_starts=1, screen_iterations=0), starts=60)
+    single = robustness(mug_model, RefinerParams(num_starts=1, coarse_iterations=0, screen_iterations=0), starts=60)
     multi = robustness(mug_model, starts=60)
     assert single["success_rate"] < multi["success_rate"]
 
@@ -124,14 +121,16 @@ def test_terms_can_be_switched_off(mug_model, mug_case):
 
 def test_motion_initialization_is_used(mug_model, mug_case):
     p_WS, n_WS, _ = _active(mug_case)
-    # The visual pose stayed behind while the hand carried the object 3 cm: the motion start finds it.
-    X_stale = RigidTransform(mug_case.X_WO_true.rotation(), mug_case.X_WO_true.translation() - [0.03, 0, 0])
-    result = refine_pose(mug_model, X_stale, p_WS, n_WS, mug_case.p_WR, extra_starts=[mug_case.X_WO_true])
+    # The visual pose is lost (half a turn off and 5 cm behind) while the hand holds the object where
+    # the motion of the taxels says: the motion start finds it; without it the refiner cannot.
+    X_lost = perturb_pose(mug_case.X_WO_true, np.random.default_rng(7), 0.05, np.pi / 2, mug_model.center_O)
+    result = refine_pose(mug_model, X_lost, p_WS, n_WS, mug_case.p_WR, extra_starts=[mug_case.X_WO_true])
     assert result.chosen_start.startswith("motion")
     assert pose_error(result.X_WO, mug_case.X_WO_true)[0] < 0.002
-    without = refine_pose(mug_model, X_stale, p_WS, n_WS, mug_case.p_WR, RefinerParams(motion_initialization=False),
+    without = refine_pose(mug_model, X_lost, p_WS, n_WS, mug_case.p_WR, RefinerParams(motion_initialization=False),
                           extra_starts=[mug_case.X_WO_true])
     assert not without.chosen_start.startswith("motion")
+    assert pose_error(without.X_WO, mug_case.X_WO_true)[0] > 0.005
 
 
 @pytest.mark.parametrize("field,value", [("method", "lbfgs"), ("solver", "snopt"), ("contact_scale_m", 0.0),

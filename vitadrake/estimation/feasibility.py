@@ -91,9 +91,13 @@ def check_feasibility(model: ObjectModel, X_WO, p_WS: np.ndarray, active_indices
     ``active_indices``), the robot cloud ``p_WR`` (M, 3) and the previous frame's contact patch."""
     X_OW = X_WO.inverse()
     p_OS = transform_points(X_OW, p_WS)
-    contact = contact_distance(model, p_OS)
     penetration = model.penetration_ratio(transform_points(X_OW, p_WR)) if len(p_WR) else 0.0
-    contacts_O = model.closest_surface_points(p_OS) if len(p_OS) else np.zeros((0, 3))
+    if len(p_OS):
+        phi_grad = model.signed_distance(p_OS)
+        contact = float(np.max(np.abs(phi_grad[0])))
+        contacts_O = model.closest_surface_points(p_OS, phi_grad)
+    else:
+        contact, contacts_O = 0.0, np.zeros((0, 3))
     motion = 0.0
     if previous_indices is not None and previous_contacts_O is not None:
         motion = patch_motion(np.asarray(active_indices), contacts_O, np.asarray(previous_indices),

@@ -68,11 +68,15 @@ class RefinerParams:
     penetration_scale_m: float = 0.0005
     prior_translation_scale_m: float = 0.02
     prior_rotation_scale_rad: float = 0.2
-    # Multi-start screening.
-    num_starts: int = 8
+    # Multi-start: ``num_starts`` starts through the touch-only stage, the best ``num_screened`` of
+    # them through the full-energy screening, the best of those to convergence.
+    num_starts: int = 12
+    num_screened: int = 3
+    coarse_iterations: int = 10
+    coarse_probe_depth_m: float = 0.003
     start_translation_m: float = 0.01
     start_rotation_rad: float = 0.09
-    screen_iterations: int = 8
+    screen_iterations: int = 4
     screen_robot_point_spacing_m: float = 0.008
     normal_consistency_weight: float = 4.0
     # Depth of the oriented probes behind and in front of each taxel (0 turns them off).
@@ -81,9 +85,11 @@ class RefinerParams:
     # Final solve: trust-region Gauss-Newton, each step a MathematicalProgram QP solved by this solver.
     solver: str = "clarabel"
     max_solver_iterations: int = 50
+    energy_tolerance: float = 1e-3
     # Robot points farther outside the object than this at the visual pose cannot come into contact
     # within the search range and are dropped before optimizing.
     cull_distance_m: float = 0.02
+    final_cull_distance_m: float = 0.006
     # The robot cloud is thinned to one point per cube of this size before optimizing.
     robot_point_spacing_m: float = 0.005
     # The paper preset.
@@ -174,44 +180,54 @@ class RefinementProblem:
             k_w = k_t = 0.0
         self.sqrt_k_a, self.sqrt_k_r = np.sqrt(k_a), np.sqrt(k_r)
         self.prior_weights = np.array([k_w] * 3 + [k_t] * 3)
+        self._prior_hessian = np.diag(self.prior_weights)[None]
+        n, m = self.num_taxels, len(self.p_WR)
+        self.is_taxel = np.concatenate([np.ones(n, dtype=bool), np.zeros(m, dtype=bool)])
+        self.point_weights = np.concatenate([np.full(n, self.sqrt_k_a), np.full(m, self.sqrt_k_r)])
+        self.point_targets = np.concatenate([self.targets, np.zeros(m)])
 
     def evaluate(self, R: np.ndarray, p: np.ndarray, x: np.ndarray, jacobian: bool = True):
         """Energies (K,) of poses (R (K,3,3), p (K,3)) whose parameters around the visual pose are
-        ``x`` (K, 6); with ``jacobian`` also the gradient (K, 6), the Gauss-Newton Hessian (K, 6, 6)
-        and the normal-consistency penalty (K,)."""
+        ``x`` (K, 6); with ``jacobian`` also the gradient (K, 6) and the Gauss-Newton Hessian (K, 6, 6)."""
         K = len(R)
         d = self.points_W[None, :, :] - p[:, None, :]                  # (K, P, 3) lever arms in W
-        p_O = np.matmul(d, R) + self.c_O                                # rows R^T d, from the centre
+        p_O = np.matmul(d, R)                                           # rows R^T d ...
+        p_O += self.c_O                                                 # ... from the centre
         phi, g_O = self.model.signed_distance(p_O.reshape(-1, 3))
         phi = phi.reshape(K, -1)
-        n = self.num_taxels
-        r = np.empty_like(phi)
-        r[:, :n] = self.sqrt_k_a * (phi[:, :n] - self.targets)
-        r[:, n:] = self.sqrt_k_r * np.minimum(phi[:, n:], 0.0)
+        # Taxel springs always pull; robot springs act only while the point is inside.
+        scale = self.point_weights * (self.is_taxel | (phi < 0.0))
+        r = scale * (phi - self.point_targets)
         prior = x * self.prior_weights
-        energy = 0.5 * ((r * r).sum(axis=1) + (prior * x).sum(axis=1))
+        energy = 0.5 * (np.einsum("kp,kp->k", r, r) + np.einsum("kc,kc->k", prior, x))
         if not jacobian:
             return energy
         g_W = np.matmul(g_O.reshape(K, -1, 3), R.transpose(0, 2, 1))
-        scale = np.empty_like(phi)
-        scale[:, :n] = self.sqrt_k_a
-        scale[:, n:] = self.sqrt_k_r * (phi[:, n:] < 0.0)
         J = np.empty(phi.shape + (6,))
-        J[..., :3] = np.cross(g_W, d)                                   # d phi / d w
-        J[..., 3:] = -g_W                                               # d phi / d t
+        # d phi / d w = g_W x d (written out: np.cross is slow on small arrays), d phi / d t = -g_W.
+        gx, gy, gz = g_W[..., 0], g_W[..., 1], g_W[..., 2]
+        dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+        J[..., 0] = gy * dz - gz * dy
+        J[..., 1] = gz * dx - gx * dz
+        J[..., 2] = gx * dy - gy * dx
+        J[..., 3:] = -g_W
         J *= scale[..., None]
         Jt = J.transpose(0, 2, 1)
         grad = np.matmul(Jt, r[..., None])[..., 0] + prior
-        H = np.matmul(Jt, J) + np.diag(self.prior_weights)[None]
-        # A taxel presses from outside: the object's outward normal must oppose the taxel's normal.
+        H = np.matmul(Jt, J) + self._prior_hessian
+        return energy, grad, H
+
+    def normal_penalty(self, R: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Normal-consistency penalty (K,) of poses (R, p): a taxel presses from outside, so the
+        object's outward normal under it must oppose the taxel's outward normal."""
         m = len(self.n_WS)
-        if m:
-            g_unit = g_W[:, :m] / np.maximum(np.linalg.norm(g_W[:, :m], axis=2, keepdims=True), 1e-12)
-            mismatch = np.maximum(0.0, (g_unit * self.n_WS[None]).sum(axis=2))
-            penalty = 0.5 * np.sum(mismatch**2, axis=1)
-        else:
-            penalty = np.zeros(K)
-        return energy, grad, H, penalty
+        if m == 0:
+            return np.zeros(len(R))
+        d = self.p_WS[None] - p[:, None]
+        _, g_O = self.model.signed_distance((np.matmul(d, R) + self.c_O).reshape(-1, 3))
+        g_W = np.matmul(g_O.reshape(len(R), m, 3), R.transpose(0, 2, 1))
+        cos = (g_W * self.n_WS[None]).sum(axis=2) / np.maximum(np.linalg.norm(g_W, axis=2), 1e-12)
+        return 0.5 * np.sum(np.maximum(0.0, cos) ** 2, axis=1)
 
     def pivot_poses(self, X_list: Sequence[RigidTransform]):
         """Rotations (K, 3, 3) and centre positions (K, 3) in W of object poses."""
@@ -257,7 +273,7 @@ class RefinementProblem:
         x_base = np.zeros(6) if x_base is None else x_base
         R, p = self.pivot_poses([X_base])
         R = rotation_exp(dx[:3]) @ R[0]
-        e, g, _, _ = self.evaluate(R[None], p + dx[3:], (x_base + dx)[None])
+        e, g, _ = self.evaluate(R[None], p + dx[3:], (x_base + dx)[None])
         # The Jacobian is for rotation increments on the left of the current rotation: exact at
         # dx = 0, and the optimizers re-linearize around their iterates.
         return float(e[0]), g[0]
@@ -285,17 +301,18 @@ def _voxel_subsample(points: np.ndarray, spacing: float) -> np.ndarray:
 
 
 def _levenberg_marquardt(problem: RefinementProblem, R, p, x, iterations: int):
-    """Batched LM on all candidates; returns the updated (R, p, x, energy, penalty)."""
+    """Batched LM on all candidates; returns the updated (R, p, x, energy)."""
     K = len(R)
     mu = np.full(K, 1e-3)
-    energy, grad, H, penalty = problem.evaluate(R, p, x)
+    energy, grad, H = problem.evaluate(R, p, x)
+    eye = np.eye(6)[None]
     for _ in range(iterations):
-        A = H + mu[:, None, None] * (np.eye(6)[None] * (np.einsum("kii->ki", H)[:, :, None] + 1e-9))
+        A = H + mu[:, None, None] * (eye * (np.einsum("kii->ki", H)[:, :, None] + 1e-9))
         step = -np.linalg.solve(A, grad[..., None])[..., 0]
         R_new = rotation_exp(step[:, :3]) @ R
         p_new = p + step[:, 3:]
         x_new = x + step
-        e_new, g_new, H_new, pen_new = problem.evaluate(R_new, p_new, x_new)
+        e_new, g_new, H_new = problem.evaluate(R_new, p_new, x_new)
         better = e_new < energy
         R = np.where(better[:, None, None], R_new, R)
         p = np.where(better[:, None], p_new, p)
@@ -303,9 +320,8 @@ def _levenberg_marquardt(problem: RefinementProblem, R, p, x, iterations: int):
         energy = np.where(better, e_new, energy)
         grad = np.where(better[:, None], g_new, grad)
         H = np.where(better[:, None, None], H_new, H)
-        penalty = np.where(better, pen_new, penalty)
         mu = np.where(better, mu / 3.0, mu * 4.0)
-    return R, p, x, energy, penalty
+    return R, p, x, energy
 
 
 def motion_initialization(X_WO: RigidTransform, p_WS_now: np.ndarray, p_WS_prev: np.ndarray) -> RigidTransform:
@@ -328,6 +344,11 @@ def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS
     params.validate()
     start = time.perf_counter()
     extra = list(extra_starts) if params.motion_initialization else []
+    # Thin the robot cloud, then keep what can come near the object within the search range.
+    p_WR = np.asarray(p_WR, dtype=float).reshape(-1, 3)
+    if len(p_WR):
+        p_WR = cull_robot_points(model, X_WO, _voxel_subsample(p_WR, params.robot_point_spacing_m),
+                                 params.cull_distance_m)
     if params.method == "icp":
         result = _refine_icp(model, X_WO, p_WS, params, extra)
     elif params.method == "paper":
@@ -336,14 +357,17 @@ def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS
         result = _refine_converged(model, X_WO, p_WS, n_WS, p_WR, params, extra)
     if exact_check:
         check_start = time.perf_counter()
-        _exact_check(model, result, p_WS, p_WR)
+        # Robot points that can touch the object are those near it at the visual pose (the refined
+        # pose is within the search range of it).
+        near = cull_robot_points(model, result.X_WO, p_WR, params.final_cull_distance_m) if len(p_WR) else p_WR
+        _exact_check(model, result, p_WS, near)
         result.exact_check_ms = (time.perf_counter() - check_start) * 1e3
     result.time_ms = (time.perf_counter() - start) * 1e3
     return result
 
 
 def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra):
-    near = cull_robot_points(model, X0, np.asarray(p_WR, dtype=float).reshape(-1, 3), params.cull_distance_m)
+    near = p_WR
     problem = RefinementProblem(model, X0, p_WS, n_WS, near, params, presorted=True)
     # Coarse to fine: starts are screened against a thinner robot cloud.
     screening = RefinementProblem(model, X0, p_WS, n_WS, near, params, presorted=True,
@@ -351,31 +375,50 @@ def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra):
     e0 = problem.evaluate(*problem.pivot_poses([X0]), np.zeros((1, 6)), jacobian=False)[0]
     if len(problem.points_W) == 0:
         return RefinementResult(X0, np.zeros(6), "converged", float(e0), float(e0), notes=["nothing to refine against"])
-    # Candidate starts: the visual pose, the motion-initialized poses, seeded perturbations of both.
+    # Candidate starts: the visual pose, the motion-initialized poses, seeded perturbations of both
+    # (made directly in the centre parametrization: rotation about the centre, motion of the centre).
     labels = ["visual"] + [f"motion{i}" for i in range(len(extra))]
-    starts = [X0] + extra
+    R_base, p_base = problem.pivot_poses([X0] + extra)
+    x_base = np.stack([np.zeros(6)] + [problem.delta(X) for X in extra])
+    n_random = max(0, params.num_starts - len(labels))
     rng = np.random.default_rng(params.seed)
-    n_random = max(0, params.num_starts - len(starts))
-    for i in range(n_random):
-        base = starts[i % len(starts)]
-        w = rng.normal(size=3)
-        w *= params.start_rotation_rad * rng.uniform(0.3, 1.0) / np.linalg.norm(w)
-        t = rng.normal(size=3)
-        t *= params.start_translation_m * rng.uniform(0.3, 1.0) / np.linalg.norm(t)
-        starts.append(perturb_about(base, model.center_O, w, t))
-        labels.append(f"{labels[i % (1 + len(extra))]}+perturbation{i}")
-    R, p = problem.pivot_poses(starts)
-    x = np.stack([problem.delta(X) for X in starts])
-    R, p, x, energy, penalty = _levenberg_marquardt(screening, R, p, x, params.screen_iterations)
-    score = energy + params.normal_consistency_weight * penalty
+    w = rng.normal(size=(n_random, 3))
+    w *= (params.start_rotation_rad * rng.uniform(0.3, 1.0, n_random) / np.linalg.norm(w, axis=1))[:, None]
+    t = rng.normal(size=(n_random, 3))
+    t *= (params.start_translation_m * rng.uniform(0.3, 1.0, n_random) / np.linalg.norm(t, axis=1))[:, None]
+    base = np.arange(n_random) % len(labels)
+    R = np.concatenate([R_base, rotation_exp(w) @ R_base[base]])
+    p = np.concatenate([p_base, p_base[base] + t])
+    x = np.concatenate([x_base, x_base[base] + np.hstack([w, t])])
+    labels += [f"{labels[b]}+perturbation{i}" for i, b in enumerate(base)]
+    index = np.arange(len(labels))
+    # Stage 1, touch only: the taxels and deeper oriented probes, no robot points. Fingers that a
+    # start pushes through a thin wall create the deepest false minima of the full energy; without
+    # the repulsive springs every start slides to where the pads rest on the right side of the
+    # surface, and it costs little (a few dozen points per start), so many starts are affordable.
+    if params.coarse_iterations > 0 and params.attraction and len(problem.p_WS):
+        touch = RefinementProblem(model, X0, p_WS, n_WS, np.zeros((0, 3)),
+                                  dataclasses.replace(params, repulsion=False, probe_depth_m=params.coarse_probe_depth_m))
+        R, p, x, energy = _levenberg_marquardt(touch, R, p, x, params.coarse_iterations)
+        score = energy + params.normal_consistency_weight * touch.normal_penalty(R, p)
+        keep = np.argsort(score)[:params.num_screened]
+        R, p, x, index = R[keep], p[keep], x[keep], index[keep]
+    # Stage 2, the full energy on a thinner robot cloud, for the best few.
+    R, p, x, energy = _levenberg_marquardt(screening, R, p, x, params.screen_iterations)
+    score = energy + params.normal_consistency_weight * screening.normal_penalty(R, p)
     best = int(np.argmin(score))
     X_best = problem.pose_from_pivot(R[best], p[best])
-    # Converged solve of the full energy on MathematicalProgram, from the best start.
-    X_opt, solver_name, success, iterations = _solve_program(problem, X_best, x[best], model.radius, params)
+    # Stage 3, converged solve of the full energy on MathematicalProgram from the best start. What is
+    # left to move is millimetres, so only robot points near the surface there can matter.
+    final = RefinementProblem(model, X0, p_WS, n_WS,
+                              cull_robot_points(model, X_best, problem.p_WR, params.final_cull_distance_m),
+                              params, presorted=True, robot_point_spacing_m=0.0)
+    X_opt, solver_name, success, iterations = _solve_program(final, X_best, x[best], model.radius, params)
+    best = int(index[best])
     e_opt = problem.evaluate(*problem.pivot_poses([X_opt]), problem.delta(X_opt)[None], jacobian=False)[0]
     notes = [] if success else [f"{solver_name} stopped after {iterations} iterations without converging"]
     return RefinementResult(X_opt, problem.delta(X_opt), "converged", float(e0), float(e_opt),
-                            num_starts=len(starts), chosen_start=labels[best], iterations=iterations,
+                            num_starts=len(labels), chosen_start=labels[best], iterations=iterations,
                             solver=solver_name, solver_success=success, notes=notes)
 
 
@@ -429,6 +472,9 @@ def _solve_program(problem: RefinementProblem, X_start: RigidTransform, x_start:
         if dx is None:
             break
         predicted = -sum(0.5 * dx @ H @ dx + g @ dx for H, g, _ in terms)
+        if predicted < params.energy_tolerance:  # the Gauss-Newton model sees nothing left to gain
+            converged = True
+            break
         R_new = rotation_exp(dx[:3]) @ R[0]
         p_new = p[0] + dx[3:]
         terms_new, energy_new = problem.quadratic_terms(R_new[None], p_new[None], (x + dx)[None])
@@ -442,7 +488,10 @@ def _solve_program(problem: RefinementProblem, X_start: RigidTransform, x_start:
                 trust *= 0.5
         else:
             trust *= 0.25
-        if np.max(np.abs(dx) / unit) < 1e-6 or trust < 1e-7 or (0 <= actual < 1e-10 * max(energy, 1.0)):
+        # Converged when the step is below a micrometre or the energy no longer changes. The energy
+        # is a sum of squared residuals in units of their scales (1 mm for a contact), so a change
+        # of 1e-3 is a thousandth of one contact's millimetre.
+        if np.max(np.abs(dx) / unit) < 1e-6 or trust < 1e-7 or (0 <= actual < params.energy_tolerance):
             converged = True
             break
     return problem.pose_from_pivot(R[0], p[0]), f"MathematicalProgram/{program.solver.solver_id().name()}", \
@@ -451,7 +500,7 @@ def _solve_program(problem: RefinementProblem, X_start: RigidTransform, x_start:
 
 def _refine_paper(model, X0, p_WS, n_WS, p_WR, params, extra):
     weights = (params.paper_k_a, params.paper_k_r, params.paper_lambda, params.paper_lambda)
-    problem = RefinementProblem(model, X0, p_WS, n_WS, p_WR, params, weights=weights)
+    problem = RefinementProblem(model, X0, p_WS, n_WS, p_WR, params, weights=weights, presorted=True)
     x = problem.delta(extra[0]) if extra else np.zeros(6)
     e0, _ = problem.energy_and_gradient(np.zeros(6))
     m = np.zeros(6)

@@ -46,8 +46,12 @@ def _stats(samples_ms: list[float]) -> dict:
 
 
 def _progress(label: str, done: int, total: int) -> None:
-    end = "\n" if done == total else ""
-    print(f"\r{label}: {done}/{total}", end=end, file=sys.stderr, flush=True)
+    """Progress on stderr: a live counter on a terminal, a line every tenth of the way in a log."""
+    if sys.stderr.isatty():
+        end = "\n" if done == total else ""
+        print(f"\r{label}: {done}/{total}", end=end, file=sys.stderr, flush=True)
+    elif done == total or done % max(1, total // 10) == 0:
+        print(f"{label}: {done}/{total}", file=sys.stderr, flush=True)
 
 
 def robustness(model, params=None, starts: int = ROBUSTNESS_STARTS, seed: int = 0, case_seed: int = 1,

@@ -85,7 +85,7 @@ def make_grasp_case(model: ObjectModel, seed: int = 0, num_fingers: int = 5, fin
     info = np.eye(6) * 1e-6
     fingers = []   # (contact point, normal, tangent) in O
     robot_O, taxels_O, normals_O, capsules_O = [], [], [], []
-    for c_idx in _greedy_order(model, candidates, info, num_fingers * 8):
+    for c_idx in _greedy_order(model, candidates, info):
         if len(fingers) == num_fingers:
             break
         c, n = model.points_O[c_idx], model.normals_O[c_idx]
@@ -186,18 +186,19 @@ def _fmt(v) -> str:
     return " ".join(f"{float(x):.9g}" for x in v)
 
 
-def _greedy_order(model: ObjectModel, candidates: np.ndarray, info: np.ndarray, count: int):
-    """Candidate contact indices, best-first by the gain in log det of the information matrix."""
-    chosen = []
+def _greedy_order(model: ObjectModel, candidates: np.ndarray, info: np.ndarray):
+    """Candidate contact indices, best first by the gain in log det of the information matrix (each
+    pick is added to the matrix whether or not the caller can use it, which keeps picks spread)."""
+    remaining = np.asarray(candidates)
+    c, n = model.points_O[remaining], model.normals_O[remaining]
+    w = np.concatenate([np.cross(c, n) / 0.05, n], axis=1)
+    outer = w[:, :, None] * w[:, None, :]
     info = info.copy()
-    remaining = list(candidates)
-    for _ in range(min(count, len(remaining))):
-        gains = [np.linalg.slogdet(info + _information(model.points_O[i], model.normals_O[i]))[1] for i in remaining]
-        best = remaining.pop(int(np.argmax(gains)))
-        chosen.append(best)
-        info = info + _information(model.points_O[best], model.normals_O[best])
-        yield best
-    return chosen
+    while len(remaining):
+        best = int(np.argmax(np.linalg.slogdet(info[None] + outer)[1]))
+        info = info + outer[best]
+        yield remaining[best]
+        remaining, outer = np.delete(remaining, best), np.delete(outer, best, axis=0)
 
 
 def perturb_pose(X: RigidTransform, rng, translation_m: float, rotation_rad: float,

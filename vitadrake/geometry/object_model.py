@@ -78,11 +78,16 @@ class ObjectModel:
             self._exact = ExactSignedDistance(self.obj_path)  # built once, read-only afterwards
         return self._exact(p_O)
 
-    def closest_surface_points(self, p_O: np.ndarray) -> np.ndarray:
-        """Nearest surface point to each query point, from the signed distance and its gradient."""
-        phi, grad = self.sdf(p_O)
+    def closest_surface_points(self, p_O: np.ndarray, phi_grad=None) -> np.ndarray:
+        """Nearest surface point to each query point, from the signed distance and its gradient
+        (``phi_grad``: their values at ``p_O`` when the caller already has them)."""
+        phi, grad = self.sdf(p_O) if phi_grad is None else phi_grad
         norm = np.linalg.norm(grad, axis=1, keepdims=True)
         return np.asarray(p_O).reshape(-1, 3) - phi[:, None] * grad / np.maximum(norm, 1e-12)
+
+    @property
+    def _occupancy_flat(self) -> np.ndarray:
+        return self.voxel_occupancy.reshape(-1)
 
     @property
     def num_voxels(self) -> int:
@@ -95,11 +100,14 @@ class ObjectModel:
     def occupied_voxels(self, p_O: np.ndarray) -> np.ndarray:
         """Flat indices of the distinct voxels of V_O that contain at least one of the points."""
         p = np.asarray(p_O, dtype=float).reshape(-1, 3)
-        idx = np.floor((p - self.voxel_origin) / self.voxel_size).astype(np.intp)
-        shape = np.array(self.voxel_occupancy.shape)
-        inside = np.all((idx >= 0) & (idx < shape), axis=1)
-        flat = np.ravel_multi_index(idx[inside].T, self.voxel_occupancy.shape)
-        flat = flat[self.voxel_occupancy.ravel()[flat]]
+        # Only points inside the voxel grid's box can occupy a voxel: test that first, cheaply.
+        u = (p - self.voxel_origin) * (1.0 / self.voxel_size)
+        shape = self.voxel_occupancy.shape
+        in_box = (u[:, 0] >= 0) & (u[:, 1] >= 0) & (u[:, 2] >= 0) & \
+                 (u[:, 0] < shape[0]) & (u[:, 1] < shape[1]) & (u[:, 2] < shape[2])
+        idx = u[in_box].astype(np.intp)  # non-negative, so truncation is floor
+        flat = (idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2]
+        flat = flat[self._occupancy_flat[flat]]
         return np.unique(flat)
 
     def penetration_ratio(self, p_O: np.ndarray) -> float:

@@ -170,7 +170,7 @@ class RobotModel:
                 p_BT.append(X_BF @ np.asarray(t.position, dtype=float))
                 n_B.append(X_BF.rotation() @ np.asarray(t.normal, dtype=float))
                 thresholds.append(t.threshold)
-                names.append(f"{spec.hand.name}/{t.name}")
+                names.append(f"{spec.name or spec.hand.name}/{t.name}")
         return _Taxels(np.array(body_index, dtype=int), np.array(p_BT), np.array(n_B), np.array(thresholds), names)
 
     def _sample_points(self, spacing: float, seed: int):
