@@ -56,8 +56,10 @@ def test_penetrating_pose_is_repaired(mug_model, mug_case):
 
 def test_offset_pose_is_pulled_into_contact(mug_model, mug_case):
     p_WS, n_WS, _ = _active(mug_case)
-    rng = np.random.default_rng(3)
-    X_off = perturb_pose(mug_case.X_WO_true, rng, 0.008, np.radians(3))
+    # n_WS points from the pad into the object: moving the object 6 mm along it opens a gap under that
+    # pad; a small rotation on top moves the other contacts too.
+    X_off = perturb_pose(RigidTransform(mug_case.X_WO_true.rotation(), mug_case.X_WO_true.translation() + 0.006 * n_WS[0]),
+                         np.random.default_rng(3), 0.0, np.radians(2), mug_model.center_O)
     assert _exact_taxel_distances(mug_model, X_off, p_WS).max() > 0.004
     result = refine_pose(mug_model, X_off, p_WS, n_WS, mug_case.p_WR)
     assert _exact_taxel_distances(mug_model, result.X_WO, p_WS).max() < 0.002
@@ -121,9 +123,9 @@ def test_terms_can_be_switched_off(mug_model, mug_case):
 
 def test_motion_initialization_is_used(mug_model, mug_case):
     p_WS, n_WS, _ = _active(mug_case)
-    # The visual pose is lost (half a turn off and 5 cm behind) while the hand holds the object where
+    # The visual pose is lost (half a turn off and 8 cm away) while the hand holds the object where
     # the motion of the taxels says: the motion start finds it; without it the refiner cannot.
-    X_lost = perturb_pose(mug_case.X_WO_true, np.random.default_rng(7), 0.05, np.pi / 2, mug_model.center_O)
+    X_lost = perturb_pose(mug_case.X_WO_true, np.random.default_rng(7), 0.08, np.pi, mug_model.center_O)
     result = refine_pose(mug_model, X_lost, p_WS, n_WS, mug_case.p_WR, extra_starts=[mug_case.X_WO_true])
     assert result.chosen_start.startswith("motion")
     assert pose_error(result.X_WO, mug_case.X_WO_true)[0] < 0.002

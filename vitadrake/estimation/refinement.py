@@ -20,7 +20,7 @@ Differences from the paper, and why:
   penetrating robot point has its own spring that grows with its penetration depth.
 * Weights are written as scales ``s`` (energy = sum of squared residuals in units of their scale), so
   the default solve is a maximum a-posteriori estimate: contacts to about 1 mm (``s_c``), penetration to
-  0.5 mm (``s_r``), and the visual pose trusted to about 2 cm / 0.2 rad (``s_t``, ``s_w``). The paper's
+  0.5 mm (``s_r``), and the visual pose trusted to about 5 cm / 0.5 rad (``s_t``, ``s_w``). The paper's
   weights (k_a 1, k_r 1000, lambda 1000) assume ten Adam steps of lr 1e-3, where the step size, not the
   weights, bounds the motion; solved to convergence they would pin the pose to the visual estimate
   (lambda/k_a = 1000 m^-2 against contact errors of millimetres). In the scale form k_a = 1/s_c^2,
@@ -66,8 +66,8 @@ class RefinerParams:
     # Scales of the converged solve (see the module docstring).
     contact_scale_m: float = 0.001
     penetration_scale_m: float = 0.0005
-    prior_translation_scale_m: float = 0.02
-    prior_rotation_scale_rad: float = 0.2
+    prior_translation_scale_m: float = 0.05
+    prior_rotation_scale_rad: float = 0.5
     # Multi-start: ``num_starts`` starts through the touch-only stage, the best ``num_screened`` of
     # them through the full-energy screening, the best of those to convergence.
     num_starts: int = 12
@@ -279,13 +279,19 @@ class RefinementProblem:
         return float(e[0]), g[0]
 
 
-def cull_robot_points(model: ObjectModel, X_WO: RigidTransform, p_WR: np.ndarray, distance: float) -> np.ndarray:
-    """The robot points closer to the object surface than ``distance`` at pose ``X_WO``."""
-    p_OR = transform_points(X_WO.inverse(), p_WR)
+def cull_robot_points(model: ObjectModel, X_WO: RigidTransform, p_WR: np.ndarray, distance: float,
+                      spacing: float = 0.0) -> np.ndarray:
+    """The robot points closer to the object surface than ``distance`` at pose ``X_WO``, thinned to
+    one per cube of side ``spacing`` (when positive)."""
+    c_W = X_WO @ model.center_O
     # A bounding-sphere test first: most of an arm and hand is nowhere near the object.
-    p_OR = p_OR[np.einsum("ij,ij->i", p_OR, p_OR) < (model.radius + distance) ** 2]
-    phi, _ = model.signed_distance(p_OR)
-    return transform_points(X_WO, p_OR[phi < distance])
+    offset = p_WR - c_W
+    reach = model.radius + np.linalg.norm(model.center_O) + distance
+    p_WR = p_WR[np.einsum("ij,ij->i", offset, offset) < reach**2]
+    if spacing > 0:
+        p_WR = _voxel_subsample(p_WR, spacing)
+    phi, _ = model.signed_distance(transform_points(X_WO.inverse(), p_WR))
+    return p_WR[phi < distance]
 
 
 def _voxel_subsample(points: np.ndarray, spacing: float) -> np.ndarray:
@@ -347,8 +353,7 @@ def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS
     # Thin the robot cloud, then keep what can come near the object within the search range.
     p_WR = np.asarray(p_WR, dtype=float).reshape(-1, 3)
     if len(p_WR):
-        p_WR = cull_robot_points(model, X_WO, _voxel_subsample(p_WR, params.robot_point_spacing_m),
-                                 params.cull_distance_m)
+        p_WR = cull_robot_points(model, X_WO, p_WR, params.cull_distance_m, params.robot_point_spacing_m)
     if params.method == "icp":
         result = _refine_icp(model, X_WO, p_WS, params, extra)
     elif params.method == "paper":
@@ -379,7 +384,9 @@ def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra):
     # (made directly in the centre parametrization: rotation about the centre, motion of the centre).
     labels = ["visual"] + [f"motion{i}" for i in range(len(extra))]
     R_base, p_base = problem.pivot_poses([X0] + extra)
-    x_base = np.stack([np.zeros(6)] + [problem.delta(X) for X in extra])
+    # The L2 regularizer holds each candidate near the start it came from (the visual pose, or a
+    # motion-initialized pose): a lost visual pose must not drag the motion start back to it.
+    x_base = np.zeros((len(labels), 6))
     n_random = max(0, params.num_starts - len(labels))
     rng = np.random.default_rng(params.seed)
     w = rng.normal(size=(n_random, 3))

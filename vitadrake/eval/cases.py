@@ -72,11 +72,38 @@ def _information(c: np.ndarray, n: np.ndarray) -> np.ndarray:
     return np.outer(w, w)
 
 
-def make_grasp_case(model: ObjectModel, seed: int = 0, num_fingers: int = 5, finger_radius: float = 0.008,
-                    pad_length: float = 0.022, point_spacing: float = 0.003, contact_tolerance_m: float = 0.0015,
-                    max_active: int = 12, X_WO_true: RigidTransform | None = None) -> GraspCase:
-    """A seeded grasp of ``model``: see the module docstring."""
-    rng = np.random.default_rng(seed)
+def make_grasp_case(model: ObjectModel, seed: int = 0, max_active: int = 12, min_information: float = 0.03,
+                    attempts: int = 30, **kwargs) -> GraspCase:
+    """A seeded grasp of ``model`` (see the module docstring) whose active taxels determine the pose:
+    at least three of them, and the smallest eigenvalue of their contact information matrix at least
+    ``min_information`` (else the true pose is not the only rest state and no solver could find it).
+    Grasps are drawn from the seed until one qualifies."""
+    last_error = None
+    for attempt in range(attempts):
+        try:
+            case = _make_grasp(model, np.random.default_rng([seed, attempt]), max_active=max_active, **kwargs)
+        except ValueError as e:
+            last_error = e
+            continue
+        if case.active.sum() >= 3 and case_information(case) >= min_information:
+            return case
+    raise ValueError(f"no grasp of {model.name!r} with seed {seed} determines the pose after {attempts} attempts"
+                     + (f" (last: {last_error})" if last_error else ""))
+
+
+def case_information(case: "GraspCase") -> float:
+    """Smallest eigenvalue of the information matrix of the active taxels' contact normals (object
+    frame, rotations in units of a 5 cm lever): zero when some motion leaves every contact in place."""
+    R = case.X_WO_true.rotation().matrix()
+    p_O = transform_points(case.X_WO_true.inverse(), case.p_WS[case.active])
+    n_O = case.n_WS[case.active] @ R
+    info = sum((_information(c, -n) for c, n in zip(p_O, n_O)), np.zeros((6, 6)))
+    return float(np.linalg.eigvalsh(info)[0])
+
+
+def _make_grasp(model: ObjectModel, rng, num_fingers: int = 5, finger_radius: float = 0.008,
+                pad_length: float = 0.022, point_spacing: float = 0.003, contact_tolerance_m: float = 0.0008,
+                max_active: int = 12, X_WO_true: RigidTransform | None = None) -> GraspCase:
     if X_WO_true is None:
         w = rng.normal(size=3)
         X_WO_true = RigidTransform(RotationMatrix(rotation_exp(w / np.linalg.norm(w) * rng.uniform(0, np.pi))),
@@ -111,7 +138,7 @@ def make_grasp_case(model: ObjectModel, seed: int = 0, num_fingers: int = 5, fin
             continue
         offsets = [(-0.007, -1), (0.0, -1), (0.007, -1), (-0.007, 1), (0.0, 1), (0.007, 1)]
         for along, side in offsets:
-            ang = side * 0.35  # radians around the pad's axis, either side of the contact line
+            ang = side * 0.2  # radians around the pad's axis, either side of the contact line
             radial = -n * np.cos(ang) + t2 * np.sin(ang)
             taxels_O.append(axis_centre + t1 * along + radial * finger_radius)
             normals_O.append(radial)
@@ -136,7 +163,12 @@ def make_grasp_case(model: ObjectModel, seed: int = 0, num_fingers: int = 5, fin
     taxels_O = np.array(taxels_O)
     normals_O = np.array(normals_O)
     phi_taxel, _ = model.signed_distance(taxels_O)
-    active = np.abs(phi_taxel) < contact_tolerance_m
+    # A taxel reads when its pad presses on a face: touching, with the object solid just behind it and
+    # free just in front, as on a face and not by an edge (a taxel over a rim presses on nothing).
+    behind, _ = model.signed_distance(taxels_O + 0.0015 * normals_O)
+    ahead, _ = model.signed_distance(taxels_O - 0.0015 * normals_O)
+    flat = (np.abs(behind + 0.0015) < 0.0004) & (np.abs(ahead - 0.0015) < 0.0004)
+    active = (np.abs(phi_taxel) < contact_tolerance_m) & flat
     if active.sum() > max_active:  # keep the closest ones, as a light touch would
         order = np.argsort(np.abs(phi_taxel))
         active = np.zeros_like(active)
