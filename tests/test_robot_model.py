@@ -207,12 +207,12 @@ def test_check_positions_errors(model):
 def test_two_hands_in_one_model(hand, model, model_at_origin):
     X_WB2 = RigidTransform(RollPitchYaw(0.0, 0.5, -2.0), [-0.4, 0.3, 0.2])
     both = RobotModel([RobotSpec(hand=hand, X_WB=X_WB, name="first"),
-                       RobotSpec(hand=hand, X_WB=X_WB2, name="second")])
+                       RobotSpec(hand=hand, X_WB=X_WB2, name="second")], point_spacing=0.004)
     assert both.num_positions() == 20
     assert both.position_names() == ([f"first_hand_{j}_q" for j in JOINTS]
                                      + [f"second_hand_{j}_q" for j in JOINTS])
     assert both.num_taxels() == 60
-    assert [name.rsplit("/", 1)[1] for name in both.taxels.names] == [f"fsr{i}" for i in range(30)] * 2
+    assert both.taxels.names == [f"first/fsr{i}" for i in range(30)] + [f"second/fsr{i}" for i in range(30)]
     # Taxel order: the first hand's 30 (its own layout order), then the second hand's.
     q = np.concatenate([Q_BENT, np.zeros(10)])
     p_WS, _ = both.taxels_W(q)

@@ -20,7 +20,7 @@ from typing import List
 import numpy as np
 
 from vitadrake.geometry.object_model import ObjectModel
-from vitadrake.geometry.pose import transform_points
+from vitadrake.geometry.pose import check_points, check_pose, transform_points
 
 
 @dataclasses.dataclass
@@ -89,6 +89,12 @@ def check_feasibility(model: ObjectModel, X_WO, p_WS: np.ndarray, active_indices
                       params: FeasibilityParams = FeasibilityParams()) -> FeasibilityReport:
     """Test pose ``X_WO`` against the active taxels ``p_WS`` (N, 3; their taxel indices
     ``active_indices``), the robot cloud ``p_WR`` (M, 3) and the previous frame's contact patch."""
+    X_WO = check_pose(X_WO, "X_WO")
+    p_WS = check_points(p_WS, "p_WS (active taxel positions)")
+    p_WR = check_points(p_WR, "p_WR (robot point cloud)")
+    active_indices = np.asarray(active_indices, dtype=int).reshape(-1)
+    if len(active_indices) != len(p_WS):
+        raise ValueError(f"active_indices: expected one index per active taxel ({len(p_WS)}), got {len(active_indices)}")
     X_OW = X_WO.inverse()
     p_OS = transform_points(X_OW, p_WS)
     penetration = model.penetration_ratio(transform_points(X_OW, p_WR)) if len(p_WR) else 0.0

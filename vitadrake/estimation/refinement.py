@@ -49,7 +49,8 @@ import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
 from vitadrake.geometry.object_model import ObjectModel
-from vitadrake.geometry.pose import delta_between, perturb_about, rotation_exp, rotation_log, transform_points
+from vitadrake.geometry.pose import (check_points, check_pose, delta_between, perturb_about, rotation_exp,
+                                    rotation_log, transform_points)
 
 METHODS = ("converged", "paper", "icp")
 SOLVERS = ("clarabel", "osqp")
@@ -70,9 +71,9 @@ class RefinerParams:
     prior_rotation_scale_rad: float = 0.5
     # Multi-start: ``num_starts`` starts through the touch-only stage, the best ``num_screened`` of
     # them through the full-energy screening, the best of those to convergence.
-    num_starts: int = 12
+    num_starts: int = 8
     num_screened: int = 3
-    coarse_iterations: int = 10
+    coarse_iterations: int = 6
     coarse_probe_depth_m: float = 0.003
     start_translation_m: float = 0.01
     start_rotation_rad: float = 0.09
@@ -90,8 +91,9 @@ class RefinerParams:
     # within the search range and are dropped before optimizing.
     cull_distance_m: float = 0.02
     final_cull_distance_m: float = 0.006
-    # The robot cloud is thinned to one point per cube of this size before optimizing.
-    robot_point_spacing_m: float = 0.005
+    # Thin the robot cloud to one point per cube of this size before optimizing (0: use it as given;
+    # RobotModel's cloud is already 5 mm apart, thinning a denser cloud costs a sort per frame).
+    robot_point_spacing_m: float = 0.0
     # The paper preset.
     paper_k_a: float = 1.0
     paper_k_r: float = 1000.0
@@ -348,10 +350,16 @@ def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS
     ``params.motion_initialization`` is set.
     """
     params.validate()
+    X_WO = check_pose(X_WO, "X_WO (visual pose)")
+    p_WS = check_points(p_WS, "p_WS (active taxel positions)")
+    n_WS = check_points(n_WS, "n_WS (active taxel normals)")
+    if n_WS.shape != p_WS.shape:
+        raise ValueError(f"n_WS (active taxel normals): expected one normal per taxel, {p_WS.shape}, got {n_WS.shape}")
+    extra_starts = [check_pose(X, f"extra_starts[{i}]") for i, X in enumerate(extra_starts)]
     start = time.perf_counter()
     extra = list(extra_starts) if params.motion_initialization else []
     # Thin the robot cloud, then keep what can come near the object within the search range.
-    p_WR = np.asarray(p_WR, dtype=float).reshape(-1, 3)
+    p_WR = check_points(p_WR, "p_WR (robot point cloud)")
     if len(p_WR):
         p_WR = cull_robot_points(model, X_WO, p_WR, params.cull_distance_m, params.robot_point_spacing_m)
     if params.method == "icp":

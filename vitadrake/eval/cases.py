@@ -72,7 +72,7 @@ def _information(c: np.ndarray, n: np.ndarray) -> np.ndarray:
     return np.outer(w, w)
 
 
-def make_grasp_case(model: ObjectModel, seed: int = 0, max_active: int = 12, min_information: float = 0.03,
+def make_grasp_case(model: ObjectModel, seed: int = 0, max_active: int = 12, min_information: float = 0.1,
                     attempts: int = 30, **kwargs) -> GraspCase:
     """A seeded grasp of ``model`` (see the module docstring) whose active taxels determine the pose:
     at least three of them, and the smallest eigenvalue of their contact information matrix at least
@@ -102,7 +102,7 @@ def case_information(case: "GraspCase") -> float:
 
 
 def _make_grasp(model: ObjectModel, rng, num_fingers: int = 5, finger_radius: float = 0.008,
-                pad_length: float = 0.022, point_spacing: float = 0.003, contact_tolerance_m: float = 0.0008,
+                pad_length: float = 0.022, point_spacing: float = 0.004, contact_tolerance_m: float = 0.0008,
                 max_active: int = 12, X_WO_true: RigidTransform | None = None) -> GraspCase:
     if X_WO_true is None:
         w = rng.normal(size=3)
@@ -129,7 +129,7 @@ def _make_grasp(model: ObjectModel, rng, num_fingers: int = 5, finger_radius: fl
         pts = np.concatenate([_capsule_points(a, b, finger_radius, point_spacing, rng),
                               _capsule_points(b, c_end, finger_radius * 1.1, point_spacing, rng)])
         phi, _ = model.signed_distance(pts)
-        if phi.min() < -0.0003:  # this finger would pass through the object elsewhere: pick another
+        if phi.min() < -0.0001:  # this finger would pass into the object somewhere: pick another
             continue
         # A pad rests on a face, not on an edge: just behind the contact the object must be solid,
         # just in front of it free.

@@ -119,3 +119,18 @@ def transform_points(X_AB: RigidTransform, p_B: np.ndarray) -> np.ndarray:
 def _orthonormalize(R: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(R)
     return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def check_points(p, name: str, allow_empty: bool = True) -> np.ndarray:
+    """Return ``p`` as an (N, 3) float array, or raise ValueError naming ``name``."""
+    a = np.asarray(p, dtype=float)
+    if a.size == 0 and allow_empty:
+        return a.reshape(0, 3)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name}: expected an N x 3 array of points, got shape {a.shape}")
+    if a.size == 0:
+        raise ValueError(f"{name}: expected at least one point, got none")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: points must be finite, got NaN or inf in rows "
+                         f"{np.flatnonzero(~np.all(np.isfinite(a), axis=1)).tolist()}")
+    return a

@@ -62,7 +62,7 @@ class _Taxels:
 class RobotModel:
     """Kinematics, point cloud and taxels of the robots in a scenario."""
 
-    def __init__(self, specs: Sequence[RobotSpec], point_spacing: float = 0.004, seed: int = 0):
+    def __init__(self, specs: Sequence[RobotSpec], point_spacing: float = 0.005, seed: int = 0):
         if not specs:
             raise ValueError("RobotModel needs at least one RobotSpec (a hand, with or without an arm)")
         if not point_spacing > 0:
