@@ -58,6 +58,8 @@ class TactileRefiner(LeafSystem):
         super().__init__()
         params.validate()
         self._model = model
+        # Build Drake's exact query now (tens of milliseconds), not on the first infeasible frame.
+        model.exact_signed_distance(np.zeros((1, 3)))
         self._params = params
         self._feasibility_params = feasibility_params
         self.DeclareAbstractInputPort("X_WO_visual", AbstractValue.Make(RigidTransform()))
