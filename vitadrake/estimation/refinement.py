@@ -2,12 +2,15 @@
 System is tactile_refiner.py).
 
 The unknown is the relative pose ``X_delta`` around the visual estimate ``X_WO`` in six parameters
-``x = [w, t]`` (see ``vitadrake.geometry.pose``). The energy, with signed distance ``phi`` to the object
-surface (negative inside), is
+``x = [w, t]``: a rotation ``w`` (angle-axis, in W) about the centre of the object's bounding box and
+the motion ``t`` of that centre. The energy, with signed distance ``phi`` to the object surface
+(negative inside), taxel positions ``S_j`` and outward pad normals ``n_j``, is
 
-    E(x) = 1/2 sum_j (phi(S_j) / s_c)^2                  attractive springs: active taxels S_j onto the surface
-         + 1/2 sum_i (min(phi(R_i), 0) / s_r)^2          repulsive springs: robot points R_i out of the object
-         + 1/2 (|w| / s_w)^2 + 1/2 (|t| / s_t)^2         L2 regularizer on the six pose parameters
+    E(x) = 1/2 sum_j (phi(S_j) / s_c)^2                           attractive springs: taxels onto the surface
+         + 1/2 sum_j ((phi(S_j + d n_j) + d) / s_c)^2             oriented probes: solid just behind the pad,
+         + 1/2 sum_j ((phi(S_j - d n_j) - d) / s_c)^2               free just in front of it (d = 1.5 mm)
+         + 1/2 sum_i (min(phi(R_i), 0) / s_r)^2                   repulsive springs: robot points R_i out
+         + 1/2 (|w| / s_w)^2 + 1/2 (|t| / s_t)^2                  L2 regularizer on the six parameters
 
 Differences from the paper, and why:
 
@@ -29,13 +32,24 @@ Differences from the paper, and why:
 
 Methods:
 
-* ``converged`` (default): multi-start Levenberg-Marquardt screening in numpy (Drake has no LM), batched
-  over starts (the visual pose, the motion-initialized poses and seeded perturbations around the visual
-  pose), then a converged solve of the full energy on Drake's ``MathematicalProgram`` (SNOPT by default)
-  from the best start. Starts are ranked by energy plus a normal-consistency penalty: a taxel presses on
-  the surface from outside, so the object's outward normal must oppose the taxel's outward normal. This
-  rejects the wrong-side minima that thin walls create (a taxel latched onto the inside of a mug wall).
-  The final pose is checked with Drake's exact signed-distance query.
+* ``converged`` (default), coarse to fine from several starts: the visual pose, the motion-initialized
+  poses and seeded perturbations of them (Drake has no Levenberg-Marquardt, so the batched stages are
+  LM in numpy):
+
+  1. touch only, for every start: taxels and deeper probes (3 mm), no robot points. Fingers that a
+     start pushes through a thin wall make the deepest false minima of the full energy; without the
+     repulsive springs each start slides to where the pads rest on the right side of the surface. It
+     costs a few dozen points per start.
+  2. the full energy on a thinned robot cloud, for the best few of stage 1.
+  3. the full energy to convergence, from the best of stage 2, on Drake's ``MathematicalProgram``:
+     trust-region Gauss-Newton, one QP per step with one quadratic cost per energy term.
+
+  Starts are ranked by energy plus a normal-consistency penalty (the object's outward normal under a
+  pad must oppose the pad's normal). The L2 regularizer holds each candidate near the start it came
+  from, so a lost visual pose does not drag the motion start back. The final pose is checked with
+  Drake's exact signed-distance query at the worst taxels and the deepest robot point.
+  The probes, the staging and the normal check are not in the paper; they are what makes a converged
+  solve land in the right minimum (see ``vitadrake bench``'s robustness figure).
 * ``paper``: ten Adam steps of lr 1e-3 on the same energy terms with the paper's weights, started
   from the motion initialization.
 * ``icp``: point-to-point ICP of the active taxels onto the surface (the paper's Table III baseline).
@@ -370,10 +384,8 @@ def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS
         result = _refine_converged(model, X_WO, p_WS, n_WS, p_WR, params, extra)
     if exact_check:
         check_start = time.perf_counter()
-        # Robot points that can touch the object are those near it at the visual pose (the refined
-        # pose is within the search range of it).
-        near = cull_robot_points(model, result.X_WO, p_WR, params.final_cull_distance_m) if len(p_WR) else p_WR
-        _exact_check(model, result, p_WS, near)
+        # p_WR holds the robot points near the object by now (culled above).
+        _exact_check(model, result, p_WS, p_WR)
         result.exact_check_ms = (time.perf_counter() - check_start) * 1e3
     result.time_ms = (time.perf_counter() - start) * 1e3
     return result

@@ -12,6 +12,7 @@ pushed through a wall counts in proportion to the volume it sweeps.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +34,10 @@ class ObjectModel:
     voxel_origin: np.ndarray       # (3,) corner of voxel index (0, 0, 0)
     voxel_occupancy: np.ndarray    # bool (nx, ny, nz): True where the voxel belongs to V_O
     sdf: SignedDistanceGrid
+    # Derived in __post_init__: radius of the smallest origin-centred sphere around the mesh, and the
+    # centre of the mesh's bounding box in O.
+    radius: float = dataclasses.field(init=False)
+    center_O: np.ndarray = dataclasses.field(init=False)
 
     @classmethod
     def from_mesh(cls, path: str | Path, *, name: str | None = None, scale: float = 1.0,
@@ -114,15 +119,11 @@ class ObjectModel:
         """card(V_O ∩ P_R) / card(V_O): the share of the object's voxels that robot points occupy."""
         return len(self.occupied_voxels(p_O)) / self.num_voxels
 
-    @property
-    def radius(self) -> float:
-        """Radius of the smallest origin-centred sphere around the mesh."""
-        return float(np.max(np.linalg.norm(self.mesh.vertices, axis=1)))
-
-    @property
-    def center_O(self) -> np.ndarray:
-        """Centre of the mesh's bounding box, in O."""
-        return self.mesh.bounds.mean(axis=0)
+    def __post_init__(self):
+        # Read on every refinement: computed once here (trimesh re-hashes the mesh on each access).
+        self.radius = float(np.max(np.linalg.norm(self.mesh.vertices, axis=1)))
+        self.center_O = self.mesh.bounds.mean(axis=0)
+        self.center_O.setflags(write=False)
 
     @property
     def diameter(self) -> float:

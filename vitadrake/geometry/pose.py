@@ -14,6 +14,10 @@ import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
 
+_EYE3 = np.eye(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
 def as_matrix(X) -> np.ndarray:
     """4x4 homogeneous matrix from a RigidTransform or a 4x4 array-like."""
     if isinstance(X, RigidTransform):
@@ -30,11 +34,11 @@ def is_valid_pose(X) -> bool:
         M = as_matrix(X)
     except (ValueError, TypeError):
         return False
-    if not np.all(np.isfinite(M)):
+    if not np.isfinite(M).all():
         return False
     R = M[:3, :3]
-    return bool(np.allclose(R.T @ R, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0
-                and np.allclose(M[3], [0, 0, 0, 1]))
+    return bool(np.abs(R.T @ R - _EYE3).max() <= 1e-6 and np.linalg.det(R) > 0
+                and (M[3] == _LAST_ROW).all())
 
 
 def check_pose(X, name: str) -> RigidTransform:
