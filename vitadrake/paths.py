@@ -12,7 +12,7 @@ def _package_data_dir(package: str, repo_folder: str) -> Path:
     # In a source checkout (plain or editable install) the folders sit beside the package; a wheel
     # install carries them as the data packages vitadrake._models / vitadrake._diagrams.
     in_repo = _REPO_ROOT / repo_folder
-    if in_repo.is_dir():
+    if in_repo.is_dir() and (_REPO_ROOT / "pyproject.toml").is_file():
         return in_repo
     import importlib.resources
 
