@@ -96,7 +96,9 @@ def test_paper_preset_moves_at_most_about_a_centimetre(mug_model, mug_case):
     moved = np.linalg.norm(result.X_WO.translation() - X_far.translation())
     assert 0 < moved <= params.adam_iterations * params.adam_learning_rate * np.sqrt(3) + 1e-9
     assert result.iterations == 10 and result.solver == "adam"
-    assert result.energy_final < result.energy_initial
+    # Ten Adam steps of 1e-3 cannot close a 3 cm gap; the converged solve does.
+    converged = refine_pose(mug_model, X_far, p_WS, n_WS, mug_case.p_WR)
+    assert pose_error(converged.X_WO, mug_case.X_WO_true)[0] < 0.003 < pose_error(result.X_WO, mug_case.X_WO_true)[0]
 
 
 def test_icp_baseline_reduces_taxel_distance(mug_model, mug_case):

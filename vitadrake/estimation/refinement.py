@@ -87,11 +87,11 @@ class RefinerParams:
     # them through the full-energy screening, the best of those to convergence.
     num_starts: int = 8
     num_screened: int = 3
-    coarse_iterations: int = 6
+    coarse_iterations: int = 4
     coarse_probe_depth_m: float = 0.003
     start_translation_m: float = 0.01
     start_rotation_rad: float = 0.09
-    screen_iterations: int = 4
+    screen_iterations: int = 3
     screen_robot_point_spacing_m: float = 0.008
     normal_consistency_weight: float = 4.0
     # Depth of the oriented probes behind and in front of each taxel (0 turns them off).

@@ -99,7 +99,8 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
     rng = np.random.default_rng(seed)
     cases = []
     for k in range(n_cases):
-        case = make_grasp_case(mug, seed=seed * 1000 + k, max_active=int(rng.integers(3, 13)))
+        # Timing cases need 3-12 active taxels, not a pose they determine (that is the robustness case).
+        case = make_grasp_case(mug, seed=seed * 1000 + k, max_active=int(rng.integers(3, 13)), min_information=0.0)
         X0 = perturb_pose(case.X_WO_true, rng, ROBUSTNESS_TRANSLATION_M, np.radians(ROBUSTNESS_ROTATION_DEG),
                           mug.center_O)
         cases.append((case, X0))

@@ -85,7 +85,7 @@ def make_grasp_case(model: ObjectModel, seed: int = 0, max_active: int = 12, min
         except ValueError as e:
             last_error = e
             continue
-        if case.active.sum() >= 3 and case_information(case) >= min_information:
+        if case.active.sum() >= 3 and (min_information <= 0 or case_information(case) >= min_information):
             return case
     raise ValueError(f"no grasp of {model.name!r} with seed {seed} determines the pose after {attempts} attempts"
                      + (f" (last: {last_error})" if last_error else ""))
@@ -103,7 +103,8 @@ def case_information(case: "GraspCase") -> float:
 
 def _make_grasp(model: ObjectModel, rng, num_fingers: int = 5, finger_radius: float = 0.008,
                 pad_length: float = 0.022, point_spacing: float = 0.004, contact_tolerance_m: float = 0.0008,
-                max_active: int = 12, X_WO_true: RigidTransform | None = None) -> GraspCase:
+                conform_distance_m: float = 0.002, max_active: int = 12,
+                X_WO_true: RigidTransform | None = None) -> GraspCase:
     if X_WO_true is None:
         w = rng.normal(size=3)
         X_WO_true = RigidTransform(RotationMatrix(rotation_exp(w / np.linalg.norm(w) * rng.uniform(0, np.pi))),
@@ -162,6 +163,12 @@ def _make_grasp(model: ObjectModel, rng, num_fingers: int = 5, finger_radius: fl
     p_OR = _voxel_downsample(np.concatenate(robot_O), point_spacing)
     taxels_O = np.array(taxels_O)
     normals_O = np.array(normals_O)
+    # Fingertip pads are soft: a taxel within ``conform_distance_m`` of the surface is pressed onto it
+    # and faces it, as a compliant pad conforms to a curved face.
+    phi_taxel, grad = model.signed_distance(taxels_O)
+    conform = np.abs(phi_taxel) < conform_distance_m
+    taxels_O[conform] = model.closest_surface_points(taxels_O[conform])
+    normals_O[conform] = -grad[conform] / np.linalg.norm(grad[conform], axis=1, keepdims=True)
     phi_taxel, _ = model.signed_distance(taxels_O)
     # A taxel reads when its pad presses on a face: touching, with the object solid just behind it and
     # free just in front, as on a face and not by an edge (a taxel over a rim presses on nothing).
@@ -169,10 +176,13 @@ def _make_grasp(model: ObjectModel, rng, num_fingers: int = 5, finger_radius: fl
     ahead, _ = model.signed_distance(taxels_O - 0.0015 * normals_O)
     flat = (np.abs(behind + 0.0015) < 0.0004) & (np.abs(ahead - 0.0015) < 0.0004)
     active = (np.abs(phi_taxel) < contact_tolerance_m) & flat
-    if active.sum() > max_active:  # keep the closest ones, as a light touch would
-        order = np.argsort(np.abs(phi_taxel))
+    if active.sum() > max_active:
+        # Keep the ones that say most about the pose (greedy log-det), as a grasp spread over the
+        # fingers would, rather than a cluster on one pad.
+        keep = list(_greedy_order(model, np.flatnonzero(active), np.eye(6) * 1e-6,
+                                  points=taxels_O, normals=-normals_O))[:max_active]
         active = np.zeros_like(active)
-        active[order[:max_active]] = True
+        active[keep] = True
     values = np.where(active, rng.integers(400, 3500, len(active)), rng.integers(0, 60, len(active))).astype(float)
     R = X_WO_true.rotation().matrix()
     capsules_W = [(X_WO_true @ a, X_WO_true @ b, r) for a, b, r in capsules_O]
@@ -218,11 +228,14 @@ def _fmt(v) -> str:
     return " ".join(f"{float(x):.9g}" for x in v)
 
 
-def _greedy_order(model: ObjectModel, candidates: np.ndarray, info: np.ndarray):
+def _greedy_order(model: ObjectModel, candidates: np.ndarray, info: np.ndarray, points=None, normals=None):
     """Candidate contact indices, best first by the gain in log det of the information matrix (each
-    pick is added to the matrix whether or not the caller can use it, which keeps picks spread)."""
+    pick is added to the matrix whether or not the caller can use it, which keeps picks spread).
+    Contacts are the model's surface samples, or ``points``/``normals`` (outward) when given."""
     remaining = np.asarray(candidates)
-    c, n = model.points_O[remaining], model.normals_O[remaining]
+    points = model.points_O if points is None else points
+    normals = model.normals_O if normals is None else normals
+    c, n = points[remaining], normals[remaining]
     w = np.concatenate([np.cross(c, n) / 0.05, n], axis=1)
     outer = w[:, :, None] * w[:, None, :]
     info = info.copy()
