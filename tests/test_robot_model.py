@@ -8,6 +8,8 @@ for the taxels, and an independently built plant's SceneGraph for the point clou
 import warnings
 from pathlib import Path
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -25,6 +27,7 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig  # n
 from pydrake.systems.framework import DiagramBuilder  # noqa: E402
 
 from vitadrake.geometry.pose import transform_points  # noqa: E402
+from vitadrake.geometry.descriptions import CoupledJoint
 from vitadrake.geometry.robot_model import RobotModel, RobotSpec  # noqa: E402
 from vitadrake.geometry.urdf_import import UrdfRepairWarning, import_hand_urdf  # noqa: E402
 
@@ -223,3 +226,16 @@ def test_two_hands_in_one_model(hand, model, model_at_origin):
     assert both.num_points == pytest.approx(2 * model.num_points, rel=0.05)
     with pytest.raises(ValueError, match="expected 20"):
         both.taxels_W(Q_BENT)
+
+
+def test_couplings_fill_in_the_distal_joints(model, hand):
+    """A device reports the driving joints; apply_couplings sets each distal joint from its driver by the
+    hand's coupling (here the manufacturer's mimic multiplier), and leaves the other joints alone."""
+    q = np.array([0.8, 0.0, 0.3, 0.0, 1.2, 0.0, 0.5, 0.0, -0.9, 0.7])
+    np.testing.assert_allclose(model.apply_couplings(q), Q_BENT, atol=1e-12)
+    broken = dataclasses.replace(hand, coupled_joints=[CoupledJoint("index_q2", "index_q1", "cubic:2")])
+    with pytest.raises(ValueError, match=r"coupling 'cubic:2' of joint 'index_q2' is unknown"):
+        RobotModel([RobotSpec(hand=broken)])
+    missing = dataclasses.replace(hand, coupled_joints=[CoupledJoint("index_q3", "index_q1", "linear:1")])
+    with pytest.raises(ValueError, match=r"coupled joint 'index_q3' is not in its model"):
+        RobotModel([RobotSpec(hand=missing)])

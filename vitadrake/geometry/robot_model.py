@@ -101,6 +101,7 @@ class RobotModel:
         self.bodies = [self.plant.get_body(BodyIndex(i)) for i in range(1, self.plant.num_bodies())]
         self._body_pos = {b.index(): i for i, b in enumerate(self.bodies)}
         self.taxels = self._resolve_taxels()
+        self._couplings = self._resolve_couplings()
         self.point_spacing = point_spacing
         self._points_B, self._point_body = self._sample_points(point_spacing, seed)
 
@@ -126,6 +127,39 @@ class RobotModel:
             raise ValueError(f"{name}: joint positions must be finite, got NaN or inf at "
                              f"{[self.position_names()[i] for i in np.flatnonzero(~np.isfinite(q))]}")
         return q
+
+    def apply_couplings(self, q) -> np.ndarray:
+        """``q`` with every coupled joint (a hand's distal joints) set from its driver by the hand's
+        coupling: ``ability_four_bar`` (the exact linkage, vitadrake.geometry.four_bar) or
+        ``linear:<multiplier>[:<offset>]`` (a URDF mimic). Devices report only the driven joints;
+        this fills in the rest so the robot cloud and taxels sit where the fingers really are."""
+        q = self.check_positions(q).copy()
+        for joint_index, driver_index, coupling in self._couplings:
+            q[joint_index] = coupling(q[driver_index])
+        return q
+
+    def _resolve_couplings(self):
+        from vitadrake.geometry import four_bar
+
+        couplings = []
+        for spec, instance in zip(self.specs, self.hand_instances):
+            for c in spec.hand.coupled_joints:
+                for name in (c.joint, c.driver):
+                    if not self.plant.HasJointNamed(name, instance):
+                        raise ValueError(f"hand {spec.hand.name!r}: coupled joint {name!r} is not in its model")
+                joint = self.plant.GetJointByName(c.joint, instance).position_start()
+                driver = self.plant.GetJointByName(c.driver, instance).position_start()
+                if c.coupling == "ability_four_bar":
+                    fn = four_bar.distal_angle
+                elif c.coupling.startswith("linear:"):
+                    parts = [float(v) for v in c.coupling.split(":")[1:]]
+                    multiplier, offset = parts[0], (parts[1] if len(parts) > 1 else 0.0)
+                    fn = lambda x, m=multiplier, o=offset: m * x + o  # noqa: E731
+                else:
+                    raise ValueError(f"hand {spec.hand.name!r}: coupling {c.coupling!r} of joint {c.joint!r} is "
+                                     "unknown; expected 'ability_four_bar' or 'linear:<multiplier>[:<offset>]'")
+                couplings.append((joint, driver, fn))
+        return couplings
 
     # --- kinematics ------------------------------------------------------------------------------
     def body_poses(self, q) -> tuple[np.ndarray, np.ndarray]:
