@@ -5,10 +5,9 @@ tests are skipped. Each check compares RobotModel against Drake directly: the pl
 for the taxels, and an independently built plant's SceneGraph for the point cloud.
 """
 
+import dataclasses
 import warnings
 from pathlib import Path
-
-import dataclasses
 
 import numpy as np
 import pytest
@@ -26,8 +25,8 @@ from pydrake.multibody.parsing import Parser  # noqa: E402
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig  # noqa: E402
 from pydrake.systems.framework import DiagramBuilder  # noqa: E402
 
+from vitadrake.geometry.descriptions import CoupledJoint  # noqa: E402
 from vitadrake.geometry.pose import transform_points  # noqa: E402
-from vitadrake.geometry.descriptions import CoupledJoint
 from vitadrake.geometry.robot_model import RobotModel, RobotSpec  # noqa: E402
 from vitadrake.geometry.urdf_import import UrdfRepairWarning, import_hand_urdf  # noqa: E402
 
