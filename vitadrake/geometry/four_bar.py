@@ -31,9 +31,9 @@ URDF convention: ``q1 = 0`` is the open finger, ``q2(0) = 0``, both increase as 
 - ``q2 = psi(phi) - Q2_OFFSET_RAD`` with ``Q2_OFFSET_RAD = psi(Q1_OFFSET_RAD) = 0.711012 rad``, so that
   ``q2(0) = 0`` exactly, as the URDF's joint limits and mimic stand-in assume. (A purely geometric
   reading of the URDF -- its ``*_L2`` x axis along the crank, ``*_q2`` origin yaw 0.766 rad -- would give
-  an offset of ``0.766 - 0.0844739 = 0.6815 rad`` and ``q2(0) = 0.0295 rad``; that 1.7 deg disagreement is
-  within the URDF's own rounding, and zeroing at the open finger is the convention every consumer of
-  ``q2`` relies on.)
+  an offset of ``0.766 - 0.0844739 = 0.6815 rad`` and ``q2(0) = 0.0295 rad``. That 1.7 deg is a
+  disagreement between the manufacturer's URDF and its firmware, far above the URDF's 3-decimal
+  rounding; we zero at the open finger because the URDF's joint limits and mimic stand-in do.)
 
 With these offsets ``q2`` runs from 0 to ``1.8327 rad`` over the joint range ``q1 in [0, 1.74]``
 (stand-in: 1.8418); the largest difference from the stand-in ``1.05851325 q1`` over that range is
