@@ -1,0 +1,556 @@
+"""Scenario: everything a vitadrake Diagram is built from, as YAML loaded into dataclasses.
+
+This follows Drake's ``examples/hardware_sim``: a ``Scenario`` dataclass is read with
+``pydrake.common.yaml.yaml_load_typed``, so a misspelt field or a value of the wrong type is an error
+that names the field, never a silent default. A file may hold one scenario (its top-level keys are the
+fields below) or several named ones (its top-level keys are the names)::
+
+    grasp_mug:
+      random_seed: 1
+      robots:
+        - name: right
+          arm: models/arms/ur5e.yaml
+          hand: models/hands/ability_hand_right.yaml
+          X_WB: {translation: [0, 0, 0]}
+          X_FH: {rotation: !Rpy {deg: [0, 0, 90]}}
+      objects:
+        - name: mug
+          description: models/objects/mug/mug.yaml
+          X_WO_initial: {translation: [0.5, 0, 0.045]}
+      task: {name: grasp, parameters: {lift_height_m: 0.1}}
+      cameras:
+        - {name: camera0, fps: 30, width: 320, height: 240, depth: true,
+           X_PB: {translation: [1.0, 0, 0.5], rotation: !Rpy {deg: [-120, 0, 90]}}}
+      estimator: {refiner: {method: paper}}
+
+``load_scenario(filename, scenario_name, scenario_text)`` reads it; ``scenario_text`` is YAML applied
+on top, e.g. ``"{random_seed: 3, estimator: {feasibility: {contact_threshold_m: 0.02}}}"`` (a list in
+the overrides replaces the whole list, a mapping is merged key by key, as in Drake).
+``validate_scenario`` adds the checks YAML types cannot express (known task and backbone names, at least
+one robot and one object, positive duration and camera rates). ``resolve_path`` turns a path written in
+a scenario into a file: first relative to the scenario file's folder, then to the shipped ``models/``
+and ``diagrams/`` folders.
+
+Units: metres, seconds, kilograms, radians (YAML rotations may be written in degrees with Drake's
+``!Rpy {deg: [...]}``), unless a field's name or docstring says otherwise.
+"""
+
+import dataclasses
+import typing
+from pathlib import Path
+from typing import Dict, List, Optional, Union
+
+from pydrake.common.schema import Transform
+from pydrake.common.yaml import yaml_dump, yaml_load, yaml_load_typed
+from pydrake.multibody.plant import MultibodyPlantConfig
+from pydrake.systems.sensors import CameraConfig
+
+from vitadrake.estimation.estimator import EstimatorParams
+from vitadrake.paths import diagrams_dir, models_dir
+
+KNOWN_TASKS = ("grasp", "pick", "handover", "static")
+KNOWN_BACKBONES = ("synthetic", "depth_tracker", "onnx")
+MESH_SUFFIXES = (".obj", ".stl")
+
+
+class ScenarioError(ValueError):
+    """A scenario file or override that cannot be read: bad YAML, an unknown or mistyped field, or an
+    unknown scenario name. The message names the file (or ``scenario_text``) and the field."""
+
+
+@dataclasses.dataclass
+class RobotConfig:
+    """One robot: an arm (optional) carrying a hand.
+
+    name: the robot's name; its model instances are named ``{name}_arm`` / ``{name}_hand`` by the
+        station, and it must be unique in the scenario.
+    arm: path of an arm descriptor YAML (see ``vitadrake.geometry.descriptions``), or "" for no arm:
+        the hand is then welded to the world.
+    hand: path of a hand descriptor YAML (the hand carries the taxels the estimator reads).
+    X_WB: pose of the arm's base frame B in the world W (m; rotation as Drake's schema allows, e.g.
+        ``!Rpy {deg: [0, 0, 90]}``). With no arm, B stands in for the flange. Must be fixed (not random).
+    X_FH: pose of the hand's base frame H in the arm's flange frame F (m). Must be fixed.
+    """
+
+    name: str = "robot"
+    arm: str = "models/arms/ur5e.yaml"
+    hand: str = "models/hands/ability_hand_right.yaml"
+    X_WB: Transform = dataclasses.field(default_factory=Transform)
+    X_FH: Transform = dataclasses.field(default_factory=Transform)
+
+
+@dataclasses.dataclass
+class ObjectConfig:
+    """One manipulated object, given either as a descriptor or as a bare mesh (exactly one of them).
+
+    name: the object's name (model instance name; unique in the scenario).
+    description: path of an object descriptor YAML (e.g. ``models/objects/mug/mug.yaml``), which names
+        the mesh, its mass and scale.
+    mesh: instead of a descriptor, a path to any OBJ or STL mesh in its own units, times ``mesh_scale``
+        = metres; its origin is the object frame O.
+    mesh_scale: scale applied to ``mesh`` (e.g. 0.001 for a mesh in millimetres). Ignored for a
+        descriptor, which has its own scale.
+    mass: mass in kg; None keeps the descriptor's mass (a bare mesh without a mass gets the station's
+        default).
+    X_WO_initial: the object's pose in the world at t = 0 (m). It may be random (Drake's schema
+        distributions, e.g. ``translation: !UniformVector {min: [...], max: [...]}``); the station
+        draws it with ``random_seed``.
+    """
+
+    name: str = "object"
+    description: str = ""
+    mesh: str = ""
+    mesh_scale: float = 1.0
+    mass: Optional[float] = None
+    X_WO_initial: Transform = dataclasses.field(default_factory=Transform)
+
+
+@dataclasses.dataclass
+class TaskConfig:
+    """The scripted manipulation the simulation runs.
+
+    name: one of ``KNOWN_TASKS``: "grasp" (close the hand on the object), "pick" (grasp and lift),
+        "handover" (pass the object between two hands), "static" (hold still; the object stays where
+        it is put).
+    parameters: task-specific numbers by name (e.g. ``lift_height_m``); each task documents its own
+        names and units and rejects names it does not know.
+    """
+
+    name: str = "grasp"
+    parameters: Dict[str, float] = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass
+class BackboneConfig:
+    """The visual pose backbone that produces ``X_WO_visual``.
+
+    name: one of ``KNOWN_BACKBONES``: "synthetic" (ground truth plus noise, simulation only),
+        "depth_tracker" (ICP of the depth image against the object model), "onnx" (a network run
+        with onnxruntime).
+    parameters: backbone-specific settings by name, numbers or strings (e.g. ``model: net.onnx``,
+        ``translation_noise_m: 0.01``); each backbone documents its own names. Read numbers with
+        ``number()``: PyYAML (YAML 1.1) reads an exponent without a dot, ``1e-3``, as the string
+        "1e-3", and this mixed-type mapping keeps it a string (write ``1.0e-3``, or use ``number()``).
+    """
+
+    name: str = "synthetic"
+    parameters: Dict[str, Union[float, str]] = dataclasses.field(default_factory=dict)
+
+    def number(self, key: str, default: Optional[float] = None) -> float:
+        """``parameters[key]`` as a float (``default`` if absent; ValueError naming the field if it is
+        absent without a default or is not a number)."""
+        if key not in self.parameters:
+            if default is None:
+                raise ValueError(f"scenario field 'backbone.parameters.{key}': the {self.name} backbone needs it")
+            return float(default)
+        value = self.parameters[key]
+        try:
+            return float(value)
+        except ValueError:
+            raise ValueError(f"scenario field 'backbone.parameters.{key}': expected a number, got "
+                             f"{value!r}") from None
+
+    def text(self, key: str, default: Optional[str] = None) -> str:
+        """``parameters[key]`` as a string (``default`` if absent; ValueError naming the field if it is
+        absent without a default)."""
+        if key not in self.parameters:
+            if default is None:
+                raise ValueError(f"scenario field 'backbone.parameters.{key}': the {self.name} backbone needs it")
+            return default
+        value = self.parameters[key]
+        return value if isinstance(value, str) else repr(value)
+
+
+@dataclasses.dataclass
+class DepthNoiseConfig:
+    """Noise added to simulated depth images (the rendered depth is exact).
+
+    enabled: add the noise at all.
+    base_m: standard deviation of the Gaussian depth noise at zero range, m.
+    quadratic_per_m: growth of that standard deviation with range z: sigma(z) = base_m +
+        quadratic_per_m * z^2 (1/m; structured-light and stereo sensors are roughly quadratic; with the
+        defaults sigma is 1.5 mm at 0.5 m and 3 mm at 1 m).
+    edge_dropout: probability that a pixel on a depth edge (a jump larger than ``edge_threshold_m`` to
+        a neighbour) is dropped (set to no return), as real sensors lose returns at silhouettes.
+    edge_threshold_m: the depth jump between neighbouring pixels that makes an edge, m.
+    random_dropout: probability that any other pixel is dropped.
+    """
+
+    enabled: bool = True
+    base_m: float = 0.001
+    quadratic_per_m: float = 0.002
+    edge_dropout: float = 0.5
+    edge_threshold_m: float = 0.01
+    random_dropout: float = 0.0
+
+
+@dataclasses.dataclass
+class TaxelNoiseConfig:
+    """Noise added to simulated taxel readings (raw sensor counts, as the hand reports them).
+
+    enabled: add the noise at all.
+    noise_counts: standard deviation of the Gaussian noise on every reading, counts.
+    offset_counts: constant offset added to every reading (an uncalibrated zero), counts.
+    dead_taxels: indices (in the hand's taxel order) of taxels that always read 0.
+    saturation_counts: readings are rounded to whole counts and clipped to [0, saturation_counts]
+        (the Ability Hand's FSRs are 12 bit: 4095).
+    """
+
+    enabled: bool = True
+    noise_counts: float = 8.0
+    offset_counts: float = 0.0
+    dead_taxels: List[int] = dataclasses.field(default_factory=list)
+    saturation_counts: float = 4095.0
+
+
+@dataclasses.dataclass
+class NoiseConfig:
+    """Sensor noise of the simulated front end (ignored on hardware and replay)."""
+
+    depth: DepthNoiseConfig = dataclasses.field(default_factory=DepthNoiseConfig)
+    taxels: TaxelNoiseConfig = dataclasses.field(default_factory=TaxelNoiseConfig)
+
+
+def _default_plant_config() -> MultibodyPlantConfig:
+    # Drake 1.51's default discrete contact approximation is "lagged"; the project uses SAP.
+    return MultibodyPlantConfig(time_step=0.001, discrete_contact_approximation="sap")
+
+
+def _default_robots() -> List[RobotConfig]:
+    return [RobotConfig()]
+
+
+def _default_objects() -> List[ObjectConfig]:
+    return [ObjectConfig(name="mug", description="models/objects/mug/mug.yaml")]
+
+
+@dataclasses.dataclass
+class Scenario:
+    """Everything the station builds a Diagram from.
+
+    plant_config: Drake's MultibodyPlantConfig (time_step in s; default 1 ms, SAP contact).
+    robots: the robots (arm + hand), at least one.
+    objects: the objects in the scene, at least one; the estimator tracks the first.
+    task: the scripted manipulation (simulation).
+    cameras: Drake CameraConfigs (name, pose X_PB of the camera body in its parent frame, intrinsics,
+        width/height in pixels, fps in Hz, which images to render); may be empty for a backbone that
+        needs no images.
+    backbone: the visual pose backbone.
+    estimator: the ViTa-Zero estimator's parameters (frame period, feasibility thresholds, refiner).
+    noise: sensor noise of the simulated front end.
+    random_seed: seed of every random draw (noise, randomized poses, backbone noise).
+    duration_s: how long to run, s of simulated (or recorded) time.
+    meshcat: show the run in Meshcat.
+
+    ``load_scenario`` remembers the file it read in ``source_file`` (not a YAML field); relative paths
+    resolve against its folder first (see ``resolve_path``).
+    """
+
+    plant_config: MultibodyPlantConfig = dataclasses.field(default_factory=_default_plant_config)
+    robots: List[RobotConfig] = dataclasses.field(default_factory=_default_robots)
+    objects: List[ObjectConfig] = dataclasses.field(default_factory=_default_objects)
+    task: TaskConfig = dataclasses.field(default_factory=TaskConfig)
+    cameras: List[CameraConfig] = dataclasses.field(default_factory=list)
+    backbone: BackboneConfig = dataclasses.field(default_factory=BackboneConfig)
+    estimator: EstimatorParams = dataclasses.field(default_factory=EstimatorParams)
+    noise: NoiseConfig = dataclasses.field(default_factory=NoiseConfig)
+    random_seed: int = 0
+    duration_s: float = 10.0
+    meshcat: bool = False
+
+    # The file the scenario was read from (a plain attribute, not a dataclass field: YAML cannot set it).
+    source_file = None
+
+
+# ---------------------------------------------------------------------------------------------------
+# Loading
+
+
+def _field_types(schema) -> Optional[Dict[str, type]]:
+    """The fields of a dataclass or a Drake-bound config class, or None for anything else."""
+    if isinstance(schema, type) and dataclasses.is_dataclass(schema):
+        return typing.get_type_hints(schema)
+    fields = getattr(schema, "__fields__", None)
+    if fields is not None and isinstance(schema, type):
+        return {f.name: f.type for f in fields}
+    return None
+
+
+def _unwrap_optional(schema):
+    args = typing.get_args(schema)
+    if typing.get_origin(schema) is Union and len(args) == 2 and type(None) in args:
+        return args[0] if args[1] is type(None) else args[1]
+    return schema
+
+
+def _locate_in_value(schema, value, path: str) -> str:
+    """The deepest field path under ``path`` whose value does not load into ``schema``."""
+    schema = _unwrap_optional(schema)
+    origin = typing.get_origin(schema)
+    if origin in (list, List) and isinstance(value, list):
+        (element,) = typing.get_args(schema)
+        if _field_types(element) is not None:
+            for i, item in enumerate(value):
+                if not isinstance(item, dict):
+                    return f"{path}[{i}]"
+                found = _locate_in_mapping(element, item, f"{path}[{i}]")
+                if found:
+                    return found
+        return path
+    if origin in (dict, typing.Mapping) and isinstance(value, dict):
+        _, element = typing.get_args(schema)
+        probe = dataclasses.make_dataclass("_Probe", [("v", Optional[element], None)])
+        for key, item in value.items():
+            try:
+                yaml_load_typed(schema=probe, data=yaml_dump({"v": item}))
+            except Exception:
+                return f"{path}.{key}"
+        return path
+    if _field_types(schema) is not None and isinstance(value, dict) and "_tag" not in value:
+        return _locate_in_mapping(schema, value, path) or path
+    return path
+
+
+def _locate_in_mapping(schema, data: dict, prefix: str = "") -> Optional[str]:
+    """The path (e.g. ``objects[1].mass``) of the first field of ``data`` that does not load into
+    ``schema``, or None if each field loads on its own. Drake's own messages name only the innermost
+    field (or, for a number that does not parse, nothing), so the loader adds this."""
+    types = _field_types(schema)
+    for key, value in data.items():
+        if key == "_tag":
+            continue
+        path = f"{prefix}.{key}" if prefix else str(key)
+        if key not in types:
+            return path
+        try:
+            yaml_load_typed(schema=schema, data=yaml_dump({key: value}), defaults=schema())
+        except Exception:
+            return _locate_in_value(types[key], value, path)
+    return None
+
+
+def _merge(scenario: Scenario, data: dict, where: str) -> Scenario:
+    try:
+        return yaml_load_typed(schema=Scenario, data=yaml_dump(data), defaults=scenario)
+    except Exception as error:
+        try:
+            path = _locate_in_mapping(Scenario, data)
+        except Exception:  # the locator is a courtesy; never hide Drake's message behind its failure
+            path = None
+        field = f" field '{path}'" if path else ""
+        raise ScenarioError(f"{where}:{field}: {type(error).__name__}: {error}") from error
+
+
+def _parse(where: str, *, data=None, filename=None):
+    try:
+        return yaml_load(data=data, filename=filename)
+    except Exception as error:
+        raise ScenarioError(f"{where}: not valid YAML: {error}") from error
+
+
+def _scenario_names(document: dict) -> List[str]:
+    return [str(key) for key in document]
+
+
+def load_scenario(filename=None, scenario_name: Optional[str] = None, scenario_text: str = "{}") -> Scenario:
+    """Reads a Scenario, the way Drake's hardware_sim ``LoadScenario`` does.
+
+    filename: a YAML file, or None to start from the defaults. It holds either one scenario (top-level
+        keys are Scenario fields) or several, each under its name.
+    scenario_name: which named scenario of the file to read. None reads the whole file as one scenario,
+        or its only named scenario if it holds just one.
+    scenario_text: YAML applied on top (overrides), e.g. ``"{random_seed: 3}"``.
+
+    Raises FileNotFoundError for a missing file (naming it), ScenarioError (a ValueError) for bad YAML,
+    an unknown or mistyped field (naming the file and the field) or an unknown scenario name (listing
+    the names the file has). Semantic checks are in ``validate_scenario``.
+    """
+    scenario = Scenario()
+    source = None
+    if filename is not None:
+        source = Path(filename)
+        if not source.is_file():
+            raise FileNotFoundError(f"scenario file {str(source)!r} does not exist")
+        where = str(source)
+        document = _parse(where, filename=str(source))
+        if document is None:
+            document = {}
+        if not isinstance(document, dict):
+            raise ScenarioError(f"{where}: the top level must be a mapping, not {type(document).__name__}")
+        field_names = {f.name for f in dataclasses.fields(Scenario)}
+        if scenario_name is not None:
+            if scenario_name not in document:
+                raise ScenarioError(f"{where}: no scenario named {scenario_name!r}; the file has "
+                                    f"{_scenario_names(document)}")
+            data = document[scenario_name]
+            where = f"{where} [{scenario_name}]"
+        elif not document or any(key in field_names for key in document):
+            data = document
+        elif len(document) == 1 and isinstance(next(iter(document.values())), dict):
+            scenario_name, data = next(iter(document.items()))
+            where = f"{where} [{scenario_name}]"
+        else:
+            raise ScenarioError(f"{where} holds several scenarios {_scenario_names(document)}; "
+                                f"say which with scenario_name")
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise ScenarioError(f"{where}: a scenario must be a mapping, not {type(data).__name__}")
+        scenario = _merge(scenario, data, where)
+    overrides = _parse("scenario_text", data=scenario_text or "{}")
+    if overrides is None:
+        overrides = {}
+    if not isinstance(overrides, dict):
+        raise ScenarioError(f"scenario_text: must be a mapping, not {type(overrides).__name__}")
+    if overrides:
+        scenario = _merge(scenario, overrides, "scenario_text")
+    scenario.source_file = str(source.resolve()) if source is not None else None
+    return scenario
+
+
+# ---------------------------------------------------------------------------------------------------
+# Paths
+
+
+def resolve_path(scenario: Scenario, relative, field: str = "path") -> Path:
+    """The file a path written in ``scenario`` refers to.
+
+    An absolute path is used as it is. A relative one is looked for, in order: beside the scenario file
+    (``scenario.source_file``); in the shipped files, where a leading ``models/`` or ``diagrams/``
+    names ``models_dir()`` / ``diagrams_dir()`` (the repository root in a checkout, the installed data
+    in a wheel); then inside ``models_dir()`` and ``diagrams_dir()`` themselves (``objects/mug/mug.yaml``).
+    ``field`` names the scenario field in the error (e.g. ``objects[0].description``).
+
+    Raises ValueError for an empty path and FileNotFoundError naming the field, the path and the places
+    looked in when there is no such file.
+    """
+    text = str(relative)
+    if not text:
+        raise ValueError(f"scenario field '{field}': no path given")
+    path = Path(text)
+    if path.is_absolute():
+        if path.exists():
+            return path
+        raise FileNotFoundError(f"scenario field '{field}': {text!r} does not exist")
+    candidates = []
+    if scenario.source_file:
+        candidates.append(Path(scenario.source_file).parent / path)
+    parts = path.parts
+    if parts[0] == "models" and len(parts) > 1:
+        candidates.append(models_dir().joinpath(*parts[1:]))
+    elif parts[0] == "diagrams" and len(parts) > 1:
+        candidates.append(diagrams_dir().joinpath(*parts[1:]))
+    candidates += [models_dir() / path, diagrams_dir() / path]
+    for candidate in candidates:
+        if candidate.exists():
+            return candidate
+    looked = ", ".join(str(c) for c in dict.fromkeys(candidates))
+    raise FileNotFoundError(f"scenario field '{field}': {text!r} not found (looked for {looked})")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Semantic checks
+
+
+def _check_deterministic(transform: Transform, field: str) -> None:
+    # (GetDeterministicValue() on a random Transform aborts the process instead of raising.)
+    if not transform.IsDeterministic():
+        raise ValueError(f"scenario field '{field}': must be a fixed pose, not a random one")
+
+
+def _check_unique(names: List[str], field: str) -> None:
+    seen = set()
+    for i, name in enumerate(names):
+        if not name:
+            raise ValueError(f"scenario field '{field}[{i}].name': is empty")
+        if name in seen:
+            raise ValueError(f"scenario field '{field}[{i}].name': {name!r} is used twice")
+        seen.add(name)
+
+
+def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
+    """Checks what the YAML types cannot: known task and backbone names, at least one robot and one
+    object, unique names, positive duration, camera rates and estimator period, probabilities in [0, 1],
+    and (``check_files``) that every file the scenario names exists. Returns the scenario; raises
+    ValueError naming the field (FileNotFoundError for a missing file)."""
+    s = scenario
+    if s.task.name not in KNOWN_TASKS:
+        raise ValueError(f"scenario field 'task.name': {s.task.name!r} is unknown; known tasks: "
+                         f"{', '.join(KNOWN_TASKS)}")
+    if s.backbone.name not in KNOWN_BACKBONES:
+        raise ValueError(f"scenario field 'backbone.name': {s.backbone.name!r} is unknown; known backbones: "
+                         f"{', '.join(KNOWN_BACKBONES)}")
+    if not s.robots:
+        raise ValueError("scenario field 'robots': the scenario has no robots; it needs at least one")
+    if not s.objects:
+        raise ValueError("scenario field 'objects': the scenario has no objects; it needs at least one")
+    if not s.duration_s > 0:
+        raise ValueError(f"scenario field 'duration_s': must be positive, got {s.duration_s}")
+    if not s.plant_config.time_step >= 0:
+        raise ValueError(f"scenario field 'plant_config.time_step': must be >= 0, got "
+                         f"{s.plant_config.time_step}")
+    if not s.estimator.period_s > 0:
+        raise ValueError(f"scenario field 'estimator.period_s': must be positive, got {s.estimator.period_s}")
+    for name in ("contact_threshold_m", "penetration_threshold", "kinematic_threshold_m"):
+        if not getattr(s.estimator.feasibility, name) > 0:
+            raise ValueError(f"scenario field 'estimator.feasibility.{name}': must be positive, got "
+                             f"{getattr(s.estimator.feasibility, name)}")
+    try:
+        s.estimator.refiner.validate()
+    except ValueError as error:
+        raise ValueError(f"scenario field 'estimator.refiner': {error}") from error
+
+    _check_unique([r.name for r in s.robots], "robots")
+    for i, robot in enumerate(s.robots):
+        if not robot.hand:
+            raise ValueError(f"scenario field 'robots[{i}].hand': every robot needs a hand descriptor")
+        _check_deterministic(robot.X_WB, f"robots[{i}].X_WB")
+        _check_deterministic(robot.X_FH, f"robots[{i}].X_FH")
+        if check_files:
+            if robot.arm:
+                resolve_path(s, robot.arm, f"robots[{i}].arm")
+            resolve_path(s, robot.hand, f"robots[{i}].hand")
+
+    _check_unique([o.name for o in s.objects], "objects")
+    for i, obj in enumerate(s.objects):
+        field = f"objects[{i}]"
+        if bool(obj.description) == bool(obj.mesh):
+            raise ValueError(f"scenario field '{field}': give exactly one of 'description' and 'mesh'")
+        if obj.mesh and Path(obj.mesh).suffix.lower() not in MESH_SUFFIXES:
+            raise ValueError(f"scenario field '{field}.mesh': {obj.mesh!r} is not one of {MESH_SUFFIXES}")
+        if not obj.mesh_scale > 0:
+            raise ValueError(f"scenario field '{field}.mesh_scale': must be positive, got {obj.mesh_scale}")
+        if obj.mass is not None and not obj.mass > 0:
+            raise ValueError(f"scenario field '{field}.mass': must be positive, got {obj.mass}")
+        if check_files:
+            if obj.description:
+                resolve_path(s, obj.description, f"{field}.description")
+            else:
+                resolve_path(s, obj.mesh, f"{field}.mesh")
+
+    _check_unique([c.name for c in s.cameras], "cameras")
+    for i, camera in enumerate(s.cameras):
+        if not camera.fps > 0:
+            raise ValueError(f"scenario field 'cameras[{i}].fps': the camera rate must be positive, got "
+                             f"{camera.fps} Hz")
+        if camera.width <= 0 or camera.height <= 0:
+            raise ValueError(f"scenario field 'cameras[{i}]': width and height must be positive, got "
+                             f"{camera.width} x {camera.height}")
+
+    depth, taxels = s.noise.depth, s.noise.taxels
+    for name in ("edge_dropout", "random_dropout"):
+        if not 0.0 <= getattr(depth, name) <= 1.0:
+            raise ValueError(f"scenario field 'noise.depth.{name}': a probability in [0, 1], got "
+                             f"{getattr(depth, name)}")
+    for name in ("base_m", "quadratic_per_m", "edge_threshold_m"):
+        if getattr(depth, name) < 0:
+            raise ValueError(f"scenario field 'noise.depth.{name}': must be >= 0, got {getattr(depth, name)}")
+    if taxels.noise_counts < 0:
+        raise ValueError(f"scenario field 'noise.taxels.noise_counts': must be >= 0, got {taxels.noise_counts}")
+    if not taxels.saturation_counts > 0:
+        raise ValueError(f"scenario field 'noise.taxels.saturation_counts': must be positive, got "
+                         f"{taxels.saturation_counts}")
+    if any(k < 0 for k in taxels.dead_taxels):
+        raise ValueError(f"scenario field 'noise.taxels.dead_taxels': indices must be >= 0, got "
+                         f"{taxels.dead_taxels}")
+    return scenario
