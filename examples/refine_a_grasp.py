@@ -10,7 +10,6 @@ repairs the infeasible ones. Prints visual and refined position error per frame.
 import tempfile
 
 import numpy as np
-from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 

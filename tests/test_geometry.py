@@ -4,7 +4,6 @@ The box and mug models come from conftest.py (session-scoped: each bake costs se
 """
 
 import time
-import zipfile
 
 import numpy as np
 import pytest

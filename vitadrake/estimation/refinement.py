@@ -63,7 +63,7 @@ import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
 from vitadrake.geometry.object_model import ObjectModel
-from vitadrake.geometry.pose import (check_points, check_pose, delta_between, perturb_about, rotation_exp,
+from vitadrake.geometry.pose import (check_points, check_pose, delta_between, rotation_exp,
                                     rotation_log, transform_points)
 
 METHODS = ("converged", "paper", "icp")
@@ -457,9 +457,9 @@ class _TrustRegionProgram:
     of the repulsive springs and of the L2 regularizer) and a bounding-box trust region, solved by a QP
     solver (Clarabel). The program is built once and its coefficients updated each iteration; steps are
     accepted on the true energy and the trust region grows or shrinks with the agreement. This is the
-    least-squares structure that Drake's general NLP solvers cannot exploit: SNOPT or IPOPT on the same
-    energy (piecewise-smooth through the signed-distance grid) need hundreds of evaluations, this needs
-    ten to twenty.
+    least-squares structure that Drake's general NLP solvers cannot exploit: SNOPT on the same energy
+    (piecewise-smooth through the signed-distance grid) took hundreds of evaluations here, often over a
+    thousand; this takes three to ten steps from the screened start.
     """
 
     def __init__(self, solver_name: str):

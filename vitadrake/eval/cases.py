@@ -191,9 +191,10 @@ def _make_grasp(model: ObjectModel, rng, num_fingers: int = 5, finger_radius: fl
                      palm_W=(X_WO_true @ X_O_palm, (0.08, 0.07, 0.02)))
 
 
-def write_case_robot(case: GraspCase, folder) -> "HandDescription":
+def write_case_robot(case: GraspCase, folder):
     """Write the grasp's fingers and palm as a rigid robot (URDF, one link welded to the world, no
-    joints) with its 30-taxel layout, so the whole estimator Diagram can run on the case."""
+    joints) with its 30-taxel layout into ``folder``, so the whole estimator Diagram can run on the
+    case. Returns the HandDescription to put in a RobotSpec."""
     from pathlib import Path
 
     from vitadrake.geometry.descriptions import HandDescription
