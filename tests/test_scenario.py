@@ -140,7 +140,7 @@ def test_estimator_overrides_reach_the_nested_dataclasses():
     ("{plant_config: {time_stp: 0.002}}", "plant_config.time_stp"),
     ("{robots: [{name: a, X_WB: {translaton: [0, 0, 1]}}]}", "robots[0].X_WB.translaton"),
     ("{cameras: [{name: c, fsp: 30}]}", "cameras[0].fsp"),
-    ("{noise: {depth: {base: 0.001}}}", "noise.depth.base"),
+    ("{noise: {depth: {base_m: 0.001}}}", "noise.depth.base_m"),
 ])
 def test_typo_is_an_error_naming_the_field(text, field):
     with pytest.raises(ScenarioError) as info:
@@ -200,7 +200,8 @@ def test_unknown_task_and_backbone_list_the_known_ones():
     ("{objects: [{name: m}]}", r"objects\[0\]"),
     ("{objects: [{name: m, mesh: mug.ply}]}", r"objects\[0\].mesh"),
     ("{objects: [{name: m, description: models/objects/mug/mug.yaml, mass: 0}]}", r"objects\[0\].mass"),
-    ("{noise: {depth: {edge_dropout: 1.5}}}", "noise.depth.edge_dropout"),
+    ("{noise: {depth: {dropout_fraction: 1.5}}}", "noise.depth.dropout_fraction"),
+    ("{noise: {taxels: {gain_counts_per_m: 0}}}", "noise.taxels.gain_counts_per_m"),
     ("{estimator: {period_s: 0}}", "estimator.period_s"),
     ("{robots: [{X_FH: {translation: !UniformVector {min: [0, 0, 0], max: [1, 1, 1]}}}]}",
      r"robots\[0\].X_FH"),
@@ -286,3 +287,19 @@ def test_backbone_parameters_numbers_and_strings():
         p.number("d")
     with pytest.raises(ValueError, match=r"'backbone.parameters.missing'"):
         p.number("missing")
+
+
+@pytest.mark.parametrize("config, module, params", [
+    ("TaxelNoiseConfig", "vitadrake.sim.simulated_taxels", "SimulatedTaxelParams"),
+    ("DepthNoiseConfig", "vitadrake.sim.depth_noise", "DepthNoiseParams"),
+])
+def test_noise_configs_match_the_simulated_sensors(config, module, params):
+    # The noise sections carry the simulated sensors' parameters under the same names and defaults
+    # (all but seed and period_s, which the station derives), so the station can pass them on 1:1.
+    from vitadrake import scenario as scenario_module
+    params = getattr(pytest.importorskip(module), params)()
+    ours = getattr(scenario_module, config)()
+    for field in dataclasses.fields(ours):
+        assert getattr(params, field.name) == getattr(ours, field.name), field.name
+    assert {f.name for f in dataclasses.fields(params)} - {f.name for f in dataclasses.fields(ours)} \
+        == {"seed", "period_s"}

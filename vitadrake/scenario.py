@@ -163,44 +163,46 @@ class BackboneConfig:
 
 @dataclasses.dataclass
 class DepthNoiseConfig:
-    """Noise added to simulated depth images (the rendered depth is exact).
+    """Noise of simulated depth images (Drake renders exact depth): the model of
+    ``vitadrake.sim.depth_noise.DepthNoise``, whose parameters these are, with the same names and
+    defaults (its seed and frame period come from ``random_seed`` and the camera rate).
 
-    enabled: add the noise at all.
-    base_m: standard deviation of the Gaussian depth noise at zero range, m.
-    quadratic_per_m: growth of that standard deviation with range z: sigma(z) = base_m +
-        quadratic_per_m * z^2 (1/m; structured-light and stereo sensors are roughly quadratic; with the
-        defaults sigma is 1.5 mm at 0.5 m and 3 mm at 1 m).
-    edge_dropout: probability that a pixel on a depth edge (a jump larger than ``edge_threshold_m`` to
-        a neighbour) is dropped (set to no return), as real sensors lose returns at silhouettes.
-    edge_threshold_m: the depth jump between neighbouring pixels that makes an edge, m.
-    random_dropout: probability that any other pixel is dropped.
+    enabled: add the noise at all (False: the rendered depth passes through unchanged).
+    base_sigma_m: standard deviation of the Gaussian depth noise at zero depth, m.
+    quadratic_sigma_per_m: growth of that standard deviation with depth z, 1/m:
+        sigma(z) = base_sigma_m + quadratic_sigma_per_m * z^2 (defaults: 1.5 mm at 0.5 m, 3 mm at 1 m).
+    edge_jump_m: a pixel whose 3x3 neighbourhood spans more than this depth range is on an edge and
+        has no data (0), as stereo matching fails at silhouettes, m (.inf keeps edges).
+    dropout_fraction: share of the remaining valid pixels randomly set to no data, in [0, 1].
+    quantum_m: depth resolution: depths are rounded to multiples of it, m (0: no rounding).
     """
 
     enabled: bool = True
-    base_m: float = 0.001
-    quadratic_per_m: float = 0.002
-    edge_dropout: float = 0.5
-    edge_threshold_m: float = 0.01
-    random_dropout: float = 0.0
+    base_sigma_m: float = 0.001
+    quadratic_sigma_per_m: float = 0.002
+    edge_jump_m: float = 0.03
+    dropout_fraction: float = 0.005
+    quantum_m: float = 0.001
 
 
 @dataclasses.dataclass
 class TaxelNoiseConfig:
-    """Noise added to simulated taxel readings (raw sensor counts, as the hand reports them).
+    """The simulated taxels' reading model and noise: the parameters of
+    ``vitadrake.sim.simulated_taxels.SimulatedTaxels``, with the same names and defaults (its seed and
+    frame period come from ``random_seed`` and ``estimator.period_s``). A reading is
+    round(clip(gain * skin compression + noise, 0, 4095)) raw counts.
 
-    enabled: add the noise at all.
+    enabled: add the noise at all (False: exact noise-free readings).
     noise_counts: standard deviation of the Gaussian noise on every reading, counts.
-    offset_counts: constant offset added to every reading (an uncalibrated zero), counts.
-    dead_taxels: indices (in the hand's taxel order) of taxels that always read 0.
-    saturation_counts: readings are rounded to whole counts and clipped to [0, saturation_counts]
-        (the Ability Hand's FSRs are 12 bit: 4095).
+    gain_counts_per_m: counts per metre of skin compression (1e6: one count per micrometre).
+    pad_compliance_m: thickness of the soft skin outside the rigid pad surface that an object resting
+        on the rigid surface has squeezed, m.
     """
 
     enabled: bool = True
-    noise_counts: float = 8.0
-    offset_counts: float = 0.0
-    dead_taxels: List[int] = dataclasses.field(default_factory=list)
-    saturation_counts: float = 4095.0
+    noise_counts: float = 15.0
+    gain_counts_per_m: float = 1.0e6
+    pad_compliance_m: float = 0.0015
 
 
 @dataclasses.dataclass
@@ -538,19 +540,19 @@ def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
                              f"{camera.width} x {camera.height}")
 
     depth, taxels = s.noise.depth, s.noise.taxels
-    for name in ("edge_dropout", "random_dropout"):
-        if not 0.0 <= getattr(depth, name) <= 1.0:
-            raise ValueError(f"scenario field 'noise.depth.{name}': a probability in [0, 1], got "
-                             f"{getattr(depth, name)}")
-    for name in ("base_m", "quadratic_per_m", "edge_threshold_m"):
-        if getattr(depth, name) < 0:
+    if not 0.0 <= depth.dropout_fraction <= 1.0:
+        raise ValueError(f"scenario field 'noise.depth.dropout_fraction': a fraction in [0, 1], got "
+                         f"{depth.dropout_fraction}")
+    for name in ("base_sigma_m", "quadratic_sigma_per_m", "quantum_m"):
+        if not getattr(depth, name) >= 0:
             raise ValueError(f"scenario field 'noise.depth.{name}': must be >= 0, got {getattr(depth, name)}")
-    if taxels.noise_counts < 0:
-        raise ValueError(f"scenario field 'noise.taxels.noise_counts': must be >= 0, got {taxels.noise_counts}")
-    if not taxels.saturation_counts > 0:
-        raise ValueError(f"scenario field 'noise.taxels.saturation_counts': must be positive, got "
-                         f"{taxels.saturation_counts}")
-    if any(k < 0 for k in taxels.dead_taxels):
-        raise ValueError(f"scenario field 'noise.taxels.dead_taxels': indices must be >= 0, got "
-                         f"{taxels.dead_taxels}")
+    if not depth.edge_jump_m > 0:
+        raise ValueError(f"scenario field 'noise.depth.edge_jump_m': must be positive (.inf keeps edges), "
+                         f"got {depth.edge_jump_m}")
+    for name in ("noise_counts", "pad_compliance_m"):
+        if not getattr(taxels, name) >= 0:
+            raise ValueError(f"scenario field 'noise.taxels.{name}': must be >= 0, got {getattr(taxels, name)}")
+    if not taxels.gain_counts_per_m > 0:
+        raise ValueError(f"scenario field 'noise.taxels.gain_counts_per_m': must be positive, got "
+                         f"{taxels.gain_counts_per_m}")
     return scenario
