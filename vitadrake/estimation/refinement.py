@@ -372,7 +372,7 @@ def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS
     extra_starts = [check_pose(X, f"extra_starts[{i}]") for i, X in enumerate(extra_starts)]
     start = time.perf_counter()
     extra = list(extra_starts) if params.motion_initialization else []
-    # Thin the robot cloud, then keep what can come near the object within the search range.
+    # Keep the robot points that can come near the object within the search range (thinned, if asked).
     p_WR = check_points(p_WR, "p_WR (robot point cloud)")
     if len(p_WR):
         p_WR = cull_robot_points(model, X_WO, p_WR, params.cull_distance_m, params.robot_point_spacing_m)
@@ -392,10 +392,9 @@ def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS
 
 
 def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra):
-    near = p_WR
-    problem = RefinementProblem(model, X0, p_WS, n_WS, near, params, presorted=True)
+    problem = RefinementProblem(model, X0, p_WS, n_WS, p_WR, params, presorted=True)
     # Coarse to fine: starts are screened against a thinner robot cloud.
-    screening = RefinementProblem(model, X0, p_WS, n_WS, near, params, presorted=True,
+    screening = RefinementProblem(model, X0, p_WS, n_WS, p_WR, params, presorted=True,
                                   robot_point_spacing_m=params.screen_robot_point_spacing_m)
     e0 = problem.evaluate(*problem.pivot_poses([X0]), np.zeros((1, 6)), jacobian=False)[0]
     if len(problem.points_W) == 0:
