@@ -26,7 +26,8 @@ Determinism: frame ``k = round(t / period_s)`` draws its noise from
 input (cloned or replayed Contexts give the same images) and every frame gets fresh noise. With
 ``enabled = False`` the output is the input, unchanged.
 
-Everything is vectorized numpy over the whole frame (float32): about 1-2 ms a 320x240 frame.
+Everything is vectorized numpy over the whole frame (float32): about 2.5 ms a 320x240 frame on this
+machine under load (drawing the Gaussian noise is a third of it).
 """
 
 from __future__ import annotations
