@@ -205,6 +205,8 @@ def test_bad_inputs(robot, box_model):
         _read(s, q=[np.nan])
     with pytest.raises(ValueError, match="period_s"):
         SimulatedTaxelParams(period_s=0.0).validate()
+    with pytest.raises(ValueError, match="gain_counts_per_m"):
+        SimulatedTaxels(robot, [box_model], SimulatedTaxelParams(gain_counts_per_m=0.0))
     with pytest.raises(ValueError, match="seed"):
         SimulatedTaxels(robot, [box_model], SimulatedTaxelParams(seed=-1))
     with pytest.raises(ValueError, match="at least one object"):

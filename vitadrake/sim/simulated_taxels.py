@@ -59,8 +59,8 @@ class SimulatedTaxelParams:
     enabled: bool = True                # the noise model: False gives the exact noise-free readings
 
     def validate(self) -> None:
-        if not (np.isfinite(self.gain_counts_per_m) and self.gain_counts_per_m >= 0):
-            raise ValueError(f"SimulatedTaxelParams.gain_counts_per_m must be finite and >= 0, got "
+        if not (np.isfinite(self.gain_counts_per_m) and self.gain_counts_per_m > 0):
+            raise ValueError(f"SimulatedTaxelParams.gain_counts_per_m must be finite and positive, got "
                              f"{self.gain_counts_per_m}")
         if not (np.isfinite(self.pad_compliance_m) and self.pad_compliance_m >= 0):
             raise ValueError(f"SimulatedTaxelParams.pad_compliance_m must be finite and >= 0, got "
