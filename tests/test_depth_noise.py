@@ -1,7 +1,6 @@
 """DepthNoise on synthetic depth images: flat walls, a step, invalid pixels; as a function and as a System."""
 
 import dataclasses
-import time
 
 import numpy as np
 import pytest
@@ -175,20 +174,3 @@ def test_in_a_diagram():
     out = diagram.GetOutputPort("depth_image").Eval(simulator.get_context())
     assert isinstance(out, ImageDepth32F) and (out.width(), out.height()) == (W, H)
     np.testing.assert_array_equal(out.data[:, :, 0], add_depth_noise(step(), DepthNoiseParams(), t=0.1))
-
-
-def test_speed():
-    """A 320x240 frame in well under 5 ms (median over frames; a loaded machine only slows it)."""
-    system = DepthNoise(W, H)
-    context = system.CreateDefaultContext()
-    z = step()
-    z[:20] = np.inf
-    system.get_input_port(0).FixValue(context, image(z))
-    port = system.get_output_port(0)
-    times = []
-    for k in range(30):
-        context.SetTime(k / 30.0)
-        start = time.perf_counter()
-        port.Eval(context)
-        times.append(time.perf_counter() - start)
-    assert np.median(times) < 0.005, f"median {np.median(times) * 1e3:.2f} ms a frame"

@@ -82,6 +82,29 @@ def robustness(model, params=None, starts: int = ROBUSTNESS_STARTS, seed: int = 
             "median_rotation_error_deg": float(np.degrees(np.median(errors[:, 1]))), "time": _stats(times)}
 
 
+def _time_depth_noise(seed: int, frames: int = 60) -> list[float]:
+    """Per-frame time of the simulated camera's depth noise model on a 320x240 scene-like image."""
+    from pydrake.systems.sensors import ImageDepth32F
+
+    from vitadrake.sim.depth_noise import DepthNoise, DepthNoiseParams
+
+    system = DepthNoise(320, 240, DepthNoiseParams(seed=seed))
+    context = system.CreateDefaultContext()
+    image = ImageDepth32F(320, 240)
+    z = np.full((240, 320), 1.2, dtype=np.float32)
+    z[80:180, 110:230] = 0.6   # an object in front of a wall
+    z[:30] = np.inf            # beyond range
+    image.mutable_data[:, :, 0] = z
+    system.get_input_port(0).FixValue(context, image)
+    times = []
+    for k in range(frames):
+        context.SetTime(k / 30.0)
+        start = time.perf_counter()
+        system.get_output_port(0).Eval(context)
+        times.append((time.perf_counter() - start) * 1e3)
+    return times
+
+
 def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, starts: int = ROBUSTNESS_STARTS) -> int:
     from vitadrake.estimation.feasibility import check_feasibility
     from vitadrake.estimation.refinement import RefinerParams, refine_pose
@@ -119,17 +142,19 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
         improved += pose_error(result.X_WO, case.X_WO_true)[0] < pose_error(X0, case.X_WO_true)[0]
         _progress("timing", k + 1, n_cases)
     robust = robustness(mug, params, starts=starts, seed=seed, progress=True)
+    depth_ms = _time_depth_noise(seed)
     report = {
         "machine": machine,
-        "stages": {"feasibility": _stats(feas_ms), "refinement": _stats(refine_ms)},
+        "stages": {"feasibility": _stats(feas_ms), "refinement": _stats(refine_ms),
+                   "depth_noise_320x240": _stats(depth_ms)},
         "cases": {"n": n_cases, "active_taxels": [int(c.active.sum()) for c, _ in cases],
                   "robot_points": int(np.median([len(c.p_WR) for c, _ in cases])),
                   "object_triangles": int(len(mug.mesh.faces)), "refinement_reduced_position_error": improved},
         "robustness": robust,
     }
-    print(f"{'stage':<14}{'median ms':>11}{'p90 ms':>9}{'n':>6}")
+    print(f"{'stage':<22}{'median ms':>11}{'p90 ms':>9}{'n':>6}")
     for name, s in report["stages"].items():
-        print(f"{name:<14}{s['median_ms']:>11.3f}{s['p90_ms']:>9.3f}{s['n']:>6d}")
+        print(f"{name:<22}{s['median_ms']:>11.3f}{s['p90_ms']:>9.3f}{s['n']:>6d}")
     print(f"robustness: {100 * robust['success_rate']:.1f}% of {robust['starts']} starts within "
           f"{SUCCESS_TRANSLATION_M * 1e3:.0f} mm / {SUCCESS_ROTATION_DEG:.0f} deg "
           f"(perturbed {ROBUSTNESS_TRANSLATION_M * 1e2:.0f} cm / {ROBUSTNESS_ROTATION_DEG:.0f} deg)")

@@ -1,0 +1,27 @@
+"""``vitadrake bench`` runs end to end and writes the figures it prints (timings are not asserted:
+speed is what the command measures, not what a test checks)."""
+
+import json
+
+from vitadrake.cli import main
+
+
+def test_bench_writes_its_report(tmp_path, capsys):
+    out = tmp_path / "bench" / "figures.json"
+    assert main(["bench", "--cases", "3", "--starts", "4", "--output", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert set(report["stages"]) == {"feasibility", "refinement", "depth_noise_320x240"}
+    for stage in report["stages"].values():
+        assert stage["median_ms"] > 0 and stage["p90_ms"] >= stage["median_ms"] and stage["n"] > 0
+    assert report["stages"]["refinement"]["n"] == 3
+    assert report["robustness"]["starts"] == 4 and 0.0 <= report["robustness"]["success_rate"] <= 1.0
+    assert report["cases"]["object_triangles"] >= 2000 and report["cases"]["robot_points"] >= 1000
+    assert all(3 <= n <= 12 for n in report["cases"]["active_taxels"])
+    assert report["machine"]["cores"] >= 1 and report["machine"]["cpu"]
+    printed = capsys.readouterr().out
+    assert "refinement" in printed and "robustness" in printed and "machine" in printed
+
+
+def test_bench_rejects_bad_counts(capsys):
+    assert main(["bench", "--cases", "0"]) == 2
+    assert "--cases" in capsys.readouterr().err
