@@ -50,6 +50,7 @@ class FeasibilityReport:
     active_taxel_indices: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))
     contact_points_O: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     problems: List[str] = dataclasses.field(default_factory=list)
+    time_ms: float = 0.0   # time the check took, set by the FeasibilityChecker
 
     @classmethod
     def invalid(cls, problems: List[str]) -> "FeasibilityReport":

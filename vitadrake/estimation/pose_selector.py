@@ -14,7 +14,7 @@ def select_pose(X_WO_visual, report: FeasibilityReport, refinement: Refinement, 
                 memory: FrameMemory) -> FrameResult:
     """The visual pose when it is feasible, the refined pose when it was repaired, and the last good
     pose (with the problem reported) when the frame's inputs could not be used."""
-    timings = {"tactile": getattr(taxels, "time_ms", 0.0), "feasibility": getattr(report, "time_ms", 0.0)}
+    timings = {"tactile": taxels.time_ms, "feasibility": report.time_ms}
     result = FrameResult(X_WO_visual=X_WO_visual if isinstance(X_WO_visual, RigidTransform) else RigidTransform(),
                          feasibility=report, active_taxels=taxels, timings_ms=timings, frame=memory.frame)
     if report.valid and report.feasible:

@@ -16,6 +16,7 @@ class ActiveTaxels:
     n_WS: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))            # (N, 3) outward normals
     valid: bool = True
     problems: List[str] = dataclasses.field(default_factory=list)
+    time_ms: float = 0.0                                                                      # stage time
 
     def __len__(self) -> int:
         return len(self.indices)
