@@ -398,3 +398,20 @@ def test_in_a_diagram_with_the_estimator_reseeding_it(mug_model, tmp_path_factor
     np.testing.assert_allclose(poses[2].GetAsMatrix4(), results[1].X_WO_refined.GetAsMatrix4(), atol=1e-9)
     assert pose_error(poses[2], case.X_WO_true)[0] < pose_error(X_off, case.X_WO_true)[0]
     assert not results[3].refined and results[3].feasibility.feasible
+
+
+def test_params_from_a_scenario_backbone_config():
+    from vitadrake.backbones.synthetic import params_from_backbone_config
+    from vitadrake.scenario import BackboneConfig
+
+    config = BackboneConfig(name="synthetic", parameters={"translation_sigma_m": "1e-3", "recover_frames": 4.0,
+                                                          "symmetry_axis_O": "0, 1, 0"})
+    p = params_from_backbone_config(config, seed=5)
+    assert p.translation_sigma_m == 1e-3 and p.recover_frames == 4 and isinstance(p.recover_frames, int)
+    assert p.symmetry_axis_O == [0.0, 1.0, 0.0] and p.seed == 5
+    with pytest.raises(ValueError, match="backbone.parameters.translation_noise_m"):
+        params_from_backbone_config(BackboneConfig(parameters={"translation_noise_m": 0.01}))
+    with pytest.raises(ValueError, match="recover_frames"):
+        params_from_backbone_config(BackboneConfig(parameters={"recover_frames": 2.5}))
+    with pytest.raises(ValueError, match="symmetry_axis_O"):
+        params_from_backbone_config(BackboneConfig(parameters={"symmetry_axis_O": "z"}))

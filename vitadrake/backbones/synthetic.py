@@ -221,3 +221,34 @@ class SyntheticBackbone(BackboneBase):
         return SyntheticTrackerState(
             X_WO=X_WO, status=BackboneStatus(mode, float(confidence), LABEL, True, k + 1),
             X_OD=X_OD, frames_visible=frames_visible, reference_pixels=ref, occluded_share=s)
+
+
+def params_from_backbone_config(config, seed: int = 0) -> SyntheticBackboneParams:
+    """SyntheticBackboneParams from a scenario's ``BackboneConfig`` (``backbone.parameters``): the names
+    are the fields of :class:`SyntheticBackboneParams` (numbers; ``symmetry_axis_O`` as a string of three
+    numbers, e.g. ``"0 0 1"``); ``seed`` is the scenario's ``random_seed`` (not a parameter). Unknown names
+    are an error naming the field, never ignored."""
+    fields = {f.name: f for f in dataclasses.fields(SyntheticBackboneParams) if f.name != "seed"}
+    values = {}
+    for key, value in config.parameters.items():
+        where = f"scenario field 'backbone.parameters.{key}'"
+        if key not in fields:
+            raise ValueError(f"{where}: unknown to the synthetic backbone; known: {', '.join(fields)}")
+        if key == "symmetry_axis_O":
+            try:
+                axis = [float(v) for v in str(value).replace(",", " ").strip("[] ").split()]
+            except ValueError:
+                axis = []
+            if len(axis) != 3:
+                raise ValueError(f"{where}: expected three numbers such as \"0 0 1\", got {value!r}")
+            values[key] = axis
+            continue
+        number = config.number(key)
+        if fields[key].type is int:
+            if number != int(number):
+                raise ValueError(f"{where}: expected an integer, got {value!r}")
+            number = int(number)
+        values[key] = number
+    params = SyntheticBackboneParams(seed=int(seed), **values)
+    params.validate()
+    return params
