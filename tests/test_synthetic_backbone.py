@@ -312,7 +312,7 @@ def test_same_seed_same_outputs_and_cloned_contexts_replay():
     for _ in range(2):
         b = SyntheticBackbone(FULL, PERIOD)
         runs.append(run(b, 40, full_inputs(b))[1])
-    for (Xa, sa), (Xb, sb) in zip(*runs):
+    for (Xa, sa), (Xb, sb) in zip(*runs, strict=True):
         np.testing.assert_array_equal(Xa, Xb)
         assert sa == sb
     assert {s.state for _, s in runs[0]} == {"tracking", "lost"}
@@ -325,7 +325,7 @@ def test_same_seed_same_outputs_and_cloned_contexts_replay():
     clone = simulator.get_context().Clone()
     _, rest = run(b, 20, full_inputs(b), simulator)
     _, replay = run(b, 20, full_inputs(b), Simulator(b, clone))
-    for (Xa, sa), (Xb, sb), (Xc, sc) in zip(rest, replay, runs[0][20:]):
+    for (Xa, sa), (Xb, sb), (Xc, sc) in zip(rest, replay, runs[0][20:], strict=True):
         np.testing.assert_array_equal(Xa, Xb)
         np.testing.assert_array_equal(Xa, Xc)
         assert sa == sb == sc
