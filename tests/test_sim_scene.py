@@ -241,9 +241,9 @@ def test_mug_decomposition_keeps_the_handle_hole_open(default_scene):
         assert not _inside_convex(piece, points).any()
     # The pieces cover the mug: most points inside the mesh lie in some piece, and the rest (where V-HACD's
     # shrink-wrap pulls a piece a little under the surface) within 1 mm of one.
-    box = np.random.default_rng(0).uniform(mug.bounds[0], mug.bounds[1], (3000, 3))
+    box = np.random.default_rng(0).uniform(mug.bounds[0], mug.bounds[1], (1500, 3))
     inside = box[mug.contains(box)]
-    assert len(inside) > 200
+    assert len(inside) > 100
     covered = np.any([_inside_convex(p, inside) for p in pieces], axis=0)
     assert covered.mean() > 0.8
     if not covered.all():

@@ -278,6 +278,7 @@ class SimScene:
             self.plant.SetFreeBodySpatialVelocity(plant_context, o.body, _zero_spatial_velocity())
 
     def robot_instances(self) -> list:
+        """The robots' model instances (each robot's arm, if any, then its hand)."""
         out = []
         for r in self.robots:
             if r.arm_instance is not None:
