@@ -15,13 +15,16 @@ def select_pose(X_WO_visual, report: FeasibilityReport, refinement: Refinement, 
     """The visual pose when it is feasible, the refined pose when it was repaired, and the last good
     pose (with the problem reported) when the frame's inputs could not be used."""
     timings = {"tactile": taxels.time_ms, "feasibility": report.time_ms}
-    result = FrameResult(X_WO_visual=X_WO_visual if isinstance(X_WO_visual, RigidTransform) else RigidTransform(),
+    # Copies: an evaluated RigidTransform port value is its cache entry, rewritten on the next frame,
+    # and this result is latched in state.
+    X_WO_visual = RigidTransform(X_WO_visual) if isinstance(X_WO_visual, RigidTransform) else RigidTransform()
+    result = FrameResult(X_WO_visual=X_WO_visual,
                          feasibility=report, active_taxels=taxels, timings_ms=timings, frame=memory.frame)
     if report.valid and report.feasible:
         result.X_WO_refined, result.pose_valid = X_WO_visual, True
         return result
     if report.valid and refinement.result is not None and is_valid_pose(refinement.result.X_WO):
-        result.X_WO_refined, result.pose_valid, result.refined = refinement.result.X_WO, True, True
+        result.X_WO_refined, result.pose_valid, result.refined = RigidTransform(refinement.result.X_WO), True, True
         result.refinement, result.feasibility_refined = refinement.result, refinement.feasibility
         timings["refinement"] = refinement.result.time_ms
         return result
@@ -30,7 +33,7 @@ def select_pose(X_WO_visual, report: FeasibilityReport, refinement: Refinement, 
     if report.valid and not refinement.error:
         result.problems.append("refinement produced no valid pose")
     if memory.has_pose:
-        result.X_WO_refined, result.pose_valid = memory.X_WO, True
+        result.X_WO_refined, result.pose_valid = RigidTransform(memory.X_WO), True
         result.problems.append("holding the last good pose")
     else:
         result.X_WO_refined, result.pose_valid = RigidTransform(), False

@@ -1,0 +1,99 @@
+"""EstimateView draws the estimator's frames in Meshcat and records them."""
+
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+from pydrake.geometry import Meshcat
+from pydrake.math import RigidTransform
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantValueSource
+from pydrake.common.value import AbstractValue
+
+from vitadrake.estimation.estimator import EstimatorParams, VitaZeroEstimator
+from vitadrake.estimation.feasibility import FeasibilityParams
+from vitadrake.estimation.pose_source import PoseSource
+from vitadrake.eval.cases import make_grasp_case, perturb_pose, write_case_robot
+from vitadrake.geometry.robot_model import RobotModel, RobotSpec
+from vitadrake.viz.estimate_view import EstimateView, verdict_of
+
+PERIOD = 0.1
+
+
+@pytest.fixture(scope="module")
+def meshcat():
+    return Meshcat()
+
+
+@pytest.fixture(scope="module")
+def recorded(mug_model, meshcat, tmp_path_factory):
+    """Three frames (feasible, drifted and refined, NaN and held) recorded to a static HTML page."""
+    case = make_grasp_case(mug_model, seed=3)
+    robot = RobotModel([RobotSpec(hand=write_case_robot(case, tmp_path_factory.mktemp("case_robot")))])
+    nan_pose = RigidTransform()
+    nan_pose.set_translation([np.nan, 0, 0])
+    drifted = perturb_pose(case.X_WO_true, np.random.default_rng(3), 0.008, np.radians(3), mug_model.center_O)
+    poses = [case.X_WO_true, drifted, nan_pose]
+    params = EstimatorParams(period_s=PERIOD, feasibility=FeasibilityParams(contact_threshold_m=0.003))
+    builder = DiagramBuilder()
+    estimator = builder.AddSystem(VitaZeroEstimator(mug_model, robot, params))
+    source = builder.AddSystem(PoseSource(np.arange(3) * PERIOD, poses))
+    view = builder.AddSystem(EstimateView(meshcat, mug_model, PERIOD))
+    truth = builder.AddSystem(ConstantValueSource(AbstractValue.Make(case.X_WO_true)))
+    builder.Connect(source.get_output_port(), estimator.GetInputPort("X_WO_visual"))
+    builder.Connect(estimator.GetOutputPort("frame_result"), view.GetInputPort("frame_result"))
+    builder.Connect(truth.get_output_port(), view.GetInputPort("X_WO_true"))
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    est_context = estimator.GetMyContextFromRoot(context)
+    estimator.GetInputPort("taxel_values").FixValue(est_context, case.taxel_values)
+    estimator.GetInputPort("robot_positions").FixValue(est_context, np.zeros(0))
+    meshcat.StartRecording(frames_per_second=1.0 / PERIOD)
+    simulator = Simulator(diagram, context)
+    verdicts = []
+    for k in range(3):
+        simulator.AdvanceTo(k * PERIOD + PERIOD / 2)
+        verdicts.append(verdict_of(estimator.GetOutputPort("frame_result").Eval(est_context)))
+    meshcat.StopRecording()
+    meshcat.PublishRecording()
+    html = tmp_path_factory.mktemp("viz") / "recording.html"
+    html.write_text(meshcat.StaticHtml())
+    return verdicts, html
+
+
+def test_verdicts_follow_the_frames(recorded, meshcat):
+    verdicts, _ = recorded
+    assert verdicts == ["feasible", "refined", "held"]
+    for path in ("visual", "refined", "truth", "verdict/refined", "taxels/0"):
+        assert meshcat.HasPath(f"/vitadrake/{path}")
+
+
+def test_recording_is_a_static_page_with_the_animation(recorded):
+    _, html = recorded
+    text = html.read_text()
+    assert "animation" in text.lower()                  # the recording is in the page ...
+    assert not re.search(r"<script[^>]+src=[\"']https?://", text)   # ... and the page needs no network
+
+
+def test_recording_renders_in_a_browser(recorded, tmp_path):
+    """Headless Chromium renders the recording to a picture that is not blank."""
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("no chromium on this machine (Debian's chromium package; .ci/run installs it)")
+    from PIL import Image
+
+    _, html = recorded
+    png = tmp_path / "recording.png"
+    subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                    f"--user-data-dir={tmp_path / 'profile'}", "--window-size=640,480",
+                    "--virtual-time-budget=8000", f"--screenshot={png}", f"file://{html}"],
+                   check=True, timeout=120, capture_output=True)
+    pixels = np.asarray(Image.open(png).convert("RGB"), dtype=float)
+    assert pixels.shape[:2] == (480, 640)
+    # A blank page is one colour; the scene has a background gradient, a grid and the objects.
+    assert pixels.std() > 5.0
+    assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 50
