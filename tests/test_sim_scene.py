@@ -107,28 +107,40 @@ def test_robot_position_selection_matches_robot_model_order():
     assert [v_names[i][:-2] for i in scene.robot_velocity_indices] == [n[:-2] for n in model.position_names()]
 
 
-def test_box_dropped_on_table_comes_to_rest_without_falling_through():
+@pytest.mark.parametrize("name, half_height, pieces", [("box", 0.025, 1), ("mug", 0.0475, 16)])
+def test_object_dropped_on_table_comes_to_rest_without_falling_through(name, half_height, pieces):
+    # The box (one convex piece) rests through hydroelastic contact, the mug (16 pieces) through point
+    # contact of its pieces (build_scene's object_contact="auto").
     drop = 0.02
     scenario = Scenario(
         robots=[RobotConfig(name="robot", arm="", X_WB=Transform(RigidTransform([-0.6, 0.6, 0.3])))],
-        objects=[ObjectConfig(name="box", description="models/objects/box/box.yaml",
+        objects=[ObjectConfig(name=name, description=f"models/objects/{name}/{name}.yaml",
                               X_WO_initial=Transform(RigidTransform(RollPitchYaw(0.0, 0.0, 0.4),
-                                                                    [0.3, 0.1, 0.025 + drop])))])
+                                                                    [0.3, 0.1, half_height + drop])))])
     scene, diagram, context = _build(scenario)
     plant = scene.plant
     plant_context = plant.GetMyMutableContextFromRoot(context)
     _hold(scene, plant_context)
     box = scene.objects[0].body
-    assert len(scene.objects[0].collision_pieces) == 1  # a convex box is one piece
+    assert len(scene.objects[0].collision_pieces) == pieces
     simulator = Simulator(diagram, context)
     simulator.AdvanceTo(1.0)
     X = plant.GetFreeBodyPose(plant_context, box)
     V = plant.EvalBodySpatialVelocityInWorld(plant_context, box)
     assert np.linalg.norm(V.translational()) < 0.01 and np.linalg.norm(V.rotational()) < 0.1
-    assert 0.025 - 0.002 < X.translation()[2] < 0.025 + 0.001
+    assert half_height - 0.002 < X.translation()[2] < half_height + 0.001
     np.testing.assert_allclose(X.translation()[:2], [0.3, 0.1], atol=0.005)
     assert abs(X.rotation().matrix()[2, 2]) > 0.999  # still flat
-    assert _max_penetration(scene, context, "box") < 0.002
+    assert _max_penetration(scene, context, name) < 0.002
+
+
+def test_unsupported_contact_model_and_contact_mode_raise():
+    with pytest.raises(ValueError, match=r"plant_config\.contact_model"):
+        build_scene(load_scenario(scenario_text="{plant_config: {contact_model: hydroelastic}}"), DiagramBuilder())
+    with pytest.raises(ValueError, match=r"plant_config\.time_step"):
+        build_scene(load_scenario(scenario_text="{plant_config: {time_step: 0.0}}"), DiagramBuilder())
+    with pytest.raises(ValueError, match="object_contact"):
+        build_scene(load_scenario(scenario_text=MUG_ON_TABLE), DiagramBuilder(), object_contact="soft")
 
 
 def test_robots_hold_their_initial_pose(default_scene):
@@ -249,3 +261,23 @@ def test_mug_decomposition_keeps_the_handle_hole_open(default_scene):
     if not covered.all():
         gaps = np.min([-trimesh.proximity.signed_distance(p.convex_hull, inside[~covered]) for p in pieces], axis=0)
         assert gaps.max() < 0.001, gaps.max()
+
+
+def test_commanded_finger_moves_and_its_mimic_joint_follows(default_scene):
+    scene, diagram, _ = default_scene
+    plant = scene.plant
+    context = diagram.CreateDefaultContext()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    hand = plant.GetModelInstanceByName("robot_hand")
+    arm = plant.GetModelInstanceByName("robot_arm")
+    plant.get_desired_state_input_port(arm).FixValue(plant_context, scene.hold_desired_state(plant_context, arm))
+    x_d = scene.hold_desired_state(plant_context, hand)
+    actuated = [plant.get_joint_actuator(i).joint().name() for i in plant.GetJointActuatorIndices(hand)]
+    assert actuated == ["index_q1", "middle_q1", "ring_q1", "pinky_q1", "thumb_q2", "thumb_q1"]
+    x_d[actuated.index("index_q1")] = 0.8
+    plant.get_desired_state_input_port(hand).FixValue(plant_context, x_d)
+    Simulator(diagram, context).AdvanceTo(0.5)
+    q1 = plant.GetJointByName("index_q1", hand).get_angle(plant_context)
+    q2 = plant.GetJointByName("index_q2", hand).get_angle(plant_context)
+    assert abs(q1 - 0.8) < np.radians(1.0)
+    assert abs(q2 - MIMIC * q1) < 1e-3
