@@ -281,3 +281,11 @@ def test_commanded_finger_moves_and_its_mimic_joint_follows(default_scene):
     q2 = plant.GetJointByName("index_q2", hand).get_angle(plant_context)
     assert abs(q1 - 0.8) < np.radians(1.0)
     assert abs(q2 - MIMIC * q1) < 1e-3
+
+
+def test_empty_or_repeated_names_raise():
+    with pytest.raises(ValueError, match=r"robots\[1\]\.name"):
+        build_scene(Scenario(robots=[RobotConfig(name="a"), RobotConfig(name="a")]), DiagramBuilder())
+    with pytest.raises(ValueError, match=r"objects\[0\]\.name"):
+        build_scene(Scenario(objects=[ObjectConfig(name="", description="models/objects/box/box.yaml")]),
+                    DiagramBuilder())

@@ -330,6 +330,12 @@ def build_scene(scenario: Scenario, builder, table_top_z: float = 0.0,
     if not scenario.robots:
         raise ValueError("scenario field 'robots': the scenario has no robots")
     # Resolve every file and read every object mesh first: errors come before the plant is touched.
+    for field, names in (("robots", [r.name for r in scenario.robots]), ("objects", [o.name for o in scenario.objects])):
+        for i, name in enumerate(names):
+            if not name:
+                raise ValueError(f"scenario field '{field}[{i}].name': is empty")
+            if name in names[:i]:
+                raise ValueError(f"scenario field '{field}[{i}].name': {name!r} is used twice")
     robot_files = []
     for i, robot in enumerate(scenario.robots):
         hand = load_hand_description(resolve_path(scenario, robot.hand, f"robots[{i}].hand"))
@@ -523,12 +529,11 @@ def _robot_position_names(robot_files) -> List[str]:
     plant = MultibodyPlant(0.001)
     parser = Parser(plant)
     parser.SetAutoRenaming(True)
-    for k, (robot, hand, arm) in enumerate(robot_files):
-        prefix = robot.name or f"robot{k}"
-        hand_instance = _add_model(parser, hand.model_path(), f"{prefix}_hand")
+    for robot, hand, arm in robot_files:
+        hand_instance = _add_model(parser, hand.model_path(), f"{robot.name}_hand")
         hand_base = plant.GetFrameByName(hand.base_frame, hand_instance)
         if arm is not None:
-            arm_instance = _add_model(parser, arm.model_path(), f"{prefix}_arm")
+            arm_instance = _add_model(parser, arm.model_path(), f"{robot.name}_arm")
             plant.WeldFrames(plant.world_frame(), plant.GetFrameByName(arm.base_frame, arm_instance),
                              robot.X_WB.GetDeterministicValue())
             plant.WeldFrames(plant.GetFrameByName(arm.flange_frame, arm_instance), hand_base,
