@@ -204,9 +204,11 @@ def test_random_initial_pose_is_drawn_with_the_seed():
 
 
 def test_object_inside_the_table_raises():
-    # Scenario's default mug pose (the identity) puts the mug's lower half inside the table.
+    # The mug at the identity pose has its lower half inside the table.
+    inside = load_scenario(scenario_text="{objects: [{name: mug, description: models/objects/mug/mug.yaml}]}")
     with pytest.raises(ValueError, match=r"objects\[0\]\.X_WO_initial.*table"):
-        build_scene(Scenario(), DiagramBuilder())
+        build_scene(inside, DiagramBuilder())
+    build_scene(Scenario(), DiagramBuilder())  # the default scenario's mug stands on the table
     with pytest.raises(ValueError, match=r"objects\[0\]\.X_WO_initial"):
         build_scene(load_scenario(scenario_text="{objects: [{name: box, description: models/objects/box/box.yaml, "
                                                 "X_WO_initial: {translation: [0.5, 0, 0.02]}}]}"), DiagramBuilder())

@@ -223,7 +223,10 @@ def _default_robots() -> List[RobotConfig]:
 
 
 def _default_objects() -> List[ObjectConfig]:
-    return [ObjectConfig(name="mug", description="models/objects/mug/mug.yaml")]
+    # The shipped mug (origin on its axis, half-way up; 9.5 cm tall) standing on the table (top at z = 0)
+    # in front of the default arm.
+    return [ObjectConfig(name="mug", description="models/objects/mug/mug.yaml",
+                         X_WO_initial=Transform(translation=[0.5, 0.2, 0.0476]))]
 
 
 @dataclasses.dataclass
