@@ -75,6 +75,13 @@ def test_pluggable_fsr_source():
         assert reply.fsr == tuple(pattern)
 
 
+def test_a_bad_fsr_source_costs_the_reply_not_the_hand():
+    with VirtualAbilityHand(fsr_source=lambda q: [5000] * 30) as hand, _open(hand) as ser:
+        assert _ask(ser, ahp.encode_command("read_only", None, 1), timeout=0.2) is None
+        assert hand.reply_errors == 1 and "values[0]" in str(hand.last_reply_error)
+        assert _ask(ser, ahp.encode_command("read_only", None, 3)) is not None  # variant 3 has no FSR
+
+
 def test_position_command_without_allow_motion_does_not_move():
     target = [1.0, 1.0, 1.0, 1.0, 1.0, -1.0]
     with VirtualAbilityHand() as hand, _open(hand) as ser:

@@ -40,8 +40,8 @@ from __future__ import annotations
 import math
 import struct
 from collections import Counter
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Sequence
 
 ADDRESS = 0x50
 BAUD_RATE = 460800

@@ -19,6 +19,8 @@ background thread; a client opens :attr:`VirtualAbilityHand.port_path` like the 
   (:attr:`in_api_mode`, :attr:`api_mode_exits`).  Leaving API mode drops any motion target (the joints
   hold where they are) and the hand sends nothing until the next valid message, which re-enters API mode
   and is replied to;
+* an ``fsr_source`` that raises or returns invalid values costs that reply (counted in
+  :attr:`reply_errors`), not the serving thread;
 * bad frames (garbage, bad checksum, wrong length, ...) are counted (:attr:`bad_frames`,
   :attr:`frame_errors`) and ignored; they do not keep API mode alive.
 """
@@ -33,7 +35,7 @@ import sys
 import threading
 import time
 import tty
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from vitadrake.hardware import ability_hand_protocol as ahp
 
@@ -82,6 +84,8 @@ class VirtualAbilityHand:
         self.replies_sent = 0
         self.refused_motion_commands = 0
         self.dropped_reply_bytes = 0
+        self.reply_errors = 0
+        self.last_reply_error: Exception | None = None
         self._last_valid = 0.0
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -119,7 +123,7 @@ class VirtualAbilityHand:
 
     # -- lifecycle ---------------------------------------------------------------------------------------
 
-    def start(self) -> "VirtualAbilityHand":
+    def start(self) -> VirtualAbilityHand:
         if self._thread is not None:
             raise RuntimeError("start: the virtual hand is already running")
         self._master, self._slave = os.openpty()
@@ -144,7 +148,7 @@ class VirtualAbilityHand:
                 pass
         self._master = self._slave = None
 
-    def __enter__(self) -> "VirtualAbilityHand":
+    def __enter__(self) -> VirtualAbilityHand:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -227,10 +231,15 @@ class VirtualAbilityHand:
         with self._lock:
             positions = list(self._positions)
             velocities = [max(-50.0, min(50.0, v)) for v in self._velocities]  # int16 range of the wire
-        fsr = None if cmd.variant == 3 else self.fsr_source(positions)
-        currents = [int(round(40 * v)) for v in velocities]  # a stand-in: current follows speed
-        payload = ahp.encode_reply(cmd.header, positions, currents=currents, velocities=velocities, fsr=fsr,
-                                   status=self.status)
+        currents = [round(40 * v) for v in velocities]  # a stand-in: current follows speed
+        try:
+            fsr = None if cmd.variant == 3 else self.fsr_source(positions)
+            payload = ahp.encode_reply(cmd.header, positions, currents=currents, velocities=velocities,
+                                       fsr=fsr, status=self.status)
+        except Exception as exc:  # a bad fsr_source must not kill the serving thread: no reply, noted
+            self.reply_errors += 1
+            self.last_reply_error = exc
+            return
         data = ahp.frame(payload)
         try:
             n = os.write(self._master, data)
