@@ -14,6 +14,13 @@ def main(argv: list[str] | None = None) -> int:
     bench.add_argument("--cases", type=int, default=60, help="number of seeded cases (default 60)")
     bench.add_argument("--seed", type=int, default=0)
     bench.add_argument("--starts", type=int, default=200, help="robustness starts (default 200)")
+    sub.add_parser("virtual-hand", add_help=False,
+                   help="serve a virtual PSYONIC Ability Hand on a new pseudo-terminal (prints its path first)")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["virtual-hand"]:
+        from vitadrake.hardware.virtual_hand import main as virtual_hand_main
+
+        return virtual_hand_main(argv[1:])
     args = parser.parse_args(argv)
     if args.command == "bench":
         from vitadrake.eval.bench import run_bench

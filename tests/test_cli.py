@@ -1,4 +1,4 @@
-"""``vitadrake bench`` runs end to end and writes the figures it prints (timings are not asserted:
+"""The `vitadrake` command line: ``bench`` runs end to end and writes the figures it prints (timings are
 speed is what the command measures, not what a test checks)."""
 
 import json
@@ -25,3 +25,17 @@ def test_bench_writes_its_report(tmp_path, capsys):
 def test_bench_rejects_bad_counts(capsys):
     assert main(["bench", "--cases", "0"]) == 2
     assert "--cases" in capsys.readouterr().err
+
+
+def test_virtual_hand_command_prints_its_port_first():
+    """``vitadrake virtual-hand`` serves a hand and prints the pty path on its first line."""
+    import os
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "vitadrake.cli", "virtual-hand", "--duration", "0.3"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    first = proc.stdout.splitlines()[0]
+    assert first.startswith("/dev/") and "virtual Ability Hand" in proc.stderr
+    assert not os.path.exists(first) or os.path.realpath(first).startswith("/dev/")
