@@ -1,5 +1,5 @@
-"""The `vitadrake` command line: ``bench`` runs end to end and writes the figures it prints (timings are
-speed is what the command measures, not what a test checks)."""
+"""The ``vitadrake`` command line. ``bench`` runs end to end and writes the figures it prints; its
+timings are not asserted (speed is what the command measures, not what a test checks)."""
 
 import json
 
