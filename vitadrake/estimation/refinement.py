@@ -381,7 +381,9 @@ def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS
     elif params.method == "paper":
         result = _refine_paper(model, X_WO, p_WS, n_WS, p_WR, params, extra)
     else:
-        result = _refine_converged(model, X_WO, p_WS, n_WS, p_WR, params, extra)
+        # The converged solve narrows the robot cloud to the points near the surface at its last
+        # stage; those are the ones that can penetrate the result.
+        result, p_WR = _refine_converged(model, X_WO, p_WS, n_WS, p_WR, params, extra)
     if exact_check:
         check_start = time.perf_counter()
         # p_WR holds the robot points near the object by now (culled above).
@@ -398,7 +400,8 @@ def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra):
                                   robot_point_spacing_m=params.screen_robot_point_spacing_m)
     e0 = problem.evaluate(*problem.pivot_poses([X0]), np.zeros((1, 6)), jacobian=False)[0]
     if len(problem.points_W) == 0:
-        return RefinementResult(X0, np.zeros(6), "converged", float(e0), float(e0), notes=["nothing to refine against"])
+        return RefinementResult(X0, np.zeros(6), "converged", float(e0), float(e0),
+                                notes=["nothing to refine against"]), p_WR
     # Candidate starts: the visual pose, the motion-initialized poses, seeded perturbations of both
     # (made directly in the centre parametrization: rotation about the centre, motion of the centre).
     labels = ["visual"] + [f"motion{i}" for i in range(len(extra))]
@@ -440,12 +443,15 @@ def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra):
                               cull_robot_points(model, X_best, problem.p_WR, params.final_cull_distance_m),
                               params, presorted=True, robot_point_spacing_m=0.0)
     X_opt, solver_name, success, iterations = _solve_program(final, X_best, x[best], model.radius, params)
+    # What the exact check looks at: the robot points that were near the surface for the final solve.
+    p_WR_final = final.p_WR
     best = int(index[best])
     e_opt = problem.evaluate(*problem.pivot_poses([X_opt]), problem.delta(X_opt)[None], jacobian=False)[0]
     notes = [] if success else [f"{solver_name} stopped after {iterations} iterations without converging"]
-    return RefinementResult(X_opt, problem.delta(X_opt), "converged", float(e0), float(e_opt),
-                            num_starts=len(labels), chosen_start=labels[best], iterations=iterations,
-                            solver=solver_name, solver_success=success, notes=notes)
+    result = RefinementResult(X_opt, problem.delta(X_opt), "converged", float(e0), float(e_opt),
+                              num_starts=len(labels), chosen_start=labels[best], iterations=iterations,
+                              solver=solver_name, solver_success=success, notes=notes)
+    return result, p_WR_final
 
 
 class _TrustRegionProgram:
