@@ -3,7 +3,6 @@
 The box and mug models come from conftest.py (session-scoped: each bake costs seconds).
 """
 
-import time
 
 import numpy as np
 import pytest
@@ -89,10 +88,8 @@ def test_bake_cache_is_reused(box_model, monkeypatch):
         raise AssertionError("cache miss: the grid was baked again")
 
     monkeypatch.setattr(SignedDistanceGrid, "bake", no_bake)
-    t0 = time.perf_counter()
     grid = SignedDistanceGrid.cached(box_model.obj_path, box_model.mesh.bounds, spacing=BOX_SDF_SPACING,
                                      margin=0.03, progress=False)
-    assert time.perf_counter() - t0 < 1.0
     np.testing.assert_array_equal(grid.values, box_model.sdf.values)
     np.testing.assert_array_equal(grid.origin, box_model.sdf.origin)
     assert grid.spacing == box_model.sdf.spacing

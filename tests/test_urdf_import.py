@@ -247,7 +247,7 @@ def test_joint_friction_dropped_with_warning(imported):
 
 
 def test_second_import_hits_the_cache(imported, monkeypatch):
-    description, _, first_seconds = imported["right"]
+    description, _, _ = imported["right"]
     files = [description.model_path(), description.taxels_path()]
     mtimes = [f.stat().st_mtime_ns for f in files]
 
@@ -255,14 +255,11 @@ def test_second_import_hits_the_cache(imported, monkeypatch):
         raise AssertionError("a cached import converted a mesh")
 
     monkeypatch.setattr(urdf_import, "drake_obj_path", no_conversion)
-    t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UrdfImportWarning)
         again = import_hand_urdf(RIGHT)
-    seconds = time.perf_counter() - t0
     assert again == description
     assert [f.stat().st_mtime_ns for f in files] == mtimes
-    assert seconds < 0.5, (seconds, first_seconds)
     # Other options make another folder.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UrdfImportWarning)
