@@ -1,0 +1,252 @@
+"""DepthTracker on depth images ray cast with trimesh (no Drake renderer), 160x120 pixels.
+
+The camera looks at a 6 x 4 x 10 cm box about 0.4 m away, from above and to the side (X_WC is not the
+identity, so the world/camera conversions are exercised); pixels that miss the object see a wall at
+1 m depth. The model is a plain stand-in (surface samples and normals), so no signed-distance grid is
+baked for these tests.
+"""
+
+import types
+
+import numpy as np
+import pytest
+import trimesh
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.systems.sensors import CameraInfo, ImageDepth32F, ImageLabel16I
+
+from vitadrake.backbones.contract import BackboneStatus
+from vitadrake.backbones.depth_tracker import (
+    DepthTracker,
+    DepthTrackerParams,
+    fibonacci_sphere,
+    rotation_hypotheses,
+)
+from vitadrake.estimation.types import Reseed
+from vitadrake.geometry.pose import pose_error
+
+W, H = 160, 120
+INFO = CameraInfo(W, H, np.pi / 4)
+WALL_M = 1.0
+BOX = trimesh.creation.box(extents=(0.06, 0.04, 0.10))
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> RigidTransform:
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), np.asarray(eye, float))
+
+
+X_WC = look_at(np.array([0.25, -0.25, 0.2]), [0.0, 0.0, 0.0])
+X_WO0 = RigidTransform(RollPitchYaw(0.3, -0.2, 0.5), [0.0, 0.0, 0.0])
+
+
+def render(poses_meshes, X_WC=X_WC, info=INFO):
+    """(depth (H, W) float32, label (H, W) int16: 1 where the first mesh is the nearest hit)."""
+    K = info.intrinsic_matrix()
+    u, v = np.meshgrid(np.arange(info.width()), np.arange(info.height()))
+    d_C = np.stack([(u.ravel() - K[0, 2]) / K[0, 0], (v.ravel() - K[1, 2]) / K[1, 1], np.ones(u.size)], axis=1)
+    R_WC = X_WC.rotation().matrix()
+    d_W = d_C @ R_WC.T
+    o_W = np.broadcast_to(X_WC.translation(), d_W.shape)
+    depth = np.full(u.size, WALL_M)
+    label = np.zeros(u.size, np.int16)
+    for k, (X_WO, mesh) in enumerate(poses_meshes):
+        m = mesh.copy()
+        m.apply_transform(X_WO.GetAsMatrix4())
+        locs, rays, _ = m.ray.intersects_location(o_W, d_W, multiple_hits=False)
+        z = (locs - X_WC.translation()) @ R_WC[:, 2]
+        closer = z < depth[rays]
+        depth[rays[closer]] = z[closer]
+        label[rays[closer]] = 1 if k == 0 else 2
+    return depth.reshape(info.height(), info.width()).astype(np.float32), label.reshape(info.height(), info.width())
+
+
+def depth_image(depth):
+    image = ImageDepth32F(depth.shape[1], depth.shape[0])
+    image.mutable_data[:, :, 0] = depth
+    return image
+
+
+def label_image(label):
+    image = ImageLabel16I(label.shape[1], label.shape[0])
+    image.mutable_data[:, :, 0] = label
+    return image
+
+
+@pytest.fixture(scope="module")
+def box_stand_in():
+    points, faces = trimesh.sample.sample_surface_even(BOX, 2048, seed=0)
+    return types.SimpleNamespace(points_O=np.asarray(points), normals_O=BOX.face_normals[faces])
+
+
+def make(model, **params):
+    tracker = DepthTracker(model, INFO, 1 / 30, DepthTrackerParams(**params))
+    context = tracker.CreateDefaultContext()
+    tracker.GetInputPort("X_WC").FixValue(context, X_WC)
+    return tracker, context
+
+
+def step(tracker, context, depth, **inputs):
+    """One frame: fix the inputs, run the frame update, store the new state (what the periodic event does)."""
+    tracker.GetInputPort("depth_image").FixValue(context, depth_image(depth))
+    for name, value in inputs.items():
+        tracker.GetInputPort(name).FixValue(context, value)
+    new = tracker.frame_update(context, tracker.backbone_state(context))
+    context.get_mutable_abstract_state(tracker._state_index).set_value(new)
+    return new
+
+
+def moved(X, dt, dw):
+    """X moved by dt (m, in W) and rotated by angle-axis dw (rad, in W) about its origin."""
+    return RigidTransform(RotationMatrix(RollPitchYaw(dw)) @ X.rotation(), X.translation() + np.asarray(dt))
+
+
+def add_s(X_est, X_true, points_O):
+    """ADD-S against the surface: mean distance of the ground-truth-posed points to the estimated-posed
+    box (the nearest point of the continuous surface, so that sampling does not bias it)."""
+    p_W = points_O @ X_true.rotation().matrix().T + X_true.translation()
+    X_OW = X_est.inverse()
+    p_O = p_W @ X_OW.rotation().matrix().T + X_OW.translation()
+    _, d, _ = trimesh.proximity.closest_point(BOX, p_O)
+    return float(np.mean(d))
+
+
+def test_rotation_hypotheses_are_rotations_turning_each_direction_to_the_camera():
+    d = np.array([0.1, -0.2, 1.0])
+    R = rotation_hypotheses(d, 20, 3)
+    assert R.shape == (60, 3, 3)
+    assert np.allclose(R @ np.swapaxes(R, 1, 2), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(R), 1.0)
+    v = fibonacci_sphere(20)
+    towards = -d / np.linalg.norm(d)
+    assert np.allclose(np.einsum("kij,kj->ki", R.reshape(20, 3, 3, 3)[:, 0], v), towards)
+
+
+def test_tracks_a_step_of_5mm_and_3_degrees(box_stand_in):
+    tracker, ctx = make(box_stand_in)
+    depth0, _ = render([(X_WO0, BOX)])
+    s = step(tracker, ctx, depth0, initial_pose=X_WO0)
+    assert s.status.state == "tracking" and s.source == "initial_pose"
+    assert s.status.label == "depth_tracker" and not s.status.synthetic
+    X1 = moved(X_WO0, [0.003, -0.003, 0.003], np.deg2rad([2.0, -2.0, 1.0]))
+    dt0, dr0 = pose_error(X1, X_WO0)
+    assert 0.005 <= dt0 < 0.0055 and np.deg2rad(2.9) < dr0 < np.deg2rad(3.2), (dt0, np.rad2deg(dr0))
+    depth1, _ = render([(X1, BOX)])
+    s = step(tracker, ctx, depth1)
+    dt, dr = pose_error(s.X_WO, X1)
+    assert s.status.state == "tracking" and s.source == "track"
+    assert dt < 0.001 and dr < np.deg2rad(0.5), (dt, np.rad2deg(dr))
+    assert s.status.confidence == pytest.approx(s.fitness) and s.fitness > 0.9
+    # The output port publishes the latched state.
+    assert pose_error(tracker.GetOutputPort("X_WO").Eval(ctx), s.X_WO) == (0.0, 0.0)
+
+
+def test_slow_motion_over_ten_frames_stays_accurate(box_stand_in):
+    tracker, ctx = make(box_stand_in)
+    X = X_WO0
+    step(tracker, ctx, render([(X, BOX)])[0], initial_pose=X)
+    errors = []
+    for k in range(10):
+        X = moved(X, [0.002, 0.001 * np.cos(k), -0.0015], np.deg2rad([1.0, 0.5, -1.0]))
+        s = step(tracker, ctx, render([(X, BOX)])[0])
+        assert s.status.state == "tracking"
+        errors.append(pose_error(s.X_WO, X))
+    assert max(e[0] for e in errors) < 0.0015 and max(e[1] for e in errors) < np.deg2rad(1.0), errors
+    assert s.status.frame == 11
+
+
+def test_lost_when_the_object_leaves_the_depth_image_and_pose_freezes(box_stand_in):
+    tracker, ctx = make(box_stand_in)
+    depth, label = render([(X_WO0, BOX)])
+    s = step(tracker, ctx, depth, initial_pose=X_WO0)
+    assert s.status.state == "tracking"
+    tracked = s.X_WO
+    gone = depth.copy()
+    gone[label == 1] = WALL_M  # the object's pixels now see the wall far behind
+    for _ in range(3):
+        s = step(tracker, ctx, gone)
+        assert s.status.state == "lost" and s.status.confidence == 0.0
+        assert s.fitness < 0.1
+        assert pose_error(s.X_WO, tracked) == (0.0, 0.0)
+    # The object comes back where it was: re-registration from the frozen pose resumes tracking.
+    s = step(tracker, ctx, depth)
+    assert s.status.state == "tracking" and s.source == "last_pose"
+
+
+def test_lost_when_an_occluder_covers_the_object(box_stand_in):
+    tracker, ctx = make(box_stand_in)
+    depth, _ = render([(X_WO0, BOX)])
+    step(tracker, ctx, depth, initial_pose=X_WO0)
+    # A "hand": a plate 8 cm in front of the object, between it and the camera, covering it.
+    plate = trimesh.creation.box(extents=(0.2, 0.2, 0.01))
+    R_WC = X_WC.rotation().matrix()
+    X_WP = RigidTransform(X_WC.rotation(), X_WO0.translation() - 0.08 * R_WC[:, 2])
+    half, _ = render([(X_WO0, BOX), (RigidTransform(X_WP.rotation(), X_WP.translation() + 0.1 * R_WC[:, 0]),
+                                     plate)])
+    s = step(tracker, ctx, half)  # half covered: the visible half still vouches for the pose
+    assert s.status.state == "tracking", s
+    covered, label = render([(X_WO0, BOX), (X_WP, plate)])
+    assert not (label == 1).any()
+    s = step(tracker, ctx, covered)
+    assert s.status.state == "lost" and s.fitness < 0.5
+
+
+def test_reseed_jumps_to_the_reseed_pose(box_stand_in):
+    tracker, ctx = make(box_stand_in)
+    step(tracker, ctx, render([(X_WO0, BOX)])[0], initial_pose=X_WO0)
+    X_B = moved(X_WO0, [0.04, 0.0, -0.03], np.deg2rad([0.0, 0.0, 25.0]))
+    depth_B, _ = render([(X_B, BOX)])
+    s = step(tracker, ctx, depth_B, reseed_pose=Reseed(valid=True, X_WO=X_B))
+    dt, dr = pose_error(s.X_WO, X_B)
+    assert s.status.state == "tracking" and s.source == "reseed"
+    assert dt < 0.001 and dr < np.deg2rad(0.5)
+    # A reseed the depth does not confirm still moves the output there, as "lost".
+    X_far = moved(X_WO0, [0.3, 0.0, 0.0], [0.0, 0.0, 0.0])
+    s = step(tracker, ctx, depth_B, reseed_pose=Reseed(valid=True, X_WO=X_far))
+    assert s.status.state == "lost" and pose_error(s.X_WO, X_far) == (0.0, 0.0)
+
+
+def test_registers_from_a_mask_without_initial_pose(box_stand_in):
+    tracker, ctx = make(box_stand_in)
+    X_true = RigidTransform(RollPitchYaw(1.1, 0.4, -0.7), [0.01, -0.005, 0.02])
+    depth, label = render([(X_true, BOX)])
+    s = step(tracker, ctx, depth, object_mask=label_image(label))
+    assert s.status.state == "tracking" and s.source == "mask"
+    assert add_s(s.X_WO, X_true, box_stand_in.points_O[::4]) < 0.003
+
+
+def test_registers_from_the_label_image_when_allowed(box_stand_in):
+    tracker, ctx = make(box_stand_in, use_label_image=True, object_label=1)
+    X_true = RigidTransform(RollPitchYaw(-0.4, 0.9, 2.0), [-0.01, 0.01, 0.0])
+    depth, label = render([(X_true, BOX)])
+    s = step(tracker, ctx, depth, label_image=label_image(label))
+    assert s.status.state == "tracking" and s.source == "mask"
+    assert add_s(s.X_WO, X_true, box_stand_in.points_O[::4]) < 0.003
+
+
+def test_without_pose_or_mask_stays_not_initialized(box_stand_in):
+    tracker, ctx = make(box_stand_in)
+    assert not tracker.HasInputPort("label_image")
+    s = step(tracker, ctx, render([(X_WO0, BOX)])[0])
+    assert s.status == BackboneStatus("not_initialized", 0.0, "depth_tracker", False, 1)
+    assert np.isnan(s.X_WO.translation()).all()
+
+
+def test_wrong_image_size_names_the_expected_size(box_stand_in):
+    tracker, ctx = make(box_stand_in)
+    with pytest.raises(ValueError, match=r"80x60.*expects 160x120"):
+        step(tracker, ctx, np.ones((60, 80), np.float32))
+    tracker.GetInputPort("depth_image").FixValue(ctx, depth_image(np.ones((H, W), np.float32)))
+    tracker.GetInputPort("object_mask").FixValue(ctx, label_image(np.ones((60, 80), np.int16)))
+    with pytest.raises(ValueError, match=r"object_mask is 80x60.*expects 160x120"):
+        tracker.frame_update(ctx, tracker.backbone_state(ctx))
+
+
+def test_bad_params_and_model_are_rejected(box_stand_in):
+    with pytest.raises(ValueError, match="lost_fitness"):
+        DepthTracker(box_stand_in, INFO, params=DepthTrackerParams(lost_fitness=1.5))
+    with pytest.raises(ValueError, match="points_O and normals_O"):
+        DepthTracker(types.SimpleNamespace(points_O=np.zeros((5, 3)), normals_O=np.zeros((5, 3))), INFO)

@@ -1,0 +1,462 @@
+"""DepthTracker: a model-based depth tracker (point-to-plane ICP) that needs no learned weights.
+
+A visual backbone (ports per :mod:`vitadrake.backbones.contract`) that tracks the object's pose from
+the depth image alone, given the object's surface samples and normals (``points_O``, ``normals_O`` of
+an :class:`~vitadrake.geometry.object_model.ObjectModel`, or any object with those two arrays). It
+fails the way model-based trackers fail: when the depth evidence of the object is gone (covered by
+the hand, out of view) its fitness drops and it reports "lost"; nothing injects failures.
+
+Each frame (``period_s``), all in the camera frame C (``X_CO = X_WC^-1 X_WO``; ``X_WC`` from its input,
+identity when unconnected; intrinsics from the ``CameraInfo`` given at construction):
+
+**Tracking step** from the previous pose (or from ``reseed_pose.X_WO`` when ``reseed_pose.valid``):
+
+1. *Segmentation.* The model's surface points are projected into the image at the previous pose and
+   splatted into a mask, dilated by a disk of ``mask_margin_px`` pixels (it also fills the gaps between
+   projected samples); depth pixels in the mask whose depth lies within the model's depth range at
+   that pose +- ``depth_margin_m`` are back-projected to points (no label image is used unless
+   ``use_label_image``). At most ``icp_points`` of them (a deterministic even subsample) enter ICP.
+2. *Point-to-plane ICP* from the previous pose, ``icp_iterations`` Gauss-Newton steps on six
+   parameters (rotation about the model's centre and translation, applied in O): correspondences are
+   the nearest model surface points (a KD-tree over ``points_O``, built once), kept when closer than a
+   distance gate that shrinks geometrically from ``gate_start_m`` to ``gate_end_m`` and when the model
+   point faces the camera; residuals ``n . (q - m)`` get Cauchy weights ``1 / (1 + (r / robust_scale_m)^2)``;
+   a tiny Levenberg damping keeps unobservable directions (a single visible face, a cylinder's axis)
+   from moving.
+3. *Fitness* at the result: of the model points *expected visible* (facing the camera, the cosine
+   between normal and ray at least ``min_facing_cos`` since grazing faces get too few pixels, inside the
+   image, and not occluded, i.e. not behind measured depth closer than them by more than
+   ``occlusion_tolerance_m``), the share that has a segmented depth point within
+   ``inlier_distance_m``. The denominator is at least ``min_evidence_share`` times the number of
+   camera-facing model points in the image: an object hidden behind the hand has most of its points
+   "occluded", and without that floor the few left would vouch for it; with it, fitness falls as
+   the evidence disappears (fully covered: 0). Fitness >= ``lost_fitness``: status "tracking",
+   confidence = fitness, pose = the ICP result. Below: status "lost", confidence 0, and the pose
+   freezes at the last tracked pose.
+
+**Registration** (first frame, and every frame while lost): candidates are (a) ICP from the
+``initial_pose`` input when it is a valid pose, (b) ICP from the frozen pose when lost (the object may
+reappear where it was), (c) when a mask is available (the ``label_image`` pixels equal to
+``object_label`` with ``use_label_image``; else a connected ``object_mask`` input, an ``ImageLabel16I``
+whose non-zero pixels are the object) with at least ``min_mask_pixels`` valid depth pixels: a global
+search of ``registration_directions`` (Fibonacci sphere) x ``registration_inplane`` rotations, each
+placed so that its camera-facing surface centroid is the mask's 3-D centroid, refined all at once by
+``registration_iterations`` vectorized ICP steps on ``registration_points`` mask points, scored by a
+coarse fitness; the best ``registration_refine`` are refined by the full tracking ICP on the mask
+points and scored by the full fitness. The best candidate wins if its fitness reaches
+``lost_fitness``. Otherwise: a lost tracker stays lost (frozen); before the first pose the output is
+the initial pose (status "lost", it is a pose the depth does not confirm) when one was given, else
+NaN with status "not_initialized".
+
+A reseed whose ICP result does not reach ``lost_fitness`` still moves the output to the reseed pose
+(status "lost"): the estimator knows where the object is better than the absent evidence, and the
+next frames re-register from it.
+
+State (in the Context): the latched pose and status (frame count, lost flag), plus the last fitness,
+the counts behind it and where the pose came from (``source``). Everything is a deterministic function
+of the inputs and the state (no randomness), so clones of a Context replay exactly.
+
+Cost: one tracking step at 320x240 with a 2048-point model is a few ms to ~20 ms (see the issue's
+report); a mask registration is ~0.2-1 s, run only on the first frame and while lost with a mask.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from typing import Optional
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.sensors import CameraInfo, ImageLabel16I
+from scipy.ndimage import binary_dilation
+from scipy.spatial import cKDTree
+
+from vitadrake.backbones.contract import BackboneBase, BackboneState, BackboneStatus, nan_pose
+from vitadrake.geometry.pose import rotation_exp
+
+LABEL = "depth_tracker"
+
+
+@dataclasses.dataclass
+class DepthTrackerParams:
+    """Settings of :class:`DepthTracker` (see the module docstring). Units: m, pixels."""
+
+    mask_margin_px: int = 6              # dilation of the projected model (segmentation)
+    depth_margin_m: float = 0.03         # depth window around the model's depth range (segmentation)
+    icp_iterations: int = 15
+    icp_points: int = 1500               # at most this many depth points enter ICP
+    gate_start_m: float = 0.02           # correspondence distance gate, first iteration ...
+    gate_end_m: float = 0.005            # ... shrinking geometrically to this on the last
+    robust_scale_m: float = 0.003        # Cauchy weight scale of point-to-plane residuals
+    inlier_distance_m: float = 0.004     # fitness: a model point is matched by a depth point this close
+    occlusion_tolerance_m: float = 0.01  # fitness: measured depth this much closer occludes a model point
+    min_facing_cos: float = 0.3          # fitness: expected visible only if facing the camera this squarely
+    min_evidence_share: float = 0.25     # fitness denominator >= this x camera-facing model points in view
+    lost_fitness: float = 0.5            # fitness below this: "lost"
+    min_icp_points: int = 20             # fewer segmented points: no ICP step (pose kept, fitness decides)
+    min_depth_m: float = 0.01            # depth outside [min, max] is no measurement
+    max_depth_m: float = 10.0
+    use_label_image: bool = False        # declare and use a label_image input for registration masks
+    object_label: int = 1
+    min_mask_pixels: int = 30
+    registration_directions: int = 60
+    registration_inplane: int = 6
+    registration_iterations: int = 8
+    registration_points: int = 300
+    registration_gate_start_m: float = 0.04
+    registration_refine: int = 5
+    registration_model_points: int = 512  # model points used for the coarse hypothesis scores
+
+    def validate(self) -> None:
+        for name in ("mask_margin_px", "icp_iterations", "icp_points", "min_icp_points", "min_mask_pixels",
+                     "registration_directions", "registration_inplane", "registration_iterations",
+                     "registration_points", "registration_refine", "registration_model_points"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and v >= (0 if name == "mask_margin_px" else 1)):
+                raise ValueError(f"DepthTrackerParams.{name} must be a positive integer, got {v!r}")
+        for name in ("depth_margin_m", "gate_start_m", "gate_end_m", "robust_scale_m", "inlier_distance_m",
+                     "occlusion_tolerance_m", "min_depth_m", "max_depth_m", "registration_gate_start_m"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"DepthTrackerParams.{name} must be positive and finite, got {v}")
+        for name in ("min_evidence_share", "lost_fitness", "min_facing_cos"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"DepthTrackerParams.{name} must be within [0, 1], got {v}")
+        if self.max_depth_m <= self.min_depth_m:
+            raise ValueError(f"DepthTrackerParams.max_depth_m ({self.max_depth_m}) must exceed min_depth_m "
+                             f"({self.min_depth_m})")
+        if not -32768 <= int(self.object_label) <= 32767:
+            raise ValueError(f"DepthTrackerParams.object_label must fit an int16 label image, got {self.object_label}")
+
+
+@dataclasses.dataclass
+class DepthTrackerState(BackboneState):
+    """What the depth tracker remembers (in the Context)."""
+
+    fitness: float = 0.0          # fitness of the last frame's best pose (also while lost)
+    matched_points: int = 0       # model points matched by depth points
+    expected_points: int = 0      # model points expected visible
+    scene_points: int = 0         # depth points segmented for ICP
+    source: str = ""              # "track", "reseed", "initial_pose", "last_pose", "mask" or ""
+
+
+@dataclasses.dataclass
+class _Fit:
+    R: np.ndarray        # R_CO
+    t: np.ndarray        # p_CO
+    fitness: float
+    matched: int
+    expected: int
+    scene_points: int
+    source: str
+
+
+# --- geometry helpers (vectorized numpy) ----------------------------------------------------------
+
+def fibonacci_sphere(n: int) -> np.ndarray:
+    """``n`` unit vectors spread evenly over the sphere (golden-angle spiral), (n, 3)."""
+    i = np.arange(n) + 0.5
+    polar = np.arccos(1.0 - 2.0 * i / n)
+    azimuth = np.pi * (1.0 + np.sqrt(5.0)) * i
+    return np.stack([np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar), np.cos(polar)], axis=1)
+
+
+def _frames_with_third_axis(v: np.ndarray) -> np.ndarray:
+    """Right-handed orthonormal frames (n, 3, 3) whose third column is the unit vector v (n, 3)."""
+    helper = np.where(np.abs(v[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    e1 = np.cross(helper, v)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(v, e1)
+    return np.stack([e1, e2, v], axis=2)
+
+
+def rotation_hypotheses(d_C: np.ndarray, n_directions: int, n_inplane: int) -> np.ndarray:
+    """Rotations R_CO (n_directions * n_inplane, 3, 3): each turns one Fibonacci direction of O towards
+    the camera (onto -d_C, d_C the viewing ray) and rolls it about the ray by one of n_inplane angles."""
+    d = np.asarray(d_C, dtype=float) / np.linalg.norm(d_C)
+    F = _frames_with_third_axis(fibonacci_sphere(n_directions))          # [e1 e2 v] in O
+    G0 = _frames_with_third_axis(-d[None])[0]                           # [a1 a2 -d] in C
+    angles = 2.0 * np.pi * np.arange(n_inplane) / n_inplane
+    c, s = np.cos(angles), np.sin(angles)
+    g1 = c[:, None] * G0[:, 0] + s[:, None] * G0[:, 1]
+    g2 = -s[:, None] * G0[:, 0] + c[:, None] * G0[:, 1]
+    G = np.stack([g1, g2, np.broadcast_to(G0[:, 2], g1.shape)], axis=2)  # (n_inplane, 3, 3)
+    R = np.einsum("aij,dkj->daik", G, F)                                # G F^T
+    return R.reshape(-1, 3, 3)
+
+
+def backproject(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame points (n, 3) of pixels (u, v) (column, row) with depth z."""
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    return np.stack([x, y, z], axis=1)
+
+
+def _even_subsample(n: int, k: int) -> np.ndarray:
+    return np.arange(n) if n <= k else np.linspace(0, n - 1, k).round().astype(np.intp)
+
+
+def _disk(radius: int) -> np.ndarray:
+    r = np.arange(-radius, radius + 1)
+    return (r[:, None] ** 2 + r[None, :] ** 2) <= radius * radius + 1e-9
+
+
+class DepthTracker(BackboneBase):
+    """Model-based depth tracker (see the module docstring). Inputs: ``depth_image`` (required),
+    ``X_WC``, ``initial_pose``, ``reseed_pose``, ``object_mask`` (``ImageLabel16I``, non-zero = object),
+    and ``label_image`` with ``use_label_image``; ``color_image`` is declared and never read.
+    Outputs ``X_WO``, ``status`` (label "depth_tracker", synthetic False)."""
+
+    def __init__(self, object_model, camera_info: CameraInfo, period_s: float = 1.0 / 30.0,
+                 params: Optional[DepthTrackerParams] = None, offset_s: float = 0.0):
+        params = copy.deepcopy(params) if params is not None else DepthTrackerParams()
+        params.validate()
+        self.params = params
+        p_O = np.asarray(getattr(object_model, "points_O", None), dtype=float)
+        n_O = np.asarray(getattr(object_model, "normals_O", None), dtype=float)
+        if p_O.ndim != 2 or p_O.shape[1] != 3 or len(p_O) < 10 or n_O.shape != p_O.shape:
+            raise ValueError("DepthTracker needs an object model with points_O and normals_O, two N x 3 arrays "
+                             f"(N >= 10), got shapes {p_O.shape} and {n_O.shape}")
+        if not (np.isfinite(p_O).all() and np.isfinite(n_O).all()):
+            raise ValueError("DepthTracker: the object model's points_O / normals_O must be finite")
+        self._p_O = p_O
+        self._n_O = n_O / np.maximum(np.linalg.norm(n_O, axis=1, keepdims=True), 1e-12)
+        self._center_O = 0.5 * (p_O.min(axis=0) + p_O.max(axis=0))
+        self._tree_O = cKDTree(p_O)
+        coarse = _even_subsample(len(p_O), params.registration_model_points)
+        self._p_O_coarse, self._n_O_coarse = p_O[coarse], self._n_O[coarse]
+        self._K = np.array(camera_info.intrinsic_matrix(), dtype=float)
+        self._size = (int(camera_info.width()), int(camera_info.height()))
+        super().__init__(period_s, DepthTrackerState(status=BackboneStatus(label=LABEL)),
+                         label_image=params.use_label_image, offset_s=offset_s)
+        self._mask_port = self.DeclareAbstractInputPort("object_mask", AbstractValue.Make(ImageLabel16I()))
+        self.set_name("depth_tracker")
+
+    # --- inputs ---------------------------------------------------------------------------------
+    def _check_size(self, name: str, image) -> None:
+        if (image.width(), image.height()) != self._size:
+            raise ValueError(f"DepthTracker: {name} is {image.width()}x{image.height()} (width x height), but "
+                             f"the camera_info given at construction expects {self._size[0]}x{self._size[1]}")
+
+    def read_depth(self, context) -> np.ndarray:
+        """The depth image (H, W) in metres, NaN where there is no measurement."""
+        port = self.inputs["depth_image"]
+        if not port.HasValue(context):
+            raise RuntimeError("DepthTracker: input 'depth_image' is not connected; the tracker needs depth")
+        image = port.Eval(context)
+        self._check_size("depth_image", image)
+        z = np.array(image.data[:, :, 0], dtype=np.float64)
+        p = self.params
+        z[~((z > p.min_depth_m) & (z < p.max_depth_m))] = np.nan  # also NaN, inf and 0
+        return z
+
+    def read_mask(self, context) -> Optional[np.ndarray]:
+        """The registration mask (H, W) bool, or None when no mask input is available."""
+        if self.params.use_label_image:
+            port, name = self.inputs["label_image"], "label_image"
+        else:
+            port, name = self._mask_port, "object_mask"
+        if not port.HasValue(context):
+            return None
+        image = port.Eval(context)
+        self._check_size(name, image)
+        data = image.data[:, :, 0]
+        return data == self.params.object_label if self.params.use_label_image else data != 0
+
+    # --- the algorithm (camera frame) -------------------------------------------------------------
+    def segment(self, z: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Depth points (n, 3) in C inside the dilated projection of the model at pose (R, t)."""
+        p, K = self.params, self._K
+        H, W = z.shape
+        pc = self._p_O @ R.T + t
+        pc = pc[pc[:, 2] > p.min_depth_m]
+        if len(pc) == 0:
+            return np.zeros((0, 3))
+        u = np.rint(K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]).astype(np.intp)
+        v = np.rint(K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]).astype(np.intp)
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        if not inside.any():
+            return np.zeros((0, 3))
+        u, v = u[inside], v[inside]
+        m = p.mask_margin_px
+        u0, u1 = max(u.min() - m, 0), min(u.max() + m + 1, W)
+        v0, v1 = max(v.min() - m, 0), min(v.max() + m + 1, H)
+        roi = np.zeros((v1 - v0, u1 - u0), dtype=bool)
+        roi[v - v0, u - u0] = True
+        if m > 0:
+            roi = binary_dilation(roi, structure=_disk(m))
+        zr = z[v0:v1, u0:u1]
+        with np.errstate(invalid="ignore"):
+            keep = roi & (zr > pc[:, 2].min() - p.depth_margin_m) & (zr < pc[:, 2].max() + p.depth_margin_m)
+        vv, uu = np.nonzero(keep)
+        return backproject(uu + u0, vv + v0, zr[vv, uu], K)
+
+    def mask_points(self, z: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        vv, uu = np.nonzero(mask & np.isfinite(z))
+        return backproject(uu, vv, z[vv, uu], self._K)
+
+    def icp(self, R: np.ndarray, t: np.ndarray, P: np.ndarray, gates: np.ndarray):
+        """Point-to-plane ICP of ``len(R)`` hypotheses at once: R (h, 3, 3), t (h, 3) poses X_CO, P (m, 3)
+        depth points in C, one Gauss-Newton step per gate. Returns the refined (R, t)."""
+        p = self.params
+        R, t = np.array(R, dtype=float), np.array(t, dtype=float)
+        h, m = len(R), len(P)
+        c = self._center_O
+        eye6 = np.eye(6)
+        for gate in gates:
+            q = np.einsum("hji,hmj->hmi", R, P[None] - t[:, None])          # R^T (p - t): points in O
+            d, idx = self._tree_O.query(q.reshape(-1, 3), distance_upper_bound=gate, workers=-1 if h > 1 else 1)
+            ok = np.isfinite(d).reshape(h, m)
+            idx = np.where(ok, idx.reshape(h, m), 0)
+            mp, n = self._p_O[idx], self._n_O[idx]
+            cam_O = -np.einsum("hji,hj->hi", R, t)                          # camera origin in O
+            ok &= np.einsum("hmi,hmi->hm", n, cam_O[:, None] - mp) > 0      # model point faces the camera
+            r = np.einsum("hmi,hmi->hm", n, q - mp)
+            w = ok / (1.0 + (r / p.robust_scale_m) ** 2)
+            J = np.concatenate([np.cross(q - c, n), n], axis=2)              # (h, m, 6)
+            A = np.einsum("hmi,hm,hmj->hij", J, w, J)
+            b = -np.einsum("hmi,hm->hi", J, w * r)
+            A += (1e-6 * np.trace(A, axis1=1, axis2=2)[:, None, None] / 6.0 + 1e-12) * eye6
+            x = np.linalg.solve(A, b[..., None])[..., 0]
+            x[ok.sum(axis=1) < 6] = 0.0
+            Rd = rotation_exp(x[:, :3])                                     # T q = Rd (q - c) + c + v
+            RdT = np.swapaxes(Rd, 1, 2)
+            t = t + np.einsum("hij,hj->hi", R, c - np.einsum("hij,hj->hi", RdT, c + x[:, 3:]))
+            R = R @ RdT
+            if np.abs(x).max() < 1e-7:
+                break
+        U, _, Vt = np.linalg.svd(R)  # keep rotations orthonormal
+        D = np.ones((h, 3))
+        D[:, 2] = np.linalg.det(U @ Vt)
+        return (U * D[:, None, :]) @ Vt, t
+
+    def fitness(self, R: np.ndarray, t: np.ndarray, z: np.ndarray, scene_tree: Optional[cKDTree],
+                coarse: bool = False):
+        """(fitness, matched, expected) arrays (h,) of poses R (h, 3, 3), t (h, 3) against depth z."""
+        p, K = self.params, self._K
+        P, N = (self._p_O_coarse, self._n_O_coarse) if coarse else (self._p_O, self._n_O)
+        H, W = z.shape
+        pc = np.einsum("hij,nj->hni", R, P) + t[:, None]
+        nc = np.einsum("hij,nj->hni", R, N)
+        zc = pc[..., 2]
+        # Facing the camera: the cosine between the normal and the ray back to the camera is at least
+        # min_facing_cos (grazing faces get too few depth pixels to be matched within inlier_distance_m).
+        cos = -np.einsum("hni,hni->hn", nc, pc) / np.maximum(np.linalg.norm(pc, axis=2), 1e-12)
+        front = (cos >= p.min_facing_cos) & (zc > p.min_depth_m)
+        zs = np.where(front, zc, 1.0)
+        u = np.rint(K[0, 0] * pc[..., 0] / zs + K[0, 2])
+        v = np.rint(K[1, 1] * pc[..., 1] / zs + K[1, 2])
+        cand = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        zm = np.full(cand.shape, np.nan)
+        zm[cand] = z[v[cand].astype(np.intp), u[cand].astype(np.intp)]
+        with np.errstate(invalid="ignore"):
+            occluded = zm < zc - p.occlusion_tolerance_m                     # NaN (no depth) never occludes
+        expected = cand & ~occluded
+        matched = np.zeros(cand.shape, dtype=bool)
+        if scene_tree is not None and expected.any():
+            d, _ = scene_tree.query(pc[expected], distance_upper_bound=p.inlier_distance_m,
+                                    workers=-1 if len(R) > 1 else 1)
+            matched[expected] = np.isfinite(d)
+        n_front, n_exp, n_match = cand.sum(1), expected.sum(1), matched.sum(1)
+        denom = np.maximum(np.maximum(n_exp, p.min_evidence_share * n_front), 1)
+        fit = np.where(n_front > 0, n_match / denom, 0.0)
+        return fit, n_match, n_exp
+
+    def _gates(self, start: float, n: int) -> np.ndarray:
+        end = min(self.params.gate_end_m, start)
+        return np.geomspace(start, end, n) if n > 1 else np.array([end])
+
+    def track(self, z: np.ndarray, X_CO: RigidTransform, source: str = "track") -> _Fit:
+        """One tracking step from X_CO (segment, ICP, fitness)."""
+        p = self.params
+        R = X_CO.rotation().matrix()[None]
+        t = X_CO.translation()[None]
+        P = self.segment(z, R[0], t[0])
+        return self._refine_and_score(z, R, t, P, source)
+
+    def _refine_and_score(self, z, R, t, P, source) -> _Fit:
+        p = self.params
+        if len(P) >= p.min_icp_points:
+            sub = P[_even_subsample(len(P), p.icp_points)]
+            R, t = self.icp(R, t, sub, self._gates(p.gate_start_m, p.icp_iterations))
+        tree = cKDTree(P) if len(P) else None
+        fit, matched, expected = self.fitness(R, t, z, tree)
+        return _Fit(R[0], t[0], float(fit[0]), int(matched[0]), int(expected[0]), len(P), source)
+
+    def register_from_mask(self, z: np.ndarray, mask: np.ndarray) -> Optional[_Fit]:
+        """Global registration from a mask: rotation hypotheses around the mask's 3-D centroid."""
+        p = self.params
+        P = self.mask_points(z, mask)
+        if len(P) < p.min_mask_pixels:
+            return None
+        centroid = P.mean(axis=0)
+        R = rotation_hypotheses(centroid, p.registration_directions, p.registration_inplane)
+        d = centroid / np.linalg.norm(centroid)
+        # Place each hypothesis so that the centroid of its camera-facing surface is the mask's centroid.
+        Rp = np.einsum("hij,nj->hni", R, self._p_O_coarse)
+        facing = np.einsum("hij,nj,i->hn", R, self._n_O_coarse, d) < 0
+        count = np.maximum(facing.sum(axis=1), 1)
+        t = centroid - np.einsum("hni,hn->hi", Rp, facing) / count[:, None]
+        sub = P[_even_subsample(len(P), p.registration_points)]
+        R, t = self.icp(R, t, sub, self._gates(p.registration_gate_start_m, p.registration_iterations))
+        tree = cKDTree(P)
+        fit, _, _ = self.fitness(R, t, z, tree, coarse=True)
+        best = np.argsort(-fit, kind="stable")[:p.registration_refine]
+        fits = [self._refine_and_score(z, R[i:i + 1], t[i:i + 1], P, "mask") for i in best]
+        return max(fits, key=lambda f: f.fitness)
+
+    # --- the frame update ---------------------------------------------------------------------------
+    def _state(self, mode: str, X_WO: RigidTransform, frame: int, fit: Optional[_Fit]) -> DepthTrackerState:
+        confidence = fit.fitness if (mode == "tracking" and fit is not None) else 0.0
+        extra = {} if fit is None else dict(fitness=fit.fitness, matched_points=fit.matched,
+                                            expected_points=fit.expected, scene_points=fit.scene_points,
+                                            source=fit.source)
+        return DepthTrackerState(X_WO=X_WO, status=BackboneStatus(mode, float(np.clip(confidence, 0, 1)), LABEL,
+                                                                  False, frame), **extra)
+
+    def frame_update(self, context, state: DepthTrackerState) -> DepthTrackerState:
+        p = self.params
+        z = self.read_depth(context)
+        X_WC = self.read_camera_pose(context)
+        X_CW = X_WC.inverse()
+        frame = state.status.frame + 1
+        mode = state.status.state
+
+        def world(fit: _Fit) -> RigidTransform:
+            return X_WC @ RigidTransform(RotationMatrix(fit.R), fit.t)
+
+        reseed = self.read_reseed(context)
+        if reseed is not None:
+            fit = self.track(z, X_CW @ reseed, "reseed")
+            if fit.fitness >= p.lost_fitness:
+                return self._state("tracking", world(fit), frame, fit)
+            return self._state("lost", copy.deepcopy(reseed), frame, fit)
+        if mode == "tracking":
+            fit = self.track(z, X_CW @ state.X_WO)
+            if fit.fitness >= p.lost_fitness:
+                return self._state("tracking", world(fit), frame, fit)
+            return self._state("lost", copy.deepcopy(state.X_WO), frame, fit)
+
+        # Not initialized or lost: (re-)registration.
+        candidates = []
+        if mode == "lost":
+            candidates.append(self.track(z, X_CW @ state.X_WO, "last_pose"))
+        initial = self.read_initial_pose(context)
+        if initial is not None:
+            candidates.append(self.track(z, X_CW @ initial, "initial_pose"))
+        mask = self.read_mask(context)
+        if mask is not None:
+            fit = self.register_from_mask(z, mask)
+            if fit is not None:
+                candidates.append(fit)
+        best = max(candidates, key=lambda f: f.fitness) if candidates else None
+        if best is not None and best.fitness >= p.lost_fitness:
+            return self._state("tracking", world(best), frame, best)
+        if mode == "lost":
+            return self._state("lost", copy.deepcopy(state.X_WO), frame, best)
+        if initial is not None:
+            return self._state("lost", copy.deepcopy(initial), frame, best)
+        return self._state("not_initialized", nan_pose(), frame, best)
