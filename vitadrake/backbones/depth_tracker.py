@@ -41,9 +41,11 @@ reappear where it was), (c) when a mask is available (the ``label_image`` pixels
 whose non-zero pixels are the object) with at least ``min_mask_pixels`` valid depth pixels: a global
 search of ``registration_directions`` (Fibonacci sphere) x ``registration_inplane`` rotations, each
 placed so that its camera-facing surface centroid is the mask's 3-D centroid, refined all at once by
-``registration_iterations`` vectorized ICP steps on ``registration_points`` mask points, scored by a
-coarse fitness; the best ``registration_refine`` are refined by the full tracking ICP on the mask
-points and scored by the full fitness. The best candidate wins if its fitness reaches
+``registration_iterations`` vectorized ICP steps on ``registration_points`` mask points, ranked by
+a coarse fitness times the *coverage* (share of mask points within ``inlier_distance_m`` of the
+model; fitness alone cannot tell a small face laid inside a larger observed one); the best
+``registration_refine`` are refined by the full tracking ICP on the mask points and ranked again by
+full fitness x coverage. The best candidate wins if its fitness reaches
 ``lost_fitness``. Otherwise: a lost tracker stays lost (frozen); before the first pose the output is
 the initial pose (status "lost", it is a pose the depth does not confirm) when one was given, else
 NaN with status "not_initialized".
@@ -386,8 +388,17 @@ class DepthTracker(BackboneBase):
         fit, matched, expected = self.fitness(R, t, z, tree)
         return _Fit(R[0], t[0], float(fit[0]), int(matched[0]), int(expected[0]), len(P), source)
 
+    def coverage(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Share of the depth points P (m, 3) within ``inlier_distance_m`` of the model at each pose (h,)."""
+        q = np.einsum("hji,hmj->hmi", R, P[None] - t[:, None])
+        d, _ = self._tree_O.query(q.reshape(-1, 3), distance_upper_bound=self.params.inlier_distance_m,
+                                  workers=-1 if len(R) > 1 else 1)
+        return np.isfinite(d).reshape(len(R), len(P)).mean(axis=1)
+
     def register_from_mask(self, z: np.ndarray, mask: np.ndarray) -> Optional[_Fit]:
-        """Global registration from a mask: rotation hypotheses around the mask's 3-D centroid."""
+        """Global registration from a mask: rotation hypotheses around the mask's 3-D centroid, ranked by
+        fitness x coverage (the share of mask points the model explains: fitness alone cannot tell a
+        small face laid inside a larger observed one)."""
         p = self.params
         P = self.mask_points(z, mask)
         if len(P) < p.min_mask_pixels:
@@ -404,9 +415,11 @@ class DepthTracker(BackboneBase):
         R, t = self.icp(R, t, sub, self._gates(p.registration_gate_start_m, p.registration_iterations))
         tree = cKDTree(P)
         fit, _, _ = self.fitness(R, t, z, tree, coarse=True)
-        best = np.argsort(-fit, kind="stable")[:p.registration_refine]
+        score = fit * self.coverage(R, t, sub)
+        best = np.argsort(-score, kind="stable")[:p.registration_refine]
         fits = [self._refine_and_score(z, R[i:i + 1], t[i:i + 1], P, "mask") for i in best]
-        return max(fits, key=lambda f: f.fitness)
+        scores = [f.fitness * self.coverage(f.R[None], f.t[None], P)[0] for f in fits]
+        return fits[int(np.argmax(scores))]
 
     # --- the frame update ---------------------------------------------------------------------------
     def _state(self, mode: str, X_WO: RigidTransform, frame: int, fit: Optional[_Fit]) -> DepthTrackerState:
