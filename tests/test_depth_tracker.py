@@ -250,3 +250,33 @@ def test_bad_params_and_model_are_rejected(box_stand_in):
         DepthTracker(box_stand_in, INFO, params=DepthTrackerParams(lost_fitness=1.5))
     with pytest.raises(ValueError, match="points_O and normals_O"):
         DepthTracker(types.SimpleNamespace(points_O=np.zeros((5, 3)), normals_O=np.zeros((5, 3))), INFO)
+
+
+def test_tracks_a_cylinder_up_to_its_axis_symmetry():
+    cylinder = trimesh.creation.cylinder(radius=0.03, height=0.09, sections=32)
+    points, faces = trimesh.sample.sample_surface_even(cylinder, 2048, seed=0)
+    model = types.SimpleNamespace(points_O=np.asarray(points), normals_O=cylinder.face_normals[faces])
+    tracker, ctx = make(model)
+    X = X_WO0
+    step(tracker, ctx, render([(X, cylinder)])[0], initial_pose=X)
+    for k in range(4):
+        X = moved(X, [0.002, -0.002, 0.001], np.deg2rad([1.0, -1.0, 0.5]))
+        s = step(tracker, ctx, render([(X, cylinder)])[0])
+        assert s.status.state == "tracking"
+        axis_est, axis_true = s.X_WO.rotation().matrix()[:, 2], X.rotation().matrix()[:, 2]
+        assert np.linalg.norm(s.X_WO.translation() - X.translation()) < 0.0015
+        assert np.arccos(min(1.0, abs(axis_est @ axis_true))) < np.deg2rad(1.0)
+
+
+def test_runs_on_its_periodic_event_in_a_simulator(box_stand_in):
+    from pydrake.systems.analysis import Simulator
+
+    tracker, ctx = make(box_stand_in)
+    tracker.GetInputPort("depth_image").FixValue(ctx, depth_image(render([(X_WO0, BOX)])[0]))
+    tracker.GetInputPort("initial_pose").FixValue(ctx, X_WO0)
+    simulator = Simulator(tracker, ctx)
+    simulator.AdvanceTo(1.5 / 30)  # events at t = 0 and 1/30
+    status = tracker.GetOutputPort("status").Eval(ctx)
+    assert status.state == "tracking" and status.frame == 2
+    dt, dr = pose_error(tracker.GetOutputPort("X_WO").Eval(ctx), X_WO0)
+    assert dt < 0.0005 and dr < np.deg2rad(0.2)
