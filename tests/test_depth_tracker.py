@@ -280,3 +280,17 @@ def test_runs_on_its_periodic_event_in_a_simulator(box_stand_in):
     assert status.state == "tracking" and status.frame == 2
     dt, dr = pose_error(tracker.GetOutputPort("X_WO").Eval(ctx), X_WO0)
     assert dt < 0.0005 and dr < np.deg2rad(0.2)
+
+
+def test_params_from_backbone_config():
+    from vitadrake.backbones.depth_tracker import params_from_backbone_config
+    from vitadrake.scenario import BackboneConfig
+
+    config = BackboneConfig(name="depth_tracker", parameters={"lost_fitness": 0.4, "icp_iterations": 10.0,
+                                                               "use_label_image": "true", "gate_end_m": "4e-3"})
+    p = params_from_backbone_config(config)
+    assert p.lost_fitness == 0.4 and p.icp_iterations == 10 and p.use_label_image is True and p.gate_end_m == 0.004
+    with pytest.raises(ValueError, match="backbone.parameters.nope"):
+        params_from_backbone_config(BackboneConfig(name="depth_tracker", parameters={"nope": 1.0}))
+    with pytest.raises(ValueError, match="expected an integer"):
+        params_from_backbone_config(BackboneConfig(name="depth_tracker", parameters={"icp_iterations": 2.5}))

@@ -373,7 +373,6 @@ class DepthTracker(BackboneBase):
 
     def track(self, z: np.ndarray, X_CO: RigidTransform, source: str = "track") -> _Fit:
         """One tracking step from X_CO (segment, ICP, fitness)."""
-        p = self.params
         R = X_CO.rotation().matrix()[None]
         t = X_CO.translation()[None]
         P = self.segment(z, R[0], t[0])
@@ -473,3 +472,31 @@ class DepthTracker(BackboneBase):
         if initial is not None:
             return self._state("lost", copy.deepcopy(initial), frame, best)
         return self._state("not_initialized", nan_pose(), frame, best)
+
+
+def params_from_backbone_config(config) -> DepthTrackerParams:
+    """DepthTrackerParams from a scenario's ``BackboneConfig`` (``backbone.parameters``): the names are the
+    fields of :class:`DepthTrackerParams` (numbers; ``use_label_image`` also as true/false). Unknown names
+    are an error naming the field, never ignored."""
+    fields = {f.name: f for f in dataclasses.fields(DepthTrackerParams)}
+    values = {}
+    for key, value in config.parameters.items():
+        where = f"scenario field 'backbone.parameters.{key}'"
+        if key not in fields:
+            raise ValueError(f"{where}: unknown to the depth tracker; known: {', '.join(fields)}")
+        kind = fields[key].type
+        if kind in (bool, "bool"):
+            text = str(value).strip().lower()
+            if text not in ("true", "false", "1", "0", "1.0", "0.0"):
+                raise ValueError(f"{where}: expected true or false, got {value!r}")
+            values[key] = text in ("true", "1", "1.0")
+            continue
+        number = config.number(key)
+        if kind in (int, "int"):
+            if number != int(number):
+                raise ValueError(f"{where}: expected an integer, got {value!r}")
+            number = int(number)
+        values[key] = number
+    params = DepthTrackerParams(**values)
+    params.validate()
+    return params
