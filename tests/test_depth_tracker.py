@@ -294,3 +294,19 @@ def test_params_from_backbone_config():
         params_from_backbone_config(BackboneConfig(name="depth_tracker", parameters={"nope": 1.0}))
     with pytest.raises(ValueError, match="expected an integer"):
         params_from_backbone_config(BackboneConfig(name="depth_tracker", parameters={"icp_iterations": 2.5}))
+
+
+def test_re_registers_from_the_mask_after_losing_track(box_stand_in):
+    tracker, ctx = make(box_stand_in)
+    depth, label = render([(X_WO0, BOX)])
+    step(tracker, ctx, depth, initial_pose=X_WO0)
+    gone = depth.copy()
+    gone[label == 1] = WALL_M
+    empty = label_image(np.zeros_like(label))
+    assert step(tracker, ctx, gone, object_mask=empty).status.state == "lost"
+    assert step(tracker, ctx, gone, object_mask=empty).status.state == "lost"  # an empty mask: nothing to register
+    X_new = RigidTransform(RollPitchYaw(-0.8, 0.3, 1.2), [0.02, 0.03, -0.01])  # it reappears elsewhere
+    depth_new, label_new = render([(X_new, BOX)])
+    s = step(tracker, ctx, depth_new, object_mask=label_image(label_new))
+    assert s.status.state == "tracking" and s.source == "mask"
+    assert add_s(s.X_WO, X_new, box_stand_in.points_O[::4]) < 0.003
