@@ -79,18 +79,8 @@ class RobotModel:
         self.arm_instances = []
         self.layouts: list[TaxelLayout] = []
         for k, spec in enumerate(self.specs):
-            prefix = spec.name or f"robot{k}"
-            hand = _add_model(parser, spec.hand.model_path(), f"{prefix}_hand")
-            hand_base = self.plant.GetFrameByName(spec.hand.base_frame, hand)
-            if spec.arm is not None:
-                arm = _add_model(parser, spec.arm.model_path(), f"{prefix}_arm")
-                self.plant.WeldFrames(self.plant.world_frame(), self.plant.GetFrameByName(spec.arm.base_frame, arm),
-                                      spec.X_WB)
-                self.plant.WeldFrames(self.plant.GetFrameByName(spec.arm.flange_frame, arm), hand_base, spec.X_FH)
-                self.arm_instances.append(arm)
-            else:
-                self.plant.WeldFrames(self.plant.world_frame(), hand_base, spec.X_WB)
-                self.arm_instances.append(None)
+            hand, arm = add_robot(parser, spec.hand, spec.arm, spec.X_WB, spec.X_FH, spec.name or f"robot{k}")
+            self.arm_instances.append(arm)
             self.hand_instances.append(hand)
             self.layouts.append(load_taxel_layout(spec.hand.taxels_path()))
         self.plant.Finalize()
@@ -235,6 +225,25 @@ class RobotModel:
     @property
     def num_points(self) -> int:
         return len(self._points_B)
+
+
+def add_robot(parser: Parser, hand: HandDescription, arm: "ArmDescription | None", X_WB: RigidTransform,
+              X_FH: RigidTransform, name: str):
+    """Add one hand (and its arm, if any) to ``parser``'s plant: instances ``<name>_hand`` and
+    ``<name>_arm``, the arm base welded to the world at ``X_WB`` and the hand base to the arm flange at
+    ``X_FH`` (without an arm the hand base is welded at ``X_WB``). Every plant of a scenario's robots
+    (RobotModel's, the simulator's) is built by this one function, so they agree on names and order.
+    Returns (hand instance, arm instance or None)."""
+    plant = parser.plant()
+    hand_instance = _add_model(parser, hand.model_path(), f"{name}_hand")
+    hand_base = plant.GetFrameByName(hand.base_frame, hand_instance)
+    if arm is None:
+        plant.WeldFrames(plant.world_frame(), hand_base, X_WB)
+        return hand_instance, None
+    arm_instance = _add_model(parser, arm.model_path(), f"{name}_arm")
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName(arm.base_frame, arm_instance), X_WB)
+    plant.WeldFrames(plant.GetFrameByName(arm.flange_frame, arm_instance), hand_base, X_FH)
+    return hand_instance, arm_instance
 
 
 def _add_model(parser: Parser, path: Path, instance_name: str):

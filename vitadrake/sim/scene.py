@@ -83,6 +83,7 @@ from pydrake.multibody.tree import (JointActuatorIndex, JointIndex, ModelInstanc
 from vitadrake.geometry.descriptions import (load_arm_description, load_hand_description,
                                              load_object_description)
 from vitadrake.geometry.mesh_io import drake_obj_path, load_mesh, write_obj_with_normals
+from vitadrake.geometry.robot_model import add_robot
 from vitadrake.paths import cache_dir
 from vitadrake.scenario import Scenario, resolve_path
 
@@ -354,17 +355,8 @@ def build_scene(scenario: Scenario, builder, table_top_z: float = 0.0,
     robots: List[SceneRobot] = []
     hand_specs = []
     for robot, hand, arm in robot_files:
-        hand_instance = _add_model(parser, hand.model_path(), f"{robot.name}_hand")
-        hand_base = plant.GetFrameByName(hand.base_frame, hand_instance)
-        arm_instance = None
-        if arm is not None:
-            arm_instance = _add_model(parser, arm.model_path(), f"{robot.name}_arm")
-            plant.WeldFrames(plant.world_frame(), plant.GetFrameByName(arm.base_frame, arm_instance),
-                             robot.X_WB.GetDeterministicValue())
-            plant.WeldFrames(plant.GetFrameByName(arm.flange_frame, arm_instance), hand_base,
-                             robot.X_FH.GetDeterministicValue())
-        else:
-            plant.WeldFrames(plant.world_frame(), hand_base, robot.X_WB.GetDeterministicValue())
+        hand_instance, arm_instance = add_robot(parser, hand, arm, robot.X_WB.GetDeterministicValue(),
+                                                robot.X_FH.GetDeterministicValue(), robot.name)
         robots.append(SceneRobot(robot.name, arm_instance, hand_instance))
         hand_specs.append((hand_instance, _coupled_joint_names(hand)))
         if arm_instance is not None:
@@ -494,13 +486,6 @@ def _add_object(plant: MultibodyPlant, data: _ObjectData, decomposition: Decompo
     return SceneObject(data.name, instance, body, data.mass, data.visual_path, pieces, data.X_WO)
 
 
-def _add_model(parser: Parser, path: Path, instance_name: str) -> ModelInstanceIndex:
-    # The same as RobotModel's, so that the two plants agree on names and order.
-    from vitadrake.geometry.robot_model import _add_model as add
-
-    return add(parser, path, instance_name)
-
-
 def _coupled_joint_names(hand) -> set:
     """Joints moved by a coupling: the descriptor's coupled joints and the URDF's ``<mimic>`` joints."""
     names = {c.joint for c in hand.coupled_joints}
@@ -530,15 +515,7 @@ def _robot_position_names(robot_files) -> List[str]:
     parser = Parser(plant)
     parser.SetAutoRenaming(True)
     for robot, hand, arm in robot_files:
-        hand_instance = _add_model(parser, hand.model_path(), f"{robot.name}_hand")
-        hand_base = plant.GetFrameByName(hand.base_frame, hand_instance)
-        if arm is not None:
-            arm_instance = _add_model(parser, arm.model_path(), f"{robot.name}_arm")
-            plant.WeldFrames(plant.world_frame(), plant.GetFrameByName(arm.base_frame, arm_instance),
-                             robot.X_WB.GetDeterministicValue())
-            plant.WeldFrames(plant.GetFrameByName(arm.flange_frame, arm_instance), hand_base,
-                             robot.X_FH.GetDeterministicValue())
-        else:
-            plant.WeldFrames(plant.world_frame(), hand_base, robot.X_WB.GetDeterministicValue())
+        add_robot(parser, hand, arm, robot.X_WB.GetDeterministicValue(), robot.X_FH.GetDeterministicValue(),
+                  robot.name)
     plant.Finalize()
     return list(plant.GetPositionNames(add_model_instance_prefix=True))
