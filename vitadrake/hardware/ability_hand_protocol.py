@@ -180,14 +180,19 @@ def counts_to_rad_s(counts: int) -> float:
     return math.radians(counts / VELOCITY_SCALE)
 
 
-def _six(values, name: str) -> list:
+def _exactly(values, count: int, name: str, what: str = "values") -> list:
+    """``values`` as a list of exactly ``count`` items, or ValueError naming ``name``."""
     try:
         values = list(values)
     except TypeError:
-        raise ValueError(f"{name}: expected {NUM_JOINTS} values, got {values!r}") from None
-    if len(values) != NUM_JOINTS:
-        raise ValueError(f"{name}: expected {NUM_JOINTS} values, got {len(values)}")
+        raise ValueError(f"{name}: expected {count} {what}, got {values!r}") from None
+    if len(values) != count:
+        raise ValueError(f"{name}: expected {count} {what}, got {len(values)}")
     return values
+
+
+def _six(values, name: str) -> list:
+    return _exactly(values, NUM_JOINTS, name)
 
 
 def _raw_int16(v, name: str) -> int:
@@ -206,12 +211,7 @@ def _raw_int16(v, name: str) -> int:
 def pack_fsr(values: Sequence[int]) -> bytes:
     """30 unsigned 12-bit values -> 45 bytes, two values per three bytes
     (``b0 = v0 & 0xFF; b1 = (v0 >> 8) | ((v1 & 0xF) << 4); b2 = v1 >> 4``)."""
-    try:
-        values = list(values)
-    except TypeError:
-        raise ValueError(f"values: expected {NUM_FSR} FSR values, got {values!r}") from None
-    if len(values) != NUM_FSR:
-        raise ValueError(f"values: expected {NUM_FSR} FSR values, got {len(values)}")
+    values = _exactly(values, NUM_FSR, "values", "FSR values")
     for i, v in enumerate(values):
         if isinstance(v, bool) or int(v) != v or not 0 <= v <= FSR_MAX:
             raise ValueError(f"values[{i}]: FSR value must be an integer in 0..{FSR_MAX}, got {v!r}")
