@@ -46,8 +46,7 @@ def main() -> None:
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
     est_context = estimator.GetMyContextFromRoot(context)
-    estimator.GetInputPort("taxel_values").FixValue(est_context, case.taxel_values)
-    estimator.GetInputPort("robot_positions").FixValue(est_context, np.zeros(robot.num_positions()))
+    estimator.fix_robot_inputs(est_context, case.taxel_values)
 
     simulator = Simulator(diagram, context)
     print(f"{'frame':>5} {'visual mm':>10} {'refined mm':>11}  feasibility of the visual pose")

@@ -32,9 +32,7 @@ def run(mug_model, robot, case, poses, params=EstimatorParams(period_s=PERIOD), 
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
     est_context = estimator.GetMyContextFromRoot(context)
-    estimator.GetInputPort("taxel_values").FixValue(est_context, case.taxel_values if taxel_values is None
-                                                    else taxel_values)
-    estimator.GetInputPort("robot_positions").FixValue(est_context, np.zeros(robot.num_positions()))
+    estimator.fix_robot_inputs(est_context, case.taxel_values if taxel_values is None else taxel_values)
     simulator = Simulator(diagram, context)
     results = []
     for k in range(len(poses)):

@@ -379,8 +379,7 @@ def test_in_a_diagram_with_the_estimator_reseeding_it(mug_model, tmp_path_factor
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
     est_context = estimator.GetMyContextFromRoot(context)
-    estimator.GetInputPort("taxel_values").FixValue(est_context, case.taxel_values)
-    estimator.GetInputPort("robot_positions").FixValue(est_context, np.zeros(robot.num_positions()))
+    estimator.fix_robot_inputs(est_context, case.taxel_values)
     simulator = Simulator(diagram, context)
     bb_context = backbone.GetMyContextFromRoot(context)
     poses, results = [], []

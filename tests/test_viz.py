@@ -49,8 +49,7 @@ def recorded(mug_model, meshcat, tmp_path_factory):
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
     est_context = estimator.GetMyContextFromRoot(context)
-    estimator.GetInputPort("taxel_values").FixValue(est_context, case.taxel_values)
-    estimator.GetInputPort("robot_positions").FixValue(est_context, np.zeros(0))
+    estimator.fix_robot_inputs(est_context, case.taxel_values)
     meshcat.StartRecording(frames_per_second=1.0 / PERIOD)
     simulator = Simulator(diagram, context)
     verdicts = []

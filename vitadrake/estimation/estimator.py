@@ -79,3 +79,12 @@ class VitaZeroEstimator(Diagram):
         self.object_model = object_model
         self.robot_model = robot_model
         self.params = params
+
+    def fix_robot_inputs(self, context, taxel_values, robot_positions=None) -> None:
+        """Hold the tactile and joint inputs constant in ``context`` (this Diagram's own context, e.g.
+        from ``GetMyContextFromRoot``): a rigid test robot, a replayed frame. Positions default to the
+        robot plant's default positions."""
+        if robot_positions is None:
+            robot_positions = self.robot_model.default_positions()
+        self.GetInputPort("taxel_values").FixValue(context, taxel_values)
+        self.GetInputPort("robot_positions").FixValue(context, robot_positions)
