@@ -10,7 +10,7 @@ from pydrake.systems.primitives import ConstantVectorSource
 
 from vitadrake.geometry import four_bar
 from vitadrake.hardware.ability_hand_driver import JOINT_ORDER, AbilityHandDriver, joint_positions_from_actuated
-from vitadrake.hardware.virtual_hand import VirtualAbilityHand
+from vitadrake.hardware.virtual.ability_hand import VirtualAbilityHand
 
 START = (0.2, 0.4, 0.6, 0.8, 0.3, -0.5)
 TARGET = [1.0, 1.0, 1.0, 1.0, 0.5, -0.2]

@@ -31,8 +31,8 @@ from vitadrake.hardware.config import validate_hardware
 from vitadrake.hardware.frame_sampler import position_map
 from vitadrake.hardware.run import build_hardware_station, run_session
 from vitadrake.hardware.serial_link import ReconnectingSerial
-from vitadrake.hardware.virtual_devices import VirtualDevices
-from vitadrake.hardware.virtual_hand import JOINT_LIMITS
+from vitadrake.hardware.virtual.ability_hand import JOINT_LIMITS
+from vitadrake.hardware.virtual.devices import VirtualDevices
 from vitadrake.paths import diagrams_dir
 from vitadrake.replay import SessionLog
 from vitadrake.scenario import load_scenario

@@ -14,7 +14,7 @@ import pytest
 
 from vitadrake.cli import main as cli_main
 from vitadrake.hardware.run import run_session
-from vitadrake.hardware.virtual_devices import VirtualDevices
+from vitadrake.hardware.virtual.devices import VirtualDevices
 from vitadrake.paths import diagrams_dir
 from vitadrake.replay.run import replay_session
 from vitadrake.scenario import load_scenario

@@ -23,7 +23,7 @@ from vitadrake.hardware.ur_rtde_receiver import (
     X_BT_from_pose_vector,
     probe_rtde,
 )
-from vitadrake.hardware.virtual_ur import (
+from vitadrake.hardware.virtual.ur import (
     SinusoidTrajectory,
     VirtualUrProcess,
     tcp_pose_vector,

@@ -10,7 +10,7 @@ import pytest
 import serial
 
 from vitadrake.hardware import ability_hand_protocol as ahp
-from vitadrake.hardware.virtual_hand import VirtualAbilityHand, default_fsr, main
+from vitadrake.hardware.virtual.ability_hand import VirtualAbilityHand, default_fsr, main
 
 
 def _open(hand):

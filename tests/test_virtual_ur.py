@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from vitadrake.hardware import rtde_protocol as rp
-from vitadrake.hardware.virtual_ur import (
+from vitadrake.hardware.virtual.ur import (
     TICK_S,
     SinusoidTrajectory,
     VirtualUrProcess,
@@ -250,7 +250,7 @@ def test_rtde_server_stops_and_restarts(ur):
 
 def test_main_prints_the_address_on_its_first_line():
     host = "127.0.0.5"
-    proc = subprocess.Popen([sys.executable, "-m", "vitadrake.hardware.virtual_ur", "--host", host],
+    proc = subprocess.Popen([sys.executable, "-m", "vitadrake.hardware.virtual.ur", "--host", host],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == host

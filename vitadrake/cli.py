@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         sub.add_parser(name, add_help=False, help=text)
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["virtual-hand"]:
-        from vitadrake.hardware.virtual_hand import main as virtual_hand_main
+        from vitadrake.hardware.virtual.ability_hand import main as virtual_hand_main
 
         return virtual_hand_main(argv[1:])
     if argv[:1] == ["evaluate"]:
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
 
         return replay_main(argv[1:])
     if argv[:1] == ["virtual-ur"]:
-        from vitadrake.hardware.virtual_ur import main as virtual_ur_main
+        from vitadrake.hardware.virtual.ur import main as virtual_ur_main
 
         return virtual_ur_main(argv[1:])
     args = parser.parse_args(argv)

@@ -23,7 +23,7 @@ objects, not strings.) Example::
 Arms and hands name the scenario robot (``robots[i].name``) they belong to. ``allow_motion`` is the one
 switch that lets the station build anything that can move a robot (the UR commanders, position commands
 to the hands); it is false unless the scenario says otherwise. ``virtual`` starts virtual devices
-(vitadrake.hardware.virtual_devices) in place of the real ones, driven by a simulation of the scenario's
+(vitadrake.hardware.virtual.devices) in place of the real ones, driven by a simulation of the scenario's
 own task, and points the station at them.
 """
 

@@ -10,7 +10,7 @@ The system reads frames from a *frame source*: any object with
 ``pip install 'vitadrake[realsense]'``): a live device by serial number, or a ``.bag`` (or ``.db3``, where the
 installed librealsense reads it) recording played back in real time (``enable_device_from_file``); depth is aligned to the color stream by ``rs.align``,
 so both images share the color camera's intrinsics, which go into the CameraInfo. The virtual devices
-supply another source (vitadrake.hardware.virtual_camera), and tests a fake one: the conversion
+supply another source (vitadrake.hardware.virtual.camera), and tests a fake one: the conversion
 below is the same whatever the source.
 
 Conversion (:func:`color_image_from_raw`, :func:`depth_image_from_z16`): ``rgb8`` (or ``bgr8``) pixels

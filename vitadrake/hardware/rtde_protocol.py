@@ -1,7 +1,7 @@
 """Universal Robots RTDE (Real-Time Data Exchange) codec: packet framing, the variable table, recipes.
 
 Pure Python (struct), no sockets and no Drake Systems; the virtual controller
-(:mod:`vitadrake.hardware.virtual_ur`) and the tests both speak through it.
+(:mod:`vitadrake.hardware.virtual.ur`) and the tests both speak through it.
 
 Protocol notes (UR's RTDE guide, protocol version 2, what ur_rtde 1.6 uses):
 

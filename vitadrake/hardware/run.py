@@ -18,7 +18,7 @@ is no ground truth; trajectory.npz; recording.html, the Meshcat recording of the
 devices' final status in metrics.json.
 
 With ``hardware.virtual: true`` (``diagrams/hardware_virtual.yaml``) the virtual devices
-(vitadrake.hardware.virtual_devices) are started first and the station runs against them, through the
+(vitadrake.hardware.virtual.devices) are started first and the station runs against them, through the
 same ur_rtde and pyserial code paths.
 
 Nothing here moves a robot unless the scenario sets ``hardware.allow_motion: true`` (see
@@ -150,7 +150,7 @@ def run_session(scenario, output_dir, duration_s: float | None = None, devices=N
     own_devices = devices is None and hw.virtual
     live = scenario
     if own_devices:
-        from vitadrake.hardware.virtual_devices import VirtualDevices
+        from vitadrake.hardware.virtual.devices import VirtualDevices
 
         print("starting the virtual devices (simulating the scenario's task first when it is not cached)",
               file=sys.stderr, flush=True)

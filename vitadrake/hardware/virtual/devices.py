@@ -8,12 +8,12 @@
 * one **virtual Ability Hand per hand** on a pseudo-terminal (:class:`ScriptedAbilityHand`, the UART
   protocol of ``VirtualAbilityHand``), opened by the real pyserial client through a stable symlink
   ``<workdir>/hand_<robot>`` that follows the hand across restarts (as ``/dev/serial/by-id`` does);
-* the **camera**: a :class:`~vitadrake.hardware.virtual_camera.RecordedFrameSource` for
+* the **camera**: a :class:`~vitadrake.hardware.virtual.camera.RecordedFrameSource` for
   RealSenseCamera, in the station's process (a RealSense has no network protocol to emulate).
 
-All of them play one simulated run of the scenario's own task (vitadrake.hardware.virtual_drive:
+All of them play one simulated run of the scenario's own task (vitadrake.hardware.virtual.drive:
 arm joints, hand joints, FSR values, camera frames), zero-order hold on a shared
-:class:`~vitadrake.hardware.virtual_drive.VirtualClock`; they hold the first sample until
+:class:`~vitadrake.hardware.virtual.drive.VirtualClock`; they hold the first sample until
 :meth:`VirtualDevices.start_clock` (called by the station once it is connected) and the last after the
 task ends. So the station sees a consistent scene: the camera shows the hand where the joint angles
 put it, touching where the FSRs fire.
@@ -42,16 +42,16 @@ from pydrake.math import RigidTransform
 
 from vitadrake.hardware import ability_hand_protocol as ahp
 from vitadrake.hardware.config import RealSenseConfig, validate_hardware
-from vitadrake.hardware.virtual_camera import RecordedFrameSource
-from vitadrake.hardware.virtual_drive import (
+from vitadrake.hardware.virtual.camera import RecordedFrameSource
+from vitadrake.hardware.virtual.drive import (
     DriveRecording,
     SampledArmTrajectory,
     VirtualClock,
     record_drive,
     sample_index,
 )
-from vitadrake.hardware.virtual_hand import JOINT_LIMITS, VirtualAbilityHand
-from vitadrake.hardware.virtual_ur import VirtualUrProcess
+from vitadrake.hardware.virtual.ability_hand import JOINT_LIMITS, VirtualAbilityHand
+from vitadrake.hardware.virtual.ur import VirtualUrProcess
 
 FAULT_KINDS = ("garbage", "truncated", "bad_checksum")
 

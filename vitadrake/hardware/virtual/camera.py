@@ -4,14 +4,14 @@ It stands in for a RealSense (or its ``.bag`` playback) in the virtual station: 
 simulated camera's, already in the camera's own formats (``rgb8`` color, ``z16`` depth in 1 mm units,
 depth aligned to color, the simulated camera's pinhole intrinsics), so RealSenseCamera's conversion
 runs exactly as on a device. Frame ``k`` (frame number ``k + 1``) is served from
-``frame_times[k]`` on the shared :class:`~vitadrake.hardware.virtual_drive.VirtualClock`, as a live
+``frame_times[k]`` on the shared :class:`~vitadrake.hardware.virtual.drive.VirtualClock`, as a live
 camera serves its newest frame; a poll that comes late skips frames, which the camera counts as dropped.
 """
 
 import numpy as np
 
 from vitadrake.hardware.realsense_camera import RawFrame, StreamInfo
-from vitadrake.hardware.virtual_drive import DriveRecording, VirtualClock, sample_index
+from vitadrake.hardware.virtual.drive import DriveRecording, VirtualClock, sample_index
 
 
 class RecordedFrameSource:

@@ -8,7 +8,7 @@ owns the standard ports of its address; several can run side by side on differen
 
 **It runs in its own process** (:class:`VirtualUrProcess`, a subprocess): ur_rtde's
 pybind constructors do not release the GIL, so a server thread inside the client's process would starve
-while the client's constructor waits for it.  ``python -m vitadrake.hardware.virtual_ur`` (``main``) runs
+while the client's constructor waits for it.  ``python -m vitadrake.hardware.virtual.ur`` (``main``) runs
 one in the foreground and prints its address on the first line.
 
 What is emulated:
@@ -827,7 +827,7 @@ def _serve_control(controller: VirtualUrController, stdin, stdout) -> None:
 
 class VirtualUrProcess:
     """A :class:`VirtualUrController` in a process of its own: a subprocess running
-    ``python -m vitadrake.hardware.virtual_ur --control`` (a subprocess rather than multiprocessing, so that
+    ``python -m vitadrake.hardware.virtual.ur --control`` (a subprocess rather than multiprocessing, so that
     the caller's script needs no ``if __name__ == "__main__"`` guard)::
 
         with VirtualUrProcess(host="127.0.0.1") as ur:
@@ -856,7 +856,7 @@ class VirtualUrProcess:
         trajectory = base64.b64encode(pickle.dumps(self.joint_trajectory)).decode("ascii")
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "vitadrake.hardware.virtual_ur", "--host", self.host,
+            [sys.executable, "-m", "vitadrake.hardware.virtual.ur", "--host", self.host,
              "--port-offset", str(self.port_offset), "--control", "--trajectory-pickle", trajectory],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         first = self._readline(self.start_timeout_s)
