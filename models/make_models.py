@@ -191,9 +191,12 @@ MATERIALS = {
 
 def f(x: float) -> str:
     x = float(x)
-    if abs(x) < 1e-15:  # rounding noise of the mass-property and frame computations
+    # Ten significant digits, and zero below 1e-10 (m, kg, kg m^2): the mass-property and frame
+    # computations leave rounding noise of ~1e-12 there that changes with the numpy and manifold3d build,
+    # and the files must not.
+    if abs(x) < 1e-10:
         return "0"
-    s = f"{x:.12g}"
+    s = f"{x:.10g}"
     return "0" if s in ("-0", "0", "-0.0") else s
 
 

@@ -10,9 +10,9 @@ Link masses: UR5e published values; inertias: uniform density over the collision
   <material name="silver"><color rgba="0.8 0.81 0.82 1"/></material>
   <link name="base_link">
     <inertial>
-      <origin xyz="0 0 0.0299999993294" rpy="0 0 0"/>
+      <origin xyz="0 0 0.02999999933" rpy="0 0 0"/>
       <mass value="4"/>
-      <inertia ixx="0.00680895915263" ixy="0" ixz="0" iyy="0.00680895915263" iyz="0" izz="0.0112179184125"/>
+      <inertia ixx="0.006808959153" ixy="0" ixz="0" iyy="0.006808959153" iyz="0" izz="0.01121791841"/>
     </inertial>
     <visual name="base">
       <origin xyz="0 0 0.03" rpy="0 0 0"/>
@@ -26,9 +26,9 @@ Link masses: UR5e published values; inertias: uniform density over the collision
   </link>
   <link name="shoulder_link">
     <inertial>
-      <origin xyz="0 -0.00883240690174 0.1425300966" rpy="0 0 0"/>
+      <origin xyz="0 -0.008832406902 0.1425300966" rpy="0 0 0"/>
       <mass value="3.761"/>
-      <inertia ixx="0.0126703455737" ixy="0" ixz="0" iyy="0.0104999027123" iyz="0.000663373855456" izz="0.0092718969124"/>
+      <inertia ixx="0.01267034557" ixy="0" ixz="0" iyy="0.01049990271" iyz="0.0006633738555" izz="0.009271896912"/>
     </inertial>
     <visual name="column">
       <origin xyz="0 0 0.11125" rpy="0 0 0"/>
@@ -36,7 +36,7 @@ Link masses: UR5e published values; inertias: uniform density over the collision
       <material name="blue"/>
     </visual>
     <visual name="shoulder_housing">
-      <origin xyz="0 -0.012 0.1625" rpy="1.57079632679 1.57079632679 0"/>
+      <origin xyz="0 -0.012 0.1625" rpy="1.570796327 1.570796327 0"/>
       <geometry><cylinder radius="0.06" length="0.144"/></geometry>
       <material name="blue"/>
     </visual>
@@ -45,15 +45,15 @@ Link masses: UR5e published values; inertias: uniform density over the collision
       <geometry><cylinder radius="0.06" length="0.1025"/></geometry>
     </collision>
     <collision name="shoulder_housing">
-      <origin xyz="0 -0.012 0.1625" rpy="1.57079632679 1.57079632679 0"/>
+      <origin xyz="0 -0.012 0.1625" rpy="1.570796327 1.570796327 0"/>
       <geometry><cylinder radius="0.06" length="0.144"/></geometry>
     </collision>
   </link>
   <link name="upper_arm_link">
     <inertial>
-      <origin xyz="-0.212500003071 0 0.13799999974" rpy="0 0 0"/>
+      <origin xyz="-0.2125000031 0 0.1379999997" rpy="0 0 0"/>
       <mass value="8.058"/>
-      <inertia ixx="0.0143072198375" ixy="0" ixz="0" iyy="0.222016141823" iyz="2.60729800496e-13" izz="0.221032204879"/>
+      <inertia ixx="0.01430721984" ixy="0" ixz="0" iyy="0.2220161418" iyz="0" izz="0.2210322049"/>
     </inertial>
     <visual name="shoulder_cap">
       <origin xyz="0 0 0.138" rpy="0 0 0"/>
@@ -61,7 +61,7 @@ Link masses: UR5e published values; inertias: uniform density over the collision
       <material name="blue"/>
     </visual>
     <visual name="tube">
-      <origin xyz="-0.2125 0 0.138" rpy="0 -1.57079632679 0"/>
+      <origin xyz="-0.2125 0 0.138" rpy="0 -1.570796327 0"/>
       <geometry><cylinder radius="0.054" length="0.425"/></geometry>
       <material name="silver"/>
     </visual>
@@ -75,7 +75,7 @@ Link masses: UR5e published values; inertias: uniform density over the collision
       <geometry><cylinder radius="0.06" length="0.12"/></geometry>
     </collision>
     <collision name="tube">
-      <origin xyz="-0.2125 0 0.138" rpy="0 -1.57079632679 0"/>
+      <origin xyz="-0.2125 0 0.138" rpy="0 -1.570796327 0"/>
       <geometry><cylinder radius="0.054" length="0.425"/></geometry>
     </collision>
     <collision name="elbow_cap">
@@ -85,9 +85,9 @@ Link masses: UR5e published values; inertias: uniform density over the collision
   </link>
   <link name="forearm_link">
     <inertial>
-      <origin xyz="-0.170953369128 -6.56537844923e-12 0.0109984265337" rpy="0 0 0"/>
+      <origin xyz="-0.1709533691 0 0.01099842653" rpy="0 0 0"/>
       <mass value="2.846"/>
-      <inertia ixx="0.00333205736009" ixy="-1.35934762107e-12" ixz="-0.0019453677962" iyy="0.0650598107058" iyz="-1.36836065351e-13" izz="0.0645332952668"/>
+      <inertia ixx="0.00333205736" ixy="0" ixz="-0.001945367796" iyy="0.06505981071" iyz="0" izz="0.06453329527"/>
     </inertial>
     <visual name="elbow_housing">
       <origin xyz="0 0 0.02" rpy="0 0 0"/>
@@ -95,7 +95,7 @@ Link masses: UR5e published values; inertias: uniform density over the collision
       <material name="blue"/>
     </visual>
     <visual name="tube">
-      <origin xyz="-0.1961 0 0.007" rpy="0 -1.57079632679 0"/>
+      <origin xyz="-0.1961 0 0.007" rpy="0 -1.570796327 0"/>
       <geometry><cylinder radius="0.04" length="0.3922"/></geometry>
       <material name="silver"/>
     </visual>
@@ -109,7 +109,7 @@ Link masses: UR5e published values; inertias: uniform density over the collision
       <geometry><cylinder radius="0.05" length="0.116"/></geometry>
     </collision>
     <collision name="tube">
-      <origin xyz="-0.1961 0 0.007" rpy="0 -1.57079632679 0"/>
+      <origin xyz="-0.1961 0 0.007" rpy="0 -1.570796327 0"/>
       <geometry><cylinder radius="0.04" length="0.3922"/></geometry>
     </collision>
     <collision name="wrist_1_base">
@@ -119,9 +119,9 @@ Link masses: UR5e published values; inertias: uniform density over the collision
   </link>
   <link name="wrist_1_link">
     <inertial>
-      <origin xyz="0 0 0.112649995834" rpy="0 0 0"/>
+      <origin xyz="0 0 0.1126499958" rpy="0 0 0"/>
       <mass value="1.37"/>
-      <inertia ixx="0.00265978245282" ixy="0" ixz="0" iyy="0.00265978245282" iyz="0" izz="0.00138316932895"/>
+      <inertia ixx="0.002659782453" ixy="0" ixz="0" iyy="0.002659782453" iyz="0" izz="0.001383169329"/>
     </inertial>
     <visual name="housing">
       <origin xyz="0 0 0.11265" rpy="0 0 0"/>
@@ -135,9 +135,9 @@ Link masses: UR5e published values; inertias: uniform density over the collision
   </link>
   <link name="wrist_2_link">
     <inertial>
-      <origin xyz="0 0 0.0948500037193" rpy="0 0 0"/>
+      <origin xyz="0 0 0.09485000372" rpy="0 0 0"/>
       <mass value="1.3"/>
-      <inertia ixx="0.00173309138853" ixy="0" ixz="0" iyy="0.00173309138853" iyz="0" izz="0.00131249644353"/>
+      <inertia ixx="0.001733091389" ixy="0" ixz="0" iyy="0.001733091389" iyz="0" izz="0.001312496444"/>
     </inertial>
     <visual name="housing">
       <origin xyz="0 0 0.09485" rpy="0 0 0"/>
@@ -151,9 +151,9 @@ Link masses: UR5e published values; inertias: uniform density over the collision
   </link>
   <link name="wrist_3_link">
     <inertial>
-      <origin xyz="0 0 0.0696111401613" rpy="0 0 0"/>
+      <origin xyz="0 0 0.06961114016" rpy="0 0 0"/>
       <mass value="0.365"/>
-      <inertia ixx="0.000250884369573" ixy="0" ixz="0" iyy="0.000250884369573" iyz="0" izz="0.00034571398323"/>
+      <inertia ixx="0.0002508843696" ixy="0" ixz="0" iyy="0.0002508843696" iyz="0" izz="0.0003457139832"/>
     </inertial>
     <visual name="housing">
       <origin xyz="0 0 0.0663" rpy="0 0 0"/>
@@ -180,42 +180,42 @@ Link masses: UR5e published values; inertias: uniform density over the collision
     <child link="shoulder_link"/>
     <origin xyz="0 0 0" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28318530718" upper="6.28318530718" effort="150" velocity="3.14159265359"/>
+    <limit lower="-6.283185307" upper="6.283185307" effort="150" velocity="3.141592654"/>
   </joint>
   <joint name="shoulder_lift_joint" type="revolute">
     <parent link="shoulder_link"/>
     <child link="upper_arm_link"/>
-    <origin xyz="0 0 0.1625" rpy="1.57079632679 0 0"/>
+    <origin xyz="0 0 0.1625" rpy="1.570796327 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28318530718" upper="6.28318530718" effort="150" velocity="3.14159265359"/>
+    <limit lower="-6.283185307" upper="6.283185307" effort="150" velocity="3.141592654"/>
   </joint>
   <joint name="elbow_joint" type="revolute">
     <parent link="upper_arm_link"/>
     <child link="forearm_link"/>
     <origin xyz="-0.425 0 0" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28318530718" upper="6.28318530718" effort="150" velocity="3.14159265359"/>
+    <limit lower="-6.283185307" upper="6.283185307" effort="150" velocity="3.141592654"/>
   </joint>
   <joint name="wrist_1_joint" type="revolute">
     <parent link="forearm_link"/>
     <child link="wrist_1_link"/>
     <origin xyz="-0.3922 0 0" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28318530718" upper="6.28318530718" effort="28" velocity="3.14159265359"/>
+    <limit lower="-6.283185307" upper="6.283185307" effort="28" velocity="3.141592654"/>
   </joint>
   <joint name="wrist_2_joint" type="revolute">
     <parent link="wrist_1_link"/>
     <child link="wrist_2_link"/>
-    <origin xyz="0 0 0.1333" rpy="1.57079632679 0 0"/>
+    <origin xyz="0 0 0.1333" rpy="1.570796327 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28318530718" upper="6.28318530718" effort="28" velocity="3.14159265359"/>
+    <limit lower="-6.283185307" upper="6.283185307" effort="28" velocity="3.141592654"/>
   </joint>
   <joint name="wrist_3_joint" type="revolute">
     <parent link="wrist_2_link"/>
     <child link="wrist_3_link"/>
-    <origin xyz="0 0 0.0997" rpy="-1.57079632679 0 0"/>
+    <origin xyz="0 0 0.0997" rpy="-1.570796327 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.28318530718" upper="6.28318530718" effort="28" velocity="3.14159265359"/>
+    <limit lower="-6.283185307" upper="6.283185307" effort="28" velocity="3.141592654"/>
   </joint>
   <!-- DH frame 6: the tool flange (ur_rtde's TCP with a zero TCP offset) -->
   <joint name="flange_joint" type="fixed">

@@ -13,22 +13,22 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
   <material name="silver"><color rgba="0.8 0.81 0.82 1"/></material>
   <link name="base">
     <inertial>
-      <origin xyz="0.000737237028277 -0.00660130036928 0.0519972229065" rpy="0 0 0"/>
+      <origin xyz="0.0007372370283 -0.006601300369 0.05199722291" rpy="0 0 0"/>
       <mass value="0.37511"/>
-      <inertia ixx="0.000363884872186" ixy="-9.22915806577e-07" ixz="5.65170745494e-06" iyy="0.000472132588352" iyz="4.44491911233e-05" izz="0.00021603160249"/>
+      <inertia ixx="0.0003638848722" ixy="-9.229158066e-07" ixz="5.651707455e-06" iyy="0.0004721325884" iyz="4.444919112e-05" izz="0.0002160316025"/>
     </inertial>
     <visual name="palm_heel">
-      <origin xyz="0.00075 -0.000413809799791 0.0117852136786" rpy="0.12 0 0"/>
+      <origin xyz="0.00075 -0.0004138097998 0.01178521368" rpy="0.12 0 0"/>
       <geometry><box size="0.0595 0.043 0.0205"/></geometry>
       <material name="dark"/>
     </visual>
     <visual name="palm_lower">
-      <origin xyz="0.00125 -0.00398402571102 0.0393057252717" rpy="0.12 0 0"/>
+      <origin xyz="0.00125 -0.003984025711 0.03930572527" rpy="0.12 0 0"/>
       <geometry><box size="0.0725 0.0415 0.035"/></geometry>
       <material name="dark"/>
     </visual>
     <visual name="palm_upper">
-      <origin xyz="0.001 -0.0110151111776 0.0767331729159" rpy="0.12 0 0"/>
+      <origin xyz="0.001 -0.01101511118 0.07673317292" rpy="0.12 0 0"/>
       <geometry><box size="0.078 0.0345 0.043"/></geometry>
       <material name="dark"/>
     </visual>
@@ -43,15 +43,15 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
       <material name="silver"/>
     </visual>
     <collision name="palm_heel">
-      <origin xyz="0.00075 -0.000413809799791 0.0117852136786" rpy="0.12 0 0"/>
+      <origin xyz="0.00075 -0.0004138097998 0.01178521368" rpy="0.12 0 0"/>
       <geometry><box size="0.0595 0.043 0.0205"/></geometry>
     </collision>
     <collision name="palm_lower">
-      <origin xyz="0.00125 -0.00398402571102 0.0393057252717" rpy="0.12 0 0"/>
+      <origin xyz="0.00125 -0.003984025711 0.03930572527" rpy="0.12 0 0"/>
       <geometry><box size="0.0725 0.0415 0.035"/></geometry>
     </collision>
     <collision name="palm_upper">
-      <origin xyz="0.001 -0.0110151111776 0.0767331729159" rpy="0.12 0 0"/>
+      <origin xyz="0.001 -0.01101511118 0.07673317292" rpy="0.12 0 0"/>
       <geometry><box size="0.078 0.0345 0.043"/></geometry>
     </collision>
     <collision name="knuckle_ridge">
@@ -61,9 +61,9 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
   </link>
   <link name="index_L1">
     <inertial>
-      <origin xyz="0.0185746054585 -0.000235627442932 0" rpy="0 0 0"/>
+      <origin xyz="0.01857460546 -0.0002356274429 0" rpy="0 0 0"/>
       <mass value="0.00636"/>
-      <inertia ixx="3.37834930439e-07" ixy="4.94565390206e-08" ixz="0" iyy="9.48599083926e-07" iyz="0" izz="1.05269662928e-06"/>
+      <inertia ixx="3.378349304e-07" ixy="4.945653902e-08" ixz="0" iyy="9.485990839e-07" iyz="0" izz="1.052696629e-06"/>
     </inertial>
     <visual name="knuckle">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -95,9 +95,9 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
   </link>
   <link name="index_L2">
     <inertial>
-      <origin xyz="0.0173596009451 -0.0113556664096 0" rpy="0 0 0"/>
+      <origin xyz="0.01735960095 -0.01135566641 0" rpy="0 0 0"/>
       <mass value="0.006"/>
-      <inertia ixx="4.45545534123e-07" ixy="4.71522367859e-07" ixz="0" iyy="1.06886119353e-06" iyz="0" izz="1.30704673478e-06"/>
+      <inertia ixx="4.455455341e-07" ixy="4.715223679e-07" ixz="0" iyy="1.068861194e-06" iyz="0" izz="1.307046735e-06"/>
     </inertial>
     <visual name="knuckle">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -105,17 +105,17 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
       <material name="grey"/>
     </visual>
     <visual name="proximal">
-      <origin xyz="0.00547388110225 -0.00502858088117 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.005473881102 -0.005028580881 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.014 0.014 0.0144"/></geometry>
       <material name="grey"/>
     </visual>
     <visual name="phalanx">
-      <origin xyz="0.0230189097121 -0.0148893349638 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.02301890971 -0.01488933496 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.026 0.0131 0.0144"/></geometry>
       <material name="grey"/>
     </visual>
     <visual name="tip">
-      <origin xyz="0.0349927026341 -0.0199517734139 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.03499270263 -0.01995177341 0" rpy="0 0 -0.4"/>
       <geometry><cylinder radius="0.00655" length="0.0144"/></geometry>
       <material name="pad"/>
     </visual>
@@ -124,23 +124,23 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
       <geometry><cylinder radius="0.0055" length="0.0144"/></geometry>
     </collision>
     <collision name="proximal">
-      <origin xyz="0.00547388110225 -0.00502858088117 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.005473881102 -0.005028580881 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.014 0.014 0.0144"/></geometry>
     </collision>
     <collision name="phalanx">
-      <origin xyz="0.0230189097121 -0.0148893349638 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.02301890971 -0.01488933496 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.026 0.0131 0.0144"/></geometry>
     </collision>
     <collision name="tip">
-      <origin xyz="0.0349927026341 -0.0199517734139 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.03499270263 -0.01995177341 0" rpy="0 0 -0.4"/>
       <geometry><cylinder radius="0.00655" length="0.0144"/></geometry>
     </collision>
   </link>
   <link name="middle_L1">
     <inertial>
-      <origin xyz="0.0185746054585 -0.000235627442932 0" rpy="0 0 0"/>
+      <origin xyz="0.01857460546 -0.0002356274429 0" rpy="0 0 0"/>
       <mass value="0.00636"/>
-      <inertia ixx="3.37834930439e-07" ixy="4.94565390206e-08" ixz="0" iyy="9.48599083926e-07" iyz="0" izz="1.05269662928e-06"/>
+      <inertia ixx="3.378349304e-07" ixy="4.945653902e-08" ixz="0" iyy="9.485990839e-07" iyz="0" izz="1.052696629e-06"/>
     </inertial>
     <visual name="knuckle">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -172,9 +172,9 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
   </link>
   <link name="middle_L2">
     <inertial>
-      <origin xyz="0.0173596009451 -0.0113556664096 0" rpy="0 0 0"/>
+      <origin xyz="0.01735960095 -0.01135566641 0" rpy="0 0 0"/>
       <mass value="0.006"/>
-      <inertia ixx="4.45545534123e-07" ixy="4.71522367859e-07" ixz="0" iyy="1.06886119353e-06" iyz="0" izz="1.30704673478e-06"/>
+      <inertia ixx="4.455455341e-07" ixy="4.715223679e-07" ixz="0" iyy="1.068861194e-06" iyz="0" izz="1.307046735e-06"/>
     </inertial>
     <visual name="knuckle">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -182,17 +182,17 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
       <material name="grey"/>
     </visual>
     <visual name="proximal">
-      <origin xyz="0.00547388110225 -0.00502858088117 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.005473881102 -0.005028580881 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.014 0.014 0.0144"/></geometry>
       <material name="grey"/>
     </visual>
     <visual name="phalanx">
-      <origin xyz="0.0230189097121 -0.0148893349638 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.02301890971 -0.01488933496 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.026 0.0131 0.0144"/></geometry>
       <material name="grey"/>
     </visual>
     <visual name="tip">
-      <origin xyz="0.0349927026341 -0.0199517734139 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.03499270263 -0.01995177341 0" rpy="0 0 -0.4"/>
       <geometry><cylinder radius="0.00655" length="0.0144"/></geometry>
       <material name="pad"/>
     </visual>
@@ -201,23 +201,23 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
       <geometry><cylinder radius="0.0055" length="0.0144"/></geometry>
     </collision>
     <collision name="proximal">
-      <origin xyz="0.00547388110225 -0.00502858088117 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.005473881102 -0.005028580881 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.014 0.014 0.0144"/></geometry>
     </collision>
     <collision name="phalanx">
-      <origin xyz="0.0230189097121 -0.0148893349638 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.02301890971 -0.01488933496 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.026 0.0131 0.0144"/></geometry>
     </collision>
     <collision name="tip">
-      <origin xyz="0.0349927026341 -0.0199517734139 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.03499270263 -0.01995177341 0" rpy="0 0 -0.4"/>
       <geometry><cylinder radius="0.00655" length="0.0144"/></geometry>
     </collision>
   </link>
   <link name="ring_L1">
     <inertial>
-      <origin xyz="0.0185746054585 -0.000235627442932 0" rpy="0 0 0"/>
+      <origin xyz="0.01857460546 -0.0002356274429 0" rpy="0 0 0"/>
       <mass value="0.00636"/>
-      <inertia ixx="3.37834930439e-07" ixy="4.94565390206e-08" ixz="0" iyy="9.48599083926e-07" iyz="0" izz="1.05269662928e-06"/>
+      <inertia ixx="3.378349304e-07" ixy="4.945653902e-08" ixz="0" iyy="9.485990839e-07" iyz="0" izz="1.052696629e-06"/>
     </inertial>
     <visual name="knuckle">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -249,9 +249,9 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
   </link>
   <link name="ring_L2">
     <inertial>
-      <origin xyz="0.0173596009451 -0.0113556664096 0" rpy="0 0 0"/>
+      <origin xyz="0.01735960095 -0.01135566641 0" rpy="0 0 0"/>
       <mass value="0.006"/>
-      <inertia ixx="4.45545534123e-07" ixy="4.71522367859e-07" ixz="0" iyy="1.06886119353e-06" iyz="0" izz="1.30704673478e-06"/>
+      <inertia ixx="4.455455341e-07" ixy="4.715223679e-07" ixz="0" iyy="1.068861194e-06" iyz="0" izz="1.307046735e-06"/>
     </inertial>
     <visual name="knuckle">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -259,17 +259,17 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
       <material name="grey"/>
     </visual>
     <visual name="proximal">
-      <origin xyz="0.00547388110225 -0.00502858088117 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.005473881102 -0.005028580881 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.014 0.014 0.0144"/></geometry>
       <material name="grey"/>
     </visual>
     <visual name="phalanx">
-      <origin xyz="0.0230189097121 -0.0148893349638 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.02301890971 -0.01488933496 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.026 0.0131 0.0144"/></geometry>
       <material name="grey"/>
     </visual>
     <visual name="tip">
-      <origin xyz="0.0349927026341 -0.0199517734139 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.03499270263 -0.01995177341 0" rpy="0 0 -0.4"/>
       <geometry><cylinder radius="0.00655" length="0.0144"/></geometry>
       <material name="pad"/>
     </visual>
@@ -278,23 +278,23 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
       <geometry><cylinder radius="0.0055" length="0.0144"/></geometry>
     </collision>
     <collision name="proximal">
-      <origin xyz="0.00547388110225 -0.00502858088117 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.005473881102 -0.005028580881 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.014 0.014 0.0144"/></geometry>
     </collision>
     <collision name="phalanx">
-      <origin xyz="0.0230189097121 -0.0148893349638 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.02301890971 -0.01488933496 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.026 0.0131 0.0144"/></geometry>
     </collision>
     <collision name="tip">
-      <origin xyz="0.0349927026341 -0.0199517734139 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.03499270263 -0.01995177341 0" rpy="0 0 -0.4"/>
       <geometry><cylinder radius="0.00655" length="0.0144"/></geometry>
     </collision>
   </link>
   <link name="pinky_L1">
     <inertial>
-      <origin xyz="0.0185746054585 -0.000235627442932 0" rpy="0 0 0"/>
+      <origin xyz="0.01857460546 -0.0002356274429 0" rpy="0 0 0"/>
       <mass value="0.00636"/>
-      <inertia ixx="3.37834930439e-07" ixy="4.94565390206e-08" ixz="0" iyy="9.48599083926e-07" iyz="0" izz="1.05269662928e-06"/>
+      <inertia ixx="3.378349304e-07" ixy="4.945653902e-08" ixz="0" iyy="9.485990839e-07" iyz="0" izz="1.052696629e-06"/>
     </inertial>
     <visual name="knuckle">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -326,9 +326,9 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
   </link>
   <link name="pinky_L2">
     <inertial>
-      <origin xyz="0.015010116277 -0.00978342169579 0" rpy="0 0 0"/>
+      <origin xyz="0.01501011628 -0.009783421696 0" rpy="0 0 0"/>
       <mass value="0.006"/>
-      <inertia ixx="3.63157989414e-07" ixy="3.5995493714e-07" ixz="0" iyy="8.55564310206e-07" iyz="0" izz="1.04448230151e-06"/>
+      <inertia ixx="3.631579894e-07" ixy="3.599549371e-07" ixz="0" iyy="8.555643102e-07" iyz="0" izz="1.044482302e-06"/>
     </inertial>
     <visual name="knuckle">
       <origin xyz="0 0 0" rpy="0 0 0"/>
@@ -336,17 +336,17 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
       <material name="grey"/>
     </visual>
     <visual name="proximal">
-      <origin xyz="0.00501335060525 -0.00483387171001 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.005013350605 -0.00483387171 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.013 0.014 0.0132"/></geometry>
       <material name="grey"/>
     </visual>
     <visual name="phalanx">
-      <origin xyz="0.0203175252383 -0.0129329296058 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.02031752524 -0.01293292961 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.0215 0.013 0.0132"/></geometry>
       <material name="grey"/>
     </visual>
     <visual name="tip">
-      <origin xyz="0.0302189309239 -0.0171191767857 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.03021893092 -0.01711917679 0" rpy="0 0 -0.4"/>
       <geometry><cylinder radius="0.0065" length="0.0132"/></geometry>
       <material name="pad"/>
     </visual>
@@ -355,56 +355,56 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
       <geometry><cylinder radius="0.0055" length="0.0132"/></geometry>
     </collision>
     <collision name="proximal">
-      <origin xyz="0.00501335060525 -0.00483387171001 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.005013350605 -0.00483387171 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.013 0.014 0.0132"/></geometry>
     </collision>
     <collision name="phalanx">
-      <origin xyz="0.0203175252383 -0.0129329296058 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.02031752524 -0.01293292961 0" rpy="0 0 -0.4"/>
       <geometry><box size="0.0215 0.013 0.0132"/></geometry>
     </collision>
     <collision name="tip">
-      <origin xyz="0.0302189309239 -0.0171191767857 0" rpy="0 0 -0.4"/>
+      <origin xyz="0.03021893092 -0.01711917679 0" rpy="0 0 -0.4"/>
       <geometry><cylinder radius="0.0065" length="0.0132"/></geometry>
     </collision>
   </link>
   <link name="thumb_L1">
     <inertial>
-      <origin xyz="0.0141905036796 -0.00194655966351 0.00514305787093" rpy="0 0 0"/>
+      <origin xyz="0.01419050368 -0.001946559664 0.005143057871" rpy="0 0 0"/>
       <mass value="0.002"/>
-      <inertia ixx="1.1859718123e-07" ixy="1.52263268212e-08" ixz="-6.94472688787e-08" iyy="2.67492202085e-07" iyz="1.02434725906e-08" izz="2.19074005453e-07"/>
+      <inertia ixx="1.185971812e-07" ixy="1.522632682e-08" ixz="-6.944726888e-08" iyy="2.674922021e-07" iyz="1.024347259e-08" izz="2.190740055e-07"/>
     </inertial>
     <visual name="rotator_base">
-      <origin xyz="0.00857703242945 -0.00075 0.00137732156892" rpy="0 -0.067 0"/>
+      <origin xyz="0.008577032429 -0.00075 0.001377321569" rpy="0 -0.067 0"/>
       <geometry><box size="0.0243 0.0127 0.0166"/></geometry>
       <material name="grey"/>
     </visual>
     <visual name="rotator_arm">
-      <origin xyz="0.0199115982571 -0.00305 0.00899726374236" rpy="0 -0.4244 0"/>
+      <origin xyz="0.01991159826 -0.00305 0.008997263742" rpy="0 -0.4244 0"/>
       <geometry><box size="0.0255 0.0143 0.0136"/></geometry>
       <material name="grey"/>
     </visual>
     <collision name="rotator_base">
-      <origin xyz="0.00857703242945 -0.00075 0.00137732156892" rpy="0 -0.067 0"/>
+      <origin xyz="0.008577032429 -0.00075 0.001377321569" rpy="0 -0.067 0"/>
       <geometry><box size="0.0243 0.0127 0.0166"/></geometry>
     </collision>
     <collision name="rotator_arm">
-      <origin xyz="0.0199115982571 -0.00305 0.00899726374236" rpy="0 -0.4244 0"/>
+      <origin xyz="0.01991159826 -0.00305 0.008997263742" rpy="0 -0.4244 0"/>
       <geometry><box size="0.0255 0.0143 0.0136"/></geometry>
     </collision>
   </link>
   <link name="thumb_L2">
     <inertial>
-      <origin xyz="0.0284156637464 0.0059255847493 0.00419999997332" rpy="0 0 0"/>
+      <origin xyz="0.02841566375 0.005925584749 0.004199999973" rpy="0 0 0"/>
       <mass value="0.06"/>
-      <inertia ixx="6.88094710076e-06" ixy="-6.80804507925e-06" ixz="0" iyy="2.34574981593e-05" iyz="0" izz="2.58951253624e-05"/>
+      <inertia ixx="6.880947101e-06" ixy="-6.808045079e-06" ixz="0" iyy="2.345749816e-05" iyz="0" izz="2.589512536e-05"/>
     </inertial>
     <visual name="phalanx">
-      <origin xyz="0.0284156637162 0.00592558482941 0.0042" rpy="-0.3438291 1.57079632679 0"/>
+      <origin xyz="0.02841566372 0.005925584829 0.0042" rpy="-0.3438291 1.570796327 0"/>
       <geometry><capsule radius="0.0125" length="0.0515"/></geometry>
       <material name="grey"/>
     </visual>
     <collision name="phalanx">
-      <origin xyz="0.0284156637162 0.00592558482941 0.0042" rpy="-0.3438291 1.57079632679 0"/>
+      <origin xyz="0.02841566372 0.005925584829 0.0042" rpy="-0.3438291 1.570796327 0"/>
       <geometry><capsule radius="0.0125" length="0.0515"/></geometry>
     </collision>
   </link>
@@ -413,7 +413,7 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
     <child link="index_L1"/>
     <origin xyz="-0.028 -0.009 0.096" rpy="1.672 -1.317 -1.79"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.74" effort="6" velocity="8.0677777442"/>
+    <limit lower="0" upper="1.74" effort="6" velocity="8.067777744"/>
     <dynamics damping="0.001"/>
   </joint>
   <!-- index_q2 is driven by index_q1 through a four-bar: the exact coupling is vitadrake.geometry.four_bar; the mimic is the linear stand-in -->
@@ -422,7 +422,7 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
     <child link="index_L2"/>
     <origin xyz="0.038472723 0.003257695 0" rpy="0 0 0.766"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.844" effort="6" velocity="8.0677777442"/>
+    <limit lower="0" upper="1.844" effort="6" velocity="8.067777744"/>
     <dynamics damping="0.001"/>
     <mimic joint="index_q1" multiplier="1.05851325"/>
   </joint>
@@ -431,7 +431,7 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
     <child link="middle_L1"/>
     <origin xyz="-0.008 -0.012 0.099" rpy="1.513 -1.322 -1.558"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.74" effort="6" velocity="8.0677777442"/>
+    <limit lower="0" upper="1.74" effort="6" velocity="8.067777744"/>
     <dynamics damping="0.001"/>
   </joint>
   <!-- middle_q2 is driven by middle_q1 through a four-bar: the exact coupling is vitadrake.geometry.four_bar; the mimic is the linear stand-in -->
@@ -440,7 +440,7 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
     <child link="middle_L2"/>
     <origin xyz="0.038472723 0.003257695 0" rpy="0 0 0.766"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.844" effort="6" velocity="8.0677777442"/>
+    <limit lower="0" upper="1.844" effort="6" velocity="8.067777744"/>
     <dynamics damping="0.001"/>
     <mimic joint="middle_q1" multiplier="1.05851325"/>
   </joint>
@@ -449,7 +449,7 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
     <child link="ring_L1"/>
     <origin xyz="0.012 -0.01 0.097" rpy="1.361 -1.315 -1.33"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.74" effort="6" velocity="8.0677777442"/>
+    <limit lower="0" upper="1.74" effort="6" velocity="8.067777744"/>
     <dynamics damping="0.001"/>
   </joint>
   <!-- ring_q2 is driven by ring_q1 through a four-bar: the exact coupling is vitadrake.geometry.four_bar; the mimic is the linear stand-in -->
@@ -458,7 +458,7 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
     <child link="ring_L2"/>
     <origin xyz="0.038472723 0.003257695 0" rpy="0 0 0.766"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.844" effort="6" velocity="8.0677777442"/>
+    <limit lower="0" upper="1.844" effort="6" velocity="8.067777744"/>
     <dynamics damping="0.001"/>
     <mimic joint="ring_q1" multiplier="1.05851325"/>
   </joint>
@@ -467,7 +467,7 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
     <child link="pinky_L1"/>
     <origin xyz="0.031 -0.007 0.091" rpy="1.41 -1.315 -1.313"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.74" effort="6" velocity="8.0677777442"/>
+    <limit lower="0" upper="1.74" effort="6" velocity="8.067777744"/>
     <dynamics damping="0.001"/>
   </joint>
   <!-- pinky_q2 is driven by pinky_q1 through a four-bar: the exact coupling is vitadrake.geometry.four_bar; the mimic is the linear stand-in -->
@@ -476,7 +476,7 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
     <child link="pinky_L2"/>
     <origin xyz="0.038472723 0.003257695 0" rpy="0 0 0.766"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.844" effort="6" velocity="8.0677777442"/>
+    <limit lower="0" upper="1.844" effort="6" velocity="8.067777744"/>
     <dynamics damping="0.001"/>
     <mimic joint="pinky_q1" multiplier="1.05851325"/>
   </joint>
@@ -486,16 +486,16 @@ manufacturer's linear stand-in; Drake honours it only in a discrete plant with S
     <child link="thumb_L1"/>
     <origin xyz="-0.0240476665 0.00378124745 0.03232964923" rpy="-0.01675973 -0.08689062 -2.95079797"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-1.74" upper="0" effort="1.2" velocity="40.338888721"/>
+    <limit lower="-1.74" upper="0" effort="1.2" velocity="40.33888872"/>
     <dynamics damping="0.001"/>
   </joint>
   <!-- thumb flexor -->
   <joint name="thumb_q2" type="revolute">
     <parent link="thumb_L1"/>
     <child link="thumb_L2"/>
-    <origin xyz="0.0278283501 0 0.0147507" rpy="1.83259571459 0 0"/>
+    <origin xyz="0.0278283501 0 0.0147507" rpy="1.832595715 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="0" upper="1.74" effort="6" velocity="8.0677777442"/>
+    <limit lower="0" upper="1.74" effort="6" velocity="8.067777744"/>
     <dynamics damping="0.001"/>
   </joint>
   <transmission name="index_q1_transmission">
