@@ -50,7 +50,7 @@ def make_box_mesh(extents=BOX_EXTENTS) -> trimesh.Trimesh:
 
 
 def make_mug_mesh() -> trimesh.Trimesh:
-    """A watertight mug of about 2.4k triangles (frame: cup axis z, bottom centre at the origin).
+    """A watertight mug (frame: cup axis z, bottom centre at the origin), checked by ``check_mug_shape``.
 
     1. The cup: a closed profile (outer wall, rim, inner wall, 4 mm bottom) revolved about z in 64
        sections; the walls are split into 15 mm rings so the boolean cuts below stay local.
@@ -78,9 +78,36 @@ def make_mug_mesh() -> trimesh.Trimesh:
     mug.merge_vertices(digits_vertex=7)
     mug.update_faces(mug.nondegenerate_faces(height=1e-9))
     mug.remove_unreferenced_vertices()
-    assert mug.is_watertight and mug.is_winding_consistent and mug.volume > 0, "mug generator broke"
-    assert len(mug.faces) >= 2000, len(mug.faces)
+    check_mug_shape(mug)
     return mug
+
+
+def mug_cup_volume() -> float:
+    """The volume of the mug's cup alone (walls and bottom, no handle), from its 64-gon profile."""
+    r, w, h = MUG_OUTER_RADIUS, MUG_WALL, MUG_HEIGHT
+    polygon = 32 / np.pi * np.sin(2 * np.pi / 64)  # area of a unit-circumradius 64-gon / pi
+    return np.pi * polygon * (r ** 2 * h - (r - w) ** 2 * (h - w))
+
+
+def check_mug_shape(mug: trimesh.Trimesh) -> None:
+    """What the tests rely on in the mug, whatever the boolean engine's version makes of it (its triangle
+    count is that engine's choice: manifold3d 4 merges the coplanar rings that 3.x kept): one closed,
+    outward-wound solid; the documented bounds; a volume between the cup's and the cup plus a whole torus;
+    a 4 mm wall on the side away from the handle; an open top over a 4 mm bottom."""
+    assert mug.is_watertight and mug.is_winding_consistent, "mug generator broke: not a closed, consistent surface"
+    assert len(mug.split(only_watertight=False)) == 1, "mug generator broke: more than one piece"
+    np.testing.assert_allclose(mug.bounds, [[-0.04, -0.04, 0.0], [0.075, 0.04, 0.09]], atol=1e-4)
+    torus = 2 * np.pi ** 2 * MUG_HANDLE_MAJOR * MUG_HANDLE_MINOR ** 2
+    assert mug_cup_volume() < mug.volume < mug_cup_volume() + torus, mug.volume
+    origins = np.array([[0.0, 0.0, h] for h in (0.02, 0.045, 0.07)])
+    for direction in ([-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]):
+        locs, idx, _ = mug.ray.intersects_location(origins, np.tile(direction, (len(origins), 1)),
+                                                   multiple_hits=True)
+        for k in range(len(origins)):
+            radii = np.sort(np.linalg.norm(locs[idx == k][:, :2], axis=1))
+            assert len(radii) == 2 and abs(radii[1] - radii[0] - MUG_WALL) < 2e-4, radii
+    locs, _, _ = mug.ray.intersects_location([[0, 0, 0.2]], [[0, 0, -1.0]], multiple_hits=True)
+    assert abs(locs[:, 2].max() - MUG_WALL) < 1e-4, locs
 
 
 @pytest.fixture(scope="session")

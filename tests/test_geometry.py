@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import trimesh
 from pydrake.common.eigen_geometry import AngleAxis
+from pydrake.geometry import CalcVolume, Mesh
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
-from conftest import BOX_EXTENTS, BOX_SDF_SPACING, BOX_VOXEL_SIZE
+from conftest import BOX_EXTENTS, BOX_SDF_SPACING, BOX_VOXEL_SIZE, check_mug_shape
 from vitadrake.geometry import pose
 from vitadrake.geometry.mesh_io import write_obj_with_normals
 from vitadrake.geometry.object_model import ObjectModel, load_object_model
@@ -31,9 +32,9 @@ def _near_surface_points(model, n, lo, hi, seed):
 # ------------------------------------------------------------------ signed distance: grid vs exact
 
 def test_mug_fixture_is_the_documented_mug(mug_model):
-    mesh = mug_model.mesh
-    assert mesh.is_watertight and len(mesh.faces) >= 2000
-    np.testing.assert_allclose(mesh.bounds, [[-0.04, -0.04, 0.0], [0.075, 0.04, 0.09]], atol=1e-4)
+    check_mug_shape(mug_model.mesh)  # as loaded back from the OBJ the model was built from
+    # Drake's volume of the file agrees with trimesh's: both read one closed surface
+    assert CalcVolume(Mesh(str(mug_model.obj_path))) == pytest.approx(mug_model.mesh.volume, rel=1e-6)
     # open top: the cup axis above the 4 mm bottom is outside the object (in the cavity), the bottom is solid
     phi, _ = mug_model.exact_signed_distance([[0, 0, 0.05], [0, 0, 0.002]])
     assert phi[0] > 0.03 and phi[1] < 0

@@ -491,10 +491,18 @@ def test_objects_that_should_be_non_convex_are(meshes):
         assert m.volume < 0.9 * m.convex_hull.volume, name
 
 
-def test_mug_has_a_4mm_wall_an_open_top_and_enough_triangles(meshes):
+def test_mug_has_a_4mm_wall_an_open_top_and_a_round_body(meshes):
     mug = meshes["mug"]
-    assert len(mug.faces) >= 2000
     bottom = mug.bounds[0][2]
+    # Round, not coarsely faceted (what its triangles are for, whatever their number): at 72 bearings away
+    # from the handle, the outer wall is within 0.2 mm of its 40 mm radius.
+    bearings = np.radians(np.arange(60.0, 300.0, 240.0 / 72))
+    outward = np.column_stack([np.cos(bearings), np.sin(bearings), np.zeros_like(bearings)])
+    origins = outward * 0.06 + [0.0, 0.0, bottom + 0.05]
+    locs, idx, _ = mug.ray.intersects_location(origins, -outward, multiple_hits=False)
+    assert len(idx) == len(bearings)
+    radii = np.linalg.norm(locs[:, :2], axis=1)
+    assert np.all(np.abs(radii - 0.04) < 2e-4), (radii.min(), radii.max())
     # horizontally from the axis, away from the handle (-x) and sideways: inner wall, then outer wall
     origins = np.array([[0.0, 0.0, bottom + h] for h in (0.03, 0.05, 0.07)])
     for direction in ([-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]):
@@ -520,8 +528,26 @@ def test_objects_load_into_drake_as_meshes():
 # ------------------------------------------------------------------------------------------ generator
 
 
+# The libraries whose output the generator's files depend on (booleans, mass properties, OBJ writing).
+GENERATOR_LIBRARIES = ("manifold3d", "trimesh", "numpy", "scipy")
+
+
+def _versions_unlike_the_lock():
+    """The generator's libraries installed at other versions than .ci/constraints.txt pins, as text."""
+    import re
+    from importlib.metadata import version
+
+    lock_file = Path(__file__).resolve().parents[1] / ".ci" / "constraints.txt"
+    lock = dict(re.findall(r"^([A-Za-z0-9_.\-]+)==(\S+)", lock_file.read_text(), re.M))
+    return [f"{name} {version(name)} (lock: {lock.get(name)})" for name in GENERATOR_LIBRARIES
+            if version(name) != lock.get(name)]
+
+
 def test_generated_files_are_up_to_date():
     pytest.importorskip("manifold3d", reason="models/make_models.py needs manifold3d (a generator-only dependency)")
+    unlike = _versions_unlike_the_lock()
+    if unlike:  # the committed files are what the lock's versions write; others may tessellate differently
+        pytest.skip("the models are generated under .ci/constraints.txt; installed: " + ", ".join(unlike))
     script = Path(__file__).resolve().parents[1] / "models" / "make_models.py"
     result = subprocess.run([sys.executable, str(script), "--check", "--out", str(MODELS)], capture_output=True,
                             text=True, timeout=120)
