@@ -9,6 +9,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
 from vitadrake.geometry import four_bar
+from vitadrake.hardware import ability_hand_protocol as ahp
 from vitadrake.hardware.ability_hand_driver import JOINT_ORDER, AbilityHandDriver, joint_positions_from_actuated
 from vitadrake.hardware.virtual.ability_hand import VirtualAbilityHand
 
@@ -27,7 +28,8 @@ def run(hand, allow_motion, seconds=0.3):
     simulator.AdvanceTo(seconds)
     context = driver.GetMyContextFromRoot(simulator.get_context())
     out = {name: driver.GetOutputPort(name).Eval(context) for name in ("actuated_positions", "joint_positions",
-                                                                        "fsr", "status")}
+                                                                        "actuated_currents", "fsr", "fsr_force",
+                                                                        "status")}
     driver.close()
     return out
 
@@ -37,8 +39,20 @@ def test_readings_arrive_unchanged_and_nothing_moves_by_default():
         out = run(hand, allow_motion=False)
         np.testing.assert_allclose(out["actuated_positions"], START, atol=math.radians(150) / 32767)
         np.testing.assert_array_equal(out["fsr"], hand.fsr_values())
+        # the maker's conversion of the same counts; 0 counts read 0 N
+        np.testing.assert_array_equal(out["fsr_force"], ahp.fsr_force_n(np.array(hand.fsr_values())))
+        assert out["fsr_force"][-2] == 0.0 and out["fsr_force"][-1] == pytest.approx(ahp.FSR_FORCE_MAX_N)
+        np.testing.assert_array_equal(out["actuated_currents"], 0.0)    # at rest
         np.testing.assert_allclose(hand.positions, START, atol=1e-9)   # read-only: the hand did not move
         assert out["status"].replies >= 10 and out["status"].bad_frames == 0
+        assert hand.refused_motion_commands == 0 and hand.ignored_commands == {}
+        assert (out["status"].hot_cold, out["status"].collision_replies) == (0, 0)
+
+
+def test_the_collision_byte_is_reported():
+    with VirtualAbilityHand(initial_positions=START, status=-7) as hand:
+        status = run(hand, allow_motion=False, seconds=0.1)["status"]
+    assert status.hot_cold == -7 and status.collision_replies == status.replies >= 3
 
 
 def test_motion_only_when_allowed():

@@ -1,8 +1,11 @@
-"""The Ability Hand UART codec: checksums, byte stuffing, FSR packing, commands, replies, streaming decoder."""
+"""The Ability Hand UART codec: checksums, byte stuffing, FSR packing, commands, replies, units, the FSR force
+conversion and the streaming decoder. (tests/test_ability_hand_maker_client.py checks the same codec against
+PSYONIC's own client.)"""
 
 import math
 import struct
 
+import numpy as np
 import pytest
 
 from vitadrake.hardware import ability_hand_protocol as ahp
@@ -15,9 +18,11 @@ FSR = tuple((100 + 137 * i) % 4096 for i in range(30))
 
 
 def test_hand_computed_checksum():
-    # read-only, variant 1, all zeros: 0x50 + 0xA0 = 0xF0 = 240; (-240) & 0xFF = 16 = 0x10
+    # read-only, variant 1, no data: 0x50 + 0xA0 = 0xF0 = 240; (-240) & 0xFF = 16 = 0x10
     payload = ahp.encode_command("read_only", None, 1)
-    assert payload == bytes([0x50, 0xA0] + [0] * 12 + [0x10])
+    assert payload == bytes([0x50, 0xA0, 0x10])
+    # the maker's connection probe, read-only variant 3: 0x50 + 0xA2 = 0xF2 -> 0x0E
+    assert ahp.encode_command("read_only", variant=3) == bytes([0x50, 0xA2, 0x0E])
     # position 10 deg on the index: round(10 * 32767 / 150) = 2184 = 0x0888; 0x50 + 0x10 + 0x88 + 0x08 = 0xF0
     payload = ahp.encode_command("position", [10, 0, 0, 0, 0, 0], 1, unit="deg")
     assert payload == bytes([0x50, 0x10, 0x88, 0x08] + [0] * 10 + [0x10])
@@ -88,26 +93,66 @@ def test_fsr_validation():
 # -- commands -------------------------------------------------------------------------------------------------
 
 
+COMMAND_VALUES = {"position": POSITIONS, "velocity": (1.0, -2.0, 0.5, 0.0, 3.0, -0.25),
+                  "torque": (0.1, -0.2, 0.5, 0.0, 1.0, -1.5), "duty": (10.0, -20.0, 100.0, -100.0, 0.0, 33.3)}
+HALF_COUNT = {"position": math.radians(0.5 / ahp.POSITION_SCALE), "velocity": math.radians(0.5 / ahp.VELOCITY_SCALE),
+              "torque": 0.5 / ahp.CURRENT_SCALE, "duty": 0.5 * 100 / ahp.DUTY_LIMIT}
+
+
 @pytest.mark.parametrize("variant", [1, 2, 3])
-@pytest.mark.parametrize("kind", ["position", "velocity", "torque", "voltage", "read_only"])
-def test_command_round_trip(kind, variant):
-    values = {"position": POSITIONS, "velocity": (1.0, -2.0, 0.5, 0.0, 3.0, -0.25),
-              "torque": (100, -200, 300, 0, 32767, -32768), "voltage": (1, 2, 3, 4, 5, -6),
-              "read_only": (0, 0, 0, 0, 0, 0)}[kind]
+@pytest.mark.parametrize("kind", ["position", "velocity", "torque", "duty"])
+def test_motion_command_round_trip(kind, variant):
+    values = COMMAND_VALUES[kind]
     payload = ahp.encode_command(kind, values, variant)
     assert len(payload) == 15 and payload[0] == 0x50
     assert payload[1] == ahp.COMMAND_KINDS[kind] + variant - 1
     assert ahp.checksum_ok(payload)
     cmd = ahp.decode_command(payload)
-    assert (cmd.kind, cmd.variant, cmd.header) == (kind, variant, payload[1])
-    if kind == "position":
-        tol = math.radians(0.5 / ahp.POSITION_SCALE)  # half a count
-        assert all(abs(a - b) <= tol for a, b in zip(cmd.values, values))
-    elif kind == "velocity":
-        tol = math.radians(0.5 / ahp.VELOCITY_SCALE)
-        assert all(abs(a - b) <= tol for a, b in zip(cmd.values, values))
-    else:
-        assert cmd.values == tuple(values)
+    assert (cmd.kind, cmd.variant, cmd.header, cmd.is_motion) == (kind, variant, payload[1], True)
+    assert cmd.values == pytest.approx(values, abs=HALF_COUNT[kind])
+
+
+@pytest.mark.parametrize("variant", [1, 2, 3])
+def test_read_only_command_carries_no_data(variant):
+    payload = ahp.encode_command("read_only", variant=variant)
+    assert payload == bytes([0x50, 0xA0 + variant - 1, ahp.checksum([0x50, 0xA0 + variant - 1])])
+    cmd = ahp.decode_command(payload)
+    assert (cmd.kind, cmd.variant, cmd.values, cmd.is_motion) == ("read_only", variant, (), False)
+    with pytest.raises(ValueError, match="read-only command carries no data"):
+        ahp.encode_command("read_only", [0] * 6, variant)
+    with pytest.raises(ValueError, match="read_only command .* is 3 bytes, got 15"):
+        ahp.decode_command(bytes([0x50, 0xA0] + [0] * 12 + [0x10]))   # the old 15-byte form
+
+
+def test_units_of_torque_and_duty():
+    # torque: A x 620.606079; duty: percent -100..100 onto -3546..3546
+    counts = struct.unpack("<6h", ahp.encode_command("torque", [1.0, -0.5, 0, 0, 0, 0.01])[2:14])
+    assert counts == (621, -310, 0, 0, 0, 6)
+    counts = struct.unpack("<6h", ahp.encode_command("duty", [100, -100, 50, 0, 1, -25])[2:14])
+    assert counts == (3546, -3546, 1773, 0, 35, -886)
+    with pytest.raises(ValueError, match=r"values\[2\].*-100\.\.100"):
+        ahp.encode_command("duty", [0, 0, 100.5, 0, 0, 0])
+    assert ahp.counts_to_amps(621) == pytest.approx(621 / 620.606079)
+
+
+def test_register_and_grip_messages():
+    read = ahp.encode_register_read(0x1234)
+    assert read == bytes([0x50, 0xDA, 0x34, 0x12, 0, 0, ahp.checksum([0x50, 0xDA, 0x34, 0x12])])
+    cmd = ahp.decode_command(read)
+    assert (cmd.kind, cmd.variant, cmd.values, cmd.is_motion) == ("register_read", None, (0x1234,), False)
+    write = ahp.encode_register_write(46, -7)
+    assert len(write) == 11 and write[2:10] == struct.pack("<ii", 46, -7) and ahp.checksum_ok(write)
+    assert ahp.decode_command(write).values == (46, -7)
+    grip = ahp.encode_grip(3, 0x80)
+    assert grip == bytes([0x50, 0x1D, 3, 0x80, ahp.checksum([0x50, 0x1D, 3, 0x80])])
+    cmd = ahp.decode_command(grip)
+    assert (cmd.kind, cmd.values, cmd.is_motion) == ("grip", (3, 0x80), True)
+    with pytest.raises(ValueError, match="register: expected an int32"):
+        ahp.encode_register_read(2**31)
+    with pytest.raises(ValueError, match="speed: expected a speed byte"):
+        ahp.encode_grip(1, 256)
+    with pytest.raises(ValueError, match="grip command .* is 5 bytes, got 4"):
+        ahp.decode_command(grip[:-2] + bytes([ahp.checksum(grip[:-2])]))
 
 
 def test_command_units_rad_and_deg_agree():
@@ -134,7 +179,9 @@ def test_command_validation():
     with pytest.raises(ValueError, match=r"values\[1\].*finite"):
         ahp.encode_command("position", [0, math.nan, 0, 0, 0, 0], 1)
     with pytest.raises(ValueError, match=r"values\[5\].*int16"):
-        ahp.encode_command("torque", [0, 0, 0, 0, 0, 40000], 1)
+        ahp.encode_command("torque", [0, 0, 0, 0, 0, 60.0], 1)   # 37236 counts
+    with pytest.raises(ValueError, match=r"values\[0\]: expected a number"):
+        ahp.encode_command("torque", ["a lot", 0, 0, 0, 0, 0], 1)
     with pytest.raises(ValueError, match="unit"):
         ahp.encode_command("position", POSITIONS, 1, unit="grad")
     with pytest.raises(ValueError, match="values"):
@@ -144,6 +191,8 @@ def test_command_validation():
         ahp.decode_command(good[:-1] + bytes([(good[-1] + 1) & 0xFF]))
     with pytest.raises(ValueError, match="15 bytes"):
         ahp.decode_command(good[:-2])
+    with pytest.raises(ValueError, match="address 0x51"):
+        ahp.decode_command(b"\x51" + good[1:])
     with pytest.raises(ValueError, match="header"):
         ahp.decode_command(good[:1] + b"\x13" + good[2:])
 
@@ -155,23 +204,23 @@ def test_command_validation():
 @pytest.mark.parametrize("base", [0x10, 0x20, 0x30, 0x40, 0xA0])
 def test_reply_round_trip(base, variant):
     header = base + variant - 1
-    currents = (10, -20, 30, -40, 50, -60)
+    currents = (0.1, -0.2, 0.3, -0.4, 0.5, -0.6)
     velocities = (0.5, -1.0, 2.0, 0.0, 0.25, -3.0)
     fsr = None if variant == 3 else FSR
-    payload = ahp.encode_reply(header, POSITIONS, currents=currents, velocities=velocities, fsr=fsr, status=0x5A)
+    payload = ahp.encode_reply(header, POSITIONS, currents=currents, velocities=velocities, fsr=fsr, status=-90)
     assert len(payload) == {1: 72, 2: 72, 3: 39}[variant]
     assert payload[0] == header and ahp.checksum_ok(payload)
+    assert payload[-2] == 0xA6   # -90 as a signed byte
     reply = ahp.decode_reply(payload)
-    assert (reply.header, reply.variant, reply.status) == (header, variant, 0x5A)
-    tol = math.radians(0.5 / ahp.POSITION_SCALE)
-    assert all(abs(a - b) <= tol for a, b in zip(reply.positions, POSITIONS))
-    vtol = math.radians(0.5 / ahp.VELOCITY_SCALE)
+    assert (reply.header, reply.variant, reply.status) == (header, variant, -90)
+    assert reply.positions == pytest.approx(POSITIONS, abs=math.radians(0.5 / ahp.POSITION_SCALE))
     if variant in (1, 3):
-        assert reply.currents == currents
+        assert reply.currents == pytest.approx(currents, abs=0.5 / ahp.CURRENT_SCALE)
     else:
         assert reply.currents is None
     if variant in (2, 3):
-        assert all(abs(a - b) <= vtol for a, b in zip(reply.velocities, velocities))
+        # a reply's velocity counts are four times finer than a command's
+        assert reply.velocities == pytest.approx(velocities, abs=math.radians(0.5 / ahp.REPLY_VELOCITY_SCALE))
     else:
         assert reply.velocities is None
     assert reply.fsr == fsr
@@ -181,12 +230,28 @@ def test_reply_round_trip(base, variant):
 
 
 def test_reply_layout_variant_1():
-    payload = ahp.encode_reply(0xA0, [math.radians(150 * 100 / 32767)] + [0] * 5, currents=[7, 0, 0, 0, 0, 0],
-                               fsr=[0x123, 0x456] + [0] * 28, status=0x02)
+    payload = ahp.encode_reply(0xA0, [math.radians(150 * 100 / 32767)] + [0] * 5,
+                               currents=[7 / ahp.CURRENT_SCALE, 0, 0, 0, 0, 0], fsr=[0x123, 0x456] + [0] * 28,
+                               status=0x02)
     assert payload[1:5] == struct.pack("<hh", 100, 7)
     assert payload[25:28] == bytes([0x23, 0x61, 0x45])
     assert payload[70] == 0x02
     assert payload[71] == (-sum(payload[:71])) & 0xFF
+
+
+def test_reply_layout_variant_3_interleaves_position_and_current_then_lists_velocities():
+    deg = [10.0, 20.0, 30.0, 40.0, 50.0, -60.0]
+    amps = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]
+    deg_s = [100.0, -200.0, 300.0, 0.0, 5.0, -700.0]
+    payload = ahp.encode_reply(0xA2, [math.radians(d) for d in deg], currents=amps,
+                               velocities=[math.radians(v) for v in deg_s], status=-1)
+    values = struct.unpack("<12h6hb", payload[1:38])
+    assert values[0:12:2] == tuple(round(d * 32767 / 150) for d in deg)
+    assert values[1:12:2] == tuple(round(a * 620.606079) for a in amps)
+    assert values[12:18] == tuple(round(v * 4 * 32767 / 3000) for v in deg_s)   # x (3000 / 32767) / 4 deg/s
+    assert values[18] == -1 and len(payload) == 39
+    with pytest.raises(ValueError, match=r"velocities\[0\].*int16"):
+        ahp.encode_reply(0xA2, [0] * 6, velocities=[math.radians(751)] + [0] * 5)   # beyond the reply's range
 
 
 def test_reply_validation():
@@ -200,8 +265,8 @@ def test_reply_validation():
         ahp.encode_reply(0xA2, [0, 3.0, 0, 0, 0, 0])
     with pytest.raises(ValueError, match="positions: expected 6"):
         ahp.encode_reply(0xA2, [0] * 7)
-    with pytest.raises(ValueError, match="status"):
-        ahp.encode_reply(0xA2, POSITIONS, status=256)
+    with pytest.raises(ValueError, match="status: expected the signed collision byte"):
+        ahp.encode_reply(0xA2, POSITIONS, status=128)
     good = ahp.encode_reply(0xA0, POSITIONS, fsr=FSR)
     with pytest.raises(ValueError, match="72 bytes"):
         ahp.decode_reply(good[:-1])
@@ -209,6 +274,27 @@ def test_reply_validation():
         ahp.decode_reply(good[:-1] + bytes([(good[-1] + 1) & 0xFF]))
     with pytest.raises(ValueError, match="header"):
         ahp.decode_reply(b"\x55" + good[1:])
+
+
+# -- FSR force ------------------------------------------------------------------------------------------------
+
+
+def test_fsr_force_is_the_makers_conversion_and_its_inverse_gives_the_counts_back():
+    # By hand: D = 150 -> V = 0.120849609; 33000 / V = 273066.7; 121591 / 283066.7 + 0.878894 = 1.30845 N
+    assert ahp.fsr_force_n(150) == pytest.approx(1.30845, abs=1e-5)
+    assert ahp.fsr_force_n(0) == 0.0
+    assert ahp.fsr_force_n(1) == pytest.approx(ahp.FSR_C2, abs=0.01)   # any reading is at least ~0.88 N
+    assert ahp.FSR_FORCE_MAX_N == pytest.approx(6.958, abs=1e-3)
+    counts = np.arange(1, 4096)
+    forces = ahp.fsr_force_n(counts)
+    assert np.all(np.diff(forces) > 0)                                   # monotone: invertible
+    np.testing.assert_allclose(ahp.fsr_counts_from_force(forces), counts, atol=1e-6)
+    assert ahp.fsr_counts_from_force(ahp.FSR_C2) == 0.0 and ahp.fsr_counts_from_force(0.3) == 0.0
+    assert ahp.fsr_counts_from_force(50.0) == 4095.0                    # saturates
+    with pytest.raises(ValueError, match="counts"):
+        ahp.fsr_force_n(-1)
+    with pytest.raises(ValueError, match="force_n"):
+        ahp.fsr_counts_from_force(math.nan)
 
 
 # -- streaming decoder ----------------------------------------------------------------------------------------
@@ -264,6 +350,14 @@ def test_decoder_length_must_match_the_headers_variant():
     dec = ahp.FrameDecoder("reply")
     assert dec.feed(ahp.frame(bytes(fake)) + ahp.frame(v1)) == [v1]
     assert dec.errors == {"bad_length": 1}
+
+
+def test_decoder_takes_commands_of_every_length():
+    commands = [ahp.encode_command("read_only", variant=3), ahp.encode_command("position", POSITIONS, 1),
+                ahp.encode_grip(1), ahp.encode_register_read(7), ahp.encode_register_write(7, 1)]
+    dec = ahp.FrameDecoder("command")
+    assert dec.feed(b"".join(ahp.frame(c) for c in commands)) == commands and dec.bad_frames == 0
+    assert dec.feed(ahp.frame(commands[1][:3])) == [] and dec.errors == {"bad_length": 1}
 
 
 def test_decoder_expect_modes():

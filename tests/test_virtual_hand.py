@@ -110,11 +110,51 @@ def test_position_command_with_allow_motion_moves_toward_the_target_at_bounded_s
         assert _wait_for(lambda: hand.positions == pytest.approx(target, abs=2e-3), 1.0)
         reply = ahp.decode_reply(_ask(ser, ahp.encode_command("read_only", None, 1)))
         assert reply.positions == pytest.approx(target, abs=2e-3)
-        # read-only commands with arbitrary values never move it
+        # read-only commands never move it
         before = hand.positions
-        _ask(ser, ahp.encode_command("read_only", [5000] * 6, 1))
+        _ask(ser, ahp.encode_command("read_only", None, 1))
         time.sleep(0.05)
         assert hand.positions == pytest.approx(before, abs=1e-9)
+
+
+def test_the_makers_connection_probe_is_answered_within_its_50_ms():
+    # PSYONIC's client writes [0x50, 0xA2, checksum], sleeps 50 ms and reads what is there.
+    with VirtualAbilityHand(initial_positions=(0.1, 0.2, 0.3, 0.4, 0.5, -0.6), status=-3) as hand, _open(hand) as ser:
+        ser.write(ahp.frame(bytes([0x50, 0xA2, 0x0E])))
+        time.sleep(0.05)
+        frames = ahp.FrameDecoder("reply").feed(ser.read(128))
+        assert len(frames) == 1 and len(frames[0]) == 39
+        reply = ahp.decode_reply(frames[0])
+        assert reply.variant == 3 and reply.status == -3 and reply.fsr is None
+        assert reply.positions == pytest.approx(hand.positions, abs=1e-4)
+        assert reply.currents == (0.0,) * 6 and reply.velocities == (0.0,) * 6
+
+
+def test_reply_currents_are_amperes_and_velocities_at_the_replys_resolution():
+    with VirtualAbilityHand(allow_motion=True, max_speed=2.0) as hand, _open(hand) as ser:
+        _ask(ser, ahp.encode_command("position", [1.5] * 5 + [-1.5], 3))
+        time.sleep(0.05)
+        reply = ahp.decode_reply(_ask(ser, ahp.encode_command("position", [1.5] * 5 + [-1.5], 3)))
+        # moving at the 2 rad/s limit: 0.1 A stand-in current, and the velocity read back in rad/s
+        assert reply.velocities[0] == pytest.approx(2.0, abs=0.05)
+        assert reply.currents[0] == pytest.approx(0.05 * reply.velocities[0], abs=2 / ahp.CURRENT_SCALE)
+        assert hand.positions[0] > 0
+
+
+def test_register_and_grip_messages_get_no_reply_and_a_grip_is_refused_without_allow_motion():
+    with VirtualAbilityHand() as hand, _open(hand) as ser:
+        for payload in (ahp.encode_register_read(4), ahp.encode_register_write(4, 1), ahp.encode_grip(2)):
+            assert _ask(ser, payload, timeout=0.1) is None
+        assert hand.ignored_commands == {"register_read": 1, "register_write": 1, "grip": 1}
+        assert hand.refused_motion_commands == 1 and hand.commands_received == 3 and hand.bad_frames == 0
+        assert _ask(ser, ahp.encode_command("torque", [0.5] * 6, 1)) is not None
+        assert _ask(ser, ahp.encode_command("duty", [50] * 6, 2)) is not None
+        assert hand.refused_motion_commands == 3 and hand.positions == (0.0,) * 6
+
+
+def test_status_must_be_a_signed_byte():
+    with pytest.raises(ValueError, match="status: .*-128..127"):
+        VirtualAbilityHand(status=200)
 
 
 def test_targets_are_clamped_to_the_joint_limits():
@@ -146,7 +186,7 @@ def test_garbage_is_counted_and_does_not_stop_the_hand():
         bad = bytearray(ahp.encode_command("read_only", None, 1))
         bad[-1] ^= 0xFF
         ser.write(b"\x7e\x01\x02\x03\x7e" + ahp.frame(bytes(bad)) + b"\x7e" + b"\x55" * 100 + b"\x7e")
-        ser.write(b"\x7e\x50\xa0\x00\x7e")  # truncated command
+        ser.write(b"\x7e\x50\x10\x00\x7e")  # truncated position command
         assert _wait_for(lambda: hand.bad_frames >= 4)
         assert hand.frame_errors == {"garbage": 1, "bad_checksum": 1, "overlong": 1, "bad_length": 1}
         reply = _ask(ser, ahp.encode_command("read_only", None, 3))
@@ -160,7 +200,7 @@ def test_main_prints_the_pty_path_first():
 
     def run():
         with redirect_stdout(out):
-            result["rc"] = main(["--duration", "0.5"])
+            result["rc"] = main(["--duration", "0.5", "--initial-positions", "0.1", "0.2", "0.3", "0.4", "0.5", "-0.6"])
 
     t = threading.Thread(target=run)
     t.start()
@@ -168,6 +208,7 @@ def test_main_prints_the_pty_path_first():
     path = out.getvalue().splitlines()[0]
     assert path.startswith("/dev/")
     with serial.Serial(path, ahp.BAUD_RATE, timeout=0.05) as ser:
-        assert _ask(ser, ahp.encode_command("read_only", None, 1)) is not None
+        reply = ahp.decode_reply(_ask(ser, ahp.encode_command("read_only", None, 1)))
+        assert reply.positions == pytest.approx((0.1, 0.2, 0.3, 0.4, 0.5, -0.6), abs=1e-4)
     t.join(3.0)
     assert result["rc"] == 0

@@ -1,9 +1,10 @@
 """AbilityHandDriver: a PSYONIC Ability Hand over its UART (pyserial) as a Drake LeafSystem.
 
 Every ``period_s`` (default 10 ms, well inside the hand's 300 ms API timeout) the driver sends one
-command and reads the reply: a read-only command (header 0xA1, reply variant 1) unless the driver was
-built with ``allow_motion=True``, in which case it sends the ``position_command`` input as a position
-command. Nothing moves the hand unless motion was allowed explicitly.
+command and reads the reply, both in reply variant 1 (positions, currents and FSR): a read-only command
+(header 0xA0, no data: ``[0x50, 0xA0, checksum]``) unless the driver was built with
+``allow_motion=True`` and its ``position_command`` input is connected, in which case it sends that
+input as a position command (header 0x10). Nothing moves the hand unless motion was allowed explicitly.
 
 The latest good reply is kept in the Context's state (abstract state, updated by a periodic
 unrestricted update), so outputs are what the hand last said:
@@ -12,8 +13,12 @@ unrestricted update), so outputs are what the hand last said:
 * ``joint_positions`` (10, rad) in the order of the Ability Hand models' joints, ``JOINT_ORDER``
   (index_q1, index_q2, ..., thumb_q1 (rotator), thumb_q2 (flexor)); each finger's distal q2 comes from
   the exact four-bar coupling (vitadrake.geometry.four_bar);
-* ``fsr`` (30 raw 12-bit values, FSR order);
-* ``status`` (HandStatus: replies received, bad frames and why, missed replies, time of the last reply).
+* ``actuated_currents`` (6, A) in the same order;
+* ``fsr`` (30 raw 12-bit counts, FSR order): what the estimator's taxel thresholds are stated in;
+* ``fsr_force`` (30, N): the same readings through PSYONIC's conversion
+  (vitadrake.hardware.ability_hand_protocol.fsr_force_n: 0 for 0 counts, else 0.88 .. 6.96 N);
+* ``status`` (HandStatus: replies received, bad frames and why, missed replies, time of the last reply,
+  the last signed collision byte and how many replies reported a collision).
 
 A bad frame or a missing reply is counted and reported, never raised: the outputs keep the last good
 reading. The serial port is an I/O resource held by the system (like a file), not state.
@@ -38,6 +43,7 @@ JOINT_ORDER = ("index_q1", "index_q2", "middle_q1", "middle_q2", "ring_q1", "rin
 class HandReading:
     valid: bool = False
     positions: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(ahp.NUM_JOINTS))
+    currents: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(ahp.NUM_JOINTS))
     fsr: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(ahp.NUM_FSR))
     host_time_s: float = float("nan")   # time.time() when the reply arrived
 
@@ -49,6 +55,8 @@ class HandStatus:
     bad_frames: int = 0
     frame_errors: dict = dataclasses.field(default_factory=dict)
     last_reply_host_time_s: float = float("nan")
+    hot_cold: int = 0              # the last reply's signed collision byte (0: none)
+    collision_replies: int = 0     # replies whose collision byte was not 0
 
 
 def joint_positions_from_actuated(actuated: np.ndarray) -> np.ndarray:
@@ -88,7 +96,13 @@ class AbilityHandDriver(LeafSystem):
         self.DeclareVectorOutputPort("joint_positions", len(JOINT_ORDER),
                                      lambda c, o: o.SetFromVector(joint_positions_from_actuated(self._reading(c).positions)),
                                      prerequisites_of_calc=state)
+        self.DeclareVectorOutputPort("actuated_currents", ahp.NUM_JOINTS,
+                                     lambda c, o: o.SetFromVector(self._reading(c).currents),
+                                     prerequisites_of_calc=state)
         self.DeclareVectorOutputPort("fsr", ahp.NUM_FSR, lambda c, o: o.SetFromVector(self._reading(c).fsr),
+                                     prerequisites_of_calc=state)
+        self.DeclareVectorOutputPort("fsr_force", ahp.NUM_FSR,
+                                     lambda c, o: o.SetFromVector(ahp.fsr_force_n(self._reading(c).fsr)),
                                      prerequisites_of_calc=state)
         self.DeclareAbstractOutputPort("status", lambda: AbstractValue.Make(HandStatus()),
                                        lambda c, o: o.set_value(c.get_abstract_state(self._status_index).get_value()),
@@ -104,7 +118,7 @@ class AbilityHandDriver(LeafSystem):
     def _request(self, context) -> bytes:
         if self._allow_motion and self._command.HasValue(context):
             return ahp.encode_command("position", self._command.Eval(context), variant=1)
-        return ahp.encode_command("read_only", None, variant=1)
+        return ahp.encode_command("read_only", variant=1)
 
     def _exchange(self, context, state):
         status = dataclasses.replace(context.get_abstract_state(self._status_index).get_value())
@@ -130,9 +144,11 @@ class AbilityHandDriver(LeafSystem):
         else:
             now = time.time()
             reading = HandReading(True, np.asarray(reply.positions, dtype=float),
-                                  np.asarray(reply.fsr, dtype=float), now)
+                                  np.asarray(reply.currents, dtype=float), np.asarray(reply.fsr, dtype=float), now)
             status.replies += 1
             status.last_reply_host_time_s = now
+            status.hot_cold = reply.status
+            status.collision_replies += reply.status != 0
         state.get_mutable_abstract_state(self._reading_index).set_value(reading)
         state.get_mutable_abstract_state(self._status_index).set_value(status)
 

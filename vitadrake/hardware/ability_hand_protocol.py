@@ -1,38 +1,47 @@
-"""PSYONIC Ability Hand UART codec (pure Python, no Drake Systems).
+"""PSYONIC Ability Hand UART codec (no Drake Systems), as the maker's own Python client speaks it.
 
-The wire format follows the "Hardware facts" of ``DESIGN.md``:
+The reference is PSYONIC's ``ability-hand`` package (0.2.2, module ``ah_wrapper``: ``ah_api.py`` builds
+messages, ``ah_parser.py`` reads replies, ``functions.py`` holds the constants); the "Hardware facts"
+of ``DESIGN.md`` summarise it. This module does not import that client: it writes files into the working
+directory and exits the process when no hand answers. The tests check both directions against it.
 
-* address ``0x50``, 460800 baud, byte stuffing on: each frame is sent as ``0x7E + stuffed(payload) + 0x7E``
-  where ``0x7E`` and ``0x7D`` inside the payload become ``0x7D, b ^ 0x20``;
-* command payload ``[addr, header, 6 x int16 LE, checksum]`` (15 bytes), the six values ordered
-  (index, middle, ring, pinky, thumb flexor, thumb rotator) -- :data:`JOINT_NAMES`;
-* checksum ``(-sum(bytes)) & 0xFF`` over all preceding bytes of the payload, so a valid payload sums to 0
-  modulo 256;
-* headers: position ``0x10-0x12``, velocity ``0x20-0x22``, torque ``0x30-0x32``, voltage ``0x40-0x42``,
-  read-only ``0xA0-0xA2``; the low nibble 0/1/2 picks reply variant 1/2/3;
-* replies have no address byte.  Variants 1 and 2 are 72 bytes: header + 6 x (int16 position, int16
-  current [variant 1] or velocity [variant 2]) + 45 bytes of FSR + 1 status byte + checksum.  Variant 3 is
-  39 bytes and has no FSR.
+Framing: address ``0x50``, 460800 baud, byte stuffing on: a frame is ``0x7E + stuffed(payload) + 0x7E``
+where ``0x7E`` and ``0x7D`` inside the payload become ``0x7D, b ^ 0x20``. Every payload ends with the
+checksum ``(-sum(bytes)) & 0xFF`` of the bytes before it, so a valid payload sums to 0 modulo 256.
 
-Units (the driver side works in SI, the wire in int16):
+Commands (host to hand), by header:
 
-* positions: **radians** at this API (``encode_command(..., unit="deg")`` accepts degrees for position and
-  velocity commands); on the wire ``int16 = deg * 32767 / 150`` (:data:`POSITION_SCALE`), rounded to
-  nearest;
-* velocities: rad/s at this API; on the wire ``int16 = deg/s * 32767 / 3000`` (:data:`VELOCITY_SCALE`,
-  a decision of this module: DESIGN.md does not give the velocity scale);
-* torque / voltage command values and reply currents: raw int16 counts, passed through unconverted
-  (DESIGN.md gives no scale for them);
-* FSR: 30 unsigned 12-bit counts, :func:`pack_fsr` / :func:`unpack_fsr`.
+* motion ``[addr, header, 6 x int16 LE, checksum]`` (15 bytes), the six values ordered (index, middle,
+  ring, pinky, thumb flexor, thumb rotator) -- :data:`JOINT_NAMES`: position ``0x10-0x12``, velocity
+  ``0x20-0x22``, torque ``0x30-0x32``, duty ``0x40-0x42``;
+* read-only (the client's "misc" messages) ``0xA0-0xA2``: ``[addr, header, checksum]``, no data;
+* the low nibble 0/1/2 of those headers picks reply variant 1/2/3 (the client's ``reply_mode`` 0/1/2);
+* register read ``[addr, 0xDA, int32 LE register, checksum]``, register write ``[addr, 0xDE, int32 LE
+  register, int32 LE value, checksum]``, grip ``[addr, 0x1D, grip, speed, checksum]``. The maker's
+  client reads no reply to these, and neither does this module define one.
 
-Decisions this module makes where DESIGN.md is silent (documented so that the driver and the virtual hand
-agree):
+Replies (hand to host, no address byte; the header echoes the command's, its low nibble the variant):
 
-* a reply's header byte echoes the header of the command that asked for it, so its low nibble names the
-  reply variant;
-* variant 3 is 39 bytes = header + 6 x (int16 position, int16 current, int16 velocity) + status + checksum
-  (1 + 36 + 1 + 1), i.e. it carries both currents and velocities and no FSR;
-* the status byte is passed through as an int (no bit meanings are assigned here).
+* variants 1 and 2, 72 bytes: header, 6 x (int16 position, int16 current [1] or velocity [2]), 45 bytes
+  of FSR, the status byte, checksum;
+* variant 3, 39 bytes: header, 6 x (int16 position, int16 current), 6 x int16 velocity, the status byte,
+  checksum (no FSR);
+* the status byte is signed: the hand's collision ("hot/cold") byte, 0 when nothing collided.
+
+Units, SI at this API and the maker's scales on the wire:
+
+* position: rad; ``int16 = deg * 32767 / 150`` (:data:`POSITION_SCALE`);
+* velocity: rad/s; a command's ``int16 = deg/s * 32767 / 3000`` (:data:`VELOCITY_SCALE`), while a reply's
+  counts are four times finer: ``deg/s = counts * (3000 / 32767) / 4`` (:data:`REPLY_VELOCITY_SCALE`);
+* current: A; ``int16 = A * 620.606079`` both ways (:data:`CURRENT_SCALE`: torque commands and reply
+  currents);
+* duty: percent, -100..100 mapped linearly to -3546..3546 (:data:`DUTY_LIMIT`);
+* FSR: 30 unsigned 12-bit counts (index 0-5, middle 6-11, ring 12-17, pinky 18-23, thumb 24-29);
+  :func:`fsr_force_n` is the maker's conversion of a count to newtons, :func:`fsr_counts_from_force` its
+  inverse (what the simulated taxels use, so that a threshold in counts is the same force everywhere).
+
+Where the maker's client truncates toward zero (``int()``) this module rounds to the nearest count, so
+an encoded value is within half a count of the request rather than within one.
 """
 
 from __future__ import annotations
@@ -42,6 +51,8 @@ import struct
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+
+import numpy as np
 
 ADDRESS = 0x50
 BAUD_RATE = 460800
@@ -56,14 +67,29 @@ NUM_FSR = 30
 FSR_MAX = 4095
 FSR_PACKED_BYTES = 45
 
-POSITION_SCALE = 32767.0 / 150.0   # int16 counts per degree
-VELOCITY_SCALE = 32767.0 / 3000.0  # int16 counts per degree per second (decision, see module doc)
+POSITION_SCALE = 32767.0 / 150.0         # int16 counts per degree
+VELOCITY_SCALE = 32767.0 / 3000.0        # command counts per degree per second
+REPLY_VELOCITY_SCALE = 4.0 * VELOCITY_SCALE  # reply counts per degree per second (ah_parser: x 1/4)
+CURRENT_SCALE = 620.606079               # counts per ampere (torque commands and reply currents)
+DUTY_LIMIT = 3546                        # counts at 100 % duty
 
-COMMAND_KINDS = {"position": 0x10, "velocity": 0x20, "torque": 0x30, "voltage": 0x40, "read_only": 0xA0}
+# The maker's FSR conversion (ah_parser._convert_fsr): F = C1 / (33000 / (D * 3.3 / 4096) + 10000) + C2.
+FSR_C1 = 121591.0
+FSR_C2 = 0.878894
+FSR_VOLTS_PER_COUNT = 3.3 / 4096.0
+
+MOTION_KINDS = {"position": 0x10, "velocity": 0x20, "torque": 0x30, "duty": 0x40}
+READ_ONLY = 0xA0
+REGISTER_READ = 0xDA
+REGISTER_WRITE = 0xDE
+GRIP = 0x1D
+COMMAND_KINDS = {**MOTION_KINDS, "read_only": READ_ONLY}   # the kinds that ask for a reply variant
 _KIND_BY_BASE = {base: kind for kind, base in COMMAND_KINDS.items()}
 VARIANTS = (1, 2, 3)
 
-COMMAND_LENGTH = 1 + 1 + 2 * NUM_JOINTS + 1              # 15
+MOTION_COMMAND_LENGTH = 1 + 1 + 2 * NUM_JOINTS + 1           # 15
+COMMAND_LENGTHS = {"position": 15, "velocity": 15, "torque": 15, "duty": 15, "read_only": 3,
+                   "register_read": 7, "register_write": 11, "grip": 5}
 REPLY_LENGTHS = {1: 72, 2: 72, 3: 39}
 MAX_PAYLOAD_LENGTH = max(REPLY_LENGTHS.values())
 
@@ -126,7 +152,7 @@ def frame(payload: bytes | bytearray) -> bytes:
 
 
 def header_for(kind: str, variant: int) -> int:
-    """The header byte of a command ``kind`` asking for reply ``variant`` (1, 2 or 3)."""
+    """The header byte of a command ``kind`` (motion or "read_only") asking for reply ``variant`` (1-3)."""
     if kind not in COMMAND_KINDS:
         raise ValueError(f"kind: unknown command kind {kind!r}; expected one of {sorted(COMMAND_KINDS)}")
     if isinstance(variant, bool) or variant not in VARIANTS:
@@ -135,7 +161,7 @@ def header_for(kind: str, variant: int) -> int:
 
 
 def parse_header(header: int) -> tuple[str, int]:
-    """``(kind, variant)`` of a header byte; ValueError for an unknown header."""
+    """``(kind, variant)`` of a motion, read-only or reply header byte; ValueError for any other."""
     base, nibble = header & 0xF0, header & 0x0F
     if base not in _KIND_BY_BASE or nibble > 2:
         raise ValueError(f"header: unknown header byte 0x{header:02X}")
@@ -148,6 +174,24 @@ def is_valid_header(header: int) -> bool:
     except ValueError:
         return False
     return True
+
+
+def command_kind(header: int) -> str:
+    """The kind of command a header byte starts (any command, including register and grip messages)."""
+    if header == REGISTER_READ:
+        return "register_read"
+    if header == REGISTER_WRITE:
+        return "register_write"
+    if header == GRIP:
+        return "grip"
+    return parse_header(header)[0]
+
+
+def _command_length(header: int) -> int | None:
+    try:
+        return COMMAND_LENGTHS[command_kind(header)]
+    except ValueError:
+        return None
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -173,11 +217,75 @@ def counts_to_rad(counts: int) -> float:
 
 
 def rad_s_to_counts(rad_s: float, name: str = "velocity") -> int:
+    """A velocity command's int16 (``deg/s * 32767 / 3000``)."""
     return _to_int16(math.degrees(rad_s), VELOCITY_SCALE, name)
 
 
 def counts_to_rad_s(counts: int) -> float:
+    """A velocity command's int16 back to rad/s."""
     return math.radians(counts / VELOCITY_SCALE)
+
+
+def reply_rad_s_to_counts(rad_s: float, name: str = "velocity") -> int:
+    """A reply's velocity int16 (four times a command's resolution); ValueError beyond int16 (~13 rad/s)."""
+    return _to_int16(math.degrees(rad_s), REPLY_VELOCITY_SCALE, name)
+
+
+def reply_counts_to_rad_s(counts: int) -> float:
+    return math.radians(counts / REPLY_VELOCITY_SCALE)
+
+
+REPLY_VELOCITY_MAX_RAD_S = reply_counts_to_rad_s(32767)   # ~13.09 rad/s
+
+
+def amps_to_counts(amps: float, name: str = "current") -> int:
+    return _to_int16(amps, CURRENT_SCALE, name)
+
+
+def counts_to_amps(counts: int) -> float:
+    return counts / CURRENT_SCALE
+
+
+def duty_to_counts(percent: float, name: str = "duty") -> int:
+    """Duty percent (-100..100) to counts (-3546..3546); ValueError outside -100..100."""
+    if not math.isfinite(percent) or not -100.0 <= percent <= 100.0:
+        raise ValueError(f"{name}: duty must be a percentage in -100..100, got {percent!r}")
+    return round(percent * DUTY_LIMIT / 100.0)
+
+
+def counts_to_duty(counts: int) -> float:
+    return counts * 100.0 / DUTY_LIMIT
+
+
+def fsr_force_n(counts):
+    """The maker's conversion of raw FSR counts to newtons (ah_parser): ``C1 / (33000 / (D * 3.3 / 4096)
+    + 10000) + C2``, 0 for D = 0. So any reading above 0 is at least ``C2`` (0.88 N, the calibration's
+    intercept) and 4095 is 6.96 N. Scalars give a float, arrays an array."""
+    d = np.asarray(counts, dtype=float)
+    if np.any(d < 0) or not np.all(np.isfinite(d)):
+        raise ValueError(f"counts: FSR counts must be finite and >= 0, got {counts!r}")
+    with np.errstate(divide="ignore"):
+        force = np.where(d > 0, FSR_C1 / (33000.0 / (d * FSR_VOLTS_PER_COUNT) + 10000.0) + FSR_C2, 0.0)
+    return float(force) if force.ndim == 0 else force
+
+
+FSR_FORCE_MAX_N = fsr_force_n(FSR_MAX)   # 6.96 N: what a saturated sensor reads
+
+
+def fsr_counts_from_force(force_n):
+    """The inverse of :func:`fsr_force_n` as real-valued counts: ``D = 33000 g / (V (C1 - 10000 g))`` with
+    ``g = F - C2``, ``V = 3.3 / 4096``. Forces up to ``C2`` read 0; forces of ``FSR_FORCE_MAX_N`` or more
+    read ``FSR_MAX``. Rounding (and noise) is the caller's."""
+    f = np.asarray(force_n, dtype=float)
+    if not np.all(np.isfinite(f)):
+        raise ValueError(f"force_n: forces must be finite, got {force_n!r}")
+    g = f - FSR_C2
+    ok = (g > 0) & (f < FSR_FORCE_MAX_N)
+    safe = np.where(ok, g, 0.0)
+    counts = np.where(ok, 33000.0 * safe / (FSR_VOLTS_PER_COUNT * (FSR_C1 - 10000.0 * safe)), 0.0)
+    counts = np.where(f >= FSR_FORCE_MAX_N, float(FSR_MAX), counts)
+    counts = np.minimum(counts, float(FSR_MAX))
+    return float(counts) if counts.ndim == 0 else counts
 
 
 def _exactly(values, count: int, name: str, what: str = "values") -> list:
@@ -195,13 +303,19 @@ def _six(values, name: str) -> list:
     return _exactly(values, NUM_JOINTS, name)
 
 
-def _raw_int16(v, name: str) -> int:
-    if isinstance(v, bool) or int(v) != v:
-        raise ValueError(f"{name}: raw int16 counts must be integers, got {v!r}")
-    v = int(v)
-    if not -32768 <= v <= 32767:
-        raise ValueError(f"{name}: {v} outside int16 [-32768, 32767]")
-    return v
+def _number(v, name: str) -> float:
+    if isinstance(v, bool):
+        raise ValueError(f"{name}: expected a number, got {v!r}")
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a number, got {v!r}") from None
+
+
+def _integer(v, name: str, lo: int, hi: int, what: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
+        raise ValueError(f"{name}: expected {what} ({lo}..{hi}), got {v!r}")
+    return int(v)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -240,68 +354,114 @@ def unpack_fsr(data: bytes | bytearray) -> tuple[int, ...]:
 
 @dataclass(frozen=True)
 class Command:
-    """A decoded command.  ``values`` are in the API's units: rad (position), rad/s (velocity), raw int16
-    counts (torque, voltage, and the ignored values of a read-only command)."""
+    """A decoded command.  ``kind``: "position" / "velocity" / "torque" / "duty" (``values`` six numbers
+    in rad, rad/s, A, percent), "read_only" (no values), "register_read" (``values = (register,)``),
+    "register_write" (``(register, value)``) or "grip" (``(grip, speed)``).  ``variant`` is the reply
+    variant asked for (1-3), None for register and grip messages.  ``counts`` are the raw integers."""
 
     kind: str
-    variant: int
+    variant: int | None
     values: tuple
     counts: tuple[int, ...]
     header: int
 
+    @property
+    def is_motion(self) -> bool:
+        """Whether the command can move the hand (motion commands and grips)."""
+        return self.kind in MOTION_KINDS or self.kind == "grip"
+
+
+_TO_COUNTS = {"position": rad_to_counts, "velocity": rad_s_to_counts, "torque": amps_to_counts,
+              "duty": duty_to_counts}
+_FROM_COUNTS = {"position": counts_to_rad, "velocity": counts_to_rad_s, "torque": counts_to_amps,
+                "duty": counts_to_duty}
+
+
+def _sealed(body: bytes) -> bytes:
+    return body + bytes([checksum(body)])
+
+
+def _check_address(address) -> int:
+    return _integer(address, "address", 0, 0xFF, "a byte")
+
 
 def encode_command(kind: str, values: Sequence[float] | None = None, variant: int = 1, *,
                    unit: str = "rad", address: int = ADDRESS) -> bytes:
-    """The unstuffed 15-byte payload of a command (use :func:`frame` to put it on the wire).
+    """The unstuffed payload of a motion or read-only command (use :func:`frame` to put it on the wire).
 
-    ``kind``: "position" (values in rad, or deg with ``unit="deg"``), "velocity" (rad/s or deg/s),
-    "torque" / "voltage" (raw int16 counts), "read_only" (values optional, sent as given or zeros; the hand
-    ignores them).  ``variant`` (1, 2, 3) is the reply variant asked for.
+    ``kind``: "position" (values in rad, or deg with ``unit="deg"``), "velocity" (rad/s, or deg/s), "torque"
+    (A), "duty" (percent, -100..100) -- 15 bytes --, or "read_only" (no values: 3 bytes).  ``variant``
+    (1, 2, 3) is the reply variant asked for.
     """
     header = header_for(kind, variant)
     if unit not in ("rad", "deg"):
         raise ValueError(f"unit: must be 'rad' or 'deg', got {unit!r}")
-    if not 0 <= address <= 0xFF:
-        raise ValueError(f"address: must be a byte, got {address!r}")
+    address = _check_address(address)
+    if kind == "read_only":
+        if values is not None:
+            raise ValueError("values: a read-only command carries no data; pass None")
+        return _sealed(bytes([address, header]))
     if values is None:
-        if kind != "read_only":
-            raise ValueError(f"values: a {kind} command needs {NUM_JOINTS} values")
-        values = [0] * NUM_JOINTS
-    values = _six(values, "values")
+        raise ValueError(f"values: a {kind} command needs {NUM_JOINTS} values")
     counts = []
-    for i, v in enumerate(values):
+    for i, v in enumerate(_six(values, "values")):
         name = f"values[{i}]"
-        if kind in ("position", "velocity"):
-            try:
-                v = float(v)
-            except (TypeError, ValueError):
-                raise ValueError(f"{name}: expected a number, got {v!r}") from None
-            rad = math.radians(v) if unit == "deg" else v
-            counts.append(rad_to_counts(rad, name) if kind == "position" else rad_s_to_counts(rad, name))
-        else:
-            counts.append(_raw_int16(v, name))
-    body = bytes([address, header]) + struct.pack("<6h", *counts)
-    return body + bytes([checksum(body)])
+        v = _number(v, name)
+        if unit == "deg" and kind in ("position", "velocity"):
+            v = math.radians(v)
+        counts.append(_TO_COUNTS[kind](v, name))
+    return _sealed(bytes([address, header]) + struct.pack("<6h", *counts))
+
+
+def encode_register_read(register: int, *, address: int = ADDRESS) -> bytes:
+    """``[addr, 0xDA, int32 LE register, checksum]`` (7 bytes)."""
+    register = _integer(register, "register", -2**31, 2**31 - 1, "an int32 register address")
+    return _sealed(bytes([_check_address(address), REGISTER_READ]) + struct.pack("<i", register))
+
+
+def encode_register_write(register: int, value: int, *, address: int = ADDRESS) -> bytes:
+    """``[addr, 0xDE, int32 LE register, int32 LE value, checksum]`` (11 bytes)."""
+    register = _integer(register, "register", -2**31, 2**31 - 1, "an int32 register address")
+    value = _integer(value, "value", -2**31, 2**31 - 1, "an int32")
+    return _sealed(bytes([_check_address(address), REGISTER_WRITE]) + struct.pack("<ii", register, value))
+
+
+def encode_grip(grip: int, speed: int = 0xFF, *, address: int = ADDRESS) -> bytes:
+    """``[addr, 0x1D, grip, speed, checksum]`` (5 bytes): a grip (see PSYONIC's API) at ``speed`` (1..254:
+    finger period 2 s .. 0.29 s; 255: 0.2 s)."""
+    grip = _integer(grip, "grip", 0, 0xFF, "a grip number byte")
+    speed = _integer(speed, "speed", 0, 0xFF, "a speed byte")
+    return _sealed(bytes([_check_address(address), GRIP, grip, speed]))
 
 
 def decode_command(payload: bytes | bytearray, *, address: int = ADDRESS) -> Command:
     """Decode an unstuffed command payload; ValueError for a wrong length, address, header or checksum."""
     payload = bytes(payload)
-    if len(payload) != COMMAND_LENGTH:
-        raise ValueError(f"payload: a command is {COMMAND_LENGTH} bytes, got {len(payload)}")
+    if len(payload) < 3:
+        raise ValueError(f"payload: a command is at least 3 bytes, got {len(payload)}")
     if payload[0] != address:
         raise ValueError(f"payload: address 0x{payload[0]:02X}, expected 0x{address:02X}")
-    kind, variant = parse_header(payload[1])
+    kind = command_kind(payload[1])
+    if len(payload) != COMMAND_LENGTHS[kind]:
+        raise ValueError(f"payload: a {kind} command (header 0x{payload[1]:02X}) is {COMMAND_LENGTHS[kind]} "
+                         f"bytes, got {len(payload)}")
     if not checksum_ok(payload):
         raise ValueError(f"payload: bad checksum 0x{payload[-1]:02X}, expected 0x{checksum(payload[:-1]):02X}")
+    header = payload[1]
+    if kind == "register_read":
+        counts = struct.unpack("<i", payload[2:6])
+        return Command(kind, None, counts, counts, header)
+    if kind == "register_write":
+        counts = struct.unpack("<ii", payload[2:10])
+        return Command(kind, None, counts, counts, header)
+    if kind == "grip":
+        counts = (payload[2], payload[3])
+        return Command(kind, None, counts, counts, header)
+    variant = parse_header(header)[1]
+    if kind == "read_only":
+        return Command(kind, variant, (), (), header)
     counts = struct.unpack("<6h", payload[2:14])
-    if kind == "position":
-        values = tuple(counts_to_rad(c) for c in counts)
-    elif kind == "velocity":
-        values = tuple(counts_to_rad_s(c) for c in counts)
-    else:
-        values = tuple(counts)
-    return Command(kind, variant, values, tuple(counts), payload[1])
+    return Command(kind, variant, tuple(_FROM_COUNTS[kind](c) for c in counts), tuple(counts), header)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -310,52 +470,60 @@ def decode_command(payload: bytes | bytearray, *, address: int = ADDRESS) -> Com
 
 @dataclass(frozen=True)
 class Reply:
-    """A decoded reply.  ``positions`` rad; ``currents`` raw int16 counts (variants 1 and 3, else None);
-    ``velocities`` rad/s (variants 2 and 3, else None); ``fsr`` 30 values (variants 1 and 2, else None)."""
+    """A decoded reply.  ``positions`` rad; ``currents`` A (variants 1 and 3, else None); ``velocities``
+    rad/s (variants 2 and 3, else None); ``fsr`` 30 raw counts (variants 1 and 2, else None); ``status``
+    the signed collision ("hot/cold") byte."""
 
     header: int
     variant: int
     positions: tuple[float, ...]
-    currents: tuple[int, ...] | None
+    currents: tuple[float, ...] | None
     velocities: tuple[float, ...] | None
     fsr: tuple[int, ...] | None
     status: int
 
+    @property
+    def fsr_force_n(self) -> tuple[float, ...] | None:
+        """The FSR readings in newtons by the maker's conversion (None without FSR)."""
+        return None if self.fsr is None else tuple(float(f) for f in fsr_force_n(self.fsr))
 
-def encode_reply(header: int, positions: Sequence[float], *, currents: Sequence[int] | None = None,
+
+def encode_reply(header: int, positions: Sequence[float], *, currents: Sequence[float] | None = None,
                  velocities: Sequence[float] | None = None, fsr: Sequence[int] | None = None,
                  status: int = 0) -> bytes:
     """The unstuffed payload of a reply to a command with ``header`` (its low nibble picks the variant).
 
-    ``positions`` rad, ``velocities`` rad/s, ``currents`` raw int16; absent currents / velocities are sent
-    as zeros; ``fsr`` is required for variants 1 and 2 and must be None for variant 3.
+    ``positions`` rad, ``velocities`` rad/s (at most ~13 rad/s: the reply's resolution), ``currents`` A;
+    absent currents / velocities are sent as zeros; ``fsr`` (30 counts) is required for variants 1 and 2
+    and must be None for variant 3; ``status`` is the signed collision byte, -128..127.
     """
-    if not isinstance(header, int) or not 0 <= header <= 0xFF:
+    if isinstance(header, bool) or not isinstance(header, int) or not 0 <= header <= 0xFF:
         raise ValueError(f"header: must be a byte, got {header!r}")
     _, variant = parse_header(header)
     positions = _six(positions, "positions")
-    pos_counts = [rad_to_counts(float(p), f"positions[{i}]") for i, p in enumerate(positions)]
-    cur_counts = [0] * NUM_JOINTS if currents is None else [
-        _raw_int16(c, f"currents[{i}]") for i, c in enumerate(_six(currents, "currents"))]
-    vel_counts = [0] * NUM_JOINTS if velocities is None else [
-        rad_s_to_counts(float(v), f"velocities[{i}]") for i, v in enumerate(_six(velocities, "velocities"))]
-    if isinstance(status, bool) or not isinstance(status, int) or not 0 <= status <= 0xFF:
-        raise ValueError(f"status: must be a byte 0..255, got {status!r}")
+    pos = [rad_to_counts(_number(p, f"positions[{i}]"), f"positions[{i}]") for i, p in enumerate(positions)]
+    cur = [0] * NUM_JOINTS if currents is None else [
+        amps_to_counts(_number(c, f"currents[{i}]"), f"currents[{i}]") for i, c in enumerate(_six(currents, "currents"))]
+    vel = [0] * NUM_JOINTS if velocities is None else [
+        reply_rad_s_to_counts(_number(v, f"velocities[{i}]"), f"velocities[{i}]")
+        for i, v in enumerate(_six(velocities, "velocities"))]
+    status = _integer(status, "status", -128, 127, "the signed collision byte")
     body = bytearray([header])
-    for j in range(NUM_JOINTS):
-        if variant == 1:
-            body += struct.pack("<hh", pos_counts[j], cur_counts[j])
-        elif variant == 2:
-            body += struct.pack("<hh", pos_counts[j], vel_counts[j])
-        else:
-            body += struct.pack("<hhh", pos_counts[j], cur_counts[j], vel_counts[j])
+    if variant == 3:
+        for j in range(NUM_JOINTS):
+            body += struct.pack("<hh", pos[j], cur[j])
+        body += struct.pack("<6h", *vel)
+    else:
+        second = cur if variant == 1 else vel
+        for j in range(NUM_JOINTS):
+            body += struct.pack("<hh", pos[j], second[j])
     if variant in (1, 2):
         if fsr is None:
             raise ValueError(f"fsr: reply variant {variant} carries {NUM_FSR} FSR values; got None")
         body += pack_fsr(fsr)
     elif fsr is not None:
         raise ValueError("fsr: reply variant 3 carries no FSR values; pass None")
-    body.append(status)
+    body += struct.pack("<b", status)
     body.append(checksum(body))
     assert len(body) == REPLY_LENGTHS[variant]
     return bytes(body)
@@ -371,18 +539,23 @@ def decode_reply(payload: bytes | bytearray) -> Reply:
         raise ValueError(f"frame: reply variant {variant} is {REPLY_LENGTHS[variant]} bytes, got {len(payload)}")
     if not checksum_ok(payload):
         raise ValueError(f"frame: bad checksum 0x{payload[-1]:02X}, expected 0x{checksum(payload[:-1]):02X}")
+    pairs = struct.unpack("<12h", payload[1:25])
+    pos, second = pairs[0::2], pairs[1::2]
+    currents = velocities = fsr = None
     if variant == 3:
-        triples = struct.unpack("<18h", payload[1:37])
-        pos, cur, vel = triples[0::3], triples[1::3], triples[2::3]
-        currents, velocities, fsr = tuple(cur), tuple(counts_to_rad_s(v) for v in vel), None
+        currents = second
+        velocities = struct.unpack("<6h", payload[25:37])
     else:
-        pairs = struct.unpack("<12h", payload[1:25])
-        pos, second = pairs[0::2], pairs[1::2]
-        currents = tuple(second) if variant == 1 else None
-        velocities = tuple(counts_to_rad_s(v) for v in second) if variant == 2 else None
+        if variant == 1:
+            currents = second
+        else:
+            velocities = second
         fsr = unpack_fsr(payload[25:70])
-    return Reply(payload[0], variant, tuple(counts_to_rad(p) for p in pos), currents, velocities, fsr,
-                 payload[-2])
+    status = struct.unpack("<b", payload[-2:-1])[0]
+    return Reply(payload[0], variant, tuple(counts_to_rad(p) for p in pos),
+                 None if currents is None else tuple(counts_to_amps(c) for c in currents),
+                 None if velocities is None else tuple(reply_counts_to_rad_s(v) for v in velocities),
+                 fsr, status)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -393,12 +566,13 @@ class FrameDecoder:
     """Streaming de-framer: feed arbitrary byte chunks, get complete, checksum-valid unstuffed payloads.
 
     ``expect``: "reply" (frames must be replies of the length their header's variant needs), "command"
-    (15-byte commands to ``address``) or "any" (either).  Bad frames never raise; they are counted in
-    :attr:`bad_frames` with a reason in :attr:`errors` (a Counter): "garbage" (bytes before the first
-    delimiter, or a frame whose first byte is neither the address nor a known header), "bad_escape",
-    "bad_length" (wrong length for its kind / variant, which covers truncated frames), "bad_checksum" and
-    "overlong" (more than the longest frame's bytes without a delimiter).  Empty frames (two delimiters in a
-    row, as between a frame's closing and the next's opening delimiter) are not errors.
+    (commands to ``address``, of the length their header needs) or "any" (either).  Bad frames never
+    raise; they are counted in :attr:`bad_frames` with a reason in :attr:`errors` (a Counter): "garbage"
+    (bytes before the first delimiter, or a frame whose first byte is neither the address nor a known
+    header), "bad_escape", "bad_length" (wrong length for its kind / variant, which covers truncated
+    frames), "bad_checksum" and "overlong" (more than the longest frame's bytes without a delimiter).
+    Empty frames (two delimiters in a row, as between a frame's closing and the next's opening delimiter)
+    are not errors.
     """
 
     def __init__(self, expect: str = "any", *, address: int = ADDRESS):
@@ -427,10 +601,13 @@ class FrameDecoder:
         """The reason the payload is bad, or None."""
         first = payload[0]
         if first == self.address and self.expect in ("any", "command"):
-            if len(payload) != COMMAND_LENGTH:
+            if len(payload) < 2:
                 return "bad_length"
-            if not is_valid_header(payload[1]):
+            length = _command_length(payload[1])
+            if length is None:
                 return "garbage"
+            if len(payload) != length:
+                return "bad_length"
         elif is_valid_header(first) and self.expect in ("any", "reply"):
             if len(payload) != REPLY_LENGTHS[parse_header(first)[1]]:
                 return "bad_length"

@@ -17,7 +17,7 @@ wires the backbone and the estimator behind, the same as the simulated and the r
 Motion: nothing here can move a robot unless ``hardware.allow_motion`` is true. With it false (the
 default) no UrRtdeCommander is built (ur_rtde's control interface is never opened, so no script is
 uploaded to a controller) and the hand drivers are built read-only (they send only read-only commands,
-header 0xA1). With it true, a UrRtdeCommander per arm is built (it connects at once) and the hand drivers
+header 0xA0, which carry no data). With it true, a UrRtdeCommander per arm is built (it connects at once) and the hand drivers
 accept position commands; their inputs (``HardwareHandles.commanders[robot].GetInputPort("q_command")``,
 ``drivers[robot].GetInputPort("position_command")``) are left for a scripted motion to connect; while
 unconnected they send nothing.

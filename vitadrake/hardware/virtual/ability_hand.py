@@ -5,14 +5,20 @@ The hand opens a pty pair (``os.openpty()``, slave in raw mode via ``tty.setraw`
 background thread; a client opens :attr:`VirtualAbilityHand.port_path` like the real serial device
 (``serial.Serial(port_path, 460800)``).  Behaviour:
 
-* every valid command frame (address 0x50, known header, 15 bytes, good checksum) gets one reply of the
-  variant its header asks for (header echoed);
+* every valid motion or read-only command (address 0x50, a known header, the length its header needs --
+  15 bytes, or 3 for read-only ones --, good checksum) gets one reply of the variant its header asks
+  for (header echoed), which is how PSYONIC's own client (``ability-hand``) probes and then reads it;
 * position commands set a target for the six actuated joints (index, middle, ring, pinky, thumb flexor,
   thumb rotator, rad; targets clamped to the joint limits); the joints move toward it at no more than
   ``max_speed`` rad/s.  Velocity commands move them at the commanded velocity (clamped to ``max_speed``
-  and the limits).  Torque and voltage commands are acknowledged but move nothing (no dynamics here).
-  **Nothing moves unless the hand was built with** ``allow_motion=True``; otherwise motion commands are
-  replied to and counted in :attr:`refused_motion_commands`.  Read-only commands never move it;
+  and the limits).  Torque and duty commands are acknowledged but move nothing (no dynamics here).
+  **Nothing moves unless the hand was built with** ``allow_motion=True``; otherwise motion commands
+  (grips included) are replied to as usual and counted in :attr:`refused_motion_commands`.  Read-only
+  commands never move it;
+* register read / write and grip messages get no reply (the maker's client reads none) and are counted
+  in :attr:`ignored_commands` by kind; grips are not modelled, so they move nothing even when allowed;
+* replies carry currents in A (a stand-in: proportional to the joint's speed), velocities at the reply's
+  resolution (clamped to its ~13 rad/s range) and the signed status byte ``status``;
 * FSR values come from ``fsr_source(positions) -> 30 ints in 0..4095`` (default :func:`default_fsr`,
   a fixed deterministic pattern);
 * API mode: the hand enters API mode on a valid message and leaves it after 300 ms without one
@@ -35,6 +41,7 @@ import sys
 import threading
 import time
 import tty
+from collections import Counter
 from collections.abc import Callable, Sequence
 
 from vitadrake.hardware import ability_hand_protocol as ahp
@@ -43,6 +50,7 @@ from vitadrake.hardware import ability_hand_protocol as ahp
 _FINGER = (0.0, math.radians(100.0))
 JOINT_LIMITS = (_FINGER, _FINGER, _FINGER, _FINGER, _FINGER, (-math.radians(100.0), 0.0))
 DEFAULT_MAX_SPEED = 4.0  # rad/s
+AMPS_PER_RAD_S = 0.05    # the stand-in current: proportional to the joint's speed
 _TICK_S = 0.002
 
 
@@ -68,7 +76,9 @@ class VirtualAbilityHand:
         self.max_speed = float(max_speed)
         self.fsr_source = fsr_source or default_fsr
         self.api_timeout = float(api_timeout)
-        self.status = int(status)
+        if isinstance(status, bool) or not isinstance(status, int) or not -128 <= status <= 127:
+            raise ValueError(f"status: the signed collision byte must be an int in -128..127, got {status!r}")
+        self.status = status
         if initial_positions is None:
             initial_positions = [0.0] * ahp.NUM_JOINTS
         initial_positions = ahp._six(initial_positions, "initial_positions")
@@ -83,6 +93,7 @@ class VirtualAbilityHand:
         self.commands_received = 0
         self.replies_sent = 0
         self.refused_motion_commands = 0
+        self.ignored_commands: Counter = Counter()
         self.dropped_reply_bytes = 0
         self.reply_errors = 0
         self.last_reply_error: Exception | None = None
@@ -210,28 +221,30 @@ class VirtualAbilityHand:
         self.commands_received += 1
         self._last_valid = now
         self.in_api_mode = True
-        if cmd.kind in ("position", "velocity", "torque", "voltage"):
-            if not self.allow_motion:
-                if cmd.kind in ("position", "velocity"):
-                    self.refused_motion_commands += 1
-            else:
-                with self._lock:
-                    if cmd.kind == "position":
-                        self._target = [self._clamp(j, q) for j, q in enumerate(cmd.values)]
-                        self._velocity_command = None
-                    elif cmd.kind == "velocity":
-                        self._velocity_command = list(cmd.values)
-                        self._target = None
-                    else:
-                        self._target = None
-                        self._velocity_command = None
+        if cmd.is_motion and not self.allow_motion:
+            self.refused_motion_commands += 1
+        elif cmd.kind in ahp.MOTION_KINDS:
+            with self._lock:
+                if cmd.kind == "position":
+                    self._target = [self._clamp(j, q) for j, q in enumerate(cmd.values)]
+                    self._velocity_command = None
+                elif cmd.kind == "velocity":
+                    self._velocity_command = list(cmd.values)
+                    self._target = None
+                else:
+                    self._target = None
+                    self._velocity_command = None
+        if cmd.variant is None:   # register and grip messages: no reply
+            self.ignored_commands[cmd.kind] += 1
+            return
         self._reply(cmd)
 
     def _reply(self, cmd: ahp.Command) -> None:
         with self._lock:
             positions = list(self._positions)
-            velocities = [max(-50.0, min(50.0, v)) for v in self._velocities]  # int16 range of the wire
-        currents = [round(40 * v) for v in velocities]  # a stand-in: current follows speed
+            vmax = ahp.REPLY_VELOCITY_MAX_RAD_S   # the reply's int16 range
+            velocities = [max(-vmax, min(vmax, v)) for v in self._velocities]
+        currents = [AMPS_PER_RAD_S * v for v in velocities]
         try:
             fsr = None if cmd.variant == 3 else self.fsr_source(positions)
             payload = ahp.encode_reply(cmd.header, positions, currents=currents, velocities=velocities,
@@ -257,10 +270,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--allow-motion", action="store_true",
                         help="let position / velocity commands move the virtual joints (default: they don't)")
     parser.add_argument("--max-speed", type=float, default=DEFAULT_MAX_SPEED, help="joint speed limit, rad/s")
+    parser.add_argument("--initial-positions", type=float, nargs=ahp.NUM_JOINTS, default=None,
+                        metavar="RAD", help="the six actuated joints at start, rad, wire order (index, middle, "
+                        "ring, pinky, thumb flexor, thumb rotator); default all 0")
     parser.add_argument("--duration", type=float, default=None,
                         help="stop after this many seconds (default: serve until interrupted)")
     args = parser.parse_args(list(argv) if argv is not None else None)
-    hand = VirtualAbilityHand(allow_motion=args.allow_motion, max_speed=args.max_speed)
+    try:
+        hand = VirtualAbilityHand(allow_motion=args.allow_motion, max_speed=args.max_speed,
+                                  initial_positions=args.initial_positions)
+    except ValueError as error:
+        parser.error(str(error))
     hand.start()
     print(hand.port_path, flush=True)
     print(f"virtual Ability Hand: allow_motion={hand.allow_motion}, max_speed={hand.max_speed} rad/s, "
@@ -274,7 +294,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         hand.stop()
         print(f"served {hand.commands_received} commands, {hand.replies_sent} replies, "
-              f"{hand.bad_frames} bad frames", file=sys.stderr, flush=True)
+              f"{hand.refused_motion_commands} refused motion commands, {hand.bad_frames} bad frames",
+              file=sys.stderr, flush=True)
     return 0
 
 

@@ -42,6 +42,7 @@ from pydrake.math import RigidTransform
 
 from vitadrake.hardware import ability_hand_protocol as ahp
 from vitadrake.hardware.config import RealSenseConfig, validate_hardware
+from vitadrake.hardware.virtual.ability_hand import JOINT_LIMITS, VirtualAbilityHand
 from vitadrake.hardware.virtual.camera import RecordedFrameSource
 from vitadrake.hardware.virtual.drive import (
     DriveRecording,
@@ -50,7 +51,6 @@ from vitadrake.hardware.virtual.drive import (
     record_drive,
     sample_index,
 )
-from vitadrake.hardware.virtual.ability_hand import JOINT_LIMITS, VirtualAbilityHand
 from vitadrake.hardware.virtual.ur import VirtualUrProcess
 
 FAULT_KINDS = ("garbage", "truncated", "bad_checksum")
