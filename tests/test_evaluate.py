@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from vitadrake.eval import evaluate as ev
+from vitadrake.eval import report
 from vitadrake.eval import tables as tb
 
 
@@ -137,7 +138,7 @@ def test_static_control_flags_a_refinement_that_makes_it_worse():
 def test_write_results_writes_every_table_results_and_report(tmp_path):
     records = [record("visual_only"), record("ours", refined=(40.68, 33.68, 0.05)), record("icp", refined=(30.0, 20.0, 0.1)),
                record("ours", task="static"), record("no_init", status="failed")]
-    results = tb.write_results(records, tmp_path, suite_name="hand", plots=False)
+    results = report.write_results(records, tmp_path, suite_name="hand", plots=False)
     names = ["table1_backbones", "table2_losses", "table3_refinement", "table4_initialization", "table5_runtime",
              "static_control", "tasks"]
     for name in names:
@@ -147,8 +148,8 @@ def test_write_results_writes_every_table_results_and_report(tmp_path):
     assert set(on_disk["tables"]) == set(names) and on_disk == json.loads(json.dumps(results))
     assert on_disk["failures"] == [{"id": "pick-camera-fp-no_init-s0", "status": "failed", "error": "boom"}]
     assert on_disk["goals"]["backbones"]["fp"]["add_s_auc_change_pct"] == pytest.approx(54.68, abs=0.01)
-    report = (tmp_path / "report.md").read_text()
-    assert "Table I" in report and "Table V" in report and "Static control" in report and "pick-camera-fp-no_init-s0" in report
+    text = (tmp_path / "report.md").read_text()
+    assert "Table I" in text and "Table V" in text and "Static control" in text and "pick-camera-fp-no_init-s0" in text
 
 
 # ---------------------------------------------------------------------------------------------------

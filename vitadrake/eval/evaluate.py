@@ -684,7 +684,7 @@ def run_suite(suite: Suite | str, output, workers: Optional[int] = None, ray_add
     summary = {"suite": suite.name, "description": suite.description, "episodes": len(specs), "ran": len(todo),
                "reused": reused, "wall_time_s": wall, "records": records}
     if report:
-        from vitadrake.eval.tables import write_results
+        from vitadrake.eval.report import write_results
 
         summary["results"] = write_results(records, output, suite_name=suite.name,
                                            run_info={"episodes": len(specs), "ran": len(todo), "reused": reused,
