@@ -1,14 +1,21 @@
-"""RealSenseCamera with a fake frame source (no device and no pyrealsense2 here): rgb8/bgr8 and z16
-conversion into Drake images, intrinsics into CameraInfo, dropped frames counted from frame-number gaps,
-polls without a new frame, source errors and malformed frames counted (never raised), and the error
-that names the extra when pyrealsense2 is missing."""
+"""RealSenseCamera with a fake frame source: rgb8/bgr8 and z16 conversion into Drake images, intrinsics into
+CameraInfo, dropped frames counted from frame-number gaps, polls without a new frame, source errors and
+malformed frames counted (never raised), and the error that names the extra when pyrealsense2 is missing.
 
+And for real, with pyrealsense2 (the realsense extra, also in the test extra): a recording written by
+pyrealsense2's own ``software_device`` and ``recorder`` (no camera needed; 2.59 writes a ``.db3``) played
+back through ``RealSenseFrameSource`` and ``RealSenseCamera``: depth scale, the color camera's
+intrinsics, depth aligned into the color camera (``rs.align``) and the frames in their recorded order."""
+
+import gc
+import importlib.util
 import sys
+import time
 
 import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.framework import DiagramBuilder, EventStatus
 
 from vitadrake.hardware.realsense_camera import (
     RawFrame,
@@ -114,3 +121,163 @@ def test_missing_pyrealsense2_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)   # import fails as if not installed
     with pytest.raises(ImportError, match=r"vitadrake\[realsense\]"):
         RealSenseCamera(RealSenseFrameSource(640, 480, 30.0, playback_file="session.bag"))
+
+
+# -- a real recording, written by pyrealsense2 itself ----------------------------------------------------------
+
+# Depth 40x30 (f 50 px), color 80x60 (f 100 px): the same field of view at twice the resolution. The depth
+# camera sits 2 cm to the color camera's -x (depth-to-color translation +2 cm in x), so after alignment a
+# point at z metres lands fx * 0.02 / z color pixels right of where the intrinsics alone put it.
+D_W, D_H, D_F = 40, 30, 50.0
+C_W, C_H, C_F = 80, 60, 100.0
+BASELINE_M = 0.02
+DEPTH_UNITS_M = 0.0001          # a D405's 0.1 mm units
+FPS = 10
+N_FRAMES = 6
+PATCH = (slice(12, 18), slice(17, 23))   # depth rows 12-17, columns 17-22: centre (14.5, 19.5)
+
+
+def require_pyrealsense2():
+    """pyrealsense2, skipping only where the extra is not installed; an installed wheel that cannot be
+    imported (e.g. libusb-1.0 missing from the system) fails the test."""
+    if importlib.util.find_spec("pyrealsense2") is None:
+        pytest.skip("pyrealsense2 is not installed: pip install -e '.[realsense]'")
+    import pyrealsense2
+
+    return pyrealsense2
+
+
+def recorded_depth(k: int) -> np.ndarray:
+    """Frame k (0-based): a background at 2 m and a near patch at 1 m + 1 cm per frame, in depth units."""
+    depth = np.full((D_H, D_W), 20000, np.uint16)
+    depth[PATCH] = 10000 + 100 * k
+    return depth
+
+
+def recorded_color(k: int) -> np.ndarray:
+    color = np.zeros((C_H, C_W, 3), np.uint8)
+    color[..., 0] = 10 * (k + 1)     # the frame's index in red
+    color[..., 1] = np.arange(C_W, dtype=np.uint8)[None, :]
+    return color
+
+
+def write_recording(rs, path):
+    device = rs.software_device()
+    depth_sensor, color_sensor = device.add_sensor("Depth"), device.add_sensor("Color")
+
+    def stream(kind, fmt, bpp, w, h, f, uid):
+        intr = rs.intrinsics()
+        intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy = w, h, f, f, w / 2, h / 2
+        intr.model, intr.coeffs = rs.distortion.none, [0.0] * 5
+        s = rs.video_stream()
+        s.type, s.index, s.uid, s.width, s.height, s.fps, s.bpp, s.fmt, s.intrinsics = \
+            kind, 0, uid, w, h, FPS, bpp, fmt, intr
+        return s
+
+    depth_profile = depth_sensor.add_video_stream(stream(rs.stream.depth, rs.format.z16, 2, D_W, D_H, D_F, 0))
+    color_profile = color_sensor.add_video_stream(stream(rs.stream.color, rs.format.rgb8, 3, C_W, C_H, C_F, 1))
+    depth_sensor.add_read_only_option(rs.option.depth_units, DEPTH_UNITS_M)
+    extrinsics = rs.extrinsics()
+    extrinsics.rotation, extrinsics.translation = [1, 0, 0, 0, 1, 0, 0, 0, 1], [BASELINE_M, 0.0, 0.0]
+    depth_profile.register_extrinsics_to(color_profile, extrinsics)
+    recorder = rs.recorder(str(path), device)
+    depth_sensor.open(depth_profile)
+    color_sensor.open(color_profile)
+    sink = rs.syncer()
+    depth_sensor.start(sink)
+    color_sensor.start(sink)
+    for k in range(N_FRAMES):
+        for sensor, profile, pixels, bpp in ((depth_sensor, depth_profile, recorded_depth(k), 2),
+                                             (color_sensor, color_profile, recorded_color(k), 3)):
+            f = rs.software_video_frame()
+            f.pixels, f.bpp, f.stride = pixels, bpp, pixels.shape[1] * bpp
+            f.timestamp, f.domain, f.frame_number = 1000.0 * k / FPS, rs.timestamp_domain.hardware_clock, k + 1
+            f.profile = profile.as_video_stream_profile()
+            sensor.on_video_frame(f)
+        time.sleep(1.0 / FPS)   # the recorder stamps arrival times: record at the stream's rate
+    for sensor in (depth_sensor, color_sensor):
+        sensor.stop()
+        sensor.close()
+    del recorder, sink, depth_profile, color_profile, depth_sensor, color_sensor, device
+    gc.collect()   # the recorder writes the file out when it goes
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    rs = require_pyrealsense2()
+    path = tmp_path_factory.mktemp("realsense") / "session.db3"
+    write_recording(rs, path)
+    assert path.read_bytes()[:16] == b"SQLite format 3\x00"   # a rosbag2 .db3
+    return path
+
+
+def test_a_recording_plays_back_with_depth_scale_intrinsics_and_alignment(recording):
+    source = RealSenseFrameSource(playback_file=str(recording))
+    info = source.start()
+    try:
+        frames = []
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and (not frames or frames[-1].frame_number < N_FRAMES):
+            raw = source.poll()
+            if raw is not None:
+                frames.append(raw)
+            time.sleep(0.005)
+    finally:
+        source.stop()
+    # the depth sensor's units; the color camera's intrinsics (depth is aligned into it)
+    assert info.depth_scale_m == pytest.approx(DEPTH_UNITS_M, rel=1e-6)
+    assert (info.width, info.height, info.fx, info.fy, info.ppx, info.ppy) == (C_W, C_H, C_F, C_F, C_W / 2, C_H / 2)
+    assert info.color_format == "rgb8" and info.fps == FPS
+    # every frame in its recorded order (the pipeline's first frameset can be incomplete: frame 1 may not come)
+    numbers = [f.frame_number for f in frames]
+    assert numbers in (list(range(1, N_FRAMES + 1)), list(range(2, N_FRAMES + 1)))
+    for f in frames:
+        k = f.frame_number - 1
+        assert np.array_equal(f.color, recorded_color(k))
+        assert f.timestamp_ms == pytest.approx(1000.0 * k / FPS)
+        # aligned depth is on the color grid; the near patch (1 m) moved by the baseline's 2 px, the
+        # background (2 m) by 1 px, beyond what the intrinsics' 2x scaling alone gives
+        assert f.depth.shape == (C_H, C_W) and f.depth.dtype == np.uint16
+        near = np.argwhere(f.depth == 10000 + 100 * k)
+        v, u = near.mean(axis=0)
+        assert v == pytest.approx(2 * (14.5 - D_H / 2) + C_H / 2, abs=0.1)                           # 29
+        assert u == pytest.approx(2 * (19.5 - D_W / 2) + C_W / 2 + C_F * BASELINE_M / 1.0, abs=0.1)  # 41
+        assert len(near) == pytest.approx(12 * 12, abs=30)   # a 6x6 depth patch covers ~12x12 color pixels
+        assert f.depth[5, 10] == 20000 and set(np.unique(f.depth)) == {20000, 10000 + 100 * k}
+
+
+def test_a_recording_plays_through_the_camera_system_in_order(recording):
+    camera = RealSenseCamera(RealSenseFrameSource(playback_file=str(recording)))
+    builder = DiagramBuilder()
+    builder.AddSystem(camera)
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    context = camera.GetMyContextFromRoot(simulator.get_mutable_context())
+    seen = []
+
+    def monitor(root_context):
+        number = int(camera.GetOutputPort("frame_number").Eval(context)[0])
+        if number and (not seen or seen[-1][0] != number):
+            color = camera.GetOutputPort("color_image").Eval(context).data
+            depth = camera.GetOutputPort("depth_image").Eval(context).data
+            seen.append((number, int(color[0, 0, 0]), float(depth[29, 41, 0]), float(depth[5, 10, 0])))
+        return EventStatus.Succeeded()
+
+    simulator.set_monitor(monitor)
+    simulator.set_target_realtime_rate(1.0)   # the recording plays in real time
+    try:
+        simulator.AdvanceTo(N_FRAMES / FPS + 0.5)
+    finally:
+        camera.close()
+    status = camera.GetOutputPort("status").Eval(context)
+    numbers = [n for n, *_ in seen]
+    assert numbers == sorted(set(numbers)) and numbers[-1] == N_FRAMES and len(numbers) >= 3
+    assert status.frames == len(numbers) and status.errors == 0
+    assert status.dropped_frames == numbers[-1] - numbers[0] + 1 - len(numbers)   # a slow poll skips, counted
+    for number, red, near_m, far_m in seen:
+        k = number - 1
+        assert red == 10 * (k + 1)
+        assert near_m == np.float32(10000 + 100 * k) * np.float32(DEPTH_UNITS_M) == pytest.approx(1.0 + 0.01 * k)
+        assert far_m == pytest.approx(2.0, rel=1e-6)
+    info = camera.camera_info
+    assert (info.width(), info.height(), info.focal_x(), info.center_x()) == (C_W, C_H, C_F, C_W / 2)

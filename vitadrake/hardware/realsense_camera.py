@@ -7,9 +7,11 @@ The system reads frames from a *frame source*: any object with
   blocks), and ``stop()``.
 
 :class:`RealSenseFrameSource` is the one on ``pyrealsense2`` (the optional extra ``realsense``:
-``pip install 'vitadrake[realsense]'``): a live device by serial number, or a ``.bag`` (or ``.db3``, where the
-installed librealsense reads it) recording played back in real time (``enable_device_from_file``); depth is aligned to the color stream by ``rs.align``,
-so both images share the color camera's intrinsics, which go into the CameraInfo. The virtual devices
+``pip install 'vitadrake[realsense]'``): a live device by serial number, or a recording played back in
+real time (``enable_device_from_file``: ``.bag``, or ``.db3``, which librealsense 2.59's recorder writes);
+depth is aligned to the color stream by ``rs.align``, so both images share the color camera's
+intrinsics, which go into the CameraInfo. (Played back through ``rs.pipeline``, a recording's first
+frame pair sometimes does not come out: the pipeline's first frameset can be incomplete; seen with 2.59.) The virtual devices
 supply another source (vitadrake.hardware.virtual.camera), and tests a fake one: the conversion
 below is the same whatever the source.
 
@@ -136,7 +138,9 @@ def import_pyrealsense2():
     try:
         import pyrealsense2 as rs
     except ImportError as error:
-        raise ImportError(f"RealSenseCamera needs pyrealsense2, which is not installed: {EXTRA_HINT}") from error
+        # An installed wheel can fail too (it needs the system's libusb-1.0): say what failed.
+        raise ImportError(f"RealSenseCamera needs pyrealsense2, which cannot be imported ({error}): "
+                          f"{EXTRA_HINT}") from error
     return rs
 
 
