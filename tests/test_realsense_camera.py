@@ -214,6 +214,7 @@ def recording(tmp_path_factory):
 def test_a_recording_plays_back_with_depth_scale_intrinsics_and_alignment(recording):
     source = RealSenseFrameSource(playback_file=str(recording))
     info = source.start()
+    time.sleep(N_FRAMES / FPS + 0.4)   # longer than the recording: it waits for the first poll
     try:
         frames = []
         deadline = time.monotonic() + 5.0
@@ -228,9 +229,9 @@ def test_a_recording_plays_back_with_depth_scale_intrinsics_and_alignment(record
     assert info.depth_scale_m == pytest.approx(DEPTH_UNITS_M, rel=1e-6)
     assert (info.width, info.height, info.fx, info.fy, info.ppx, info.ppy) == (C_W, C_H, C_F, C_F, C_W / 2, C_H / 2)
     assert info.color_format == "rgb8" and info.fps == FPS
-    # every frame in its recorded order (the pipeline's first frameset can be incomplete: frame 1 may not come)
+    # the frames in their recorded order, to the last (played in real time, a late poll may skip one)
     numbers = [f.frame_number for f in frames]
-    assert numbers in (list(range(1, N_FRAMES + 1)), list(range(2, N_FRAMES + 1)))
+    assert numbers == sorted(set(numbers)) and numbers[-1] == N_FRAMES and len(numbers) >= N_FRAMES - 2
     for f in frames:
         k = f.frame_number - 1
         assert np.array_equal(f.color, recorded_color(k))

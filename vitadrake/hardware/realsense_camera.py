@@ -146,7 +146,8 @@ def import_pyrealsense2():
 
 class RealSenseFrameSource:
     """Aligned color + depth from ``pyrealsense2``: a live camera (``serial_number``, "" = the first one)
-    or a ``.bag`` playback (``playback_file``, played in real time, once)."""
+    or a recording (``playback_file``, ``.bag`` or ``.db3``, played in real time, once, from the first
+    :meth:`poll` on)."""
 
     def __init__(self, width: int = 640, height: int = 480, fps: float = 30.0, serial_number: str = "",
                  playback_file: str = ""):
@@ -155,6 +156,7 @@ class RealSenseFrameSource:
         self._rs = None
         self._pipeline = None
         self._align = None
+        self._paused = None   # a playback held until the first poll
 
     def start(self) -> StreamInfo:
         rs = self._rs = import_pyrealsense2()
@@ -175,7 +177,11 @@ class RealSenseFrameSource:
             raise RuntimeError(f"RealSenseCamera: cannot start the stream ({where}): {error}") from error
         device = profile.get_device()
         if self.playback_file:
-            device.as_playback().set_real_time(True)
+            playback = device.as_playback()
+            playback.set_real_time(True)
+            # Hold the recording until the first poll, so frames are not lost while the Diagram is built.
+            playback.pause()
+            self._paused = playback
         depth_scale = float(device.first_depth_sensor().get_depth_scale())
         color = profile.get_stream(rs.stream.color).as_video_stream_profile()
         intr = color.get_intrinsics()
@@ -187,6 +193,9 @@ class RealSenseFrameSource:
                           float(color.fps()), fmt)
 
     def poll(self) -> RawFrame | None:
+        if self._paused is not None:
+            self._paused.resume()
+            self._paused = None
         frames = self._pipeline.poll_for_frames()
         if not frames:
             return None
