@@ -67,3 +67,84 @@ def test_unknown_taxel_frame_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="missing.urdf"):
         RobotModel([RobotSpec(hand=HandDescription(name="pad", model="missing.urdf", taxels="taxels.yaml",
                                                    source_dir=str(tmp_path)))])
+
+
+# --- hard input: sizes, grids, empty lists (issue 12) -----------------------------------------------
+
+
+def test_a_grid_too_large_to_allocate_is_refused_naming_the_mesh(tmp_path):
+    """A mesh in millimetres read as metres (a 150 m mug) would have made numpy ask for hundreds of TiB."""
+    import trimesh
+
+    from vitadrake.geometry.signed_distance import MAX_GRID_NODES, SignedDistanceGrid
+
+    path = tmp_path / "huge.stl"
+    trimesh.creation.box(extents=(150.0, 80.0, 95.0)).export(path)
+    with pytest.raises(ValueError, match=r"huge\.stl.*150 x 80 x 95 m.*2 mm spacing.*MAX_GRID_NODES") as info:
+        ObjectModel.from_mesh(path, progress=False)
+    assert f"{MAX_GRID_NODES:.3g}" in str(info.value)
+    with pytest.raises(ValueError, match="MAX_GRID_NODES"):
+        SignedDistanceGrid.bake(path, np.array([[0, 0, 0], [150.0, 80.0, 95.0]]), progress=False)
+
+
+@pytest.mark.parametrize("extents, grasped, match", [
+    ((0.2, 0.3, 0.25), True, r"objects\[0\]\.mesh.*too big for the hand.*1 to 15 cm.*narrowest side here is 20 cm"),
+    ((120.0, 80.0, 95.0), True, r"too big for the hand.*millimetres"),
+    ((0.005, 0.004, 0.008), True, r"too small for the hand.*at least 1 cm"),
+    ((120.0, 80.0, 95.0), False, r"objects\[0\]\.mesh.*MAX_GRID_NODES"),
+    ((np.nan, 0.05, 0.05), True, r"non-finite"),
+])
+def test_object_sizes_the_hand_or_the_grids_cannot_take_are_named(extents, grasped, match):
+    from vitadrake.scenario import check_object_size
+
+    with pytest.raises(ValueError, match=match):
+        check_object_size(extents, "objects[0].mesh", "thing.obj", grasped=grasped)
+    check_object_size((0.04, 0.11, 0.015), "objects[0].mesh", "washer.obj")   # a washer is not refused
+    check_object_size((0.3, 0.3, 0.3), "objects[0].mesh", "big.obj", grasped=False)   # nor a big object no hand takes
+
+
+def _simulate(capsys, *args):
+    from vitadrake.cli import main
+    from vitadrake.paths import diagrams_dir
+
+    code = main(["simulate", "--scenario", str(diagrams_dir() / "sim_grasp.yaml"), "--quiet", *args])
+    return code, capsys.readouterr().err
+
+
+def test_the_two_tracebacks_of_issue_12_are_one_line_errors(tmp_path, capsys):
+    from vitadrake.paths import models_dir
+
+    code, err = _simulate(capsys, "--scenario-text", "{objects: []}", "--output", str(tmp_path))
+    assert code == 2 and "'objects'" in err and "at least one" in err and "Traceback" not in err
+    mug = str(models_dir() / "objects" / "mug" / "mug.obj")
+    code, err = _simulate(capsys, "--object", mug, "--object-scale", "1000", "--output", str(tmp_path))
+    assert code == 2 and err.strip().splitlines()[-1].startswith("vitadrake simulate: --object-scale: 'mug.obj' is 119.5 x 80 x 95 m")
+    assert "too big for the hand" in err and "Traceback" not in err
+    assert not list(tmp_path.iterdir())   # refused before anything was written
+
+
+@pytest.mark.parametrize("args, match", [
+    (("--object-scale", "nan"), r"--object-scale: must be a positive number, got nan"),
+    (("--object-scale", "inf"), r"--object-scale: must be a positive number, got inf"),
+    (("--object-scale", "0.01"), r"--object-scale: 'mug.obj' is .* too small for the hand"),
+    (("--scenario-text", "{duration_s: .inf}"), r"'duration_s': must be a positive number"),
+    (("--scenario-text", "{duration_s: .nan}"), r"'duration_s': must be a positive number"),
+    (("--scenario-text", "{objects: [{name: m, mesh: mug.obj, mesh_scale: .nan}]}"), r"'objects\[0\]\.mesh_scale'"),
+    (("--scenario-text", "{robots: []}"), r"'robots'"),
+    (("--scenario-text", "{cameras: [{name: c, fps: -30}]}"), r"'cameras\[0\]\.fps'"),
+    (("--scenario-text", "{duration_s: soon}"), r"duration_s"),
+    (("--scenario-text", "[1, 2]"), r"scenario_text: must be a mapping"),
+    (("--scenario-text", "{objects: [{name: camera, description: models/objects/camera/camera.yaml, "
+                         "X_WO_initial: {translation: [0.95, 0.95, 0.0379]}}]}"),
+     r"'objects\[0\]\.X_WO_initial': out of reach: robot 'right'.*arm reaches at most 1\.15 m"),
+])
+def test_malformed_simulate_input_is_one_line_naming_the_field(tmp_path, capsys, args, match):
+    import re
+
+    from vitadrake.paths import models_dir
+
+    extra = ("--object", str(models_dir() / "objects" / "mug" / "mug.obj")) if args[0] == "--object-scale" else ()
+    code, err = _simulate(capsys, *extra, *args, "--output", str(tmp_path / "out"))
+    last = err.strip().splitlines()[-1]
+    assert code == 2 and re.search(match, last), err
+    assert "Traceback" not in err and not (tmp_path / "out").exists()

@@ -15,7 +15,6 @@ from conftest import assert_not_blank, screenshot_of
 from vitadrake.eval.episode import MAX_PENETRATION_M, run_episode
 from vitadrake.paths import diagrams_dir
 from vitadrake.scenario import load_scenario, with_object
-from vitadrake.sim.arm_ik import IkError
 from vitadrake.station import build_station
 
 
@@ -171,7 +170,8 @@ CAMERA = ("{{cameras: [{{name: away, width: 320, height: 240, fps: 30.0, depth: 
     ("{objects: [{name: camera, description: models/objects/camera/camera.yaml, "
      "X_WO_initial: {translation: [0.5, 0.2, 0.0]}}]}", ValueError, r"X_WO_initial.*inside the table|below the table"),
     ("{objects: [{name: camera, description: models/objects/camera/camera.yaml, "
-     "X_WO_initial: {translation: [0.95, 0.95, 0.0379]}}]}", IkError, r"no arm configuration"),
+     "X_WO_initial: {translation: [0.95, 0.95, 0.0379]}}]}", ValueError,
+     r"objects\[0\]\.X_WO_initial.*out of reach.*reaches at most"),
     (CAMERA.format(rpy="50.0, 0.0, 0.0"), ValueError, r"cameras\[0\]\.X_PB.*sees"),
     (CAMERA.format(rpy="-127.23, 0.0, -143.13").replace("fps: 30.0", "fps: 15.0"), ValueError,
      r"cameras\[0\]\.fps.*estimator"),

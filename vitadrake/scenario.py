@@ -54,6 +54,10 @@ from vitadrake.paths import diagrams_dir, models_dir
 KNOWN_TASKS = ("grasp", "pick", "handover", "static")
 KNOWN_BACKBONES = SHIPPED_BACKBONES   # plus any registered with vitadrake.backbones.registry
 MESH_SUFFIXES = (".obj", ".stl")
+# What the hand can hold, m: an object to grasp needs a side no wider than the shipped Ability Hand opens
+# (its thumb pad to its fingertips, fully open: 15-17 cm) and must be at least 1 cm across somewhere (the
+# fingertip pads are ~1 cm wide, and the object model's 3 mm voxels need a few inside it).
+GRASPABLE_SIZE_M = (0.01, 0.15)
 
 
 class ScenarioError(ValueError):
@@ -512,8 +516,8 @@ def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
         raise ValueError("scenario field 'robots': the scenario has no robots; it needs at least one")
     if not s.objects:
         raise ValueError("scenario field 'objects': the scenario has no objects; it needs at least one")
-    if not s.duration_s > 0:
-        raise ValueError(f"scenario field 'duration_s': must be positive, got {s.duration_s}")
+    if not (s.duration_s > 0 and np.isfinite(s.duration_s)):
+        raise ValueError(f"scenario field 'duration_s': must be a positive number of seconds, got {s.duration_s}")
     if not s.plant_config.time_step >= 0:
         raise ValueError(f"scenario field 'plant_config.time_step': must be >= 0, got "
                          f"{s.plant_config.time_step}")
@@ -546,8 +550,8 @@ def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
             raise ValueError(f"scenario field '{field}': give exactly one of 'description' and 'mesh'")
         if obj.mesh and Path(obj.mesh).suffix.lower() not in MESH_SUFFIXES:
             raise ValueError(f"scenario field '{field}.mesh': {obj.mesh!r} is not one of {MESH_SUFFIXES}")
-        if not obj.mesh_scale > 0:
-            raise ValueError(f"scenario field '{field}.mesh_scale': must be positive, got {obj.mesh_scale}")
+        if not (obj.mesh_scale > 0 and np.isfinite(obj.mesh_scale)):
+            raise ValueError(f"scenario field '{field}.mesh_scale': must be a positive number, got {obj.mesh_scale}")
         if obj.mass is not None and not obj.mass > 0:
             raise ValueError(f"scenario field '{field}.mass': must be positive, got {obj.mass}")
         if check_files:
@@ -589,11 +593,41 @@ def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
     return scenario
 
 
+def check_object_size(extents, field: str, name: str, grasped: bool = True) -> None:
+    """ValueError naming ``field`` when an object of bounding-box ``extents`` (m, its three sides)
+    cannot be simulated: non-finite, too big or too small for the hand (``GRASPABLE_SIZE_M``, only when
+    ``grasped``), or so large that its object model's grids cannot be baked
+    (``signed_distance.MAX_GRID_NODES`` at the default spacings)."""
+    from vitadrake.geometry.signed_distance import check_grid_size
+
+    extents = np.asarray(extents, dtype=float)
+    in_m = extents.max() >= 1.0 if np.all(np.isfinite(extents)) else True
+    size = " x ".join(f"{e:.4g}" if in_m else f"{100 * e:.3g}" for e in extents) + (" m" if in_m else " cm")
+    narrowest = f"{extents.min():.4g} m" if in_m else f"{100 * extents.min():.3g} cm"
+    if not np.all(np.isfinite(extents)):
+        raise ValueError(f"scenario field '{field}': {name!r} has non-finite extents ({size})")
+    low, high = GRASPABLE_SIZE_M
+    hint = "; is the mesh in millimetres (scale 0.001)?" if extents.min() > 10 * high else ""
+    if grasped and extents.min() > high:
+        raise ValueError(f"scenario field '{field}': {name!r} is {size}, too big for the hand: it holds objects "
+                         f"with a side from {100 * low:.3g} to {100 * high:.3g} cm across, and the narrowest side "
+                         f"here is {narrowest}{hint}")
+    if grasped and extents.max() < low:
+        raise ValueError(f"scenario field '{field}': {name!r} is {size}, too small for the hand: it holds objects "
+                         f"at least {100 * low:.3g} cm across somewhere; is the mesh in other units than metres?")
+    try:
+        check_grid_size(name, np.stack([np.zeros(3), extents]), 0.002, 0.03)   # ObjectModel's defaults
+    except ValueError as error:
+        raise ValueError(f"scenario field '{field}': {error}") from None
+
+
 def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scenario:
     """``scenario`` with its first (tracked) object replaced by the mesh at ``mesh_path`` (OBJ or STL,
     ``mesh_scale`` to metres), standing upright on the table where the old object stood: its lowest
     point on the table top (z = 0), its bounding-box centre at the old object's x, y. The task's grasp
-    adapts to the new object's size. Raises FileNotFoundError / ValueError naming ``--object``."""
+    adapts to the new object's size. A scenario without objects gets the mesh where the default scenario
+    puts its mug. Raises FileNotFoundError / ValueError naming ``--object`` or ``--object-scale`` (a
+    size the hand cannot hold or whose grids cannot be baked: ``check_object_size``)."""
     import copy
 
     import trimesh
@@ -603,8 +637,8 @@ def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scena
         raise FileNotFoundError(f"--object: {str(path)!r} does not exist")
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise ValueError(f"--object: {str(path)!r} is not one of {MESH_SUFFIXES}")
-    if not mesh_scale > 0:
-        raise ValueError(f"--object-scale: must be positive, got {mesh_scale}")
+    if not (np.isfinite(mesh_scale) and mesh_scale > 0):
+        raise ValueError(f"--object-scale: must be a positive number, got {mesh_scale}")
     try:
         mesh = trimesh.load(str(path), force="mesh")
     except Exception as error:
@@ -612,14 +646,24 @@ def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scena
     if len(getattr(mesh, "vertices", [])) == 0:
         raise ValueError(f"--object: {str(path)!r} has no vertices")
     lo, hi = np.asarray(mesh.bounds) * mesh_scale
+    try:
+        check_object_size(hi - lo, "objects[0]", path.name, grasped=scenario.task.name != "static")
+    except ValueError as error:
+        where = "--object-scale" if mesh_scale != 1.0 else "--object"
+        raise ValueError(f"{where}: {str(error).split(': ', 1)[1]}") from None
     out = copy.deepcopy(scenario)
     out.source_file = scenario.source_file
-    old = out.objects[0].X_WO_initial.GetDeterministicValue().translation() if out.objects[0].X_WO_initial.IsDeterministic() \
+    first = out.objects[0].X_WO_initial if out.objects else None
+    old = first.GetDeterministicValue().translation() if first is not None and first.IsDeterministic() \
         else np.array([0.5, 0.2, 0.0])
     center = 0.5 * (lo + hi)
-    out.objects[0] = ObjectConfig(name=path.stem or "object", mesh=str(path.resolve()), mesh_scale=float(mesh_scale),
-                                  X_WO_initial=Transform(translation=[float(old[0] - center[0]), float(old[1] - center[1]),
-                                                                      float(-lo[2])]))
+    config = ObjectConfig(name=path.stem or "object", mesh=str(path.resolve()), mesh_scale=float(mesh_scale),
+                          X_WO_initial=Transform(translation=[float(old[0] - center[0]), float(old[1] - center[1]),
+                                                              float(-lo[2])]))
+    if out.objects:
+        out.objects[0] = config
+    else:
+        out.objects = [config]
     return out
 
 

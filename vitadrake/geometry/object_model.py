@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 
 from vitadrake.geometry.mesh_io import check_watertight, drake_obj_path, load_mesh
-from vitadrake.geometry.signed_distance import ExactSignedDistance, SignedDistanceGrid
+from vitadrake.geometry.signed_distance import ExactSignedDistance, SignedDistanceGrid, check_grid_size
 
 
 @dataclass
@@ -46,7 +46,8 @@ class ObjectModel:
         """Build the model of the mesh at ``path``.
 
         Raises FileNotFoundError for a missing file and ValueError for a mesh that is not a closed,
-        consistently oriented surface (inside and outside must be defined for signed distance).
+        consistently oriented surface (inside and outside must be defined for signed distance), or whose
+        grids would exceed ``signed_distance.MAX_GRID_NODES`` (naming the mesh, its extents, the spacing).
         """
         path = Path(path)
         mesh = load_mesh(path, scale=scale)
@@ -55,6 +56,9 @@ class ObjectModel:
         if not (0 < voxel_size and 0 < sdf_spacing and 0 <= sdf_margin):
             raise ValueError("voxel_size and sdf_spacing must be positive and sdf_margin non-negative, got "
                              f"{voxel_size}, {sdf_spacing}, {sdf_margin}")
+        # Before anything is written or allocated: a mesh in the wrong units makes grids of terabytes.
+        check_grid_size(path, mesh.bounds, sdf_spacing, sdf_margin)
+        check_grid_size(path, mesh.bounds, voxel_size, voxel_size, what="voxel grid")
         obj_path = drake_obj_path(path, scale=scale)
         # Drake reads the OBJ; make sure our copy of the geometry is the one Drake sees.
         mesh = load_mesh(obj_path)

@@ -25,6 +25,34 @@ import numpy as np
 from vitadrake.paths import cache_dir
 
 _BAKE_VERSION = 1
+# The most nodes a baked grid may have: 8 M doubles are 64 MB and about five minutes of Drake's exact
+# query on 2 cores (the shipped mug's ~400k nodes take ~14 s). A grid past it is almost always a mesh
+# in the wrong units (a mug in millimetres read as metres: 95 m tall).
+MAX_GRID_NODES = 8_000_000
+
+
+def grid_shape(bounds, spacing: float, margin: float) -> np.ndarray:
+    """Nodes per axis of a grid over ``bounds`` (2x3) plus ``margin`` at ``spacing`` (as ``bake`` lays it)."""
+    lo = np.asarray(bounds[0], dtype=float) - margin
+    hi = np.asarray(bounds[1], dtype=float) + margin
+    return np.ceil((hi - lo) / spacing).astype(int) + 1
+
+
+def check_grid_size(name, bounds, spacing: float, margin: float, what: str = "signed-distance grid") -> None:
+    """ValueError naming the mesh ``name``, its extents and the spacing when a grid over ``bounds`` would
+    be non-finite or have more than ``MAX_GRID_NODES`` nodes (checked before anything is allocated)."""
+    bounds = np.asarray(bounds, dtype=float)
+    extents = bounds[1] - bounds[0]
+    size = " x ".join(f"{e:.4g}" for e in extents)
+    if not np.all(np.isfinite(bounds)):
+        raise ValueError(f"mesh {str(name)!r}: its bounds are not finite (extents {size} m); check its scale")
+    with np.errstate(over="ignore", invalid="ignore"):
+        nodes = float(np.prod((extents + 2 * margin) / spacing + 2.0))
+    if not nodes <= MAX_GRID_NODES:
+        raise ValueError(f"mesh {str(name)!r} is {size} m: its {what} at {1000 * spacing:.3g} mm spacing "
+                         f"(+{100 * margin:.3g} cm margin) would have {nodes:.3g} nodes, more than the limit of "
+                         f"{MAX_GRID_NODES:.3g} (MAX_GRID_NODES); is the mesh in other units than metres? "
+                         "Scale it (mesh_scale, --object-scale) or raise the spacing")
 
 
 class ExactSignedDistance:
@@ -37,11 +65,15 @@ class ExactSignedDistance:
         from pydrake.geometry import GeometryInstance, Mesh, ProximityProperties, SceneGraph
         from pydrake.math import RigidTransform
 
+        self._path = str(obj_path)
         self._scene_graph = SceneGraph()
         source = self._scene_graph.RegisterSource("vitadrake_exact_sdf")
-        geometry_id = self._scene_graph.RegisterAnchoredGeometry(
-            source, GeometryInstance(RigidTransform(), Mesh(str(obj_path)), "object"))
-        self._scene_graph.AssignRole(source, geometry_id, ProximityProperties())
+        try:
+            geometry_id = self._scene_graph.RegisterAnchoredGeometry(
+                source, GeometryInstance(RigidTransform(), Mesh(str(obj_path)), "object"))
+            self._scene_graph.AssignRole(source, geometry_id, ProximityProperties())
+        except RuntimeError as error:
+            raise ValueError(f"mesh {self._path!r}: Drake cannot use it for signed distance: {error}") from None
         self._context = self._scene_graph.CreateDefaultContext()
         self._query = self._scene_graph.get_query_output_port().Eval(self._context)
 
@@ -51,7 +83,11 @@ class ExactSignedDistance:
         phi = np.empty(len(p_O))
         grad = np.empty((len(p_O), 3))
         for i, p in enumerate(p_O):
-            result = self._query.ComputeSignedDistanceToPoint(p, np.inf)
+            try:
+                result = self._query.ComputeSignedDistanceToPoint(p, np.inf)
+            except RuntimeError as error:   # e.g. degenerate triangles ("FeatureNormalSet ... sharp edge")
+                raise ValueError(f"mesh {self._path!r}: Drake's signed-distance query rejects it at "
+                                 f"{np.round(p, 4).tolist()}: {error}") from None
             phi[i] = result[0].distance
             grad[i] = result[0].grad_W
         return phi, grad
@@ -81,10 +117,12 @@ class SignedDistanceGrid:
     def bake(cls, obj_path: str | Path, bounds: np.ndarray, spacing: float = 0.002, margin: float = 0.03,
              name: str = "mesh", workers: int | None = None, progress: bool = True) -> "SignedDistanceGrid":
         """Bake Drake's exact signed distance on a grid covering ``bounds`` (2x3, object frame) plus
-        ``margin``. Work is split over ``workers`` processes (default: all cores)."""
+        ``margin``. Work is split over ``workers`` processes (default: all cores). Raises ValueError
+        (``check_grid_size``) for a grid of more than ``MAX_GRID_NODES`` nodes, and naming the mesh when
+        Drake's query rejects it."""
+        check_grid_size(obj_path, bounds, spacing, margin)
         lo = np.asarray(bounds[0], dtype=float) - margin
-        hi = np.asarray(bounds[1], dtype=float) + margin
-        shape = np.ceil((hi - lo) / spacing).astype(int) + 1
+        shape = grid_shape(bounds, spacing, margin)
         axes = [lo[i] + spacing * np.arange(shape[i]) for i in range(3)]
         nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         workers = workers or max(1, os.cpu_count() or 1)

@@ -62,6 +62,36 @@ class ArmIk:
         self.min_link_height_m = float(min_link_height_m)
         bodies = [self.plant.get_body(b) for b in self.plant.GetBodyIndices(self.arm_instance)]
         self._low_frames = [b.body_frame() for b in bodies[2:]]
+        self._reach = self._reach_bound()
+
+    def _reach_bound(self) -> tuple:
+        """(c, u, h, r, R): the first joint's origin c and unit axis u in W, the height h along u and
+        radius r of the circle the second joint's origin turns on about that axis, and R, the sum of the fixed distances from the
+        second joint's origin, joint by joint, to H's origin: no configuration puts H farther than R
+        from that circle (the triangle inequality; joint limits only shrink it)."""
+        context = self.plant.CreateDefaultContext()
+        first = self.arm_joints[0]
+        X_WF = first.frame_on_parent().CalcPoseInWorld(context)
+        c = X_WF.translation()
+        u = X_WF.rotation().multiply(np.asarray(first.revolute_axis(), dtype=float))
+        u = u / np.linalg.norm(u)
+        points = [j.frame_on_child().CalcPoseInWorld(context).translation() for j in self.arm_joints[1:]]
+        points.append(self.hand_frame.CalcPoseInWorld(context).translation())
+        offset = points[0] - c
+        h = float(offset @ u)
+        r = float(np.linalg.norm(offset - h * u))
+        R = float(sum(np.linalg.norm(b - a) for a, b in zip(points[:-1], points[1:])))
+        return c, u, h, r, R
+
+    def reach(self, p_WH) -> tuple:
+        """(distance, reach): how far the hand base position ``p_WH`` lies from the circle of the second
+        joint's origin, and the most the arm can put between them (see ``_reach_bound``). A position with
+        distance > reach is out of reach whatever the orientation."""
+        c, u, h, r, R = self._reach
+        d = np.asarray(p_WH, dtype=float) - c
+        axial = float(d @ u)
+        radial = float(np.linalg.norm(d - axial * u))
+        return float(np.hypot(radial - r, axial - h)), R
 
     def hand_pose(self, q_arm) -> RigidTransform:
         """Forward kinematics: ``X_WH`` at the arm joint angles ``q_arm``."""

@@ -27,8 +27,9 @@ own projected model unless the scenario sets ``use_label_image``.
 
 Checked before simulation starts (ValueError naming the scenario field): a camera that sees less than
 half of the object at its initial pose, mismatched renderers, robots without arms; the scene and the
-task plan check the rest (missing meshes, objects inside the table, unknown task parameters, an object
-out of reach: IkError).
+task plan check the rest (missing meshes, object sizes, objects inside the table, unknown task
+parameters, an object beyond the arm's reach). A task whose arm motion IK cannot solve is simulated with
+the robots at home and reported as a failed task (``TaskPlan.failure``; vitadrake.sim.tasks).
 """
 
 from __future__ import annotations

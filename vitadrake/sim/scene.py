@@ -58,6 +58,7 @@ What goes into the plant:
 
 Errors before any simulation (ValueError, or FileNotFoundError for a missing file; each names the
 scenario field): a missing mesh or descriptor, a mesh with no volume (not closed, or zero volume), an
+object of a size the hand cannot hold or whose grids cannot be baked (``scenario.check_object_size``), an
 object whose lowest point lies below the table top at its initial pose.
 """
 
@@ -88,7 +89,8 @@ from vitadrake.geometry.descriptions import (load_arm_description, load_hand_des
 from vitadrake.geometry.mesh_io import drake_obj_path, load_mesh, write_obj_with_normals
 from vitadrake.geometry.robot_model import add_robot
 from vitadrake.paths import cache_dir
-from vitadrake.scenario import Scenario, check_fixed_pose, check_unique_names, drawn_object_poses, resolve_path
+from vitadrake.scenario import (Scenario, check_fixed_pose, check_object_size, check_unique_names, drawn_object_poses,
+                                resolve_path)
 
 TABLE_SIZE_M = (2.0, 2.0, 0.1)
 DEFAULT_FRICTION = CoulombFriction(static_friction=0.8, dynamic_friction=0.6)
@@ -440,6 +442,9 @@ def _read_object(scenario: Scenario, i: int, obj, X_WO: RigidTransform, table_to
         raise ValueError(f"scenario field '{mesh_field}': mesh {str(path)!r} encloses no volume "
                          f"(watertight: {mesh.is_watertight}, volume {volume:.3g} m^3); a simulated "
                          "object needs a closed surface for its mass properties")
+    size_field = f"{field}.mesh_scale" if obj.mesh and scale != 1.0 else mesh_field
+    # The first object is the one the task grasps (the static control grasps nothing).
+    check_object_size(mesh.extents, size_field, path.name, grasped=i == 0 and scenario.task.name != "static")
     lowest = float(np.min(X_WO.multiply(mesh.vertices.T)[2]))
     if lowest < table_top_z - TABLE_PENETRATION_TOLERANCE_M:
         raise ValueError(f"scenario field '{field}.X_WO_initial': object {obj.name!r} reaches {lowest:.4f} m, below "

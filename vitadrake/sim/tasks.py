@@ -34,6 +34,12 @@ are errors; defaults in ``TASK_PARAMETERS``):
 - ``static``: the robots stay at home; the object rests on the table, unoccluded (the control scene on
   which refinement must change nothing).
 
+A hand pose farther from its robot than the arm reaches at all is refused before planning (ValueError
+naming ``objects[0].X_WO_initial`` or ``task.parameters``). A plan whose arm motion IK cannot solve
+otherwise (a low or flat object whose grasp folds the wrist into the table, a pose against a joint
+limit) is not an error: the plan keeps every robot at home for the whole duration, the object stays
+where it stands, and ``TaskPlan.failure`` says why; the episode reports a failed task with that reason.
+
 Success (``TaskPlan.expectation``, judged by vitadrake.eval.episode at the end of the run): ``static``:
 the object moved less than 5 mm; ``grasp``: it touches the grasping hand; ``pick``: it is held and rose
 at least ``min_lift_m``; ``handover``: it is held by the second hand, no longer touches the first and is
@@ -49,7 +55,7 @@ import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.trajectories import PiecewisePolynomial
 
-from vitadrake.sim.arm_ik import ArmIk, interpolate_pose
+from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
 
 # UR5e home: elbow up, wrist pointing the tool down and forward (joint order of ur_rtde).
 UR5E_HOME = np.array([np.pi, -1.75, 1.85, -1.7, -1.5708, 0.0])
@@ -105,6 +111,10 @@ class TaskPlan:
     phases: List[tuple]                     # (name, t_start, t_end)
     expectation: dict                       # what success means, see the module docstring
     waypoints: List[Waypoint] = dataclasses.field(default_factory=list)
+    # Why the arm motion could not be solved (IkError), None when it was: the robots then hold their
+    # home posture for the whole duration (``arm_q``, ``hand_q``) and the object is left where it stands;
+    # ``waypoints`` keep what was asked for.
+    failure: Optional[str] = None
 
 
 def object_box_O(mesh_vertices: np.ndarray) -> tuple:
@@ -214,7 +224,10 @@ def trajectories(waypoints: List[Waypoint], iks: Dict[str, ArmIk], q_home: Dict[
         seed = q_home[name]
         for first, stop in bounds:
             chain = waypoints[first:stop]
-            solved = _solve_chain(ik, [w.X_WH[name] for w in chain], seed, samples_per_segment)
+            try:
+                solved = _solve_chain(ik, [w.X_WH[name] for w in chain], seed, samples_per_segment)
+            except IkError as error:
+                raise IkError(f"robot {name!r}, between t = {chain[0].t:.2f} and {chain[-1].t:.2f} s: {error}") from None
             # A chain's first posture: reached from the previous chain by a joint-space move.
             times.append(chain[0].t)
             qs.append(solved[0])
@@ -310,7 +323,10 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
     """The plan of ``task`` (a ``TaskConfig``) for the object whose initial pose is ``X_WO`` and whose
     mesh vertices (in O) are ``vertices_O``: the first robot grasps it (and, for a handover, gives it to
     the second); every other robot stays home. Raises ValueError for unknown parameters, a duration too
-    short for the script or a handover with fewer than two robots, IkError when a pose is out of reach."""
+    short for the script, a handover with fewer than two robots, or a hand pose farther from a robot
+    than its arm can reach (``_check_reach``). When the arm motion cannot be solved otherwise (IkError:
+    a pose against a joint limit or the table, a wrist that cannot turn so), the plan holds every robot
+    at home and says why in ``TaskPlan.failure``: a failed task, not an error."""
     params = task_parameters(task)
     if grasp is None:
         grasp = grasp_params_of(params) if "finger_close_rad" in params else GraspParams()
@@ -362,11 +378,42 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
     if duration_s < end - 1e-9:
         raise ValueError(f"scenario field 'duration_s': the {task.name} script needs at least {end:.2f} s, got "
                          f"{duration_s}")
+    _check_reach(timeline, robots, phases)
     waypoints = _merge_timelines(timeline, robots, duration_s)
     if duration_s > end + 1e-6 and end > 0:
         phases.append(("hold", end, duration_s))
-    arm_q, hand_q = trajectories(waypoints, {r.name: r.ik for r in robots}, homes)
+    try:
+        arm_q, hand_q = trajectories(waypoints, {r.name: r.ik for r in robots}, homes)
+    except IkError as error:
+        return TaskPlan(task.name, duration_s, *_hold_home(homes, duration_s), [("hold", 0.0, duration_s)],
+                        expectation, waypoints, failure=str(error))
     return TaskPlan(task.name, duration_s, arm_q, hand_q, phases, expectation, waypoints)
+
+
+def _hold_home(homes: Dict[str, np.ndarray], duration_s: float) -> tuple:
+    """Arm and hand trajectories that keep every robot at home (hand at rest) from 0 to ``duration_s``."""
+    times = np.array([0.0, duration_s])
+    arm_q = {name: PiecewisePolynomial.ZeroOrderHold(times, np.column_stack([q, q])) for name, q in homes.items()}
+    hand_q = {name: PiecewisePolynomial.ZeroOrderHold(times, np.zeros((6, 2))) for name in homes}
+    return arm_q, hand_q
+
+
+def _check_reach(timeline: Dict[str, list], robots, phases) -> None:
+    """ValueError naming the scenario field when a hand pose of the plan lies farther from its robot than
+    the arm reaches at all (``ArmIk.reach``): known before any IK is solved. Poses up to the end of the
+    grasp follow from the object's pose; later ones from the task's parameters."""
+    grasped_by = next((t1 for name, _, t1 in phases if name == "settle"), 0.0)
+    by_name = {r.name: r for r in robots}
+    for name, entries in timeline.items():
+        for t, X_WH, *_ in entries:
+            distance, reach = by_name[name].ik.reach(X_WH.translation())
+            if distance <= reach + 1e-6:
+                continue
+            phase = next((p for p, t0, t1 in phases if t0 - 1e-9 <= t <= t1 + 1e-9), "start")
+            field = "objects[0].X_WO_initial" if t <= grasped_by + 1e-9 else "task.parameters"
+            raise ValueError(f"scenario field '{field}': out of reach: robot {name!r} would need its hand at p_WH = "
+                             f"{np.round(X_WH.translation(), 3).tolist()} ({phase}, t = {t:.2f} s), {distance:.2f} m "
+                             f"from its shoulder, and its arm reaches at most {reach:.2f} m")
 
 
 def _plan_handover(params, grasp, timeline, phases, expectation, robots, X_WO, vertices_O, X_grasp, closed_hand,
