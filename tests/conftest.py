@@ -156,3 +156,12 @@ def assert_not_blank(pixels):
     """A blank page is one colour; a Meshcat scene has a background gradient, a grid and objects."""
     assert pixels.std() > 5.0
     assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 50
+
+
+def coloured_share(pixels, min_saturation=0.55):
+    """The share of an image's pixels that are strongly coloured: the estimate's red and green object
+    (and their blend), not the grey background, the grey robot or the light-brown table (saturation
+    about 0.45)."""
+    top = pixels.max(axis=2)
+    saturation = (top - pixels.min(axis=2)) / np.maximum(top, 1.0)
+    return float(np.mean((saturation > min_saturation) & (top > 25.0)))

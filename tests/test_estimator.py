@@ -6,9 +6,11 @@ from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
+from vitadrake.backbones.contract import BackboneStatus
 from vitadrake.estimation.estimator import EstimatorParams, VitaZeroEstimator
 from vitadrake.estimation.feasibility import FeasibilityParams
 from vitadrake.estimation.pose_source import PoseSource
+from vitadrake.estimation.refinement import touch_determination
 from vitadrake.eval.cases import make_grasp_case, perturb_pose, write_case_robot
 from vitadrake.geometry.pose import pose_error
 from vitadrake.geometry.robot_model import RobotModel, RobotSpec
@@ -23,8 +25,9 @@ def grasp(mug_model, tmp_path_factory):
     return case, robot
 
 
-def run(mug_model, robot, case, poses, params=EstimatorParams(period_s=PERIOD), taxel_values=None):
-    """Feed one visual pose per frame; return the latched FrameResult of every frame."""
+def run(mug_model, robot, case, poses, params=EstimatorParams(period_s=PERIOD), taxel_values=None, states=None):
+    """Feed one visual pose per frame (and, given ``states``, one backbone status state per frame on
+    ``visual_status``); return the latched FrameResult of every frame."""
     builder = DiagramBuilder()
     estimator = builder.AddSystem(VitaZeroEstimator(mug_model, robot, params))
     source = builder.AddSystem(PoseSource(np.arange(len(poses)) * PERIOD, poses))
@@ -36,6 +39,9 @@ def run(mug_model, robot, case, poses, params=EstimatorParams(period_s=PERIOD), 
     simulator = Simulator(diagram, context)
     results = []
     for k in range(len(poses)):
+        if states is not None:
+            # The frame at k * PERIOD reads the status fixed before it.
+            estimator.GetInputPort("visual_status").FixValue(est_context, BackboneStatus(states[k], label="test"))
         simulator.AdvanceTo(k * PERIOD + PERIOD / 2)
         results.append(estimator.GetOutputPort("frame_result").Eval(est_context))
     return estimator, est_context, results
@@ -52,7 +58,7 @@ def test_feasible_pose_passes_through_unchanged(mug_model, grasp):
     case, robot = grasp
     estimator, ctx, results = run(mug_model, robot, case, [case.X_WO_true, case.X_WO_true])
     for r in results:
-        assert r.feasibility.feasible and not r.refined
+        assert r.feasibility.feasible and not r.refined and r.pose_source == "vision"
         np.testing.assert_array_equal(r.X_WO_refined.GetAsMatrix4(), case.X_WO_true.GetAsMatrix4())
     assert not estimator.GetOutputPort("reseed_pose").Eval(ctx).valid
 
@@ -64,7 +70,7 @@ def test_infeasible_pose_is_refined_and_reseeds(mug_model, grasp):
     params = EstimatorParams(period_s=PERIOD, feasibility=FeasibilityParams(contact_threshold_m=0.003))
     estimator, ctx, results = run(mug_model, robot, case, [X_off], params)
     r = results[0]
-    assert not r.feasibility.contact_ok and r.refined
+    assert not r.feasibility.contact_ok and r.refined and r.pose_source == "repaired_by_touch"
     assert r.feasibility_refined.contact_ok
     assert pose_error(r.X_WO_refined, case.X_WO_true)[0] < pose_error(X_off, case.X_WO_true)[0]
     reseed = estimator.GetOutputPort("reseed_pose").Eval(ctx)
@@ -90,7 +96,7 @@ def test_bad_frame_holds_the_last_good_pose(mug_model, grasp):
     nan_pose.set_translation([np.nan, 0, 0])
     estimator, ctx, results = run(mug_model, robot, case, [case.X_WO_true, nan_pose, case.X_WO_true])
     bad = results[1]
-    assert not bad.feasibility.valid and bad.pose_valid
+    assert not bad.feasibility.valid and bad.pose_valid and bad.pose_source == "last_good_pose"
     assert any("X_WO_visual" in p for p in bad.problems)
     np.testing.assert_array_equal(bad.X_WO_refined.GetAsMatrix4(), case.X_WO_true.GetAsMatrix4())
     assert results[2].feasibility.valid  # and the next good frame is used again
@@ -101,7 +107,7 @@ def test_bad_first_frame_says_no_pose_yet(mug_model, grasp):
     values = case.taxel_values.copy()
     values[0] = np.nan
     _, _, results = run(mug_model, robot, case, [case.X_WO_true], taxel_values=values)
-    assert not results[0].pose_valid
+    assert not results[0].pose_valid and results[0].pose_source == "none"
     assert any("taxel_values" in p for p in results[0].problems)
 
 
@@ -116,3 +122,59 @@ def test_wrong_sized_inputs_are_rejected_by_name(mug_model, grasp):
     assert not bad.valid and "expected 30" in bad.problems[0]
     bad = active_taxels(robot, np.zeros(30), np.zeros(robot.num_positions() + 2))
     assert not bad.valid and "robot_positions" in bad.problems[0]
+
+
+def test_a_lost_backbone_pose_is_ignored_and_the_pose_held_by_touch(mug_model, grasp):
+    case, robot = grasp
+    # The backbone tracks on the first frame, then says it has lost the object and freezes 3 cm off:
+    # within the 5 cm contact threshold, so a tracking backbone's pose would pass as feasible.
+    X_frozen = perturb_pose(case.X_WO_true, np.random.default_rng(5), 0.03, np.radians(4), mug_model.center_O)
+    _, _, results = run(mug_model, robot, case, [case.X_WO_true, X_frozen, X_frozen, case.X_WO_true],
+                                  states=["tracking", "lost", "lost", "tracking"])
+    assert results[0].pose_source == "vision"
+    for r in results[1:3]:
+        assert r.pose_source == "held_by_touch" and r.refined and r.pose_valid
+        assert r.refinement.chosen_start.startswith("held")
+        assert pose_error(r.X_WO_refined, case.X_WO_true)[0] < 0.002
+    # Refined, so the held pose reseeds the backbone; vision is trusted again once it tracks.
+    assert results[3].pose_source == "vision"
+    # Without the status input the frozen pose would have been taken as vision.
+    _, _, unaware = run(mug_model, robot, case, [case.X_WO_true, X_frozen])
+    assert unaware[1].pose_source == "vision" and pose_error(unaware[1].X_WO_refined, case.X_WO_true)[0] > 0.02
+
+
+def test_lost_without_touch_holds_the_last_good_pose(mug_model, grasp):
+    case, robot = grasp
+    X_frozen = perturb_pose(case.X_WO_true, np.random.default_rng(5), 0.03, np.radians(4), mug_model.center_O)
+    values = np.zeros_like(case.taxel_values)        # nothing touches
+    _, _, results = run(mug_model, robot, case, [case.X_WO_true, X_frozen], taxel_values=values,
+                        states=["tracking", "lost"])
+    assert results[1].pose_source == "last_good_pose" and not results[1].refined
+    np.testing.assert_array_equal(results[1].X_WO_refined.GetAsMatrix4(), case.X_WO_true.GetAsMatrix4())
+    assert any("lost" in p for p in results[1].problems)
+
+
+def test_each_frame_says_how_well_touch_determines_the_pose(mug_model, grasp):
+    case, robot = grasp
+    _, _, results = run(mug_model, robot, case, [case.X_WO_true])
+    # The constructed grasp spreads its contacts so that they pin all six pose parameters.
+    assert results[0].constrained_directions == 6
+    assert results[0].touch_singular_values.shape == (6,) and results[0].touch_singular_values[-1] >= 0.1
+    _, _, untouched = run(mug_model, robot, case, [case.X_WO_true], taxel_values=np.zeros_like(case.taxel_values))
+    assert untouched[0].constrained_directions == 0
+
+
+def test_contacts_on_one_face_leave_three_directions_free(box_model):
+    # The 6 x 4 x 10 cm box at the origin: a 3 x 3 patch of taxels on its +x face fixes the motion
+    # along x and the two tilts of the face; sliding in the face and turning about x stay free.
+    y, z = np.meshgrid([-0.012, 0.0, 0.012], [-0.03, 0.0, 0.03])
+    face = np.stack([np.full(9, 0.03), y.ravel(), z.ravel()], axis=1)
+    count, sigma = touch_determination(box_model, RigidTransform(), face)
+    assert count == 3 and sigma[3] < 1e-6
+    # A pinch across opposite faces plus one finger on a third face still slides along z; a pad on the
+    # top pins that too.
+    opposite = face * [-1, 1, 1]
+    side = np.array([[0.01, 0.02, 0.0], [-0.01, 0.02, 0.02], [0.0, 0.02, -0.02]])
+    top = np.array([[0.01, 0.0, 0.05], [-0.01, 0.01, 0.05], [0.0, -0.01, 0.05]])
+    assert touch_determination(box_model, RigidTransform(), np.concatenate([face, opposite, side]))[0] == 5
+    assert touch_determination(box_model, RigidTransform(), np.concatenate([face, opposite, side, top]))[0] == 6

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import assert_not_blank, screenshot_of
+from conftest import assert_not_blank, coloured_share, screenshot_of
 from vitadrake.eval.episode import MAX_PENETRATION_M, run_episode
 from vitadrake.paths import diagrams_dir
 from vitadrake.scenario import load_scenario, with_object
@@ -118,7 +118,11 @@ def test_simulate_command_writes_its_files_and_the_recording_renders(tmp_path):
     assert trajectory["X_true"].shape == (29, 4, 4) and trajectory["feasible"].dtype == bool
     html = (out / "recording.html").read_text()
     assert "meshcat" in html.lower() and len(html) > 10_000
-    assert_not_blank(screenshot_of(out / "recording.html", tmp_path))
+    # The recording opens framed on the workspace: at 800 x 600 the estimate's object (red over green)
+    # covers a visible share of the picture, not a few pixels of a whole floor.
+    pixels = screenshot_of(out / "recording.html", tmp_path, size=(800, 600))
+    assert_not_blank(pixels)
+    assert coloured_share(pixels) > 0.03, coloured_share(pixels)
 
 
 # --- the grasp adapts to the object ------------------------------------------------------------------

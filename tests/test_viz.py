@@ -17,7 +17,8 @@ from vitadrake.estimation.feasibility import FeasibilityParams
 from vitadrake.estimation.pose_source import PoseSource
 from vitadrake.eval.cases import make_grasp_case, perturb_pose, write_case_robot
 from vitadrake.geometry.robot_model import RobotModel, RobotSpec
-from vitadrake.viz.estimate_view import EstimateView, verdict_of
+from vitadrake.estimation.types import POSE_SOURCES
+from vitadrake.viz.estimate_view import SOURCE_RGBA, EstimateView, verdict_of
 
 PERIOD = 0.1
 
@@ -54,7 +55,8 @@ def recorded(mug_model, meshcat, tmp_path_factory):
     verdicts = []
     for k in range(3):
         simulator.AdvanceTo(k * PERIOD + PERIOD / 2)
-        verdicts.append(verdict_of(estimator.GetOutputPort("frame_result").Eval(est_context)))
+        result = estimator.GetOutputPort("frame_result").Eval(est_context)
+        verdicts.append((verdict_of(result), result.pose_source))
     meshcat.StopRecording()
     meshcat.PublishRecording()
     html = tmp_path_factory.mktemp("viz") / "recording.html"
@@ -64,9 +66,13 @@ def recorded(mug_model, meshcat, tmp_path_factory):
 
 def test_verdicts_follow_the_frames(recorded, meshcat):
     verdicts, _ = recorded
-    assert verdicts == ["feasible", "refined", "held"]
-    for path in ("visual", "refined", "truth", "verdict/refined", "taxels/0"):
+    assert [v for v, _ in verdicts] == ["feasible", "refined", "held"]
+    assert [s for _, s in verdicts] == ["vision", "repaired_by_touch", "last_good_pose"]
+    for path in ("visual", "refined", "truth", "taxels/0") + tuple(f"verdict/{s}" for s in SOURCE_RGBA):
         assert meshcat.HasPath(f"/vitadrake/{path}")
+    # One marker colour per pose source.
+    assert set(SOURCE_RGBA) == set(POSE_SOURCES)
+    assert len({(c.r(), c.g(), c.b()) for c in SOURCE_RGBA.values()}) == len(SOURCE_RGBA)
 
 
 def test_recording_is_a_static_page_with_the_animation(recorded):

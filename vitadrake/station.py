@@ -29,7 +29,7 @@ from pydrake.systems.sensors import CameraInfo
 
 from vitadrake.backbones.contract import BACKBONE_STATES, BackboneStatus, nan_pose
 from vitadrake.estimation.estimator import VitaZeroEstimator
-from vitadrake.estimation.types import FrameResult
+from vitadrake.estimation.types import POSE_SOURCES, FrameResult
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.robot_model import RobotModel, RobotSpec
 from vitadrake.geometry.descriptions import load_arm_description, load_hand_description
@@ -88,7 +88,10 @@ class EpisodeMonitor(LeafSystem):
               + tuple(f"X_refined_{i}" for i in range(12))
               + ("pose_valid", "refined", "inputs_valid", "feasible", "contact_ok", "penetration_ok",
                  "kinematic_ok", "active_taxels", "backbone_state", "backbone_confidence",
-                 "max_penetration_m") + tuple(f"time_{s}_ms" for s in STAGES) + ("time_backbone_ms",))
+                 "max_penetration_m") + tuple(f"time_{s}_ms" for s in STAGES) + ("time_backbone_ms",)
+              # Where the output pose came from (an index into POSE_SOURCES) and how well touch
+              # determines it (constrained directions 0..6, the smallest singular value).
+              + ("pose_source", "constrained_directions", "touch_sigma_min"))
 
     def __init__(self, plant=None, object_bodies=(), robot_bodies=()):
         super().__init__()
@@ -133,7 +136,9 @@ class EpisodeMonitor(LeafSystem):
             [float(result.pose_valid), float(result.refined), float(report is not None and report.valid)],
             np.asarray(flags, dtype=float), [float(len(result.active_taxels))],
             [float(BACKBONE_STATES.index(status.state)), float(status.confidence), self.max_penetration(context)],
-            times])
+            times,
+            [float(POSE_SOURCES.index(result.pose_source)), float(result.constrained_directions),
+             float(result.touch_singular_values[-1])]])
         output.SetFromVector(row)
 
 
@@ -219,6 +224,7 @@ def add_estimation(builder, scenario: Scenario, ports: FrontEndPorts, object_mod
         builder.Connect(ports.X_WO_true, backbone.GetInputPort("X_WO_true"))
     builder.Connect(estimator.GetOutputPort("reseed_pose"), backbone.GetInputPort("reseed_pose"))
     builder.Connect(backbone.GetOutputPort("X_WO"), estimator.GetInputPort("X_WO_visual"))
+    builder.Connect(backbone.GetOutputPort("status"), estimator.GetInputPort("visual_status"))
     builder.Connect(ports.robot_positions, estimator.GetInputPort("robot_positions"))
     builder.Connect(ports.taxel_values, estimator.GetInputPort("taxel_values"))
 

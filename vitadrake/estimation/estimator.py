@@ -7,7 +7,9 @@
                                     memory (previous frame, from state) <──────────────────────┘
 
 Inputs: ``X_WO_visual`` (RigidTransform, from the backbone), ``robot_positions`` (the robot plant's
-positions), ``taxel_values`` (raw readings, hands in scenario order). Outputs (latched each frame at
+positions), ``taxel_values`` (raw readings, hands in scenario order) and, optionally, ``visual_status``
+(the backbone's BackboneStatus: while it says "lost" the visual pose is ignored and the last pose is
+held by touch; unconnected, the backbone is taken to be tracking). Outputs (latched each frame at
 ``period_s``): ``X_WO_refined``, ``X_WO_visual``, ``feasibility`` (FeasibilityReport of the visual
 pose), ``active_taxels_W`` (N x 3), ``frame_result`` (everything, including the refinement and the
 stage timings), ``timings_ms``, and ``reseed_pose`` (Reseed: the refined pose for the backbone to track
@@ -53,7 +55,7 @@ class VitaZeroEstimator(Diagram):
         checker = builder.AddNamedSystem("feasibility_checker", FeasibilityChecker(object_model, params.feasibility))
         refiner = builder.AddNamedSystem("tactile_refiner",
                                          TactileRefiner(object_model, params.refiner, params.feasibility))
-        selector = builder.AddNamedSystem("pose_selector", PoseSelector())
+        selector = builder.AddNamedSystem("pose_selector", PoseSelector(object_model, params.refiner))
         memory = builder.AddNamedSystem("frame_memory", FrameMemorySystem(object_model, params.period_s))
 
         builder.ExportInput(tactile.GetInputPort("taxel_values"), "taxel_values")
@@ -62,6 +64,8 @@ class VitaZeroEstimator(Diagram):
         X_visual = builder.ExportInput(checker.GetInputPort("X_WO"), "X_WO_visual")
         builder.ConnectInput(X_visual, refiner.GetInputPort("X_WO_visual"))
         builder.ConnectInput(X_visual, selector.GetInputPort("X_WO_visual"))
+        status = builder.ExportInput(refiner.GetInputPort("visual_status"), "visual_status")
+        builder.ConnectInput(status, selector.GetInputPort("visual_status"))
         for system in (checker, refiner):
             builder.Connect(tactile.GetOutputPort("active_taxels"), system.GetInputPort("active_taxels"))
             builder.Connect(cloud.GetOutputPort("robot_points_W"), system.GetInputPort("robot_points_W"))

@@ -4,55 +4,93 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
+from vitadrake.backbones.contract import BackboneStatus
 from vitadrake.estimation.feasibility import FeasibilityReport
-from vitadrake.estimation.tactile_refiner import Refinement
+from vitadrake.estimation.refinement import RefinerParams, touch_determination
+from vitadrake.estimation.tactile_refiner import Refinement, vision_lost
 from vitadrake.estimation.types import ActiveTaxels, FrameMemory, FrameResult
 from vitadrake.geometry.pose import is_valid_pose
 
 
 def select_pose(X_WO_visual, report: FeasibilityReport, refinement: Refinement, taxels: ActiveTaxels,
-                memory: FrameMemory) -> FrameResult:
-    """The visual pose when it is feasible, the refined pose when it was repaired, and the last good
-    pose (with the problem reported) when the frame's inputs could not be used."""
+                memory: FrameMemory, visual_status: BackboneStatus | None = None, model=None,
+                params: RefinerParams = RefinerParams()) -> FrameResult:
+    """The visual pose when it is feasible, the refined pose when it was repaired, the pose held by
+    touch when the backbone has lost the object, and the last good pose (with the problem reported)
+    when the frame's inputs could not be used. ``pose_source`` says which (see ``POSE_SOURCES``);
+    with ``model`` (the ObjectModel) the result also says how well touch determines the pose."""
+    result = _select(X_WO_visual, report, refinement, taxels, memory, vision_lost(visual_status, memory, params))
+    if model is not None and result.pose_valid and taxels.valid and len(taxels):
+        result.constrained_directions, result.touch_singular_values = touch_determination(
+            model, result.X_WO_refined, taxels.p_WS)
+    return result
+
+
+def _select(X_WO_visual, report, refinement, taxels, memory, lost: bool) -> FrameResult:
     timings = {"tactile": taxels.time_ms, "feasibility": report.time_ms}
     # Copies: an evaluated RigidTransform port value is its cache entry, rewritten on the next frame,
     # and this result is latched in state.
     X_WO_visual = RigidTransform(X_WO_visual) if isinstance(X_WO_visual, RigidTransform) else RigidTransform()
     result = FrameResult(X_WO_visual=X_WO_visual,
                          feasibility=report, active_taxels=taxels, timings_ms=timings, frame=memory.frame)
+    if lost:
+        # The backbone's pose is a frozen guess: never output it, whatever the check says.
+        if refinement.result is not None and is_valid_pose(refinement.result.X_WO):
+            _take_refinement(result, refinement, timings)
+            result.pose_source = "held_by_touch"
+            return result
+        if refinement.error:
+            result.problems.append(refinement.error)
+        result.X_WO_refined, result.pose_valid, result.pose_source = RigidTransform(memory.X_WO), True, "last_good_pose"
+        result.problems.append("the backbone has lost the object and no taxel holds it: holding the last good pose")
+        return result
     if report.valid and report.feasible:
-        result.X_WO_refined, result.pose_valid = X_WO_visual, True
+        result.X_WO_refined, result.pose_valid, result.pose_source = X_WO_visual, True, "vision"
         return result
     if report.valid and refinement.result is not None and is_valid_pose(refinement.result.X_WO):
-        result.X_WO_refined, result.pose_valid, result.refined = RigidTransform(refinement.result.X_WO), True, True
-        result.refinement, result.feasibility_refined = refinement.result, refinement.feasibility
-        timings["refinement"] = refinement.result.time_ms
+        _take_refinement(result, refinement, timings)
+        result.pose_source = "repaired_by_touch"
         return result
     # Unusable frame: hold the last good pose and say why.
     result.problems = list(report.problems) + ([refinement.error] if refinement.error else [])
     if report.valid and not refinement.error:
         result.problems.append("refinement produced no valid pose")
     if memory.has_pose:
-        result.X_WO_refined, result.pose_valid = RigidTransform(memory.X_WO), True
+        result.X_WO_refined, result.pose_valid, result.pose_source = RigidTransform(memory.X_WO), True, "last_good_pose"
         result.problems.append("holding the last good pose")
     else:
-        result.X_WO_refined, result.pose_valid = RigidTransform(), False
+        result.X_WO_refined, result.pose_valid, result.pose_source = RigidTransform(), False, "none"
         result.problems.append("no valid pose yet: X_WO_refined is a placeholder (pose_valid is False)")
     return result
 
 
-class PoseSelector(LeafSystem):
-    """Inputs ``X_WO_visual``, ``feasibility``, ``refinement``, ``active_taxels``, ``memory``; output
-    ``frame_result`` (:class:`FrameResult`)."""
+def _take_refinement(result: FrameResult, refinement: Refinement, timings: dict) -> None:
+    result.X_WO_refined, result.pose_valid, result.refined = RigidTransform(refinement.result.X_WO), True, True
+    result.refinement, result.feasibility_refined = refinement.result, refinement.feasibility
+    timings["refinement"] = refinement.result.time_ms
 
-    def __init__(self):
+
+class PoseSelector(LeafSystem):
+    """Inputs ``X_WO_visual``, ``feasibility``, ``refinement``, ``active_taxels``, ``memory`` and,
+    optionally, ``visual_status`` (the backbone's BackboneStatus; unconnected: the backbone is taken
+    to be tracking); output ``frame_result`` (:class:`FrameResult`). With ``model`` (the
+    ObjectModel) each result says how well touch determines its pose; ``params`` (RefinerParams)
+    says whether a lost backbone's pose is held by touch (``hold_when_lost``)."""
+
+    def __init__(self, model=None, params: RefinerParams = RefinerParams()):
         super().__init__()
+        self._model = model
+        self._params = params
         self.DeclareAbstractInputPort("X_WO_visual", AbstractValue.Make(RigidTransform()))
         self.DeclareAbstractInputPort("feasibility", AbstractValue.Make(FeasibilityReport()))
         self.DeclareAbstractInputPort("refinement", AbstractValue.Make(Refinement()))
         self.DeclareAbstractInputPort("active_taxels", AbstractValue.Make(ActiveTaxels()))
         self.DeclareAbstractInputPort("memory", AbstractValue.Make(FrameMemory()))
+        self.DeclareAbstractInputPort("visual_status", AbstractValue.Make(BackboneStatus()))
         self.DeclareAbstractOutputPort("frame_result", lambda: AbstractValue.Make(FrameResult()), self._calc)
 
     def _calc(self, context, output):
-        output.set_value(select_pose(*(self.get_input_port(i).Eval(context) for i in range(5))))
+        inputs = [self.get_input_port(i).Eval(context) for i in range(5)]
+        status = self.get_input_port(5)
+        output.set_value(select_pose(*inputs, status.Eval(context) if status.HasValue(context) else None,
+                                     model=self._model, params=self._params))

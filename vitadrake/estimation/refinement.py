@@ -68,6 +68,9 @@ from vitadrake.geometry.pose import (check_points, check_pose, delta_between, ro
 
 METHODS = ("converged", "paper", "icp")
 SOLVERS = ("clarabel", "osqp")
+# touch_determination: a direction is constrained when a centimetre of motion along it moves the
+# taxels a millimetre off the surface (root sum of squares), the contact springs' scale.
+TOUCH_SINGULAR_VALUE_THRESHOLD = 0.1
 
 
 @dataclasses.dataclass
@@ -78,6 +81,9 @@ class RefinerParams:
     repulsion: bool = True
     regularization: bool = True
     motion_initialization: bool = True
+    # While the backbone says it has lost the object, hold the pose by touch (tactile_refiner.py);
+    # off, the backbone's frozen pose is checked like any other (the backbone-alone baseline).
+    hold_when_lost: bool = True
     # Scales of the converged solve (see the module docstring).
     contact_scale_m: float = 0.001
     penetration_scale_m: float = 0.0005
@@ -354,6 +360,37 @@ def motion_initialization(X_WO: RigidTransform, p_WS_now: np.ndarray, p_WS_prev:
     return RigidTransform(X_WO.rotation(), X_WO.translation() + shift)
 
 
+def touch_determination(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray,
+                        threshold: float = TOUCH_SINGULAR_VALUE_THRESHOLD) -> tuple:
+    """How well the active taxels ``p_WS`` (N, 3) determine the pose ``X_WO``: (constrained
+    directions 0..6, singular values (6,), largest first).
+
+    The singular values are those of the contact Jacobian d phi(S_j) / d x at ``X_WO``, with the six
+    parameters as the refiner's (rotation about the object's centre, motion of the centre) and the
+    rotation measured in metres at the object's farthest surface point from its centre, so all six
+    are lengths: sigma_k is how far (root sum of squares over the taxels) the taxels leave the
+    surface per metre of motion along the k-th direction. A direction counts as constrained when
+    sigma_k >= ``threshold`` (0.1: a centimetre of motion moves the taxels a millimetre off the
+    surface). Taxels all on one flat face leave three directions free (sliding and turning in the
+    face); a pinch across several faces pins all six. The Gauss-Newton information of the contact
+    springs is J^T J / s_c^2, so 1 / (sigma_k / s_c) is the standard deviation touch leaves along
+    the k-th direction.
+    """
+    p_WS = np.asarray(p_WS, dtype=float).reshape(-1, 3)
+    sigma = np.zeros(6)
+    if len(p_WS) == 0:
+        return 0, sigma
+    R = X_WO.rotation().matrix()
+    c_W = X_WO @ model.center_O
+    _, g_O = model.signed_distance(transform_points(X_WO.inverse(), p_WS))
+    g_W = g_O @ R.T
+    lever = max(float(np.max(np.linalg.norm(model.points_O - model.center_O, axis=1))), 1e-3)
+    J = np.concatenate([np.cross(g_W, p_WS - c_W) / lever, -g_W], axis=1)
+    s = np.linalg.svd(J, compute_uv=False)
+    sigma[:len(s)] = s
+    return int(np.sum(sigma >= threshold)), sigma
+
+
 def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS: np.ndarray,
                 p_WR: np.ndarray, params: RefinerParams = RefinerParams(),
                 extra_starts: Sequence[RigidTransform] = (), exact_check: bool = True) -> RefinementResult:
@@ -568,6 +605,11 @@ def _refine_icp(model, X0, p_WS, params, extra):
         if np.linalg.norm(T.translation()) < 1e-7 and T.rotation().ToAngleAxis().angle() < 1e-7:
             break
     return RefinementResult(X, delta_between(X0, X), "icp", e0, mean_sq(X), iterations=iterations, solver="icp")
+
+
+def rigid_fit(a: np.ndarray, b: np.ndarray) -> RigidTransform:
+    """The rigid transform T minimizing sum |T a_i - b_i|^2 (Kabsch), a and b (N, 3)."""
+    return _kabsch(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
 
 
 def _kabsch(a: np.ndarray, b: np.ndarray) -> RigidTransform:

@@ -1,4 +1,5 @@
-"""TactileRefiner: repairs an infeasible visual pose by test-time optimization (refinement.py)."""
+"""TactileRefiner: repairs an infeasible visual pose by test-time optimization (refinement.py), and
+holds the pose by touch while the backbone has lost the object."""
 
 import dataclasses
 
@@ -7,10 +8,16 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
+from vitadrake.backbones.contract import BackboneStatus
 from vitadrake.estimation.feasibility import FeasibilityParams, FeasibilityReport, check_feasibility
-from vitadrake.estimation.refinement import RefinementResult, RefinerParams, motion_initialization, refine_pose
+from vitadrake.estimation.refinement import (RefinementResult, RefinerParams, motion_initialization, refine_pose,
+                                             rigid_fit)
 from vitadrake.estimation.types import ActiveTaxels, FrameMemory, RobotCloud
 from vitadrake.geometry.object_model import ObjectModel
+
+# A rigid fit of the taxels' motion needs them spread this far (smallest extent, m); closer together
+# (one pad) their rotation is noise and only their mean motion is used.
+RIGID_FIT_MIN_SPREAD_M = 0.01
 
 
 @dataclasses.dataclass
@@ -34,9 +41,58 @@ def motion_starts(memory: FrameMemory, taxels: ActiveTaxels, X_WO_visual: RigidT
             motion_initialization(memory.X_WO, taxels.p_WS[now], memory.p_WS[prev])]
 
 
+def vision_lost(status: BackboneStatus | None, memory: FrameMemory, params: RefinerParams) -> bool:
+    """Whether the backbone says it has lost the object and there is a pose of ours to hold instead
+    (before the first pose its guess is all there is), with holding on (``hold_when_lost``)."""
+    return params.hold_when_lost and status is not None and status.state == "lost" and memory.has_pose
+
+
+def carried_pose(memory: FrameMemory, taxels: ActiveTaxels) -> RigidTransform | None:
+    """The last output pose carried along by the motion of the taxels active in this frame and the
+    last (the object moves with the hand that holds it): their rigid motion when they are spread out,
+    else their mean motion. None when no taxel is active in both frames."""
+    if not memory.has_pose or len(taxels) == 0:
+        return None
+    common, now, prev = np.intersect1d(taxels.indices, memory.taxel_indices, return_indices=True)
+    if len(common) == 0:
+        return None
+    p_now, p_prev = taxels.p_WS[now], memory.p_WS[prev]
+    spread = np.linalg.svd(p_prev - p_prev.mean(axis=0), compute_uv=False) if len(common) >= 3 else np.zeros(3)
+    if spread[1] / np.sqrt(len(common)) < RIGID_FIT_MIN_SPREAD_M:
+        return motion_initialization(memory.X_WO, p_now, p_prev)
+    return rigid_fit(p_prev, p_now) @ memory.X_WO
+
+
+def hold_by_touch(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, memory: FrameMemory,
+                  params: RefinerParams, feasibility_params: FeasibilityParams) -> Refinement:
+    """The backbone has lost the object: its frozen pose says nothing, so the last output pose is
+    carried by the contacts' motion (the object moves with the hand that holds it), checked against
+    touch and the robot's geometry like a visual pose, and repaired by touch alone when infeasible."""
+    if not (taxels.valid and cloud.valid) or len(taxels) == 0:
+        return Refinement()
+    X_start = carried_pose(memory, taxels)
+    if X_start is None:
+        X_start = memory.X_WO
+
+    def check(X):
+        return check_feasibility(model, X, taxels.p_WS, taxels.indices, cloud.p_WR, memory.contact_indices,
+                                 memory.contact_points_O, feasibility_params)
+
+    carried = check(X_start)
+    if carried.feasible:
+        e = float(np.nan)
+        return Refinement(RefinementResult(X_start, np.zeros(6), "carried", e, e, chosen_start="held: carried",
+                                           solver="none", exact_contact_max_m=carried.contact_distance_m), carried)
+    result = refine_pose(model, X_start, taxels.p_WS, taxels.n_WS, cloud.p_WR, params)
+    result.chosen_start = f"held: {result.chosen_start}"
+    return Refinement(result, check(result.X_WO))
+
+
 def refine_frame(model: ObjectModel, X_WO_visual, taxels: ActiveTaxels, cloud: RobotCloud,
                  report: FeasibilityReport, memory: FrameMemory, params: RefinerParams,
-                 feasibility_params: FeasibilityParams) -> Refinement:
+                 feasibility_params: FeasibilityParams, visual_status: BackboneStatus | None = None) -> Refinement:
+    if vision_lost(visual_status, memory, params):
+        return hold_by_touch(model, taxels, cloud, memory, params, feasibility_params)
     if not report.valid or report.feasible:
         return Refinement()
     result = refine_pose(model, X_WO_visual, taxels.p_WS, taxels.n_WS, cloud.p_WR, params,
@@ -49,9 +105,11 @@ def refine_frame(model: ObjectModel, X_WO_visual, taxels: ActiveTaxels, cloud: R
 
 
 class TactileRefiner(LeafSystem):
-    """Inputs ``X_WO_visual``, ``active_taxels``, ``robot_points_W``, ``feasibility`` (of the visual pose)
-    and ``memory``; output ``refinement`` (:class:`Refinement`): the optimized pose when the visual pose
-    was infeasible, nothing otherwise."""
+    """Inputs ``X_WO_visual``, ``active_taxels``, ``robot_points_W``, ``feasibility`` (of the visual pose),
+    ``memory`` and, optionally, ``visual_status`` (the backbone's BackboneStatus; unconnected: taken to
+    be tracking); output ``refinement`` (:class:`Refinement`): the optimized pose when the visual pose
+    was infeasible or the backbone has lost the object (then from the last pose, by touch alone),
+    nothing otherwise."""
 
     def __init__(self, model: ObjectModel, params: RefinerParams = RefinerParams(),
                  feasibility_params: FeasibilityParams = FeasibilityParams()):
@@ -67,11 +125,14 @@ class TactileRefiner(LeafSystem):
         self.DeclareAbstractInputPort("robot_points_W", AbstractValue.Make(RobotCloud()))
         self.DeclareAbstractInputPort("feasibility", AbstractValue.Make(FeasibilityReport()))
         self.DeclareAbstractInputPort("memory", AbstractValue.Make(FrameMemory()))
+        self.DeclareAbstractInputPort("visual_status", AbstractValue.Make(BackboneStatus()))
         self.DeclareAbstractOutputPort("refinement", lambda: AbstractValue.Make(Refinement()), self._calc)
 
     def _calc(self, context, output):
         inputs = [self.get_input_port(i).Eval(context) for i in range(5)]
+        status = self.get_input_port(5)
+        status = status.Eval(context) if status.HasValue(context) else None
         try:
-            output.set_value(refine_frame(self._model, *inputs, self._params, self._feasibility_params))
+            output.set_value(refine_frame(self._model, *inputs, self._params, self._feasibility_params, status))
         except Exception as e:  # one bad frame must not stop a running Diagram; the selector reports it
             output.set_value(Refinement(error=f"refinement failed: {type(e).__name__}: {e}"))

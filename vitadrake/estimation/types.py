@@ -53,9 +53,24 @@ class Reseed:
     X_WO: RigidTransform = dataclasses.field(default_factory=RigidTransform)
 
 
+# Where a frame's output pose comes from (FrameResult.pose_source):
+#   vision             the visual pose, feasible against touch and the robot's geometry
+#   repaired_by_touch  the visual pose was infeasible and the refiner repaired it
+#   held_by_touch      the backbone has lost the object: the last output pose carried by the contacts'
+#                      motion and corrected by touch alone
+#   last_good_pose     the frame could not be used: the last good pose, held
+#   none               no pose yet (pose_valid False)
+POSE_SOURCES = ("vision", "repaired_by_touch", "held_by_touch", "last_good_pose", "none")
+
+
 @dataclasses.dataclass
 class FrameResult:
-    """Everything the estimator decided on one frame (the Diagram's outputs read this)."""
+    """Everything the estimator decided on one frame (the Diagram's outputs read this).
+
+    ``pose_source`` (one of ``POSE_SOURCES``) says where ``X_WO_refined`` came from;
+    ``constrained_directions`` (0..6) and ``touch_singular_values`` say how well the active taxels
+    determine it (see ``refinement.touch_determination``): 6 means touch alone pins the pose.
+    """
 
     X_WO_visual: RigidTransform = dataclasses.field(default_factory=RigidTransform)
     X_WO_refined: RigidTransform = dataclasses.field(default_factory=RigidTransform)
@@ -68,3 +83,6 @@ class FrameResult:
     timings_ms: dict = dataclasses.field(default_factory=dict)
     problems: List[str] = dataclasses.field(default_factory=list)
     frame: int = 0
+    pose_source: str = "none"
+    constrained_directions: int = 0
+    touch_singular_values: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(6))

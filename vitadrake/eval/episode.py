@@ -17,7 +17,11 @@ Meshcat, simulates ``duration_s`` with a progress line, then computes from the p
 Files in ``output_dir`` (written through a temporary name and renamed, so a crash never leaves half a
 file): ``metrics.json``, ``trajectory.npz`` (per frame: ``time``, ``X_true``, ``X_visual``,
 ``X_refined`` as N x 4 x 4, ``feasible``, ``contact_ok``, ``penetration_ok``, ``kinematic_ok``,
-``refined``, ``active_taxels``, ``backbone_state``), ``recording.html`` (Meshcat's ``StaticHtml``).
+``refined``, ``active_taxels``, ``backbone_state`` (an index into BACKBONE_STATES), ``pose_source``
+(an index into ``pose_source_names``, vitadrake.estimation.types.POSE_SOURCES), ``constrained_directions``
+(0..6) and ``touch_sigma_min``), ``recording.html`` (Meshcat's ``StaticHtml``, opening framed on the
+workspace). metrics.json also counts the frames per pose source (``pose_sources``) and sums up how
+well touch determined the pose (``touch``).
 """
 
 from __future__ import annotations
@@ -32,9 +36,10 @@ from typing import Optional
 import numpy as np
 from pydrake.systems.analysis import Simulator
 
+from vitadrake.estimation.types import POSE_SOURCES
 from vitadrake.eval.metrics import add_error, adds_error, auc, position_error
 from vitadrake.station import EpisodeMonitor, STAGES, build_station, pose_from_vector
-from vitadrake.viz.recording import finish_recording, start_recording
+from vitadrake.viz.recording import finish_recording, frame_workspace, start_recording, workspace_points
 
 FIELD = {name: i for i, name in enumerate(EpisodeMonitor.FIELDS)}
 # The issue's bar for physical contacts: robot-object penetration under 2 mm at every (sampled) step.
@@ -156,6 +161,9 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
     simulator = Simulator(station.diagram)
     context = simulator.get_mutable_context()
     station.initialize_context(context)
+    if meshcat is not None:
+        frame_workspace(meshcat, station_workspace(station),
+                        scenario.robots[0].X_WB.GetDeterministicValue().translation())
     if meshcat is not None and record:
         start_recording(meshcat, scenario.estimator.period_s)
     simulator.Initialize()
@@ -195,6 +203,15 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
     return metrics
 
 
+def station_workspace(station) -> np.ndarray:
+    """Where a simulated station's work happens (for ``frame_workspace``): the tracked object where it
+    stands and the first robot's hand (the one that grasps it) from the end of its approach on."""
+    plan = station.plan
+    t_from = next((start for name, start, _ in plan.phases if name != "approach"), 0.0)
+    return workspace_points(station.scene.objects[0].X_WO_initial, station.object_model.center_O,
+                            plan.waypoints if plan.name != "static" else (), station.scene.robots[0].name, t_from)
+
+
 def frame_rows(estimation, context, period_s: float) -> tuple:
     """(rows, times) of the episode log of ``estimation`` (a vitadrake.station.Estimation) in
     ``context``, one row per frame (``EpisodeMonitor.FIELDS``), without the t = 0 row (nothing is
@@ -225,8 +242,27 @@ def estimate_metrics(rows: np.ndarray, object_model, backbone_name: str) -> dict
         "visual": pose_metrics(points_O, visuals, truths) if has_truth else None,
         "refined": pose_metrics(points_O, refineds, truths) if has_truth else None,
         "refined_frames": int(np.sum(rows[:, FIELD["refined"]] > 0.5)),
+        "pose_sources": pose_source_counts(rows),
+        "touch": touch_summary(rows),
         "timing_ms": _timing(rows),
     }
+
+
+def pose_source_counts(rows: np.ndarray) -> dict:
+    """Frames per pose source (every name of POSE_SOURCES, zeros included)."""
+    codes = rows[:, FIELD["pose_source"]].astype(int) if len(rows) else np.zeros(0, dtype=int)
+    return {name: int(np.sum(codes == i)) for i, name in enumerate(POSE_SOURCES)}
+
+
+def touch_summary(rows: np.ndarray) -> dict:
+    """How well touch determined the output pose: frames per number of constrained directions (0..6)
+    among the frames with active taxels, and the median smallest singular value over them."""
+    touched = rows[:, FIELD["active_taxels"]] > 0 if len(rows) else np.zeros(0, dtype=bool)
+    directions = rows[touched, FIELD["constrained_directions"]].astype(int)
+    sigma = rows[touched, FIELD["touch_sigma_min"]]
+    return {"frames_with_contact": int(np.sum(touched)),
+            "constrained_directions": {str(k): int(np.sum(directions == k)) for k in range(7)},
+            "sigma_min_median": float(np.median(sigma)) if len(sigma) else None}
 
 
 def write_episode_files(output_dir, metrics: dict, rows: np.ndarray, times: np.ndarray, html: Optional[str] = None) -> None:
@@ -243,7 +279,11 @@ def write_episode_files(output_dir, metrics: dict, rows: np.ndarray, times: np.n
         with open(p, "wb") as f:
             np.savez_compressed(f, time=times, X_true=_matrices(truths), X_visual=_matrices(visuals),
                                 X_refined=_matrices(refineds), active_taxels=rows[:, FIELD["active_taxels"]].astype(int),
-                                backbone_state=rows[:, FIELD["backbone_state"]].astype(int), **flags)
+                                backbone_state=rows[:, FIELD["backbone_state"]].astype(int),
+                                pose_source=rows[:, FIELD["pose_source"]].astype(int),
+                                pose_source_names=np.array(POSE_SOURCES),
+                                constrained_directions=rows[:, FIELD["constrained_directions"]].astype(int),
+                                touch_sigma_min=rows[:, FIELD["touch_sigma_min"]], **flags)
     _write_atomic(out / "trajectory.npz", write_npz)
     if html is not None:
         _write_atomic(out / "recording.html", lambda p: p.write_text(html))
@@ -261,6 +301,9 @@ def print_summary(metrics: dict, stream=sys.stdout) -> None:
     for name, m in rows:
         pe = "n/a" if m["pe_mean_m"] is None else f"{1000 * m['pe_mean_m']:.1f}"
         stream.write(f"{name:44s} {m['add_s_auc']:10.1f} {m['add_auc']:9.1f} {pe:>13s}\n")
+    sources = metrics.get("pose_sources")
+    if sources:
+        stream.write("pose source per frame: " + ", ".join(f"{k} {v}" for k, v in sources.items() if v) + "\n")
     task = metrics.get("task_success")
     if task is None:
         stream.write(f"{metrics['frames']} frames, {metrics['refined_frames']} refined\n")

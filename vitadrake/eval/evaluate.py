@@ -24,8 +24,9 @@ are built from every record in the output that belongs to the suite.
 Estimator variants (``VARIANTS``) are scenario overrides:
 
 - ``ours``: the shipped estimator (``RefinerParams`` defaults: the converged solve);
-- ``visual_only``: the backbone alone. The feasibility thresholds are set beyond reach, so no frame is
-  ever refined and the backbone is never reseeded: its pose is what the backbone does by itself
+- ``visual_only``: the backbone alone. The feasibility thresholds are set beyond reach and a lost
+  backbone's pose is not held by touch (``hold_when_lost`` off), so no frame is ever refined and the
+  backbone is never reseeded: its pose is what the backbone does by itself
   (the ``visual`` pose of an ``ours`` run is not, because the refined pose seeds the tracker);
 - ``no_attraction`` / ``no_repulsion`` / ``no_regularization``: one energy term off (Table II);
 - ``icp``: point-to-point ICP of the object surface onto the contact points (Table III);
@@ -71,7 +72,7 @@ RECORD_VERSION = 1
 _UNREACHABLE = {"contact_threshold_m": 1000000.0, "penetration_threshold": 2.0, "kinematic_threshold_m": 1000000.0}
 VARIANTS: Dict[str, dict] = {
     "ours": {},
-    "visual_only": {"estimator": {"feasibility": dict(_UNREACHABLE)}},
+    "visual_only": {"estimator": {"feasibility": dict(_UNREACHABLE), "refiner": {"hold_when_lost": False}}},
     "no_attraction": {"estimator": {"refiner": {"attraction": False}}},
     "no_repulsion": {"estimator": {"refiner": {"repulsion": False}}},
     "no_regularization": {"estimator": {"refiner": {"regularization": False}}},

@@ -2,9 +2,11 @@
 
 The object is drawn three times: at the visual pose (red), at the estimator's output pose (green) and,
 when the ground truth is connected (simulation only), at the true pose (grey, translucent). Active
-taxels are small blue spheres. A marker above the output pose tells the frame's verdict: green when
-the visual pose was feasible, amber when it was refined, red when the frame's inputs were unusable
-and the last good pose is held. Everything is set with ``time_in_recording``, so a Meshcat recording
+taxels are small blue spheres. A marker above the output pose tells where the pose came from
+(``FrameResult.pose_source``): green when the visual pose was feasible (``vision``), amber when touch
+repaired it, blue when the backbone had lost the object and touch held the pose, red when the frame's
+inputs were unusable and the last good pose is held, grey before the first pose. Everything is set
+with ``time_in_recording``, so a Meshcat recording
 (``meshcat.StartRecording()`` ... ``PublishRecording()`` / ``StaticHtml()``) replays the run.
 """
 
@@ -24,6 +26,10 @@ TRUTH_RGBA = Rgba(0.6, 0.6, 0.6, 0.3)
 TAXEL_RGBA = Rgba(0.1, 0.3, 1.0, 1.0)
 VERDICT_RGBA = {"feasible": Rgba(0.1, 0.8, 0.2, 1.0), "refined": Rgba(1.0, 0.65, 0.0, 1.0),
                 "held": Rgba(0.9, 0.1, 0.1, 1.0)}
+# The marker's colour per FrameResult.pose_source: where the output pose came from.
+SOURCE_RGBA = {"vision": VERDICT_RGBA["feasible"], "repaired_by_touch": VERDICT_RGBA["refined"],
+               "held_by_touch": Rgba(0.2, 0.35, 1.0, 1.0), "last_good_pose": VERDICT_RGBA["held"],
+               "none": Rgba(0.5, 0.5, 0.5, 1.0)}
 
 
 class EstimateView(LeafSystem):
@@ -45,8 +51,8 @@ class EstimateView(LeafSystem):
         mesh = Mesh(str(object_model.obj_path))
         for name, rgba in (("visual", VISUAL_RGBA), ("refined", REFINED_RGBA), ("truth", TRUTH_RGBA)):
             meshcat.SetObject(f"{self._prefix}/{name}", mesh, rgba)
-        for verdict, rgba in VERDICT_RGBA.items():
-            meshcat.SetObject(f"{self._prefix}/verdict/{verdict}", Sphere(0.008), rgba)
+        for source, rgba in SOURCE_RGBA.items():
+            meshcat.SetObject(f"{self._prefix}/verdict/{source}", Sphere(0.012), rgba)
         for i in range(max_taxels):
             meshcat.SetObject(f"{self._prefix}/taxels/{i}", Sphere(0.003), TAXEL_RGBA)
             meshcat.SetProperty(f"{self._prefix}/taxels/{i}", "visible", False)
@@ -63,10 +69,9 @@ class EstimateView(LeafSystem):
         if self.get_input_port(1).HasValue(context):
             m.SetTransform(f"{root}/truth", self.get_input_port(1).Eval(context), time_in_recording=t)
             m.SetProperty(f"{root}/truth", "visible", True, time_in_recording=t)
-        verdict = verdict_of(result)
         above = RigidTransform(result.X_WO_refined.translation() + [0.0, 0.0, self._marker_height])
-        for name in VERDICT_RGBA:
-            m.SetProperty(f"{root}/verdict/{name}", "visible", name == verdict, time_in_recording=t)
+        for name in SOURCE_RGBA:
+            m.SetProperty(f"{root}/verdict/{name}", "visible", name == result.pose_source, time_in_recording=t)
             m.SetTransform(f"{root}/verdict/{name}", above, time_in_recording=t)
         p_WS = result.active_taxels.p_WS if result.active_taxels.valid else np.zeros((0, 3))
         for i in range(self._max_taxels):
