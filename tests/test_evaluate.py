@@ -70,6 +70,21 @@ def test_table1_alone_vs_vitadrake_with_relative_change():
     assert csv_lines[3].startswith("change,+55%,+60%,-79%")
 
 
+def test_table1_on_vision_loss_is_its_own_table():
+    records = [record("visual_only", visual=(30.0, 20.0, 0.04)), record("ours", refined=(35.0, 25.0, 0.02)),
+               record("visual_only", task="pick_occluded", visual=(20.0, 10.0, 0.10)),
+               record("ours", task="pick_occluded", refined=(40.0, 30.0, 0.01))]
+    main, loss = tb.table1(records), tb.table1(records, vision_loss=True)
+    assert rows_by_method(main)["fp"]["ADD-S AUC"] == 30.0        # the vision-loss episode is not in it
+    assert loss.name == "table1_vision_loss"
+    assert rows_by_method(loss)["fp"]["ADD-S AUC"] == 20.0 and rows_by_method(loss)["fp + vitadrake"]["PE (mm)"] == 10.0
+    assert rows_by_method(loss)["change"]["ADD-S AUC"] == "+100%" and rows_by_method(loss)["change"]["PE (mm)"] == "-90%"
+    goals = tb.goal_figures(records)
+    assert goals["vision_loss"]["fp"]["pe_change_pct"] == pytest.approx(-90.0)
+    assert goals["backbones"]["fp"]["pe_change_pct"] == pytest.approx(-50.0)
+    assert "table1_vision_loss" in {t.name for t in tb.build_tables(records)}
+
+
 def test_table1_labels_a_synthetic_backbone_and_averages_episodes():
     records = [record("visual_only", backbone="synthetic", seed=s, visual=(50.0 + 10 * s, 40.0, 0.01)) for s in (0, 1)]
     records += [record("ours", backbone="synthetic", seed=s, refined=(60.0 + 10 * s, 40.0, 0.02)) for s in (0, 1)]
@@ -139,8 +154,8 @@ def test_write_results_writes_every_table_results_and_report(tmp_path):
     records = [record("visual_only"), record("ours", refined=(40.68, 33.68, 0.05)), record("icp", refined=(30.0, 20.0, 0.1)),
                record("ours", task="static"), record("no_init", status="failed")]
     results = report.write_results(records, tmp_path, suite_name="hand", plots=False)
-    names = ["table1_backbones", "table2_losses", "table3_refinement", "table4_initialization", "table5_runtime",
-             "static_control", "tasks"]
+    names = ["table1_backbones", "table1_vision_loss", "table2_losses", "table3_refinement", "table4_initialization",
+             "table5_runtime", "static_control", "tasks"]
     for name in names:
         assert (tmp_path / "tables" / f"{name}.md").read_text().startswith("**")
         assert (tmp_path / "tables" / f"{name}.csv").exists()
@@ -158,12 +173,17 @@ def test_write_results_writes_every_table_results_and_report(tmp_path):
 
 def test_shipped_suites_expand_to_distinct_deterministic_episodes():
     quick = ev.expand_suite(ev.SUITES["quick"])
-    assert len(quick) == len({s.id for s in quick}) == 13
+    assert len(quick) == len({s.id for s in quick}) == 21
     assert [s.id for s in quick] == [s.id for s in ev.expand_suite(ev.SUITES["quick"])]
     assert {s.variant for s in quick} == set(ev.TABLE_VARIANTS)
-    assert {s.task for s in quick} == {"pick", "static"}
+    assert {s.task for s in quick} == {"pick", "static", "pick_occluded", "pick_out_of_view"}
+    # The vision-loss picks: each backbone alone and + vitadrake.
+    loss = {(s.task, s.backbone, s.variant) for s in quick if s.task in tb.VISION_LOSS_TASKS}
+    assert loss == {(t, b, v) for t in tb.VISION_LOSS_TASKS for b in ("depth_tracker", "synthetic")
+                    for v in ("ours", "visual_only")}
     paper = ev.expand_suite(ev.SUITES["paper"])
-    assert len(paper) == len({s.id for s in paper}) == 1250
+    assert len(paper) == len({s.id for s in paper}) == 1450
+    assert {s.task for s in paper} >= set(tb.VISION_LOSS_TASKS)
     # Every episode's overrides load into a valid scenario.
     from vitadrake.scenario import validate_scenario
 

@@ -98,6 +98,9 @@ TASKS: Dict[str, dict] = {
     "grasp": {"scenario": "sim_grasp.yaml", "duration_s": 4.0},   # approach, close, settle
     "handover": {"scenario": "sim_handover.yaml", "duration_s": None},  # two robots
     "static": {"scenario": "sim_static.yaml", "duration_s": 2.0},  # the control: nothing touches the object
+    # Vision lost, pose kept: the camera loses the object while the hand carries it.
+    "pick_occluded": {"scenario": "sim_pick_occluded.yaml", "duration_s": None},        # behind the hand and arm
+    "pick_out_of_view": {"scenario": "sim_pick_out_of_view.yaml", "duration_s": None},  # out of the image and back
 }
 
 OBJECTS = ("camera", "spray_nozzle", "mug", "box", "eyedrop")
@@ -137,11 +140,14 @@ SUITES: Dict[str, Suite] = {
             Group(("camera",), ("pick",), ("synthetic",), (0,), ("ours", "visual_only")),
             # The static control.
             Group(("camera",), ("static",), ("depth_tracker", "synthetic"), (0,), ("ours",)),
+            # Vision lost, pose kept: Table I on the occluded and the out-of-view pick.
+            Group(("camera",), ("pick_occluded", "pick_out_of_view"), ("depth_tracker", "synthetic"), (0,),
+                  ("ours", "visual_only")),
         ),
         timeout_s=400.0,
-        description="13 episodes (one seed): every table on a pick of the camera with the DepthTracker, "
-                    "Table I also on the spray nozzle and with the synthetic backbone, and the static control; "
-                    "budget under 10 minutes on 2 cores",
+        description="21 episodes (one seed): every table on a pick of the camera with the DepthTracker, "
+                    "Table I also on the spray nozzle and with the synthetic backbone, the static control, and "
+                    "Table I on vision loss (the occluded and the out-of-view pick, DepthTracker and synthetic)",
     ),
     "paper": Suite(
         "paper",
@@ -149,10 +155,13 @@ SUITES: Dict[str, Suite] = {
             Group(OBJECTS, ("pick", "grasp", "handover"), ("depth_tracker", "synthetic"), tuple(range(5)),
                   TABLE_VARIANTS + ("paper_adam",)),
             Group(OBJECTS, ("static",), ("depth_tracker", "synthetic"), tuple(range(5)), ("ours",)),
+            Group(OBJECTS, ("pick_occluded", "pick_out_of_view"), ("depth_tracker", "synthetic"), tuple(range(5)),
+                  ("ours", "visual_only")),
         ),
         timeout_s=1800.0,
         description="the full grid: 5 objects x (pick, grasp, handover) x (DepthTracker, synthetic) x 5 seeds x 8 "
-                    "variants, plus the static control of every object, backbone and seed (1250 episodes)",
+                    "variants, plus the static control of every object, backbone and seed, and the vision-loss "
+                    "picks (occluded, out of view) alone vs + vitadrake (1450 episodes)",
     ),
 }
 

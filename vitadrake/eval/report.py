@@ -89,6 +89,10 @@ def report_markdown(results: dict, tables: Sequence[Table], figures: Sequence[di
             if g.get("synthetic") else backbone
         lines.append(f"| {name} + vitadrake | {_pct(g.get('add_s_auc_change_pct'))} | {_pct(g.get('add_auc_change_pct'))} "
                      f"| {_pct(g.get('pe_change_pct'))} | {g.get('episodes', 0)} |")
+    for backbone, g in results["goals"].get("vision_loss", {}).items():
+        name = SYNTHETIC_LABEL if g.get("synthetic") and backbone == "synthetic" else backbone
+        lines.append(f"| {name} + vitadrake, vision lost | {_pct(g.get('add_s_auc_change_pct'))} | "
+                     f"{_pct(g.get('add_auc_change_pct'))} | {_pct(g.get('pe_change_pct'))} | {g.get('episodes', 0)} |")
     lines.append("")
     for backbone, g in results["goals"]["backbones"].items():
         for variant, c in g.get("variants_vs_ours", {}).items():

@@ -15,8 +15,10 @@ status "ok" count. How a cell is made, so that it can be checked by hand:
 - Table V: for each stage, the median over episodes of the per-episode median and of the per-episode
   90th percentile (ms), and the rate 1000 / median (Hz).
 
-Tables I-IV use the manipulation tasks (every task but ``static``); the static control uses ``static``
-only. Table I compares the backbone alone (the ``visual`` pose of the ``visual_only`` variant, which
+Tables I-IV use the manipulation tasks (every task but ``static`` and the vision-loss tasks); the
+static control uses ``static`` only; ``table1_vision_loss`` is Table I on the vision-loss tasks
+(``VISION_LOSS_TASKS``: the camera loses the object while the hand carries it), and ``goal_figures``
+gives their changes under ``vision_loss``. Table I compares the backbone alone (the ``visual`` pose of the ``visual_only`` variant, which
 never refines and so never reseeds the tracker) with the estimator's output (the ``refined`` pose of
 ``ours``). Tables II-IV compare the ``refined`` pose of each variant. A backbone made from ground truth
 (``synthetic``) is labelled so in every row that uses it.
@@ -130,10 +132,19 @@ def _key(record: dict) -> tuple:
     return (s["object"], s["task"], s["backbone"], int(s["seed"]))
 
 
-def _select(records, variant: str, backbone: str, static: bool) -> Dict[tuple, dict]:
+# The scenarios where the camera loses the object (vision lost, pose kept): Table I reports them on
+# their own (table1_vision_loss), not mixed into the manipulation tasks' Table I.
+VISION_LOSS_TASKS = ("pick_occluded", "pick_out_of_view")
+
+
+def _select(records, variant: str, backbone: str, static: bool, vision_loss: Optional[bool] = None) -> Dict[tuple, dict]:
+    """The ok records of ``variant`` and ``backbone`` by key: the static control or the other tasks,
+    and of those (``vision_loss`` True / False) only the vision-loss tasks or only the others."""
     out = {}
     for r in ok_records(records):
         s = r["spec"]
+        if vision_loss is not None and (s["task"] in VISION_LOSS_TASKS) != vision_loss:
+            continue
         if s["variant"] == variant and s["backbone"] == backbone and (s["task"] == "static") == static:
             if r["metrics"].get("visual") is not None:
                 out[_key(r)] = r
@@ -196,12 +207,13 @@ def _change_row(label: str, new: dict, old: dict) -> dict:
 # Tables
 
 
-def table1(records: Sequence[dict]) -> Table:
-    """Each backbone alone vs + vitadrake, with the relative change."""
+def table1(records: Sequence[dict], vision_loss: bool = False) -> Table:
+    """Each backbone alone vs + vitadrake, with the relative change: on the manipulation tasks, or
+    (``vision_loss``) on the tasks where the camera loses the object."""
     rows = []
     for backbone in backbones_of(records):
-        alone = _select(records, "visual_only", backbone, static=False)
-        ours = _select(records, "ours", backbone, static=False)
+        alone = _select(records, "visual_only", backbone, static=False, vision_loss=vision_loss)
+        ours = _select(records, "ours", backbone, static=False, vision_loss=vision_loss)
         keys = sorted(set(alone) & set(ours))
         if not keys:
             continue
@@ -210,6 +222,13 @@ def table1(records: Sequence[dict]) -> Table:
         o = summarize([ours[k] for k in keys], "refined")
         rows += [_row(label, a), _row(f"{label} + vitadrake", o), _change_row("change", o, a)]
     columns = ["Method", "ADD-S AUC", "ADD AUC", "PE (mm)", "episodes", "task success"]
+    if vision_loss:
+        return _finish(Table("table1_vision_loss", "Table I on vision loss (" + ", ".join(VISION_LOSS_TASKS)
+                             + "): each backbone alone vs + vitadrake", columns, rows,
+                             ["The camera loses the object behind the hand and arm, or the carry takes it out of "
+                              "the image and back. Backbone alone: its own pose (never reseeded); + vitadrake: the "
+                              "estimator's output, held by touch while the backbone says lost. Paper (FoundationPose, "
+                              "all scenes): +55% ADD-S, +60% ADD, -80% PE."]))
     return _finish(Table("table1_backbones", "Table I: each backbone alone vs + vitadrake (ADD-S/ADD AUC, higher "
                          "is better; PE, lower is better)", columns, rows,
                          ["Backbone alone: the visual pose of a run that never refines (and never reseeds the "
@@ -231,7 +250,7 @@ def _variant_table(records, name: str, title: str, variants: Sequence[tuple], no
     """Rows ``(variant, label)`` of the refined pose, per backbone, over the keys all of them have."""
     rows = []
     for backbone in backbones_of(records):
-        selected = {v: _select(records, v, backbone, static=False) for v, _ in variants}
+        selected = {v: _select(records, v, backbone, static=False, vision_loss=False) for v, _ in variants}
         present = [(v, label) for v, label in variants if selected[v]]
         if len(present) < 2 or "ours" not in selected or not selected["ours"]:
             continue
@@ -351,8 +370,8 @@ def task_table(records) -> Table:
 
 
 def build_tables(records: Sequence[dict]) -> List[Table]:
-    return [table1(records), table2(records), table3(records), table4(records), table5(records),
-            static_control(records), task_table(records)]
+    return [table1(records), table1(records, vision_loss=True), table2(records), table3(records), table4(records),
+            table5(records), static_control(records), task_table(records)]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -361,21 +380,17 @@ def build_tables(records: Sequence[dict]) -> List[Table]:
 
 def goal_figures(records: Sequence[dict]) -> dict:
     """Per backbone: the refined-vs-alone relative changes next to the paper's, and the ablation checks."""
-    out = {"paper": PAPER_GOALS, "backbones": {}}
+    out = {"paper": PAPER_GOALS, "backbones": {}, "vision_loss": {}}
     for backbone in backbones_of(records):
-        alone = _select(records, "visual_only", backbone, static=False)
-        ours = _select(records, "ours", backbone, static=False)
-        keys = sorted(set(alone) & set(ours))
         entry = {"synthetic": is_synthetic(records, backbone)}
-        if keys:
-            a = summarize([alone[k] for k in keys], "visual")
-            o = summarize([ours[k] for k in keys], "refined")
-            entry.update(add_s_auc_change_pct=relative_change(o["add_s_auc"], a["add_s_auc"]),
-                         add_auc_change_pct=relative_change(o["add_auc"], a["add_auc"]),
-                         pe_change_pct=relative_change(o["pe_mm"], a["pe_mm"]), episodes=len(keys))
+        entry.update(_changes(records, backbone, vision_loss=False))
+        vision_loss = _changes(records, backbone, vision_loss=True)
+        if vision_loss:
+            out["vision_loss"][backbone] = {"synthetic": entry["synthetic"], **vision_loss}
+        ours = _select(records, "ours", backbone, static=False, vision_loss=False)
         checks = {}
         for variant in ("no_attraction", "no_repulsion", "no_regularization", "icp", "no_init"):
-            sel = _select(records, variant, backbone, static=False)
+            sel = _select(records, variant, backbone, static=False, vision_loss=False)
             common = sorted(set(sel) & set(ours))
             if common:
                 v = summarize([sel[k] for k in common], "refined")["add_s_auc"]
@@ -385,3 +400,17 @@ def goal_figures(records: Sequence[dict]) -> dict:
         entry["variants_vs_ours"] = checks
         out["backbones"][backbone] = entry
     return out
+
+
+def _changes(records, backbone: str, vision_loss: bool) -> dict:
+    """The refined-vs-alone relative changes of ``backbone`` over the keys both have ({} if none)."""
+    alone = _select(records, "visual_only", backbone, static=False, vision_loss=vision_loss)
+    ours = _select(records, "ours", backbone, static=False, vision_loss=vision_loss)
+    keys = sorted(set(alone) & set(ours))
+    if not keys:
+        return {}
+    a = summarize([alone[k] for k in keys], "visual")
+    o = summarize([ours[k] for k in keys], "refined")
+    return {"add_s_auc_change_pct": relative_change(o["add_s_auc"], a["add_s_auc"]),
+            "add_auc_change_pct": relative_change(o["add_auc"], a["add_auc"]),
+            "pe_change_pct": relative_change(o["pe_mm"], a["pe_mm"]), "episodes": len(keys)}

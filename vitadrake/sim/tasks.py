@@ -24,7 +24,8 @@ are errors; defaults in ``TASK_PARAMETERS``):
 
 - ``grasp``: approach (``approach_s``), close (``close_s``), hold for the rest of the duration.
 - ``pick``: grasp, lift by ``lift_height_m`` (0.18) in ``lift_s``, carry sideways (across the approach)
-  by ``carry_m`` (0.15) in ``carry_s``, hold. Success needs a rise of at least ``min_lift_m`` (0.15).
+  by ``carry_m`` (0.15) in ``carry_s``, with ``return_s`` > 0 (default 0: off) carry it back to the
+  lifted pose in that time, hold. Success needs a rise of at least ``min_lift_m`` (0.15).
 - ``handover``: the first robot grasps the object and lifts it to the meeting point (between the two
   bases, ``meet_forward_m`` ahead of them, ``meet_height_m`` high); the second comes up under it palm up
   (staged ``stage_back_m`` back along its fingers so its arm never sweeps through the object), stops
@@ -252,7 +253,7 @@ GRASP_PARAMETERS = {"finger_close_rad": 1.2, "thumb_flex_rad": 0.5, "thumb_rotat
 TASK_PARAMETERS = {
     "grasp": {"approach_s": 2.5, "close_s": 1.0, **GRASP_PARAMETERS},
     "pick": {"approach_s": 2.5, "close_s": 1.0, "lift_height_m": 0.18, "lift_s": 1.5, "carry_m": 0.15,
-             "carry_s": 1.5, "min_lift_m": 0.15, **GRASP_PARAMETERS},
+             "carry_s": 1.5, "return_s": 0.0, "min_lift_m": 0.15, **GRASP_PARAMETERS},
     "handover": {"approach_s": 2.5, "close_s": 1.0, "lift_s": 1.5, "meet_height_m": 0.30, "meet_forward_m": 0.45,
                  "taker_clearance_m": 0.01, "stage_back_m": 0.12, "release_s": 0.7, "withdraw_s": 1.0, "withdraw_m": 0.10,
                  "min_height_m": 0.10, **GRASP_PARAMETERS},
@@ -372,6 +373,10 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
             phases += [("lift", t_settled, t_lifted), ("carry", t_lifted, t_carried)]
             expectation["min_lift_m"] = params["min_lift_m"]
             end = t_carried
+            if params["return_s"] > 0:   # carried back to the lifted pose (out of a camera's view and back)
+                timeline[giver.name].append((t_carried + params["return_s"], X_lifted, closed_hand, True))
+                phases.append(("return", t_carried, t_carried + params["return_s"]))
+                end = t_carried + params["return_s"]
         if task.name == "handover":
             end = _plan_handover(params, grasp, timeline, phases, expectation, robots, X_WO, vertices_O, X_grasp,
                                  closed_hand, open_hand, t_settled)

@@ -1,0 +1,47 @@
+# Pick, out of view and back: sim_pick's grasp and lift, then a carry 25 cm sideways and back to the
+# lifted pose (return_s), watched by a narrow portrait camera (240x320, 30 Hz, 19 x 25 degrees) 80 cm
+# in front of the object. The carry takes the object out of the image for over a second; the
+# DepthTracker loses it, the estimator holds the pose by touch (held_by_touch) and the tracker takes
+# the object back from the estimator's pose when it comes into view again.
+# Run: vitadrake simulate --scenario diagrams/sim_pick_out_of_view.yaml
+random_seed: 0
+duration_s: 9.5
+robots:
+  - name: right
+    arm: models/arms/ur5e.yaml
+    hand: models/hands/ability_hand_right.yaml
+    X_WB: {translation: [0.0, 0.0, 0.0]}
+objects:
+  - name: camera
+    description: models/objects/camera/camera.yaml
+    # Each random_seed draws where the object stands: +-3 cm around (0.5, 0.2) on the table, turned by
+    # up to +-20 degrees about the vertical.
+    X_WO_initial:
+      translation: !UniformVector {min: [0.47, 0.17, 0.0379], max: [0.53, 0.23, 0.0379]}
+      rotation: !Rpy {deg: !UniformVector {min: [0, 0, -20], max: [0, 0, 20]}}
+task:
+  name: pick
+  parameters: {carry_m: 0.25, carry_s: 1.5, return_s: 1.5}
+cameras:
+  - name: camera0
+    width: 240
+    height: 320
+    fps: 30.0
+    focal: {y: 956.0}
+    depth: true
+    label: true
+    clipping_near: 0.05
+    clipping_far: 3.0
+    z_near: 0.1
+    z_far: 3.0
+    X_PB:
+      # 80 cm in front of the object (on the far side from the robot), 14 cm above the table, looking
+      # back at it level: it sees 20 cm across and 27 cm up, the table-top pose and the lifted one.
+      translation: [1.3, 0.2, 0.14]
+      rotation: !Rpy {deg: [-90.0, 0.0, 90.0]}
+backbone:
+  name: depth_tracker
+estimator:
+  # theta_c: the paper's 5 cm lets a pose 5 cm off pass the contact check; at 1 cm a pose whose taxels
+  # float off its surface is refined.
+  feasibility: {contact_threshold_m: 0.01}
