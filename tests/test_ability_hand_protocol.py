@@ -290,11 +290,25 @@ def test_fsr_force_is_the_makers_conversion_and_its_inverse_gives_the_counts_bac
     assert np.all(np.diff(forces) > 0)                                   # monotone: invertible
     np.testing.assert_allclose(ahp.fsr_counts_from_force(forces), counts, atol=1e-6)
     assert ahp.fsr_counts_from_force(ahp.FSR_C2) == 0.0 and ahp.fsr_counts_from_force(0.3) == 0.0
-    assert ahp.fsr_counts_from_force(50.0) == 4095.0                    # saturates
+    assert ahp.fsr_counts_from_force(7.0) > 4095 and ahp.fsr_counts_from_force(50.0) == math.inf  # saturated
     with pytest.raises(ValueError, match="counts"):
         ahp.fsr_force_n(-1)
     with pytest.raises(ValueError, match="force_n"):
         ahp.fsr_counts_from_force(math.nan)
+
+
+def test_contact_force_is_the_conversion_above_an_unloaded_sensor():
+    # 12.1591 D / (4096 + D): 0 at 0 counts, ~337 counts per newton near 0, 0.43 N at 150, 6.08 N at 4095
+    assert ahp.fsr_contact_force_n(0) == 0.0
+    assert ahp.fsr_contact_force_n(150) == pytest.approx(ahp.fsr_force_n(150) - ahp.FSR_C2)
+    assert ahp.fsr_contact_force_n(150) == pytest.approx(12.1591 * 150 / 4246, rel=1e-6) == pytest.approx(0.4295, abs=1e-4)
+    assert ahp.fsr_contact_force_n(4095) == pytest.approx(ahp.FSR_FORCE_MAX_N - ahp.FSR_C2)
+    counts = np.arange(0, 4096)
+    np.testing.assert_allclose(ahp.fsr_counts_from_contact_force(ahp.fsr_contact_force_n(counts)), counts, atol=1e-6)
+    assert ahp.fsr_counts_from_contact_force(0.01) == pytest.approx(0.01 * 4096 / 12.1591, rel=1e-3)
+    assert ahp.fsr_counts_from_contact_force(-1.0) == 0.0 and ahp.fsr_counts_from_contact_force(6.1) > 4095
+    with pytest.raises(ValueError, match="force_n"):
+        ahp.fsr_counts_from_contact_force([0.0, math.inf])
 
 
 # -- streaming decoder ----------------------------------------------------------------------------------------

@@ -201,7 +201,7 @@ def test_unknown_task_and_backbone_list_the_known_ones():
     ("{objects: [{name: m, mesh: mug.ply}]}", r"objects\[0\].mesh"),
     ("{objects: [{name: m, description: models/objects/mug/mug.yaml, mass: 0}]}", r"objects\[0\].mass"),
     ("{noise: {depth: {dropout_fraction: 1.5}}}", "noise.depth.dropout_fraction"),
-    ("{noise: {taxels: {gain_counts_per_m: 0}}}", "noise.taxels.gain_counts_per_m"),
+    ("{noise: {taxels: {skin_stiffness_n_per_m: 0}}}", "noise.taxels.skin_stiffness_n_per_m"),
     ("{estimator: {period_s: 0}}", "estimator.period_s"),
     ("{robots: [{X_FH: {translation: !UniformVector {min: [0, 0, 0], max: [1, 1, 1]}}}]}",
      r"robots\[0\].X_FH"),
@@ -291,9 +291,9 @@ def test_backbone_parameters_numbers_and_strings():
 
 @pytest.mark.parametrize("config, module, params, own", [
     ("TaxelNoiseConfig", "vitadrake.sim.simulated_taxels", "SimulatedTaxelParams",
-     {"model", "counts_per_newton", "spread_m", "reach_m"}),
+     {"model", "spread_m", "reach_m"}),
     ("TaxelNoiseConfig", "vitadrake.sim.contact_force_taxels", "ContactForceTaxelParams",
-     {"model", "gain_counts_per_m", "pad_compliance_m"}),
+     {"model", "skin_stiffness_n_per_m", "pad_compliance_m"}),
     ("DepthNoiseConfig", "vitadrake.sim.depth_noise", "DepthNoiseParams", set()),
 ])
 def test_noise_configs_match_the_simulated_sensors(config, module, params, own):

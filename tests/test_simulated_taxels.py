@@ -18,6 +18,7 @@ from pydrake.common.value import AbstractValue
 
 from conftest import BOX_EXTENTS
 from vitadrake.estimation.tactile_sensor import active_taxels
+from vitadrake.hardware.ability_hand_protocol import fsr_counts_from_contact_force
 from vitadrake.geometry.descriptions import HandDescription
 from vitadrake.geometry.robot_model import RobotModel, RobotSpec
 from vitadrake.geometry.taxel_layout import TaxelLayout, TaxelSpec, save_taxel_layout
@@ -25,6 +26,14 @@ from vitadrake.sim.simulated_taxels import (SimulatedTaxelParams, SimulatedTaxel
                                             taxel_readings)
 
 THRESHOLD = 150.0
+K_SKIN = SimulatedTaxelParams().skin_stiffness_n_per_m   # N/m
+
+
+def counts_at(compression_m):
+    """The noise-free reading of a skin compression: PSYONIC's conversion inverted at K_SKIN x compression."""
+    return float(np.rint(np.clip(fsr_counts_from_contact_force(K_SKIN * compression_m), 0, 4095)))
+
+
 # x of each taxel's rigid pad surface (q = 0); the object's face is at x = 0.
 STEPS = {
     "saturated": 0.003,    # 3 mm into the object: 4.5 mm of skin compression -> clipped at 4095
@@ -97,20 +106,22 @@ def test_ports(robot, box_model):
 
 
 def test_defaults_against_threshold():
-    """The default reading model: 1 mm pressed reads well above the layout threshold, 2 mm away below."""
+    """The default reading model: 1 mm pressed reads well above the layout threshold, 2 mm away below; the
+    threshold (150 counts, 0.43 N) is crossed at ~0.21 mm of skin compression."""
     p = SimulatedTaxelParams()
-    pressed = p.gain_counts_per_m * (0.001 + p.pad_compliance_m)
-    assert pressed > THRESHOLD + 10 * p.noise_counts
-    assert p.gain_counts_per_m * max(0.0, p.pad_compliance_m - 0.002) + 4 * p.noise_counts < THRESHOLD
+    assert counts_at(0.001 + p.pad_compliance_m) > THRESHOLD + 10 * p.noise_counts
+    assert counts_at(max(0.0, p.pad_compliance_m - 0.002)) + 4 * p.noise_counts < THRESHOLD
+    assert counts_at(0.000214) < THRESHOLD <= counts_at(0.000216)
 
 
 def test_noise_free_readings(robot, box_model):
     v = dict(zip(NAMES, _read(_system(robot, box_model, enabled=False))))
-    # Exact: gain * (skin thickness + how far the rigid surface is in), clipped, integer.
+    # Exact: the inverted conversion of stiffness x (skin thickness + how far the rigid surface is in),
+    # clipped, integer. 5 N, 3 N, 1 N: 4096 f / (12.1591 - f) counts.
     assert v["saturated"] == 4095
-    assert v["pressed"] == pytest.approx(2500, abs=20)
-    assert v["touching"] == pytest.approx(1500, abs=20)
-    assert v["light"] == pytest.approx(500, abs=20)
+    assert v["pressed"] == pytest.approx(2861, abs=20)
+    assert v["touching"] == pytest.approx(1342, abs=20)
+    assert v["light"] == pytest.approx(367, abs=20)
     assert v["near"] == 0 and v["away"] == 0
     assert v["saturated"] >= v["pressed"] > v["touching"] > v["light"] > v["near"] >= v["away"]
 
@@ -152,7 +163,7 @@ def test_noise_determinism(robot, box_model):
     # Noise is Gaussian around the exact reading, with the configured spread.
     exact = taxel_readings(np.full(2000, 0.001), SimulatedTaxelParams(enabled=False))
     noisy = taxel_readings(np.full(2000, 0.001), SimulatedTaxelParams(), t=1.0)
-    assert exact[0] == 1000 and abs(noisy.mean() - 1000) < 2.0 and 13.5 < noisy.std() < 16.5
+    assert exact[0] == counts_at(0.001) == 806 and abs(noisy.mean() - 806.3) < 2.0 and 13.5 < noisy.std() < 16.5
 
 
 def test_noise_off_is_exact(robot, box_model):
@@ -162,7 +173,7 @@ def test_noise_off_is_exact(robot, box_model):
     np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(a, c)
     depth = pressing_depths(robot, [box_model], Q0, [X_WO], SimulatedTaxelParams().pad_compliance_m)
-    np.testing.assert_array_equal(a, np.rint(np.clip(1e6 * depth, 0, 4095)))
+    np.testing.assert_array_equal(a, [counts_at(d) for d in depth])
 
 
 def test_clipping(robot, box_model):
@@ -180,7 +191,7 @@ def test_follows_joint_positions_and_object_pose(robot, box_model):
     base = _read(s)
     moved = _read(s, q=[0.0005])   # the pad slides 0.5 mm towards the box
     i = NAMES.index("touching")
-    assert moved[i] == pytest.approx(base[i] + 500, abs=20)
+    assert moved[i] == pytest.approx(counts_at(0.002), abs=20) and base[i] == pytest.approx(counts_at(0.0015), abs=20)
     # Moving the object instead: 0.5 mm towards the hand is the same.
     X = RigidTransform(X_WO.translation() - [0.0005, 0, 0])
     np.testing.assert_allclose(_read(s, poses=[X]), moved, atol=20)
@@ -205,8 +216,8 @@ def test_bad_inputs(robot, box_model):
         _read(s, q=[np.nan])
     with pytest.raises(ValueError, match="period_s"):
         SimulatedTaxelParams(period_s=0.0).validate()
-    with pytest.raises(ValueError, match="gain_counts_per_m"):
-        SimulatedTaxels(robot, [box_model], SimulatedTaxelParams(gain_counts_per_m=0.0))
+    with pytest.raises(ValueError, match="skin_stiffness_n_per_m"):
+        SimulatedTaxels(robot, [box_model], SimulatedTaxelParams(skin_stiffness_n_per_m=0.0))
     with pytest.raises(ValueError, match="seed"):
         SimulatedTaxels(robot, [box_model], SimulatedTaxelParams(seed=-1))
     with pytest.raises(ValueError, match="at least one object"):

@@ -201,25 +201,24 @@ class TaxelNoiseConfig:
     enabled: add the noise at all (False: exact noise-free readings).
     noise_counts: standard deviation of the Gaussian noise on every reading, counts.
     model: "force" (vitadrake.sim.contact_force_taxels.ContactForceTaxels, the default: each contact's
-        normal force on a fingertip shared among that fingertip's taxels; a reading is
-        round(clip(counts_per_newton * force + noise, 0, 4095))) or "penetration"
-        (vitadrake.sim.simulated_taxels.SimulatedTaxels: skin compression at each taxel point; a reading
-        is round(clip(gain_counts_per_m * compression + noise, 0, 4095))).
-    counts_per_newton: the force model's gain, counts per newton on a taxel.
+        normal force on a fingertip shared among that fingertip's taxels) or "penetration"
+        (vitadrake.sim.simulated_taxels.SimulatedTaxels: skin compression at each taxel point, times
+        skin_stiffness_n_per_m). Either way a taxel's force becomes a reading through the inverse of
+        PSYONIC's FSR conversion (round(clip(counts(force) + noise, 0, 4095)), see
+        vitadrake.hardware.ability_hand_protocol.fsr_counts_from_contact_force), so a threshold in
+        counts is the same force in simulation and on the hand.
     spread_m: the force model's load-spreading length of the skin, m.
     reach_m: the farthest a contact may be from its fingertip's taxels and still register, m.
-    gain_counts_per_m: the penetration model's counts per metre of skin compression (1e6: one count per
-        micrometre).
+    skin_stiffness_n_per_m: the penetration model's contact force per metre of skin compression.
     pad_compliance_m: the penetration model's skin thickness outside the rigid pad surface, m.
     """
 
     enabled: bool = True
     noise_counts: float = 15.0
     model: str = "force"
-    counts_per_newton: float = 400.0
     spread_m: float = 0.004
     reach_m: float = 0.012
-    gain_counts_per_m: float = 1.0e6
+    skin_stiffness_n_per_m: float = 2000.0
     pad_compliance_m: float = 0.0015
 
 
@@ -581,15 +580,15 @@ def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
                          f"got {depth.edge_jump_m}")
     if taxels.model not in ("force", "penetration"):
         raise ValueError(f"scenario field 'noise.taxels.model': {taxels.model!r} is not 'force' or 'penetration'")
-    for name in ("counts_per_newton", "spread_m", "reach_m"):
+    for name in ("spread_m", "reach_m"):
         if not getattr(taxels, name) > 0:
             raise ValueError(f"scenario field 'noise.taxels.{name}': must be positive, got {getattr(taxels, name)}")
     for name in ("noise_counts", "pad_compliance_m"):
         if not getattr(taxels, name) >= 0:
             raise ValueError(f"scenario field 'noise.taxels.{name}': must be >= 0, got {getattr(taxels, name)}")
-    if not taxels.gain_counts_per_m > 0:
-        raise ValueError(f"scenario field 'noise.taxels.gain_counts_per_m': must be positive, got "
-                         f"{taxels.gain_counts_per_m}")
+    if not taxels.skin_stiffness_n_per_m > 0:
+        raise ValueError(f"scenario field 'noise.taxels.skin_stiffness_n_per_m': must be positive, got "
+                         f"{taxels.skin_stiffness_n_per_m}")
     return scenario
 
 

@@ -2,37 +2,40 @@
 # PSYONIC Ability Hand (left): 30 FSR taxels in the order of the hand's FSR data
 # (index 0-5, middle 6-11, ring 12-17, pinky 18-23, thumb 24-29). position: the pad's skin point in
 # the distal link frame (the manufacturer's fsrN origin moved along its normal onto our collision
-# surface); normal: the manufacturer's fsrN +z axis (outward). threshold: raw 12-bit units.
+# surface); normal: the manufacturer's fsrN +z axis (outward). threshold: raw 12-bit counts; beside it
+# the contact force it means: PSYONIC's FSR conversion (ah_parser: C1 / (33000 / (D * 3.3 / 4096) +
+# 10000) + C2) less the C2 = 0.878894 N that conversion reads on an unloaded sensor (the simulated
+# taxels invert it), and in brackets the conversion's own value, which the driver's fsr_force reads.
 sensor: psyonic_fsr
 units: raw_12bit
 taxels:
-  - {name: fsr0, frame: index_L2, position: [0.029359, -0.016974, -0.007200], normal: [-0.000293, -0.001566, -0.999999], threshold: 150}
-  - {name: fsr1, frame: index_L2, position: [0.030334, -0.010871, 0.000000], normal: [0.229535, 0.973300, -0.000004], threshold: 150}
-  - {name: fsr2, frame: index_L2, position: [0.029360, -0.016970, 0.007200], normal: [0.000000, 0.000000, 1.000000], threshold: 150}
-  - {name: fsr3, frame: index_L2, position: [0.014720, -0.011000, -0.007200], normal: [-0.000001, -0.000002, -1.000000], threshold: 150}
-  - {name: fsr4, frame: index_L2, position: [0.014720, -0.010990, 0.007200], normal: [0.000000, 0.000000, 1.000000], threshold: 150}
-  - {name: fsr5, frame: index_L2, position: [0.040337, -0.016165, 0.000000], normal: [0.890423, 0.455134, 0.000003], threshold: 150}
-  - {name: fsr6, frame: middle_L2, position: [0.029359, -0.016974, -0.007200], normal: [-0.000293, -0.001566, -0.999999], threshold: 150}
-  - {name: fsr7, frame: middle_L2, position: [0.030334, -0.010871, 0.000000], normal: [0.229535, 0.973300, -0.000004], threshold: 150}
-  - {name: fsr8, frame: middle_L2, position: [0.029360, -0.016970, 0.007200], normal: [0.000000, 0.000000, 1.000000], threshold: 150}
-  - {name: fsr9, frame: middle_L2, position: [0.014720, -0.011000, -0.007200], normal: [-0.000001, -0.000002, -1.000000], threshold: 150}
-  - {name: fsr10, frame: middle_L2, position: [0.014720, -0.010990, 0.007200], normal: [0.000000, 0.000000, 1.000000], threshold: 150}
-  - {name: fsr11, frame: middle_L2, position: [0.040337, -0.016165, 0.000000], normal: [0.890423, 0.455134, 0.000003], threshold: 150}
-  - {name: fsr12, frame: ring_L2, position: [0.029359, -0.016974, -0.007200], normal: [-0.000293, -0.001566, -0.999999], threshold: 150}
-  - {name: fsr13, frame: ring_L2, position: [0.030334, -0.010871, 0.000000], normal: [0.229535, 0.973300, -0.000004], threshold: 150}
-  - {name: fsr14, frame: ring_L2, position: [0.029360, -0.016970, 0.007200], normal: [0.000000, 0.000000, 1.000000], threshold: 150}
-  - {name: fsr15, frame: ring_L2, position: [0.014720, -0.011000, -0.007200], normal: [-0.000001, -0.000002, -1.000000], threshold: 150}
-  - {name: fsr16, frame: ring_L2, position: [0.014720, -0.010990, 0.007200], normal: [0.000000, 0.000000, 1.000000], threshold: 150}
-  - {name: fsr17, frame: ring_L2, position: [0.040337, -0.016165, 0.000000], normal: [0.890423, 0.455134, 0.000003], threshold: 150}
-  - {name: fsr18, frame: pinky_L2, position: [0.025559, -0.013914, -0.006600], normal: [-0.000293, -0.001566, -0.999999], threshold: 150}
-  - {name: fsr19, frame: pinky_L2, position: [0.025850, -0.008215, 0.000000], normal: [0.229535, 0.973300, -0.000004], threshold: 150}
-  - {name: fsr20, frame: pinky_L2, position: [0.025560, -0.013910, 0.006600], normal: [0.000000, 0.000000, 1.000000], threshold: 150}
-  - {name: fsr21, frame: pinky_L2, position: [0.013100, -0.009430, -0.006600], normal: [-0.000001, -0.000002, -1.000000], threshold: 150}
-  - {name: fsr22, frame: pinky_L2, position: [0.013100, -0.009430, 0.006600], normal: [0.000000, 0.000000, 1.000000], threshold: 150}
-  - {name: fsr23, frame: pinky_L2, position: [0.034895, -0.012604, 0.000000], normal: [0.890423, 0.455134, 0.000003], threshold: 150}
-  - {name: fsr24, frame: thumb_L2, position: [0.046121, 0.022920, -0.011657], normal: [-0.304991, 0.687203, -0.659342], threshold: 150}
-  - {name: fsr25, frame: thumb_L2, position: [0.045700, 0.024643, -0.000062], normal: [-0.391825, 0.882883, 0.258826], threshold: 150}
-  - {name: fsr26, frame: thumb_L2, position: [0.048583, 0.017389, 0.007645], normal: [-0.130387, 0.293818, 0.946927], threshold: 150}
-  - {name: fsr27, frame: thumb_L2, position: [0.035843, 0.018845, -0.012134], normal: [-0.304991, 0.687203, -0.659342], threshold: 150}
-  - {name: fsr28, frame: thumb_L2, position: [0.038474, 0.012914, 0.007886], normal: [-0.130387, 0.293818, 0.946927], threshold: 150}
-  - {name: fsr29, frame: thumb_L2, position: [0.057777, 0.025593, -0.001145], normal: [0.417069, 0.892223, 0.173182], threshold: 150}
+  - {name: fsr0, frame: index_L2, position: [0.029359, -0.016974, -0.007200], normal: [-0.000293, -0.001566, -0.999999], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr1, frame: index_L2, position: [0.030334, -0.010871, 0.000000], normal: [0.229535, 0.973300, -0.000004], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr2, frame: index_L2, position: [0.029360, -0.016970, 0.007200], normal: [0.000000, 0.000000, 1.000000], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr3, frame: index_L2, position: [0.014720, -0.011000, -0.007200], normal: [-0.000001, -0.000002, -1.000000], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr4, frame: index_L2, position: [0.014720, -0.010990, 0.007200], normal: [0.000000, 0.000000, 1.000000], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr5, frame: index_L2, position: [0.040337, -0.016165, 0.000000], normal: [0.890423, 0.455134, 0.000003], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr6, frame: middle_L2, position: [0.029359, -0.016974, -0.007200], normal: [-0.000293, -0.001566, -0.999999], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr7, frame: middle_L2, position: [0.030334, -0.010871, 0.000000], normal: [0.229535, 0.973300, -0.000004], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr8, frame: middle_L2, position: [0.029360, -0.016970, 0.007200], normal: [0.000000, 0.000000, 1.000000], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr9, frame: middle_L2, position: [0.014720, -0.011000, -0.007200], normal: [-0.000001, -0.000002, -1.000000], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr10, frame: middle_L2, position: [0.014720, -0.010990, 0.007200], normal: [0.000000, 0.000000, 1.000000], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr11, frame: middle_L2, position: [0.040337, -0.016165, 0.000000], normal: [0.890423, 0.455134, 0.000003], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr12, frame: ring_L2, position: [0.029359, -0.016974, -0.007200], normal: [-0.000293, -0.001566, -0.999999], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr13, frame: ring_L2, position: [0.030334, -0.010871, 0.000000], normal: [0.229535, 0.973300, -0.000004], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr14, frame: ring_L2, position: [0.029360, -0.016970, 0.007200], normal: [0.000000, 0.000000, 1.000000], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr15, frame: ring_L2, position: [0.014720, -0.011000, -0.007200], normal: [-0.000001, -0.000002, -1.000000], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr16, frame: ring_L2, position: [0.014720, -0.010990, 0.007200], normal: [0.000000, 0.000000, 1.000000], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr17, frame: ring_L2, position: [0.040337, -0.016165, 0.000000], normal: [0.890423, 0.455134, 0.000003], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr18, frame: pinky_L2, position: [0.025559, -0.013914, -0.006600], normal: [-0.000293, -0.001566, -0.999999], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr19, frame: pinky_L2, position: [0.025850, -0.008215, 0.000000], normal: [0.229535, 0.973300, -0.000004], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr20, frame: pinky_L2, position: [0.025560, -0.013910, 0.006600], normal: [0.000000, 0.000000, 1.000000], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr21, frame: pinky_L2, position: [0.013100, -0.009430, -0.006600], normal: [-0.000001, -0.000002, -1.000000], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr22, frame: pinky_L2, position: [0.013100, -0.009430, 0.006600], normal: [0.000000, 0.000000, 1.000000], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr23, frame: pinky_L2, position: [0.034895, -0.012604, 0.000000], normal: [0.890423, 0.455134, 0.000003], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr24, frame: thumb_L2, position: [0.046121, 0.022920, -0.011657], normal: [-0.304991, 0.687203, -0.659342], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr25, frame: thumb_L2, position: [0.045700, 0.024643, -0.000062], normal: [-0.391825, 0.882883, 0.258826], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr26, frame: thumb_L2, position: [0.048583, 0.017389, 0.007645], normal: [-0.130387, 0.293818, 0.946927], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr27, frame: thumb_L2, position: [0.035843, 0.018845, -0.012134], normal: [-0.304991, 0.687203, -0.659342], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr28, frame: thumb_L2, position: [0.038474, 0.012914, 0.007886], normal: [-0.130387, 0.293818, 0.946927], threshold: 150}  # 0.430 N (1.308 N)
+  - {name: fsr29, frame: thumb_L2, position: [0.057777, 0.025593, -0.001145], normal: [0.417069, 0.892223, 0.173182], threshold: 150}  # 0.430 N (1.308 N)

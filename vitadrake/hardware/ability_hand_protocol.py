@@ -37,8 +37,11 @@ Units, SI at this API and the maker's scales on the wire:
   currents);
 * duty: percent, -100..100 mapped linearly to -3546..3546 (:data:`DUTY_LIMIT`);
 * FSR: 30 unsigned 12-bit counts (index 0-5, middle 6-11, ring 12-17, pinky 18-23, thumb 24-29);
-  :func:`fsr_force_n` is the maker's conversion of a count to newtons, :func:`fsr_counts_from_force` its
-  inverse (what the simulated taxels use, so that a threshold in counts is the same force everywhere).
+  :func:`fsr_force_n` is the maker's conversion of a count to newtons and :func:`fsr_counts_from_force`
+  its inverse. The conversion reads ``FSR_C2`` (0.88 N) at the first count, the unloaded sensor, which
+  the maker's client tares away (its ``Hand`` subtracts the first reading); the contact force on a pad is
+  what it reads above that: :func:`fsr_contact_force_n`, inverted by :func:`fsr_counts_from_contact_force`,
+  which the simulated taxels use, so a threshold in counts is the same force in simulation and on the hand.
 
 Where the maker's client truncates toward zero (``int()``) this module rounds to the nearest count, so
 an encoded value is within half a count of the request rather than within one.
@@ -274,17 +277,37 @@ FSR_FORCE_MAX_N = fsr_force_n(FSR_MAX)   # 6.96 N: what a saturated sensor reads
 
 def fsr_counts_from_force(force_n):
     """The inverse of :func:`fsr_force_n` as real-valued counts: ``D = 33000 g / (V (C1 - 10000 g))`` with
-    ``g = F - C2``, ``V = 3.3 / 4096``. Forces up to ``C2`` read 0; forces of ``FSR_FORCE_MAX_N`` or more
-    read ``FSR_MAX``. Rounding (and noise) is the caller's."""
+    ``g = F - C2``, ``V = 3.3 / 4096``. Forces up to ``C2`` give 0. Beyond ``FSR_FORCE_MAX_N`` the counts
+    exceed ``FSR_MAX`` (inf from the curve's asymptote ``C2 + C1 / 10000`` = 13.04 N on): a saturated
+    sensor, which the caller clips to 12 bits after adding any noise (as does the rounding)."""
     f = np.asarray(force_n, dtype=float)
     if not np.all(np.isfinite(f)):
         raise ValueError(f"force_n: forces must be finite, got {force_n!r}")
     g = f - FSR_C2
-    ok = (g > 0) & (f < FSR_FORCE_MAX_N)
+    below = FSR_C1 / 10000.0
+    ok = (g > 0) & (g < below)
     safe = np.where(ok, g, 0.0)
     counts = np.where(ok, 33000.0 * safe / (FSR_VOLTS_PER_COUNT * (FSR_C1 - 10000.0 * safe)), 0.0)
-    counts = np.where(f >= FSR_FORCE_MAX_N, float(FSR_MAX), counts)
-    counts = np.minimum(counts, float(FSR_MAX))
+    counts = np.where(g >= below, np.inf, counts)
+    return float(counts) if counts.ndim == 0 else counts
+
+
+def fsr_contact_force_n(counts):
+    """The contact force on a pad from raw counts: the maker's conversion above what it reads on an
+    unloaded sensor, ``fsr_force_n(D) - FSR_C2`` (0 for D = 0) ``= 12.1591 D / (4096 + D)`` N: about 337
+    counts per newton near 0, 150 counts at 0.43 N, 4095 at 6.08 N."""
+    force = np.where(np.asarray(counts, dtype=float) > 0, np.asarray(fsr_force_n(counts)) - FSR_C2, 0.0)
+    return float(force) if force.ndim == 0 else force
+
+
+def fsr_counts_from_contact_force(force_n):
+    """Real-valued counts a pad reads under ``force_n`` of contact force (the inverse of
+    :func:`fsr_contact_force_n`: ``fsr_counts_from_force(FSR_C2 + force_n)``); 0 for no force, above
+    ``FSR_MAX`` from 6.08 N on (saturated: the caller clips, after adding any noise)."""
+    f = np.asarray(force_n, dtype=float)
+    if not np.all(np.isfinite(f)):
+        raise ValueError(f"force_n: forces must be finite, got {force_n!r}")
+    counts = np.where(f > 0, np.asarray(fsr_counts_from_force(FSR_C2 + np.maximum(f, 0.0))), 0.0)
     return float(counts) if counts.ndim == 0 else counts
 
 

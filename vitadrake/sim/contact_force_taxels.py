@@ -14,12 +14,17 @@ contact point to each taxel centre (``spread_m``, the skin's spreading length)::
 
 so the body's taxels together read the whole force. A contact farther than ``reach_m`` from every
 taxel of its body (the back of a finger, the base of a phalanx) reads nothing. Each taxel then reads
-``round(clip(counts_per_newton * f_k + noise, 0, 4095))`` with Gaussian noise of ``noise_counts`` (the
-same frame-indexed noise as SimulatedTaxels, so readings are a pure function of the Context).
+``round(clip(counts(f_k) + noise, 0, 4095))`` with Gaussian noise of ``noise_counts`` (the same
+frame-indexed noise as SimulatedTaxels, so readings are a pure function of the Context), where
+``counts`` inverts PSYONIC's own FSR conversion
+(vitadrake.hardware.ability_hand_protocol.fsr_counts_from_contact_force: the force the maker's client
+reads above an unloaded sensor), so a threshold in counts means the same force here and on the hand.
 
-Defaults: 400 counts per newton (a 0.4 N touch crosses the shipped layouts' threshold of 150 counts;
-~10 N saturates), spread 4 mm, reach 12 mm, noise 15 counts. Only objects count: the hand touching
-itself, the table or the other hand reads nothing, as the paper assumes.
+``counts(f) = 4096 f / (12.1591 - f)``: about 337 counts per newton near 0 and nearly linear up to
+~1 N (this model read a linear 400 counts per newton before), a 0.43 N touch crosses the shipped
+layouts' threshold of 150 counts, 1 N reads 367, 3 N 1342, and 6.08 N saturates. Defaults: spread 4 mm, reach 12 mm, noise 15 counts.
+Only objects count: the hand touching itself, the table or the other hand reads nothing, as the paper
+assumes.
 """
 
 from __future__ import annotations
@@ -32,12 +37,12 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from vitadrake.geometry.robot_model import RobotModel
+from vitadrake.hardware.ability_hand_protocol import fsr_counts_from_contact_force
 from vitadrake.sim.simulated_taxels import MAX_READING, noisy_readings
 
 
 @dataclasses.dataclass
 class ContactForceTaxelParams:
-    counts_per_newton: float = 400.0   # reading per newton of normal force on a taxel
     spread_m: float = 0.004            # Gaussian spreading length of a contact's load over the skin
     reach_m: float = 0.012             # a contact farther than this from every taxel of its body reads nothing
     noise_counts: float = 15.0         # standard deviation of the Gaussian reading noise, counts
@@ -46,7 +51,7 @@ class ContactForceTaxelParams:
     enabled: bool = True               # the noise model: False gives the exact noise-free readings
 
     def validate(self) -> None:
-        for name in ("counts_per_newton", "spread_m", "reach_m", "period_s"):
+        for name in ("spread_m", "reach_m", "period_s"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"ContactForceTaxelParams.{name} must be finite and positive, got {value}")
@@ -129,7 +134,7 @@ class ContactForceTaxels(LeafSystem):
 
     def _calc(self, context, output: BasicVector):
         p = self._params
-        counts = p.counts_per_newton * self.taxel_forces(context)
+        counts = fsr_counts_from_contact_force(self.taxel_forces(context))
         output.SetFromVector(noisy_readings(counts, p.noise_counts if p.enabled else 0.0, p.seed, p.period_s,
                                             context.get_time()))
 

@@ -10,7 +10,12 @@ object intrudes past the pad's *undeformed* skin surface, which lies ``pad_compl
 thickness, default 1.5 mm) outside the taxel point along its normal::
 
     depth = max(0, -phi(p_WS + pad_compliance_m * n_WS))          # skin compression, metres
-    value = round(clip(gain_counts_per_m * depth + noise, 0, 4095))
+    force = skin_stiffness_n_per_m * depth                         # contact force on the pad, N
+    value = round(clip(counts(force) + noise, 0, 4095))
+
+where ``counts`` inverts PSYONIC's own FSR conversion
+(vitadrake.hardware.ability_hand_protocol.fsr_counts_from_contact_force, as ContactForceTaxels does),
+so a threshold in counts means the same force here and on the hand.
 
 ``phi`` is the object's signed distance (negative inside; ObjectModel.signed_distance, evaluated in
 each object's frame from the ground-truth ``X_WO``); with several objects a taxel reads the deepest
@@ -20,12 +25,13 @@ readings are that noise floor clipped at 0, i.e. near 0. The result is quantized
 Ability Hand's 12-bit FSR readings are. ``pad_compliance_m = 0`` reads the penetration of the rigid
 geometry itself.
 
-With the defaults (gain 1e6 counts/m, i.e. 1 count per micrometre, compliance 1.5 mm, noise 15
-counts) against the layouts' threshold of 150 counts: a taxel touching the object reads about 1500,
-one pressed 1 mm in about 2500, and a taxel crosses the threshold when the object comes within
-1.35 mm of its rigid surface (0.15 mm of skin compression); a taxel 2 mm away reads the noise floor,
-below 150 by ten standard deviations. The reading saturates at 4095 (4.1 mm of compression, 2.6 mm
-into the rigid pad).
+With the defaults (skin stiffness 2000 N/m, compliance 1.5 mm, noise 15 counts) against the layouts'
+threshold of 150 counts (0.43 N): a taxel touching the object (3 N) reads about 1342, one pressed 1 mm
+in (5 N) about 2861, and a taxel crosses the threshold when the object comes within 1.29 mm of its
+rigid surface (0.21 mm of skin compression); a taxel 2 mm away reads the noise floor, below 150 by ten
+standard deviations. The reading saturates at 4095 (6.08 N: 3.04 mm of compression, 1.54 mm into the
+rigid pad). (Before the maker's conversion this model read 1e6 counts per metre: 1500 touching, 2500
+pressed, 150 at 0.15 mm.)
 
 Determinism: the noise of a frame is drawn from ``np.random.default_rng([seed, frame_index])`` with
 ``frame_index = round(t / period_s)``, so the output is a pure function of the Context (time and
@@ -45,13 +51,14 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.pose import check_pose, transform_points
 from vitadrake.geometry.robot_model import RobotModel
+from vitadrake.hardware.ability_hand_protocol import fsr_counts_from_contact_force
 
 MAX_READING = 4095.0   # 12-bit
 
 
 @dataclasses.dataclass
 class SimulatedTaxelParams:
-    gain_counts_per_m: float = 1.0e6    # counts per metre of skin compression
+    skin_stiffness_n_per_m: float = 2000.0   # contact force per metre of skin compression
     pad_compliance_m: float = 0.0015    # skin thickness outside the rigid pad surface, metres
     noise_counts: float = 15.0          # standard deviation of the Gaussian reading noise, counts
     seed: int = 0                       # noise seed (non-negative)
@@ -59,9 +66,9 @@ class SimulatedTaxelParams:
     enabled: bool = True                # the noise model: False gives the exact noise-free readings
 
     def validate(self) -> None:
-        if not (np.isfinite(self.gain_counts_per_m) and self.gain_counts_per_m > 0):
-            raise ValueError(f"SimulatedTaxelParams.gain_counts_per_m must be finite and positive, got "
-                             f"{self.gain_counts_per_m}")
+        if not (np.isfinite(self.skin_stiffness_n_per_m) and self.skin_stiffness_n_per_m > 0):
+            raise ValueError(f"SimulatedTaxelParams.skin_stiffness_n_per_m must be finite and positive, got "
+                             f"{self.skin_stiffness_n_per_m}")
         if not (np.isfinite(self.pad_compliance_m) and self.pad_compliance_m >= 0):
             raise ValueError(f"SimulatedTaxelParams.pad_compliance_m must be finite and >= 0, got "
                              f"{self.pad_compliance_m}")
@@ -109,7 +116,8 @@ def noisy_readings(counts: np.ndarray, noise_counts: float, seed: int, period_s:
 
 def taxel_readings(depth: np.ndarray, params: SimulatedTaxelParams, t: float = 0.0) -> np.ndarray:
     """Raw integer readings (as floats) from skin compressions ``depth`` at time ``t``."""
-    return noisy_readings(params.gain_counts_per_m * np.asarray(depth, dtype=float),
+    force = params.skin_stiffness_n_per_m * np.asarray(depth, dtype=float)
+    return noisy_readings(fsr_counts_from_contact_force(force),
                           params.noise_counts if params.enabled else 0.0, params.seed, params.period_s, t)
 
 

@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 
 DEPTH_SCALE_M = 0.001          # a D400's z16 unit
-FORMAT = 1                     # bump when the recording's content changes (invalidates the cache)
+# Bump when the recording's content changes (invalidates the cache); 2: FSR counts by PSYONIC's conversion.
+FORMAT = 2
 
 
 class VirtualClock:
