@@ -12,9 +12,9 @@ background thread; a client opens :attr:`VirtualAbilityHand.port_path` like the 
   thumb rotator, rad; targets clamped to the joint limits); the joints move toward it at no more than
   ``max_speed`` rad/s.  Velocity commands move them at the commanded velocity (clamped to ``max_speed``
   and the limits).  Torque and duty commands are acknowledged but move nothing (no dynamics here).
-  **Nothing moves unless the hand was built with** ``allow_motion=True``; otherwise motion commands
-  (grips included) are replied to as usual and counted in :attr:`refused_motion_commands`.  Read-only
-  commands never move it;
+  **Nothing moves unless the hand was built with** ``allow_motion=True``; otherwise motion commands are
+  replied to as usual and counted, grips too, in :attr:`refused_motion_commands`.  Read-only commands
+  never move it;
 * register read / write and grip messages get no reply (the maker's client reads none) and are counted
   in :attr:`ignored_commands` by kind; grips are not modelled, so they move nothing even when allowed;
 * replies carry currents in A (a stand-in: proportional to the joint's speed), velocities at the reply's
