@@ -42,3 +42,26 @@ def test_virtual_hand_command_prints_its_port_first():
     first = proc.stdout.splitlines()[0]
     assert first.startswith("/dev/") and "virtual Ability Hand" in proc.stderr
     assert not os.path.exists(first) or os.path.realpath(first).startswith("/dev/")
+
+
+def test_simulate_reports_an_unexpected_error_in_one_line(monkeypatch, capsys):
+    """Not bad input but a bug: exit code 1 and one line, no traceback (VITADRAKE_TRACEBACK=1 shows it)."""
+    import pytest
+
+    from vitadrake import cli
+
+    def broken(args):
+        raise KeyError("something the code did not expect")
+
+    monkeypatch.setattr(cli, "_simulate", broken)
+    monkeypatch.delenv("VITADRAKE_TRACEBACK", raising=False)
+    assert main(["simulate", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "internal error" in err and "KeyError" in err and "Traceback" not in err
+    monkeypatch.setattr(cli, "_simulate", lambda args: (_ for _ in ()).throw(ValueError("bad\ninput")))
+    assert main(["simulate", "--quiet"]) == 2
+    assert capsys.readouterr().err == "vitadrake simulate: bad input\n"
+    monkeypatch.setenv("VITADRAKE_TRACEBACK", "1")
+    monkeypatch.setattr(cli, "_simulate", broken)
+    with pytest.raises(KeyError):
+        main(["simulate", "--quiet"])

@@ -219,3 +219,113 @@ def test_the_onnx_backbone_runs_in_the_station_and_is_reported(tmp_path):
     assert metrics["frames"] == 6 and metrics["visual"]["frames_with_pose"] >= 5
     # A do-nothing refiner leaves the registered pose within a few centimetres of the truth.
     assert metrics["visual"]["pe_mean_m"] < 0.05
+
+
+# --- hard objects: a failed task with its reason, every file written (issue 12) ----------------------
+
+# A short grasp: approach 0.5 s, close 0.2 s, settle 0.5 s.
+SHORT_GRASP = "{duration_s: 1.2, task: {name: grasp, parameters: {approach_s: 0.5, close_s: 0.2}}, backbone: {name: synthetic}}"
+
+
+def washer_mesh(outer=0.055, inner=0.03, height=0.015) -> trimesh.Trimesh:
+    """A flat ring, 11 cm wide and 1.5 cm tall, standing on its bottom face (frame: bottom centre)."""
+    ring = trimesh.boolean.difference([trimesh.creation.cylinder(radius=outer, height=height, sections=64),
+                                       trimesh.creation.cylinder(radius=inner, height=2 * height, sections=64)],
+                                      engine="manifold")
+    ring.apply_translation([0.0, 0.0, height / 2])
+    return ring
+
+
+def _write_obj(mesh, path):
+    from vitadrake.geometry.mesh_io import write_obj_with_normals
+
+    return write_obj_with_normals(mesh, path)
+
+
+def test_an_unplannable_object_is_a_failed_task_with_every_file_written(tmp_path, capsys):
+    """The wide washer's top grasp folds the wrist into the table: IK has no answer. ``simulate`` still
+    runs (robots home, the object standing), exits 0 and writes every file; task_success says why."""
+    from vitadrake.cli import main
+
+    washer = _write_obj(washer_mesh(), tmp_path / "washer.obj")
+    out = tmp_path / "out"
+    assert main(["simulate", "--scenario", str(diagrams_dir() / "sim_grasp.yaml"), "--object", str(washer),
+                 "--scenario-text", SHORT_GRASP, "--output", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr()
+    assert "Traceback" not in printed.err, printed.err
+    assert "why: no arm motion could be planned" in printed.out
+    metrics = json.loads((out / "metrics.json").read_text())
+    task = metrics["task_success"]
+    assert task["success"] is False and task["checks"]["planned"] is False
+    assert task["reason"].startswith("no arm motion could be planned for the grasp task") and "p_WH" in task["reason"]
+    assert abs(task["lift_m"]) < 0.002 and task["motion_m"] < 0.002         # left standing
+    trajectory = np.load(out / "trajectory.npz")
+    assert len(trajectory["time"]) == metrics["frames"] == 36
+    assert "meshcat" in (out / "recording.html").read_text().lower()
+
+
+@pytest.mark.parametrize("extents", [(0.04, 0.04, 0.04), (0.06, 0.06, 0.03), (0.08, 0.06, 0.01)])
+def test_low_objects_get_a_plan_that_holds_the_robots_home_and_says_why(extents):
+    """Objects under 6 cm tall (a cube, a puck-sized box, a thin plate): the plan's IK fails, and the plan
+    keeps the arm at home (no motion) with the reason, instead of raising."""
+    from pydrake.math import RigidTransform
+
+    from vitadrake.geometry.descriptions import load_arm_description, load_hand_description
+    from vitadrake.paths import models_dir
+    from vitadrake.scenario import TaskConfig
+    from vitadrake.sim.arm_ik import ArmIk
+    from vitadrake.sim.tasks import UR5E_HOME, RobotTaskInput, plan_task
+
+    ik = ArmIk(load_hand_description(models_dir() / "hands" / "ability_hand_right.yaml"),
+               load_arm_description(models_dir() / "arms" / "ur5e.yaml"), RigidTransform(), RigidTransform())
+    vertices = trimesh.creation.box(extents=extents).vertices
+    X_WO = RigidTransform([0.5, 0.2, extents[2] / 2])
+    plan = plan_task(TaskConfig(name="grasp"), 4.0, [RobotTaskInput("right", ik, np.zeros(3))], X_WO, vertices)
+    assert plan.failure is not None and "no arm configuration reaches the hand pose" in plan.failure
+    assert "robot 'right'" in plan.failure
+    for t in (0.0, 2.0, 4.0):
+        np.testing.assert_allclose(plan.arm_q["right"].value(t).ravel(), UR5E_HOME)
+    assert len(plan.waypoints) > 2 and plan.expectation["held"]          # what was asked for is kept
+
+
+def failing_backbone(scenario, object_model, camera_info, object_label):
+    """The synthetic backbone, raising from its frame update after 0.25 s of simulated time."""
+    from vitadrake.backbones.synthetic import SyntheticBackbone
+
+    class Failing(SyntheticBackbone):
+        def frame_update(self, context, state):
+            if context.get_time() > 0.25:
+                raise RuntimeError("the tracker lost its mind")
+            return super().frame_update(context, state)
+
+    return Failing(period_s=scenario.estimator.period_s)
+
+
+def test_a_system_that_raises_mid_run_ends_the_episode_as_a_failed_task(tmp_path):
+    from vitadrake.backbones.registry import backbone_registered
+
+    scenario = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text="{duration_s: 0.6, backbone: {name: failing}}")
+    with backbone_registered("failing", failing_backbone, images=False, synthetic=True):
+        metrics = run_episode(scenario, str(tmp_path), progress=False, record=True)
+    task = metrics["task_success"]
+    assert task["success"] is False and task["checks"]["simulated"] is False
+    assert task["reason"].startswith("the simulation stopped at t = 0.2") and "the tracker lost its mind" in task["reason"]
+    assert 0.2 < metrics["sim_time_s"] < 0.3 and metrics["frames"] >= 6
+    for name in ("metrics.json", "trajectory.npz", "recording.html"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert len(np.load(tmp_path / "trajectory.npz")["time"]) == metrics["frames"]
+
+
+def test_failed_checks_are_given_in_words():
+    from types import SimpleNamespace
+
+    from vitadrake.eval.episode import _failure_reason
+
+    station = SimpleNamespace(plan=SimpleNamespace(failure=None))
+    expectation = {"task": "pick", "robot": "right", "min_lift_m": 0.15}
+    reason = _failure_reason(station, {"held": False, "lifted": False}, expectation, None, 0.0, 0.001, np.inf)
+    assert reason == ("not held: the object ended more than 5 mm from robot 'right''s hand (held: within 5 mm); "
+                      "not lifted: it rose 0.0 cm, the task needs 15.0 cm")
+    moved = _failure_reason(station, {"object_still": False}, {"task": "static", "robot": "right",
+                                                               "max_motion_m": 0.005}, None, 0.0, 0.012, np.inf)
+    assert moved == "moved: it moved 12.0 mm, at most 5.0 mm allowed"

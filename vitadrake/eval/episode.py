@@ -8,7 +8,11 @@ Meshcat, simulates ``duration_s`` with a progress line, then computes from the p
   (m) of the backbone's pose and of the estimator's output against the ground truth, over the frames
   that have a pose (a frame without one counts as an infinite error);
 - ``task_success``: whether the object ended where the task says (see vitadrake.sim.tasks), with
-  the numbers behind it, and the deepest robot-object penetration seen (sampled every 5 plant steps);
+  the numbers behind it, the deepest robot-object penetration seen (sampled every 5 plant steps), and
+  ``reason``: why it failed, in words (None on success). A task whose arm motion could not be planned
+  (``TaskPlan.failure``) is simulated with the robots at home and fails with check ``planned``; a System
+  that raises mid-run ends the simulation there and fails it with check ``simulated``. Either way every
+  file below is written;
 - ``timing_ms``: per stage (the estimator's ``tactile``, ``feasibility``, ``refinement`` (refined frames
   only) and their per-frame ``total``; the ``backbone``'s update, which in simulation includes rendering
   the images it reads), median and 90th percentile over frames, ms;
@@ -92,11 +96,12 @@ def _hand_distance(station, context, robot_name: str) -> float:
 
 
 def task_outcome(station, context, rows: np.ndarray, penetration_rows: np.ndarray,
-                 penetration_times: Optional[np.ndarray] = None) -> dict:
-    """Whether the run did what its task says (see vitadrake.sim.tasks) and the numbers behind it."""
+                 penetration_times: Optional[np.ndarray] = None, stopped: Optional[str] = None) -> dict:
+    """Whether the run did what its task says (see vitadrake.sim.tasks), the numbers behind it, and
+    ``reason``: why it failed, in words (None on success). ``stopped``: why the simulation ended early."""
     expectation = station.plan.expectation
-    X_last = pose_from_vector(rows[-1, FIELD["X_true_0"]:FIELD["X_true_0"] + 12])
     X_initial = station.scene.objects[0].X_WO_initial
+    X_last = pose_from_vector(rows[-1, FIELD["X_true_0"]:FIELD["X_true_0"] + 12]) if len(rows) else X_initial
     lift = float(X_last.translation()[2] - X_initial.translation()[2])
     motion = float(np.linalg.norm(X_last.translation() - X_initial.translation()))
     distance = _hand_distance(station, context, expectation["robot"])
@@ -107,6 +112,10 @@ def task_outcome(station, context, rows: np.ndarray, penetration_rows: np.ndarra
     when = (float(penetration_times[int(np.nanargmax(depths))])
             if penetration_times is not None and len(penetration_rows) else None)
     checks = {}
+    if station.plan.failure is not None:
+        checks["planned"] = False
+    if stopped is not None:
+        checks["simulated"] = False
     if "max_motion_m" in expectation:
         checks["object_still"] = motion <= expectation["max_motion_m"]
     if expectation.get("held"):
@@ -117,11 +126,36 @@ def task_outcome(station, context, rows: np.ndarray, penetration_rows: np.ndarra
         checks["lifted"] = lift >= expectation["min_lift_m"]
     if "min_height_m" in expectation:
         checks["off_table"] = lift >= expectation["min_height_m"]
-    return {"task": expectation["task"], "robot": expectation["robot"], "success": bool(all(checks.values())),
+    success = bool(all(checks.values()))
+    return {"task": expectation["task"], "robot": expectation["robot"], "success": success,
+            "reason": None if success else _failure_reason(station, checks, expectation, stopped, lift, motion,
+                                                           distance),
             "checks": checks,
             "lift_m": lift, "motion_m": motion, "hand_distance_m": distance if np.isfinite(distance) else None,
             "max_penetration_m": max_pen, "max_penetration_time_s": when,
             "penetration_ok": max_pen < MAX_PENETRATION_M}
+
+
+def _failure_reason(station, checks: dict, expectation: dict, stopped, lift: float, motion: float,
+                    distance: float) -> str:
+    """The failed checks of ``task_outcome`` in words. A plan that could not be made, or a simulation
+    that stopped, is the reason on its own: the other checks fail because of it."""
+    if station.plan.failure is not None:
+        return (f"no arm motion could be planned for the {expectation['task']} task (the robots stayed home and "
+                f"the object where it stood): {station.plan.failure}")
+    if stopped is not None:
+        return stopped
+    words = {
+        "held": f"not held: the object ended {'more than 5 mm' if not np.isfinite(distance) else f'{1000 * distance:.1f} mm'} "
+                f"from robot {expectation['robot']!r}'s hand (held: within {1000 * HELD_MAX_DISTANCE_M:.0f} mm)",
+        "lifted": f"not lifted: it rose {100 * lift:.1f} cm, the task needs {100 * expectation.get('min_lift_m', 0):.1f} cm",
+        "off_table": f"not off the table: it ended {100 * lift:.1f} cm above where it started, the task needs "
+                     f"{100 * expectation.get('min_height_m', 0):.1f} cm",
+        "released": f"not released: it still touches robot {expectation.get('released_by')!r}'s hand",
+        "object_still": f"moved: it moved {1000 * motion:.1f} mm, at most {1000 * expectation.get('max_motion_m', 0):.1f} "
+                        "mm allowed",
+    }
+    return "; ".join(words.get(name, f"{name} failed") for name, ok in checks.items() if not ok)
 
 
 def _timing(rows: np.ndarray) -> dict:
@@ -171,9 +205,14 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
     started = time.perf_counter()
     t = 0.0
     step = max(0.1, scenario.estimator.period_s)
+    stopped = None   # why the simulation stopped early: a failed task, never a traceback
     while t < duration - 1e-9:
         t = min(duration, t + step)
-        simulator.AdvanceTo(t)
+        try:
+            simulator.AdvanceTo(t)
+        except Exception as error:  # noqa: BLE001 - a System that raises ends the episode, which is still reported
+            stopped = f"the simulation stopped at t = {context.get_time():.2f} s: {type(error).__name__}: {error}"
+            break
         if progress:
             _progress(t, duration, started)
     wall = time.perf_counter() - started
@@ -188,11 +227,11 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
         "task": scenario.task.name,
         "object": scenario.objects[0].name,
         **estimate_metrics(rows, station.object_model, station.estimation.backbone_name),
-        "task_success": task_outcome(station, context, rows, penetration_rows, penetration_times),
-        "sim_time_s": duration,
+        "task_success": task_outcome(station, context, rows, penetration_rows, penetration_times, stopped),
+        "sim_time_s": float(context.get_time()),
         "wall_time_s": wall,
         "build_time_s": build_s,
-        "real_time_factor": duration / wall if wall > 0 else None,
+        "real_time_factor": float(context.get_time()) / wall if wall > 0 else None,
         "random_seed": int(scenario.random_seed),
     }
     html = None
@@ -289,8 +328,10 @@ def write_episode_files(output_dir, metrics: dict, rows: np.ndarray, times: np.n
         _write_atomic(out / "recording.html", lambda p: p.write_text(html))
 
 
-def print_summary(metrics: dict, stream=sys.stdout) -> None:
-    """The table ``vitadrake simulate`` prints: visual vs refined ADD-S AUC, ADD AUC, mean PE."""
+def print_summary(metrics: dict, stream=None) -> None:
+    """The table ``vitadrake simulate`` prints: visual vs refined ADD-S AUC, ADD AUC, mean PE, and the
+    task's outcome with its reason (``stream``: default the sys.stdout of the call)."""
+    stream = sys.stdout if stream is None else stream
     label = metrics["backbone"] + (" (synthetic: ground truth + noise)" if metrics.get("backbone_synthetic") else "")
     rows = [("visual: " + label, metrics["visual"]), ("refined: vitadrake", metrics["refined"])]
     if metrics["visual"] is None:
@@ -310,5 +351,7 @@ def print_summary(metrics: dict, stream=sys.stdout) -> None:
         return
     stream.write(f"task {task['task']}: {'succeeded' if task['success'] else 'FAILED'} {task['checks']}, lift "
                  f"{100 * task['lift_m']:.1f} cm, deepest hand-object penetration {1000 * task['max_penetration_m']:.2f} mm\n")
+    if task.get("reason"):
+        stream.write(f"why: {task['reason']}\n")
     stream.write(f"{metrics['frames']} frames, {metrics['refined_frames']} refined; real-time factor "
                  f"{metrics['real_time_factor']:.2f}\n")
