@@ -383,3 +383,123 @@ def test_suite_files_are_checked(tmp_path, capsys):
         ev.expand_suite(ev.Suite("v", (ev.Group(("camera",), ("grasp",), ("synthetic",), (0,), ("nope",)),)))
     with pytest.raises(ValueError, match="unknown backbone"):
         ev.expand_suite(ev.Suite("b", (ev.Group(("camera",), ("grasp",), ("mine",), (0,), ("ours",)),)))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Your own meshes in a suite (issue 12, item 5)
+
+
+def _mesh_files(folder):
+    import trimesh
+
+    from vitadrake.geometry.mesh_io import write_obj_with_normals
+
+    (folder / "parts").mkdir(parents=True, exist_ok=True)
+    write_obj_with_normals(trimesh.creation.box(extents=(0.05, 0.04, 0.07)), folder / "mine.obj")
+    trimesh.creation.cylinder(radius=20.0, height=70.0, sections=32).export(folder / "parts" / "part.stl")   # mm
+    return folder
+
+
+def test_suite_objects_may_be_your_own_meshes(tmp_path):
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import load_scenario, validate_scenario
+
+    _mesh_files(tmp_path)
+    suite_file = tmp_path / "mine.yaml"
+    suite_file.write_text("name: mine\ngroups:\n  - objects: [camera, mine.obj, {mesh: parts/part.stl, scale: 0.001}]\n"
+                          "    tasks: [pick]\n    backbones: [synthetic]\n    seeds: [0, 1]\n    variants: [ours]\n")
+    suite = ev.load_suite(suite_file)
+    camera, mine, part = suite.groups[0].objects
+    assert camera == "camera"
+    assert mine == ev.MeshObject(str((tmp_path / "mine.obj").resolve()), 1.0)          # relative to the suite file
+    assert part.mesh == str((tmp_path / "parts" / "part.stl").resolve()) and part.scale == 0.001
+    specs = ev.expand_suite(suite)
+    assert [s.object for s in specs] == ["camera", "camera", "mine", "mine", "part", "part"]   # named by file stem
+    assert all(s.id.startswith(f"pick-{s.object}-synthetic-ours-s") for s in specs)
+    assert [s.id for s in specs] == [s.id for s in ev.expand_suite(ev.load_suite(suite_file))]   # deterministic
+    # The shipped object's ids are those it always had; editing a mesh makes new episodes.
+    shipped = ev.expand_suite(ev.Suite("c", (ev.Group(("camera",), ("pick",), ("synthetic",), (0, 1), ("ours",)),)))
+    assert [s.id for s in specs[:2]] == [s.id for s in shipped]
+    base = load_scenario(diagrams_dir() / "sim_pick.yaml")
+    for spec in specs[2:]:
+        scenario = validate_scenario(ev.load_episode_scenario(spec))
+        obj = scenario.objects[0]
+        assert obj.name == spec.object and obj.mesh and not obj.description and obj.mesh_scale == 1.0
+        # Drawn where the scenario draws its object, standing on the table: a metre copy, recentred.
+        t, t_base = obj.X_WO_initial.translation, base.objects[0].X_WO_initial.translation
+        np.testing.assert_allclose(np.asarray(t.min)[:2], np.asarray(t_base.min)[:2])
+        assert np.asarray(t.min)[2] == pytest.approx(0.0001)
+        import trimesh
+
+        bounds = trimesh.load(obj.mesh, force="mesh").bounds
+        np.testing.assert_allclose(bounds[0][2], 0.0, atol=1e-9)
+        np.testing.assert_allclose(bounds.mean(axis=0)[:2], 0.0, atol=1e-9)
+    assert np.ptp(trimesh.load(ev.load_episode_scenario(specs[4]).objects[0].mesh, force="mesh").bounds[:, 2]) \
+        == pytest.approx(0.07)                                                   # millimetres became metres
+    # A Python suite may name meshes too.
+    (py_spec,) = ev.expand_suite(ev.Suite("p", (ev.Group((str(tmp_path / "mine.obj"),), ("pick",), ("synthetic",), (0,),
+                                                       ("ours",)),)))
+    assert py_spec.object == "mine" and py_spec.id == specs[2].id
+
+
+@pytest.mark.parametrize("objects, match", [
+    ("[camera, nowhere.obj]", r"groups\[0\]\.objects\[1\]: mesh file .*nowhere\.obj' does not exist"),
+    ("[camra]", r"groups\[0\]\.objects\[0\]: 'camra' is neither a shipped object .* nor a mesh file"),
+    ("[{mesh: mine.obj, scael: 2}]", r"groups\[0\]\.objects\[0\]: a mesh object is"),
+    ("[{mesh: mine.obj, scale: 0}]", r"groups\[0\]\.objects\[0\]\.scale: must be a positive number"),
+    ("[{mesh: parts/part.stl}]", r"groups\[0\]\.objects\[0\]: 'part\.stl' is 4000 x 4000 x 7000 cm|"
+                                 r"groups\[0\]\.objects\[0\]: 'part\.stl' is 40 x 40 x 70 m, too big for the hand"),
+    ("[mine.obj, {mesh: parts/part.stl, scale: 0.001, name: mine}]", r"groups\[0\]\.objects\[1\]: the name 'mine' is taken"),
+    ("[]", r"groups\[0\]\.objects: a non-empty list"),
+])
+def test_suite_mesh_objects_are_checked_naming_the_entry(tmp_path, objects, match):
+    _mesh_files(tmp_path)
+    suite_file = tmp_path / "bad.yaml"
+    suite_file.write_text(f"groups:\n  - {{objects: {objects}, tasks: [pick], backbones: [synthetic], seeds: [0], "
+                          "variants: [ours]}\n")
+    with pytest.raises((ValueError, FileNotFoundError), match=match):
+        ev.load_suite(suite_file)
+
+
+def test_an_unplannable_mesh_is_recorded_as_a_failed_task_not_a_failed_episode(tmp_path):
+    """The washer of tests/test_station.py (same bytes, so its grids are baked once) in a suite: its grasp
+    cannot be planned; the episode is ``ok`` and its task failed, with the reason."""
+    from test_station import washer_mesh
+
+    from vitadrake.geometry.mesh_io import write_obj_with_normals
+
+    write_obj_with_normals(washer_mesh(), tmp_path / "washer.obj")
+    suite = ev.Suite("w", (ev.Group((str(tmp_path / "washer.obj"),), ("grasp",), ("synthetic",), (0,), ("ours",)),))
+    (spec,) = ev.expand_suite(suite)
+    # A shorter grasp than the shipped one (approach 0.5 s, close 0.2 s), to keep the test short.
+    text = json.loads(spec.scenario_text)
+    text.update(duration_s=1.2, task={"name": "grasp", "parameters": {"approach_s": 0.5, "close_s": 0.2}})
+    record = ev.execute_episode(dataclasses.replace(spec, scenario_text=json.dumps(text)))
+    assert record["status"] == "ok", record["traceback"]
+    task = record["metrics"]["task_success"]
+    assert task["success"] is False and task["checks"]["planned"] is False
+    assert task["reason"].startswith("no arm motion could be planned") and record["metrics"]["object"] == "washer"
+    assert record["trajectory_npz"]
+    (row,) = tb.task_table([record]).rows
+    assert row["Object"] == "washer" and row["failed episodes"] == 0 and row["task success"] == "0/1"
+
+
+@pytest.mark.parametrize("group, match", [
+    ("{objects: [camera], tasks: pick, backbones: [synthetic], seeds: [0], variants: [ours]}", r"groups\[0\]\.tasks: a non-empty list"),
+    ("{objects: [camera], tasks: [pick], backbones: [synthetic], seeds: [zero], variants: [ours]}", r"groups\[0\]\.seeds\[0\]: an integer"),
+    ("{objects: [camera], tasks: [pick], backbones: [synthetic], seeds: [0], variants: [ours], duration_s: -1}",
+     r"groups\[0\]\.duration_s: a positive number"),
+    ("{objects: [camera], tasks: [[pick]], backbones: [synthetic], seeds: [0], variants: [ours]}", r"groups\[0\]\.tasks\[0\]: a name"),
+    ("just text", r"groups\[0\]: a group is a mapping"),
+    ("{objects: [camera", r"not valid JSON or YAML"),
+])
+def test_malformed_suite_files_are_one_line_errors(tmp_path, capsys, group, match):
+    import re
+
+    from vitadrake.cli import main
+
+    suite_file = tmp_path / "bad.yaml"
+    suite_file.write_text(f"groups:\n  - {group}\n")
+    assert main(["evaluate", "--suite", str(suite_file), "--list"]) == 2
+    err = capsys.readouterr().err
+    assert re.search(match, err) and "Traceback" not in err, err

@@ -1,7 +1,8 @@
 """``vitadrake evaluate``: the paper's tables on vitadrake's simulated scenes, from one command.
 
 A **suite** is data: a list of groups, each the cross product objects x tasks x backbones x seeds x
-estimator variants (``SUITES``). It expands into episodes (``EpisodeSpec``), each one simulated
+estimator variants (``SUITES``). Objects are shipped names or meshes of your own (``MeshObject``: a
+path with a scale, named by its file stem; ``suite_object``). It expands into episodes (``EpisodeSpec``), each one simulated
 episode (``vitadrake.eval.episode.run_episode``, no Meshcat) of a shipped scenario with YAML
 overrides. Episodes are independent and deterministic given their seed, so they run anywhere:
 
@@ -109,8 +110,27 @@ TABLE_VARIANTS = ("ours", "visual_only", "no_attraction", "no_repulsion", "no_re
 
 
 @dataclasses.dataclass(frozen=True)
+class MeshObject:
+    """A suite object that is a mesh of the user's, not a shipped object: ``mesh`` (OBJ or STL), ``scale``
+    (to metres), ``name`` (in episode ids and tables; default the file's stem). It stands where the
+    task's scenario draws its object, like a shipped one (see ``with_mesh_object``)."""
+
+    mesh: str
+    scale: float = 1.0
+    name: str = ""
+
+    @property
+    def label(self) -> str:
+        """The name in ids, file names and tables (characters a file name may not hold become "_")."""
+        import re
+
+        return re.sub(r"[^A-Za-z0-9_.+-]", "_", self.name or Path(self.mesh).stem)
+
+
+@dataclasses.dataclass(frozen=True)
 class Group:
-    """One cross product of a suite. ``duration_s`` overrides the tasks' durations (None: ``TASKS``)."""
+    """One cross product of a suite. ``objects``: shipped names (``OBJECTS``), mesh paths or
+    ``MeshObject``s. ``duration_s`` overrides the tasks' durations (None: ``TASKS``)."""
 
     objects: Sequence[str]
     tasks: Sequence[str]
@@ -166,9 +186,87 @@ SUITES: Dict[str, Suite] = {
 }
 
 
+def _is_shipped(name: str) -> bool:
+    from vitadrake.paths import models_dir
+
+    return bool(name) and "/" not in name and (models_dir() / "objects" / name / f"{name}.yaml").is_file()
+
+
+def suite_object(entry, field: str, base_dir: Optional[Path] = None, grasped: bool = True):
+    """A suite's object entry as a shipped name (str) or a ``MeshObject`` with an absolute path.
+
+    ``entry``: a shipped object's name; a mesh path (``.obj``/``.stl``; relative paths are relative to
+    ``base_dir``, the suite file's folder, else the working folder); ``{mesh: PATH, scale: S, name: N}``;
+    or a ``MeshObject``. The mesh must exist, be readable and have a size the hand can hold (``grasped``)
+    and whose grids can be baked (``vitadrake.scenario.check_object_size``). Raises ValueError (or
+    FileNotFoundError) naming ``field``, e.g. ``groups[0].objects[1]``."""
+    from vitadrake.scenario import MESH_SUFFIXES, check_object_size
+
+    if isinstance(entry, str) and _is_shipped(entry):
+        return entry
+    if isinstance(entry, str):
+        if Path(entry).suffix.lower() not in MESH_SUFFIXES:
+            raise ValueError(f"{field}: {entry!r} is neither a shipped object ({', '.join(OBJECTS)}) nor a mesh file "
+                             f"({', '.join(MESH_SUFFIXES)})")
+        entry = MeshObject(entry)
+    elif isinstance(entry, dict):
+        unknown = sorted(set(entry) - {"mesh", "scale", "name"})
+        if "mesh" not in entry or unknown:
+            raise ValueError(f"{field}: a mesh object is {{mesh: PATH, scale: S, name: N}} (scale and name optional); "
+                             f"got keys {sorted(entry)}")
+        try:
+            scale = float(entry.get("scale", 1.0))
+        except (TypeError, ValueError):
+            raise ValueError(f"{field}.scale: expected a number, got {entry.get('scale')!r}") from None
+        entry = MeshObject(str(entry["mesh"]), scale, str(entry.get("name") or ""))
+    elif not isinstance(entry, MeshObject):
+        raise ValueError(f"{field}: expected a shipped object's name, a mesh path or {{mesh: PATH, scale: S}}, got "
+                         f"{type(entry).__name__} {entry!r}")
+    if Path(entry.mesh).suffix.lower() not in MESH_SUFFIXES:
+        raise ValueError(f"{field}.mesh: {entry.mesh!r} is not one of {MESH_SUFFIXES}")
+    if not (np.isfinite(entry.scale) and entry.scale > 0):
+        raise ValueError(f"{field}.scale: must be a positive number, got {entry.scale}")
+    path = Path(entry.mesh).expanduser()
+    if not path.is_absolute():
+        path = (base_dir or Path.cwd()) / path
+    if not path.is_file():
+        raise FileNotFoundError(f"{field}: mesh file {str(path)!r} does not exist")
+    from vitadrake.geometry.mesh_io import load_mesh
+
+    try:
+        mesh = load_mesh(path, scale=entry.scale)
+    except (ValueError, OSError) as error:
+        raise ValueError(f"{field}: {error}") from None
+    if not mesh.is_watertight:
+        raise ValueError(f"{field}: mesh {str(path)!r} is not closed (watertight); a simulated object needs a volume")
+    try:
+        check_object_size(mesh.extents, field, path.name, grasped=grasped)
+    except ValueError as error:
+        raise ValueError(str(error).replace(f"scenario field '{field}'", field)) from None
+    return MeshObject(str(path.resolve()), float(entry.scale), entry.name)
+
+
+def _object_label(obj) -> str:
+    return obj.label if isinstance(obj, MeshObject) else obj
+
+
+def _check_object_names(groups) -> None:
+    """ValueError when two different objects of a suite would share a name (ids and tables use it)."""
+    seen = {}
+    for i, group in enumerate(groups):
+        for j, obj in enumerate(group.objects):
+            label = _object_label(obj)
+            if label in seen and seen[label][0] != obj:
+                raise ValueError(f"groups[{i}].objects[{j}]: the name {label!r} is taken by {seen[label][1]} "
+                                 f"({seen[label][0]}); give this one a name: {{mesh: ..., name: ...}}")
+            seen.setdefault(label, (obj, f"groups[{i}].objects[{j}]"))
+
+
 def load_suite(path) -> Suite:
     """A suite from a JSON or YAML file: ``{name, timeout_s, description, groups: [{objects, tasks,
-    backbones, seeds, variants, duration_s}]}`` (every group field but ``duration_s`` required)."""
+    backbones, seeds, variants, duration_s}]}`` (every group field but ``duration_s`` required).
+    ``objects`` may hold shipped names and meshes of your own (``suite_object``; paths relative to the
+    suite file), e.g. ``[camera, mine.obj, {mesh: meshes/part.stl, scale: 0.001}]``."""
     path = Path(path)
     text = path.read_text()
     try:
@@ -176,19 +274,50 @@ def load_suite(path) -> Suite:
     except ValueError:
         import yaml
 
-        data = yaml.safe_load(text)
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as error:
+            raise ValueError(f"{path}: not valid JSON or YAML: {' '.join(str(error).split())}") from None
     if not isinstance(data, dict) or not isinstance(data.get("groups"), list) or not data["groups"]:
         raise ValueError(f"{path}: a suite file needs a non-empty list 'groups'")
     groups = []
     for i, g in enumerate(data["groups"]):
+        if not isinstance(g, dict):
+            raise ValueError(f"{path}: groups[{i}]: a group is a mapping, not {type(g).__name__}")
         missing = [k for k in ("objects", "tasks", "backbones", "seeds", "variants") if k not in g]
         unknown = sorted(set(g) - {"objects", "tasks", "backbones", "seeds", "variants", "duration_s"})
         if missing or unknown:
             raise ValueError(f"{path}: groups[{i}]: missing {missing}, unknown {unknown}")
-        groups.append(Group(tuple(g["objects"]), tuple(g["tasks"]), tuple(g["backbones"]),
+        for key in ("objects", "tasks", "backbones", "seeds", "variants"):
+            if not isinstance(g[key], list) or not g[key]:
+                raise ValueError(f"{path}: groups[{i}].{key}: a non-empty list is needed, got {g[key]!r}")
+        for key in ("tasks", "backbones", "variants"):
+            for j, value in enumerate(g[key]):
+                if not isinstance(value, str):
+                    raise ValueError(f"{path}: groups[{i}].{key}[{j}]: a name is needed, got {value!r}")
+        for j, seed in enumerate(g["seeds"]):
+            if isinstance(seed, bool) or not isinstance(seed, int):
+                raise ValueError(f"{path}: groups[{i}].seeds[{j}]: an integer is needed, got {seed!r}")
+        duration = g.get("duration_s")
+        if duration is not None and (isinstance(duration, bool) or not isinstance(duration, (int, float))
+                                     or not (np.isfinite(duration) and duration > 0)):
+            raise ValueError(f"{path}: groups[{i}].duration_s: a positive number of seconds (or null), got {duration!r}")
+        grasped = any(task != "static" for task in g["tasks"])
+        try:
+            objects = tuple(suite_object(entry, f"groups[{i}].objects[{j}]", path.parent, grasped)
+                            for j, entry in enumerate(g["objects"]))
+        except (ValueError, FileNotFoundError) as error:
+            raise type(error)(f"{path}: {error}") from None
+        groups.append(Group(objects, tuple(g["tasks"]), tuple(g["backbones"]),
                             tuple(int(x) for x in g["seeds"]), tuple(g["variants"]), g.get("duration_s")))
-    return Suite(str(data.get("name", path.stem)), tuple(groups), float(data.get("timeout_s", 900.0)),
-                 str(data.get("description", "")))
+    try:
+        _check_object_names(groups)
+    except ValueError as error:
+        raise ValueError(f"{path}: {error}") from None
+    timeout = data.get("timeout_s", 900.0)
+    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not timeout > 0:
+        raise ValueError(f"{path}: timeout_s: a positive number of seconds, got {timeout!r}")
+    return Suite(str(data.get("name", path.stem)), tuple(groups), float(timeout), str(data.get("description", "")))
 
 
 def get_suite(name_or_file) -> Suite:
@@ -236,6 +365,8 @@ class EpisodeSpec:
     scenario_text: str
     timeout_s: float
     factory: Optional[BackboneFactory] = None
+    mesh: str = ""              # a user's mesh (absolute path; ``object`` is its name), "" for a shipped object
+    mesh_scale: float = 1.0
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -258,20 +389,20 @@ def _resting_height(name: str) -> float:
     return round(float(-mesh.bounds[0][2] * desc.scale) + 0.0001, 5)
 
 
-def with_shipped_object(scenario, name: str):
+def with_shipped_object(scenario, name: str, resting_height: Optional[float] = None):
     """``scenario`` with its first object replaced by the shipped object ``name``, drawn where the
     scenario draws its object (the same x, y and rotation, fixed or random per seed), standing on the
-    table."""
+    table (its frame ``resting_height`` above it; None: the shipped object's own)."""
     import copy
 
     from vitadrake.scenario import ObjectConfig
 
-    if scenario.objects and scenario.objects[0].name == name:
+    if resting_height is None and scenario.objects and scenario.objects[0].name == name:
         return scenario
     out = copy.deepcopy(scenario)
     out.source_file = scenario.source_file
     X = copy.deepcopy(out.objects[0].X_WO_initial)
-    z = _resting_height(name)
+    z = _resting_height(name) if resting_height is None else float(resting_height)
     translation = X.translation
     if hasattr(translation, "min") and hasattr(translation, "max"):   # UniformVector
         lo, hi = np.array(translation.min, dtype=float), np.array(translation.max, dtype=float)
@@ -290,12 +421,46 @@ def with_shipped_object(scenario, name: str):
     return out
 
 
+def with_mesh_object(scenario, name: str, mesh_path, scale: float = 1.0):
+    """``scenario`` with its first object replaced by the mesh at ``mesh_path`` (``scale`` to metres),
+    named ``name``, drawn where the scenario draws its object (as ``with_shipped_object``): the centre of
+    its bounding box at the drawn x, y, turned by the drawn rotation about it, its bottom on the table.
+    A mesh whose frame is not already there (origin at the box's bottom centre, in metres) is used
+    through a recentred, scaled copy in the cache (``cache_dir()/"suite_objects"``), so the trajectories'
+    poses are of that frame: the original's shifted by the box's bottom centre."""
+    import copy
+
+    from vitadrake.geometry.mesh_io import file_sha256, load_mesh, write_obj_with_normals
+    from vitadrake.paths import cache_dir
+    from vitadrake.scenario import ObjectConfig
+
+    path = Path(mesh_path)
+    mesh = load_mesh(path, scale=scale)
+    lo, hi = mesh.bounds
+    bottom_center = np.array([0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), lo[2]])
+    if scale != 1.0 or np.any(np.abs(bottom_center) > 1e-9):
+        key = hashlib.sha256(f"{file_sha256(path)}:{scale!r}".encode()).hexdigest()[:16]
+        target = cache_dir() / "suite_objects" / key / f"{path.stem}.obj"
+        if not target.is_file():
+            mesh.apply_translation(-bottom_center)
+            tmp = target.with_name(f".{target.stem}-{os.getpid()}.obj")
+            write_obj_with_normals(mesh, tmp)
+            os.replace(tmp, target)   # atomic: workers may write the same copy at once
+        path, scale = target, 1.0
+    out = with_shipped_object(scenario, name, resting_height=0.0001)
+    out.objects[0] = ObjectConfig(name=name, mesh=str(path), mesh_scale=float(scale),
+                                  X_WO_initial=copy.deepcopy(out.objects[0].X_WO_initial))
+    return out
+
+
 def load_episode_scenario(spec: "EpisodeSpec"):
     """The Scenario of an episode: its task's shipped scenario, the overrides, its object."""
     from vitadrake.paths import diagrams_dir
     from vitadrake.scenario import load_scenario
 
     scenario = load_scenario(diagrams_dir() / spec.scenario_file, None, spec.scenario_text)
+    if spec.mesh:
+        return with_mesh_object(scenario, spec.object, spec.mesh, spec.mesh_scale)
     return with_shipped_object(scenario, spec.object)
 
 
@@ -322,18 +487,35 @@ def episode_overrides(obj: str, task: str, backbone: str, seed: int, variant: st
     return _merge(overrides, VARIANTS[variant])   # the object is swapped in by load_episode_scenario
 
 
-def episode_id(obj: str, task: str, backbone: str, seed: int, variant: str, scenario_file: str, text: str) -> str:
-    digest = hashlib.sha256(json.dumps([RECORD_VERSION, scenario_file, text, backbone, obj], sort_keys=True).encode())
+def episode_id(obj: str, task: str, backbone: str, seed: int, variant: str, scenario_file: str, text: str,
+               mesh_key: Optional[list] = None) -> str:
+    """``mesh_key``: for a user's mesh, what tells it apart (its content hash and scale), so an edited
+    mesh is a new episode; shipped objects keep the ids they always had."""
+    digest = hashlib.sha256(json.dumps([RECORD_VERSION, scenario_file, text, backbone, obj] + (mesh_key or []),
+                                       sort_keys=True).encode())
     return f"{task}-{obj}-{backbone}-{variant}-s{seed}-{digest.hexdigest()[:8]}"
 
 
 def expand_suite(suite: Suite, backbones: Optional[Dict[str, BackboneFactory]] = None,
                  timeout_s: Optional[float] = None) -> List[EpisodeSpec]:
     """The suite's episodes, in order, without duplicates. ``backbones``: custom backbones by name."""
+    from vitadrake.geometry.mesh_io import file_sha256
+
     backbones = backbones or {}
     specs, seen = [], set()
-    for group in suite.groups:
-        for obj in group.objects:
+    groups = [dataclasses.replace(g, objects=tuple(suite_object(o, f"groups[{i}].objects[{j}]",
+                                                                grasped=any(t != "static" for t in g.tasks))
+                                                   for j, o in enumerate(g.objects)))
+              for i, g in enumerate(suite.groups)]
+    _check_object_names(groups)
+    hashes = {}
+    for group in groups:
+        for entry in group.objects:
+            obj = _object_label(entry)
+            mesh = entry if isinstance(entry, MeshObject) else None
+            if mesh is not None and mesh.mesh not in hashes:
+                hashes[mesh.mesh] = file_sha256(mesh.mesh)
+            mesh_key = [hashes[mesh.mesh], mesh.scale] if mesh is not None else None
             for task in group.tasks:
                 for backbone in group.backbones:
                     factory = backbones.get(backbone)
@@ -352,9 +534,10 @@ def expand_suite(suite: Suite, backbones: Optional[Dict[str, BackboneFactory]] =
                             text = json.dumps(overrides, sort_keys=True)
                             scenario_file = TASKS[task]["scenario"]
                             specs.append(EpisodeSpec(
-                                episode_id(obj, task, backbone, seed, variant, scenario_file, text), obj, task,
-                                backbone, int(seed), variant, scenario_file, text,
-                                float(timeout_s or suite.timeout_s), factory))
+                                episode_id(obj, task, backbone, seed, variant, scenario_file, text, mesh_key), obj,
+                                task, backbone, int(seed), variant, scenario_file, text,
+                                float(timeout_s or suite.timeout_s), factory,
+                                mesh.mesh if mesh else "", mesh.scale if mesh else 1.0))
     return specs
 
 
@@ -710,7 +893,8 @@ def main(argv: Optional[List[str]] = None) -> int:
                                                  "report.md")
     parser.add_argument("--suite", default="quick",
                         help="quick: a few episodes, under 10 minutes on 2 cores; paper: the full grid; or a suite "
-                             "file (JSON/YAML, see vitadrake.eval.evaluate.load_suite)")
+                             "file (JSON/YAML, see vitadrake.eval.evaluate.load_suite), whose objects may be shipped "
+                             "names or your own meshes (PATH or {mesh: PATH, scale: S})")
     parser.add_argument("--output", default="vitadrake_evaluation", help="output folder (default ./vitadrake_evaluation)")
     parser.add_argument("--workers", type=int, default=None,
                         help="local worker processes (default: the number of cores; 0: run in this process)")
@@ -733,6 +917,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     except (RuntimeError, ValueError, OSError) as error:
         print(f"vitadrake evaluate: {error}", file=sys.stderr)
         return 2
+    except Exception as error:  # noqa: BLE001 - never a traceback for the user
+        if os.environ.get("VITADRAKE_TRACEBACK"):
+            raise
+        print(f"vitadrake evaluate: internal error, please report it: {type(error).__name__}: {error} "
+              "(VITADRAKE_TRACEBACK=1 shows the traceback)", file=sys.stderr)
+        return 1
     failed = sum(r["status"] != "ok" for r in summary["records"])
     out = Path(args.output)
     print(f"vitadrake evaluate: {summary['episodes']} episodes ({summary['ran']} run, {summary['reused']} reused, "
