@@ -329,3 +329,25 @@ def test_failed_checks_are_given_in_words():
     moved = _failure_reason(station, {"object_still": False}, {"task": "static", "robot": "right",
                                                                "max_motion_m": 0.005}, None, 0.0, 0.012, np.inf)
     assert moved == "moved: it moved 12.0 mm, at most 5.0 mm allowed"
+
+
+def test_pick_metrics_say_where_the_wall_time_went(pick):
+    """metrics.json's ``profile``: every bucket non-negative, together no more than the loop's wall time
+    (``plant_step`` is the remainder), the camera path and the estimator present; ``--profile``'s table."""
+    import io
+
+    from vitadrake.eval.episode import PROFILE_BUCKETS, print_profile
+
+    metrics, _, out = pick
+    profile = json.loads((out / "metrics.json").read_text())["profile"]
+    buckets = profile["buckets"]
+    assert {"plant_step", "render", "depth_noise", "backbone", "estimator", "episode_log"} <= set(buckets)
+    assert all(b["s"] >= 0 and 0 <= b["share"] <= 1 for b in buckets.values())
+    assert sum(b["s"] for b in buckets.values()) <= profile["loop_wall_s"] * (1 + 1e-9)
+    assert abs(sum(b["share"] for b in buckets.values()) - 1.0) < 1e-6
+    assert buckets["backbone"]["calls"] == buckets["estimator"]["calls"] == metrics["frames"] + 1   # t = 0 too
+    assert profile["plant_steps"] >= 8000 and abs(profile["sim_time_s"] - metrics["sim_time_s"]) < 1e-6
+    assert abs(profile["real_time_factor"] - metrics["real_time_factor"]) < 1e-9
+    table = io.StringIO()
+    print_profile(metrics, table)
+    assert all(name in table.getvalue() for name in PROFILE_BUCKETS if name in buckets)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def _simulate(args) -> int:
-    from vitadrake.eval.episode import print_summary, run_episode
+    from vitadrake.eval.episode import print_profile, print_summary, run_episode
     from vitadrake.paths import diagrams_dir
     from vitadrake.scenario import load_scenario, validate_scenario, with_object
 
@@ -24,6 +24,8 @@ def _simulate(args) -> int:
           f"{scenario.backbone.name}) -> {output}/", file=sys.stderr)
     metrics = run_episode(scenario, str(output), progress=not args.quiet)
     print_summary(metrics)
+    if args.profile:
+        print_profile(metrics)
     print(f"wrote {output / 'metrics.json'}, {output / 'trajectory.npz'}, {output / 'recording.html'}")
     return 0
 
@@ -47,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     simulate.add_argument("--output", default="vitadrake_output", help="output folder (default ./vitadrake_output)")
     simulate.add_argument("--meshcat", action="store_true", help="print the live Meshcat URL")
     simulate.add_argument("--quiet", action="store_true", help="no progress bar")
+    simulate.add_argument("--profile", action="store_true",
+                          help="print where the wall time went (plant step, render, depth noise, backbone, estimator, "
+                               "...; always in metrics.json's 'profile')")
     for name, text in (("virtual-hand", "serve a virtual PSYONIC Ability Hand on a new pseudo-terminal (prints its path first)"),
                        ("virtual-ur", "serve a virtual UR5e controller (RTDE, dashboard, script ports) on a loopback "
                                       "address (prints it first)"),

@@ -25,7 +25,6 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantValueSource, VectorLogSink
-from pydrake.systems.sensors import CameraInfo
 
 from vitadrake.backbones.contract import BACKBONE_STATES, BackboneStatus, nan_pose
 from vitadrake.estimation.estimator import VitaZeroEstimator
@@ -33,6 +32,8 @@ from vitadrake.estimation.types import POSE_SOURCES, FrameResult
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.robot_model import RobotModel, RobotSpec
 from vitadrake.geometry.descriptions import load_arm_description, load_hand_description
+from vitadrake.front_end_ports import FrontEndPorts  # noqa: F401 - re-exported: the seam's home
+from vitadrake.profiling import section
 from vitadrake.scenario import Scenario, resolve_path, validate_scenario
 
 # The estimator stages whose times the episode log keeps; "total" is their sum on the frame (a frame
@@ -52,31 +53,6 @@ def pose_from_vector(v) -> RigidTransform:
     M[:3, :3] = v[:9].reshape(3, 3)
     M[:3, 3] = v[9:12]
     return RigidTransform(M) if np.all(np.isfinite(M)) else nan_pose()
-
-
-@dataclasses.dataclass
-class FrontEndPorts:
-    """The output ports (of systems already in the builder) a front end offers the estimation half.
-
-    robot_positions: vector, the robots' joint angles in RobotModel order.
-    taxel_values: vector, raw readings of every hand's taxels, hands in scenario order.
-    color_image / depth_image / label_image / object_mask: the first camera's images (None: no camera;
-        label_image: simulation only; object_mask: ImageLabel16I, non-zero = object, first frame).
-    camera_info / X_WC: that camera's intrinsics and calibrated pose in W.
-    X_WO_true: abstract RigidTransform, the ground truth (simulation only; None elsewhere).
-    object_label: the object's value in label_image.
-    """
-
-    robot_positions: object
-    taxel_values: object
-    color_image: object = None
-    depth_image: object = None
-    label_image: object = None
-    object_mask: object = None
-    camera_info: Optional[CameraInfo] = None
-    X_WC: Optional[RigidTransform] = None
-    X_WO_true: object = None
-    object_label: int = 1
 
 
 class EpisodeMonitor(LeafSystem):
@@ -109,6 +85,10 @@ class EpisodeMonitor(LeafSystem):
 
     def max_penetration(self, context) -> float:
         """The deepest robot-object point contact now, m (0 without contact results)."""
+        with section("episode_log"):
+            return self._max_penetration(context)
+
+    def _max_penetration(self, context) -> float:
         if self.num_input_ports() < 4 or not self.get_input_port(3).HasValue(context):
             return 0.0
         results = self.get_input_port(3).Eval(context)
@@ -121,6 +101,10 @@ class EpisodeMonitor(LeafSystem):
         return deepest
 
     def _calc(self, context, output: BasicVector):
+        with section("episode_log"):
+            self._calc_row(context, output)
+
+    def _calc_row(self, context, output: BasicVector):
         result: FrameResult = self.get_input_port(0).Eval(context)
         status: BackboneStatus = self.get_input_port(1).Eval(context)
         truth = self.get_input_port(2)

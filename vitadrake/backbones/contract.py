@@ -86,6 +86,7 @@ from pydrake.systems.sensors import (
 
 from vitadrake.estimation.types import Reseed
 from vitadrake.geometry.pose import as_matrix, is_valid_pose
+from vitadrake.profiling import section
 
 BACKBONE_STATES = ("not_initialized", "tracking", "lost")
 
@@ -190,7 +191,8 @@ class BackboneBase(LeafSystem):
 
     def _on_frame(self, context, state):
         start = time.perf_counter()
-        new = self.frame_update(context, self.backbone_state(context))
+        with section("backbone"):   # exclusive of the render and depth noise it triggers (vitadrake.profiling)
+            new = self.frame_update(context, self.backbone_state(context))
         # The frame's cost travels with its status (the one field that is not a function of the inputs).
         new.status = dataclasses.replace(new.status, time_ms=1000.0 * (time.perf_counter() - start))
         state.get_mutable_abstract_state(self._state_index).set_value(new)

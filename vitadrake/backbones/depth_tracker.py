@@ -77,6 +77,7 @@ from scipy.spatial import cKDTree
 
 from vitadrake.backbones.contract import BackboneBase, BackboneState, BackboneStatus, nan_pose
 from vitadrake.geometry.pose import rotation_exp
+from vitadrake.profiling import section
 
 LABEL = "depth_tracker"
 
@@ -248,7 +249,8 @@ class DepthTracker(BackboneBase):
         port = self.inputs["depth_image"]
         if not port.HasValue(context):
             raise RuntimeError("DepthTracker: input 'depth_image' is not connected; the tracker needs depth")
-        image = port.Eval(context)
+        with section("render"):   # renders (or runs DepthNoise, its own section) when not cached
+            image = port.Eval(context)
         self._check_size("depth_image", image)
         z = np.array(image.data[:, :, 0], dtype=np.float64)
         p = self.params

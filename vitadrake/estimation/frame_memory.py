@@ -18,14 +18,17 @@ from vitadrake.estimation.feasibility import FeasibilityReport
 from vitadrake.estimation.types import FrameMemory, FrameResult, Reseed
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.pose import transform_points
+from vitadrake.profiling import section
 
 
 def remember(model: ObjectModel, result: FrameResult, memory: FrameMemory) -> FrameMemory:
     taxels = result.active_taxels
-    new = FrameMemory(frame=memory.frame + 1)
+    new = FrameMemory(frame=memory.frame + 1, previous_taxel_indices=memory.taxel_indices,
+                      previous_p_WS=memory.p_WS)
     if not result.pose_valid:
         return new
     new.has_pose, new.X_WO, new.refined = True, result.X_WO_refined, result.refined
+    new.pose_source = result.pose_source
     if taxels.valid and len(taxels):
         new.taxel_indices, new.p_WS = taxels.indices.copy(), taxels.p_WS.copy()
         new.contact_indices = taxels.indices.copy()
@@ -81,8 +84,9 @@ class FrameMemorySystem(LeafSystem):
         return context.get_abstract_state(self._result_index).get_value()
 
     def _update(self, context, state):
-        result = copy.copy(self.get_input_port(0).Eval(context))
-        memory = remember(self._model, result, self._memory(context))
+        with section("estimator"):   # the whole estimator chain runs here, pulled by this Eval
+            result = copy.copy(self.get_input_port(0).Eval(context))
+            memory = remember(self._model, result, self._memory(context))
         state.get_mutable_abstract_state(self._memory_index).set_value(memory)
         state.get_mutable_abstract_state(self._result_index).set_value(result)
 

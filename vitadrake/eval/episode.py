@@ -42,6 +42,7 @@ from pydrake.systems.analysis import Simulator
 
 from vitadrake.estimation.types import POSE_SOURCES
 from vitadrake.eval.metrics import add_error, adds_error, auc, position_error
+from vitadrake.profiling import Profile
 from vitadrake.station import EpisodeMonitor, STAGES, build_station, pose_from_vector
 from vitadrake.viz.recording import finish_recording, frame_workspace, start_recording, workspace_points
 
@@ -202,7 +203,9 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
         start_recording(meshcat, scenario.estimator.period_s)
     simulator.Initialize()
     duration = float(scenario.duration_s)
+    profile = Profile()
     started = time.perf_counter()
+    profile.start()
     t = 0.0
     step = max(0.1, scenario.estimator.period_s)
     stopped = None   # why the simulation stopped early: a failed task, never a traceback
@@ -216,6 +219,7 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
         if progress:
             _progress(t, duration, started)
     wall = time.perf_counter() - started
+    profile.stop()
     if progress:
         sys.stderr.write("\n")
 
@@ -237,9 +241,55 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
     html = None
     if meshcat is not None and record:
         html = finish_recording(meshcat)
+    metrics["profile"] = profile_block(profile, wall, float(context.get_time()),
+                                       int(round(context.get_time() / scenario.plant_config.time_step)), build_s,
+                                       time.perf_counter() - started - wall)
     if output_dir is not None:
         write_episode_files(output_dir, metrics, rows, times, html)
     return metrics
+
+
+# The profile's buckets (vitadrake.profiling sections) in the order they are printed, with what each holds.
+PROFILE_BUCKETS = {
+    "plant_step": "MultibodyPlant discrete step: SAP solve, contact geometry and results; with the C++ systems "
+                  "(trajectory sources, gains, log sinks, MeshcatVisualizer) and the Simulator's own work "
+                  "(the simulation loop's wall time minus every Python bucket)",
+    "render": "RgbdSensor rendering (VTK), timed around the evaluation of the camera's image ports",
+    "depth_noise": "DepthNoise on the rendered depth",
+    "backbone": "the backbone's frame update (DepthTracker: segmentation, ICP, fitness) without render and noise",
+    "estimator": "the ViTa-Zero estimator's frame (tactile, robot cloud, feasibility, refinement, selection, "
+                 "memory) without the simulated taxels it pulls",
+    "sim_taxels": "ContactForceTaxels: readings from the plant's contact results",
+    "ground_truth": "ObjectTruth: the objects' poses from the plant",
+    "episode_log": "EpisodeMonitor rows and the penetration samples (Python calc only)",
+    "meshcat_view": "EstimateView's drawing into the Meshcat recording",
+}
+
+
+def profile_block(profile: Profile, wall_s: float, sim_s: float, steps: int, build_s: float,
+                  finish_s: float) -> dict:
+    """metrics.json's ``profile``: where the simulation loop's wall time went (``buckets``, seconds and
+    share of ``loop_wall_s``; see PROFILE_BUCKETS), plus building and finishing (metrics, recording).
+    Python-level timers (vitadrake.profiling); ``plant_step`` is the remainder by difference."""
+    buckets = profile.report(wall_s, remainder_name="plant_step")
+    ordered = {name: buckets.pop(name) for name in PROFILE_BUCKETS if name in buckets}
+    ordered.update(buckets)
+    return {"loop_wall_s": float(wall_s), "sim_time_s": sim_s, "real_time_factor": sim_s / wall_s if wall_s > 0 else None,
+            "plant_steps": int(steps), "build_s": float(build_s), "finish_s": float(finish_s),
+            "timer": "python perf_counter around Python systems; plant_step by difference", "buckets": ordered}
+
+
+def print_profile(metrics: dict, stream=sys.stdout) -> None:
+    """The table ``vitadrake simulate --profile`` prints from metrics.json's ``profile`` block."""
+    prof = metrics["profile"]
+    stream.write(f"profile: {prof['loop_wall_s']:.2f} s wall for {prof['sim_time_s']:.2f} s simulated "
+                 f"({prof['plant_steps']} plant steps), real-time factor {prof['real_time_factor']:.2f}; "
+                 f"build {prof['build_s']:.2f} s, finish {prof['finish_s']:.2f} s\n")
+    stream.write(f"{'bucket':<14}{'wall s':>9}{'share':>8}{'calls':>8}  what\n")
+    for name, b in prof["buckets"].items():
+        calls = "" if b["calls"] is None else str(b["calls"])
+        what = PROFILE_BUCKETS.get(name, "")
+        stream.write(f"{name:<14}{b['s']:>9.3f}{100 * b['share']:>7.1f}%{calls:>8}  {what[:70]}\n")
 
 
 def station_workspace(station) -> np.ndarray:

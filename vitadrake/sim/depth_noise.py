@@ -39,6 +39,8 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
 
+from vitadrake.profiling import section
+
 
 @dataclasses.dataclass
 class DepthNoiseParams:
@@ -151,7 +153,12 @@ class DepthNoise(LeafSystem):
         return dataclasses.replace(self._params)
 
     def _calc(self, context, output):
-        image = self.get_input_port(0).Eval(context)
+        with section("render"):          # evaluating the camera's port renders the frame
+            image = self.get_input_port(0).Eval(context)
+        with section("depth_noise"):
+            self._apply(context, image, output)
+
+    def _apply(self, context, image, output):
         if image.width() != self._width or image.height() != self._height:
             raise ValueError(f"DepthNoise input depth_image: expected a {self._width}x{self._height} "
                              f"(width x height) ImageDepth32F, got {image.width()}x{image.height()}")

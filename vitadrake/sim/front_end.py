@@ -47,10 +47,13 @@ from pydrake.systems.sensors import CameraInfo, ImageLabel16I, RgbdSensor
 from pydrake.trajectories import PiecewisePolynomial
 
 from vitadrake.geometry.descriptions import load_arm_description, load_hand_description
+from vitadrake.front_end_ports import FrontEndPorts
 from vitadrake.geometry.object_model import ObjectModel, load_object_model
+from vitadrake.profiling import section
 from vitadrake.scenario import Scenario, check_fixed_pose, resolve_path
 from vitadrake.sim.arm_ik import ArmIk
 from vitadrake.sim.depth_noise import DepthNoise, DepthNoiseParams
+from vitadrake.sim.render_scene import add_render_scene
 from vitadrake.sim.scene import SimScene, build_scene
 from vitadrake.sim.contact_force_taxels import ContactForceTaxelParams, ContactForceTaxels
 from vitadrake.sim.simulated_taxels import SimulatedTaxelParams, SimulatedTaxels
@@ -72,8 +75,9 @@ class ObjectTruth(LeafSystem):
                                        lambda c, o: o.set_value(self._poses(c)))
 
     def _poses(self, context):
-        poses = self.get_input_port(0).Eval(context)
-        return [RigidTransform(poses[i]) for i in self._indices]
+        with section("ground_truth"):
+            poses = self.get_input_port(0).Eval(context)
+            return [RigidTransform(poses[i]) for i in self._indices]
 
 
 class FirstFrameMask(LeafSystem):
@@ -91,7 +95,8 @@ class FirstFrameMask(LeafSystem):
     def _calc(self, context, output):
         mask = output.get_mutable_value()
         if context.get_time() < 0.5 * self._period:
-            label = self.get_input_port(0).Eval(context).data[:, :, 0]
+            with section("render"):
+                label = self.get_input_port(0).Eval(context).data[:, :, 0]
             mask.mutable_data[:, :, 0] = (label == self._label).astype(np.int16)
         else:
             mask.mutable_data[:] = 0
@@ -160,7 +165,7 @@ def _taxel_bodies_in(plant, robot_model) -> List[int]:
 class SimFrontEnd:
     """What ``add_sim_front_end`` built: the estimator-facing ports and the simulator's own handles."""
 
-    ports: object                    # vitadrake.station.FrontEndPorts
+    ports: FrontEndPorts
     scene: SimScene
     plan: TaskPlan
     object_models: List[ObjectModel]
@@ -184,8 +189,6 @@ class SimFrontEnd:
 
 def add_sim_front_end(builder, scenario: Scenario, robot_model) -> SimFrontEnd:
     """Adds the simulated front end of ``scenario`` to ``builder`` (see the module docstring)."""
-    from vitadrake.station import FrontEndPorts
-
     scene = build_scene(scenario, builder)
     plant = scene.plant
     period = scenario.estimator.period_s
@@ -243,8 +246,12 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model) -> SimFrontEnd:
     object_label = int(first.body.index())   # MultibodyPlant labels visual geometry by body index
     ports = FrontEndPorts(robot_positions=robot_q.get_output_port(), taxel_values=taxels.GetOutputPort("taxel_values"),
                           X_WO_true=truth.GetOutputPort("X_WO_true"), object_label=object_label)
+    render = None
     if scenario.cameras:
-        scene.scene_graph.AddRenderer(scenario.cameras[0].renderer_name, MakeRenderEngineVtk(RenderEngineVtkParams()))
+        # The cameras' own SceneGraph (vitadrake.sim.render_scene): a render engine in the plant's would
+        # have its poses updated on every 1 ms step.
+        render = add_render_scene(builder, plant, scene.scene_graph, scenario.cameras[0].renderer_name,
+                                  MakeRenderEngineVtk(RenderEngineVtkParams()))
     for i, config in enumerate(scenario.cameras):
         if config.renderer_name != scenario.cameras[0].renderer_name:
             raise ValueError(f"scenario field 'cameras[{i}].renderer_name': every camera must use the same "
@@ -258,7 +265,7 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model) -> SimFrontEnd:
                              f"set fps to {1.0 / period:.6g}")
         camera = builder.AddNamedSystem(f"camera_{config.name}", RgbdSensor(SceneGraph.world_frame_id(), X_WB_cam,
                                                                             color_camera, depth_camera))
-        builder.Connect(scene.scene_graph.get_query_output_port(), camera.query_object_input_port())
+        builder.Connect(render.scene_graph.get_query_output_port(), camera.query_object_input_port())
         if i > 0:
             continue
         info = color_camera.core().intrinsics()

@@ -19,6 +19,7 @@ from pydrake.systems.framework import LeafSystem
 from vitadrake.estimation.types import FrameResult
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.pose import is_valid_pose
+from vitadrake.profiling import section
 
 VISUAL_RGBA = Rgba(0.9, 0.15, 0.1, 0.55)
 REFINED_RGBA = Rgba(0.1, 0.75, 0.2, 0.9)
@@ -59,6 +60,10 @@ class EstimateView(LeafSystem):
         meshcat.SetProperty(f"{self._prefix}/truth", "visible", False)
 
     def _publish(self, context):
+        with section("meshcat_view"):
+            self._draw(context)
+
+    def _draw(self, context):
         t = context.get_time()
         m, root = self._meshcat, self._prefix
         result = self.get_input_port(0).Eval(context)
