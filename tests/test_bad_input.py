@@ -148,3 +148,18 @@ def test_malformed_simulate_input_is_one_line_naming_the_field(tmp_path, capsys,
     last = err.strip().splitlines()[-1]
     assert code == 2 and re.search(match, last), err
     assert "Traceback" not in err and not (tmp_path / "out").exists()
+
+
+def test_object_option_on_a_scenario_without_objects_gives_it_one(tmp_path):
+    """``--scenario-text '{objects: []}' --object mine.stl``: the mesh is the scenario's object (where the
+    default scenario puts its mug), not an IndexError."""
+    import trimesh
+
+    from vitadrake.scenario import load_scenario, validate_scenario, with_object
+
+    path = tmp_path / "mine.stl"
+    trimesh.creation.box(extents=(0.05, 0.05, 0.08)).export(path)
+    scenario = with_object(load_scenario(scenario_text="{objects: []}"), path)
+    (obj,) = validate_scenario(scenario, check_files=False).objects
+    assert obj.name == "mine" and obj.mesh == str(path.resolve())
+    np.testing.assert_allclose(obj.X_WO_initial.GetDeterministicValue().translation(), [0.5, 0.2, 0.04])
