@@ -52,3 +52,19 @@ def test_nearest_equivalent_keeps_the_pose_and_unwinds(ik):
 def test_an_unreachable_pose_is_an_error_naming_it(ik):
     with pytest.raises(IkError, match=r"no arm configuration reaches the hand pose p_WH = \[2.0"):
         ik.solve(_palm_down([2.0, 0.0, 0.1]), UR5E_HOME, restarts=2)
+
+
+def test_reach_bounds_every_configuration_and_is_nearly_tight(ik):
+    """``reach``: no joint angles put the hand farther from the shoulder's circle than the bound (so a
+    pose past it can be refused before IK). It is a sum of link lengths, loose by the wrist's right
+    angles: an outstretched UR5e puts the hand 0.95 m out of the bound's 1.15 m."""
+    rng = np.random.default_rng(3)
+    farthest = 0.0
+    for q in rng.uniform(-np.pi, np.pi, size=(400, 6)):
+        distance, reach = ik.reach(ik.hand_pose(q).translation())
+        assert distance <= reach + 1e-9
+        farthest = max(farthest, distance)
+    stretched = np.array([0.0, -np.pi / 2, 0.0, -np.pi / 2, 0.0, 0.0])
+    distance, reach = ik.reach(ik.hand_pose(stretched).translation())
+    assert reach == pytest.approx(1.1498, abs=1e-3) and distance > 0.8 * reach and farthest > 0.8 * reach
+    assert ik.reach([0.9, 0.9, 0.05])[0] > reach > ik.reach([0.5, 0.2, 0.05])[0]

@@ -71,6 +71,8 @@ class ArmIk:
         from that circle (the triangle inequality; joint limits only shrink it)."""
         context = self.plant.CreateDefaultContext()
         first = self.arm_joints[0]
+        if not all(hasattr(j, "revolute_axis") for j in self.arm_joints):
+            return np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.0, 0.0, np.inf   # a sliding joint: no fixed bound
         X_WF = first.frame_on_parent().CalcPoseInWorld(context)
         c = X_WF.translation()
         u = X_WF.rotation().multiply(np.asarray(first.revolute_axis(), dtype=float))
