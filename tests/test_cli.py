@@ -21,8 +21,30 @@ def test_bench_writes_its_report(tmp_path, capsys):
     assert report["cases"]["object_triangles"] >= 2000 and report["cases"]["robot_points"] >= 1000
     assert all(3 <= n <= 12 for n in report["cases"]["active_taxels"])
     assert report["machine"]["cores"] >= 1 and report["machine"]["cpu"]
+    # The whole estimator per camera frame, its stages' shares adding up to 1, and the tactile-rate hook.
+    frame = report["estimator_frame"]
+    assert frame["frames"] == 3 and frame["total"]["n"] == 3 and frame["total"]["median_ms"] > 0
+    shares = frame["share"]
+    assert set(shares) == {"tactile", "feasibility", "refinement", "other", "tactile_rate_step"}
+    assert shares["tactile_rate_step"] is None and frame["tactile_rate_step"] is None
+    assert all(v >= 0 for k, v in shares.items() if v is not None)
+    assert abs(sum(v for v in shares.values() if v is not None) - 1.0) < 1e-9
     printed = capsys.readouterr().out
     assert "refinement" in printed and "robustness" in printed and "machine" in printed
+    assert "estimator_frame" in printed and "tactile_rate_step" in printed
+
+
+def test_bench_json_prints_the_report(capsys, monkeypatch):
+    from vitadrake.eval import bench
+
+    # The camera stages and the robustness starts are timed by the test above; here only the JSON.
+    monkeypatch.setattr(bench, "_time_depth_noise", lambda seed: [1.0, 2.0])
+    monkeypatch.setattr(bench, "_time_depth_tracker", lambda model, seed: ([1.0, 2.0], [0.001, 0.002]))
+    monkeypatch.setattr(bench, "robustness", lambda *a, **k: {"success_rate": 1.0, "starts": 2})
+    assert main(["bench", "--cases", "2", "--starts", "2", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert abs(sum(v for v in report["estimator_frame"]["share"].values() if v is not None) - 1.0) < 1e-9
+    assert report["stages"]["refinement"]["n"] == 2
 
 
 def test_bench_rejects_bad_counts(capsys):

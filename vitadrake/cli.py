@@ -38,6 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     bench.add_argument("--cases", type=int, default=60, help="number of seeded cases (default 60)")
     bench.add_argument("--seed", type=int, default=0)
     bench.add_argument("--starts", type=int, default=200, help="robustness starts (default 200)")
+    bench.add_argument("--json", action="store_true",
+                       help="print the figures as JSON on stdout (each estimator stage's share in "
+                            "estimator_frame.share) instead of the table")
     simulate = sub.add_parser("simulate", help="run a simulated scenario end to end (default: diagrams/sim_pick.yaml) "
                                                "and write metrics.json, trajectory.npz and recording.html")
     simulate.add_argument("--scenario", help="scenario YAML file (default: the shipped diagrams/sim_pick.yaml)")
@@ -86,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "bench":
         from vitadrake.eval.bench import run_bench
 
-        return run_bench(output=args.output, n_cases=args.cases, seed=args.seed, starts=args.starts)
+        return run_bench(output=args.output, n_cases=args.cases, seed=args.seed, starts=args.starts,
+                         as_json=args.json)
     if args.command == "simulate":
         return _run_reporting_errors("vitadrake simulate", _simulate, args)
     return 2

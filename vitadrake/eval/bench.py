@@ -7,6 +7,17 @@ degrees from the truth. Reported per stage: median and 90th percentile in millis
 machine. The robustness figure is the share of 200 seeded starts (1 cm, 5 degrees around the true
 pose of one grasp) that the refiner brings within 2 mm and 2 degrees of the truth.
 
+The whole estimator per camera frame (``estimator_frame``): the ``VitaZeroEstimator`` Diagram on each
+case, with the case's fingers as a rigid robot (``write_case_robot``) and its taxel readings; a first
+frame at the true pose (feasible: it fills the frame memory), then the timed frame at the perturbed
+pose, which the checker rejects and the refiner repairs with the previous frame in memory, as a
+tracked frame in an episode. Timed from outside (one Simulator step over the frame's update, the
+Drake framework included), with the stage times the frame reports (``tactile``, ``feasibility``,
+``refinement``) and ``other`` (robot point cloud, pose selection, frame memory, framework) = total
+minus those. ``share``: each stage's sum over the frames divided by the totals' sum (they add up to
+1). ``tactile_rate_step`` is the hook for the tactile-rate pose between camera frames (issue 14,
+item 3): None until that step exists; :func:`time_tactile_rate_step` is where it is to be timed.
+
 The backbone stage times one ``DepthTracker`` tracking step on rendered 320x240 depth (with the
 simulated camera's noise) of the mug moving 1 mm and 0.5 degrees a frame, 60 cm from the camera, and
 reports the tracker's median position error alongside.
@@ -157,7 +168,67 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
     return times, errors
 
 
-def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, starts: int = ROBUSTNESS_STARTS) -> int:
+# The estimator stages a frame reports (FrameResult.timings_ms) and the rest of the frame's wall time.
+FRAME_STAGES = ("tactile", "feasibility", "refinement")
+TACTILE_RATE_STAGE = "tactile_rate_step"
+
+
+def time_tactile_rate_step(model, cases) -> list[float] | None:
+    """Per-step times (ms) of the estimator's tactile-rate step between camera frames (issue 14, item 3).
+
+    Hook: that step does not exist yet, so this returns None and the report says so (a row
+    ``tactile_rate_step`` with no figures, and ``share.tactile_rate_step`` None). Whoever builds it
+    times it here on ``cases`` (``(GraspCase, X_WO_perturbed)`` pairs) and returns the milliseconds."""
+    return None
+
+
+def time_estimator_frames(model, cases, period_s: float = 1.0 / 30.0, progress: bool = True) -> dict:
+    """The whole ``VitaZeroEstimator`` per camera frame on ``cases`` (see the module docstring)."""
+    import tempfile
+
+    from pydrake.systems.analysis import Simulator
+
+    from vitadrake.estimation.estimator import EstimatorParams, VitaZeroEstimator
+    from vitadrake.eval.cases import write_case_robot
+    from vitadrake.geometry.robot_model import RobotModel, RobotSpec
+
+    totals, stages, refined = [], {s: [] for s in FRAME_STAGES}, 0
+    with tempfile.TemporaryDirectory(prefix="vitadrake_bench_") as folder:
+        for k, (case, X0) in enumerate(cases):
+            robot = RobotModel([RobotSpec(hand=write_case_robot(case, Path(folder) / f"case{k}"))])
+            estimator = VitaZeroEstimator(model, robot, EstimatorParams(period_s=period_s))
+            context = estimator.CreateDefaultContext()
+            estimator.fix_robot_inputs(context, case.taxel_values)
+            pose = estimator.GetInputPort("X_WO_visual")
+            simulator = Simulator(estimator, context)
+            pose.FixValue(context, case.X_WO_true)
+            simulator.AdvanceTo(0.5 * period_s)             # frame 0 at the true pose: fills the memory
+            pose.FixValue(context, X0)
+            start = time.perf_counter()
+            simulator.AdvanceTo(1.5 * period_s)             # the timed frame, at t = period_s
+            totals.append((time.perf_counter() - start) * 1e3)
+            result = estimator.GetOutputPort("frame_result").Eval(context)
+            refined += bool(result.refined)
+            for s in FRAME_STAGES:
+                stages[s].append(float(result.timings_ms.get(s, 0.0)))
+            if progress:
+                _progress("estimator frames", k + 1, len(cases))
+    total_sum = float(np.sum(totals))
+    share = {s: float(np.sum(v)) / total_sum for s, v in stages.items()}
+    share["other"] = max(0.0, 1.0 - sum(share.values()))
+    tactile_rate = time_tactile_rate_step(model, cases)
+    share[TACTILE_RATE_STAGE] = None   # a step between frames, not part of the frame: no share yet
+    refined_ms = [v for v in stages["refinement"] if v > 0]          # the refined frames' refinement
+    other = np.maximum(np.asarray(totals) - np.sum([stages[s] for s in FRAME_STAGES], axis=0), 0.0)
+    return {"frames": len(totals), "refined_frames": refined, "total": _stats(totals),
+            "stages": {"tactile": _stats(stages["tactile"]), "feasibility": _stats(stages["feasibility"]),
+                       "refinement": _stats(refined_ms) if refined_ms else None, "other": _stats(other)},
+            "share": share,
+            TACTILE_RATE_STAGE: _stats(tactile_rate) if tactile_rate else None}
+
+
+def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, starts: int = ROBUSTNESS_STARTS,
+              as_json: bool = False) -> int:
     from vitadrake.estimation.feasibility import check_feasibility
     from vitadrake.estimation.refinement import RefinerParams, refine_pose
     from vitadrake.eval.cases import make_grasp_case, perturb_pose
@@ -193,6 +264,7 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
         refine_ms.append((time.perf_counter() - start) * 1e3)
         improved += pose_error(result.X_WO, case.X_WO_true)[0] < pose_error(X0, case.X_WO_true)[0]
         _progress("timing", k + 1, n_cases)
+    frames = time_estimator_frames(mug, cases)
     robust = robustness(mug, params, starts=starts, seed=seed, progress=True)
     depth_ms = _time_depth_noise(seed)
     tracker_ms, tracker_error = _time_depth_tracker(mug, seed)
@@ -205,19 +277,37 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
                   "robot_points": int(np.median([len(c.p_WR) for c, _ in cases])),
                   "object_triangles": int(len(mug.mesh.faces)), "refinement_reduced_position_error": improved},
         "robustness": robust,
+        "estimator_frame": frames,
     }
+    if output:
+        _write_json(Path(output), report)
+    if as_json:
+        print(json.dumps(report, indent=2))
+        return 0
     print(f"{'stage':<22}{'median ms':>11}{'p90 ms':>9}{'n':>6}")
     for name, s in report["stages"].items():
         print(f"{name:<22}{s['median_ms']:>11.3f}{s['p90_ms']:>9.3f}{s['n']:>6d}")
+    print(f"whole estimator per camera frame ({frames['frames']} frames, {frames['refined_frames']} refined):")
+    rows = [("estimator_frame", frames["total"], None)] + [(f"  {n}", s, frames["share"][n])
+                                                           for n, s in frames["stages"].items()]
+    for name, s, share in rows:
+        figures = "" if s is None else f"{s['median_ms']:>11.3f}{s['p90_ms']:>9.3f}{s['n']:>6d}"
+        print(f"{name:<22}{figures}" + ("" if share is None else f"   share {100 * share:5.1f}%"))
+    tactile_rate = frames[TACTILE_RATE_STAGE]
+    print(f"{TACTILE_RATE_STAGE:<22}" + (f"{tactile_rate['median_ms']:>11.3f}{tactile_rate['p90_ms']:>9.3f}"
+                                         f"{tactile_rate['n']:>6d}" if tactile_rate else
+                                         "   not built yet (issue 14, item 3)"))
     print(f"robustness: {100 * robust['success_rate']:.1f}% of {robust['starts']} starts within "
           f"{SUCCESS_TRANSLATION_M * 1e3:.0f} mm / {SUCCESS_ROTATION_DEG:.0f} deg "
           f"(perturbed {ROBUSTNESS_TRANSLATION_M * 1e2:.0f} cm / {ROBUSTNESS_ROTATION_DEG:.0f} deg)")
     print(f"machine: {machine['cpu']}, {machine['cores']} cores, Python {machine['python']}")
     if output:
-        path = Path(output)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(report, indent=2))
-        tmp.replace(path)
-        print(f"wrote {path}")
+        print(f"wrote {output}")
     return 0
+
+
+def _write_json(path: Path, report: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(report, indent=2))
+    tmp.replace(path)

@@ -38,6 +38,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from vitadrake.geometry.robot_model import RobotModel
 from vitadrake.hardware.ability_hand_protocol import fsr_counts_from_contact_force
+from vitadrake.profiling import section
 from vitadrake.sim.simulated_taxels import MAX_READING, noisy_readings
 
 
@@ -133,10 +134,11 @@ class ContactForceTaxels(LeafSystem):
                                  self._params.spread_m, self._params.reach_m)
 
     def _calc(self, context, output: BasicVector):
-        p = self._params
-        counts = fsr_counts_from_contact_force(self.taxel_forces(context))
-        output.SetFromVector(noisy_readings(counts, p.noise_counts if p.enabled else 0.0, p.seed, p.period_s,
-                                            context.get_time()))
+        with section("sim_taxels"):
+            p = self._params
+            counts = fsr_counts_from_contact_force(self.taxel_forces(context))
+            output.SetFromVector(noisy_readings(counts, p.noise_counts if p.enabled else 0.0, p.seed, p.period_s,
+                                                context.get_time()))
 
 
 __all__ = ["ContactForceTaxelParams", "ContactForceTaxels", "distribute_forces", "MAX_READING"]
