@@ -1,6 +1,6 @@
-# Pick, out of view and back: sim_pick's grasp and lift, then a carry 25 cm sideways and back to the
-# lifted pose (return_s), watched by a narrow portrait camera (240x320, 30 Hz, 19 x 25 degrees) 80 cm
-# in front of the object. The carry takes the object out of the image for over a second; the
+# Pick, out of view and back: sim_pick's grasp and lift, then a carry 30 cm sideways (across the
+# approach, towards the robot's base) and back to the lifted pose (return_s), watched by a narrow
+# portrait camera (240x320, 30 Hz, 14 x 18 degrees) 80 cm from the object on the fingers' side. The carry takes the object out of the image for over a second; the
 # DepthTracker loses it, the estimator holds the pose by touch (held_by_touch) and the tracker takes
 # the object back from the estimator's pose when it comes into view again.
 # Run: vitadrake simulate --scenario diagrams/sim_pick_out_of_view.yaml
@@ -21,13 +21,13 @@ objects:
       rotation: !Rpy {deg: !UniformVector {min: [0, 0, -20], max: [0, 0, 20]}}
 task:
   name: pick
-  parameters: {carry_m: 0.25, carry_s: 1.5, return_s: 1.5}
+  parameters: {carry_m: 0.30, carry_s: 1.5, return_s: 1.5}
 cameras:
   - name: camera0
     width: 240
     height: 320
     fps: 30.0
-    focal: {y: 956.0}
+    focal: {y: 1000.0}
     depth: true
     label: true
     clipping_near: 0.05
@@ -35,10 +35,11 @@ cameras:
     z_near: 0.1
     z_far: 3.0
     X_PB:
-      # 80 cm in front of the object (on the far side from the robot), 14 cm above the table, looking
-      # back at it level: it sees 20 cm across and 27 cm up, the table-top pose and the lifted one.
-      translation: [1.3, 0.2, 0.14]
-      rotation: !Rpy {deg: [-90.0, 0.0, 90.0]}
+      # 80 cm from the object along the approach (the hand's fingers point at it), 14 cm above the
+      # table, looking back at it level: it sees 19 cm across and 26 cm up, the table-top pose and the
+      # lifted one; the carry leaves that window for about 1.5 s.
+      translation: [0.5, 1.0, 0.14]
+      rotation: !Rpy {deg: [-90.0, 0.0, 180.0]}
 backbone:
   name: depth_tracker
 estimator:

@@ -178,3 +178,26 @@ def test_contacts_on_one_face_leave_three_directions_free(box_model):
     top = np.array([[0.01, 0.0, 0.05], [-0.01, 0.01, 0.05], [0.0, -0.01, 0.05]])
     assert touch_determination(box_model, RigidTransform(), np.concatenate([face, opposite, side]))[0] == 5
     assert touch_determination(box_model, RigidTransform(), np.concatenate([face, opposite, side, top]))[0] == 6
+
+
+def test_touch_carries_a_vision_pose_over_its_frame_of_latency():
+    from vitadrake.estimation.tactile_refiner import carried_pose
+    from vitadrake.estimation.types import ActiveTaxels, FrameMemory
+
+    # Taxels spread over a hand that moves 5 mm along x a frame.
+    p0 = np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.0, 0.04, 0.0], [0.0, 0.0, 0.03]])
+    step = np.array([0.005, 0.0, 0.0])
+    idx = np.arange(4)
+    now = ActiveTaxels(indices=idx, p_WS=p0 + 2 * step, n_WS=np.zeros((4, 3)))
+    X = RigidTransform([0.3, 0.0, 0.1])
+    memory = FrameMemory(has_pose=True, X_WO=X, taxel_indices=idx, p_WS=p0 + step, previous_taxel_indices=idx,
+                         previous_p_WS=p0, pose_source="vision")
+    # A vision pose is the backbone's of the frame before the last: carried over both frames' motion.
+    np.testing.assert_allclose(carried_pose(memory, now).translation(), X.translation() + 2 * step, atol=1e-9)
+    # A pose touch already holds is current: one frame's motion.
+    memory.pose_source = "held_by_touch"
+    np.testing.assert_allclose(carried_pose(memory, now).translation(), X.translation() + step, atol=1e-9)
+    # A hand that turns carries the pose round with it.
+    turn = RigidTransform(RollPitchYaw(0, 0, 0.1), [0, 0, 0])
+    turned = ActiveTaxels(indices=idx, p_WS=(turn @ (p0 + step).T).T, n_WS=np.zeros((4, 3)))
+    np.testing.assert_allclose(carried_pose(memory, turned).GetAsMatrix4(), (turn @ X).GetAsMatrix4(), atol=1e-9)

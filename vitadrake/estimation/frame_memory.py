@@ -23,10 +23,12 @@ from vitadrake.profiling import section
 
 def remember(model: ObjectModel, result: FrameResult, memory: FrameMemory) -> FrameMemory:
     taxels = result.active_taxels
-    new = FrameMemory(frame=memory.frame + 1)
+    new = FrameMemory(frame=memory.frame + 1, previous_taxel_indices=memory.taxel_indices,
+                      previous_p_WS=memory.p_WS)
     if not result.pose_valid:
         return new
     new.has_pose, new.X_WO, new.refined = True, result.X_WO_refined, result.refined
+    new.pose_source = result.pose_source
     if taxels.valid and len(taxels):
         new.taxel_indices, new.p_WS = taxels.indices.copy(), taxels.p_WS.copy()
         new.contact_indices = taxels.indices.copy()

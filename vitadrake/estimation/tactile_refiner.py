@@ -48,15 +48,19 @@ def vision_lost(status: BackboneStatus | None, memory: FrameMemory, params: Refi
 
 
 def carried_pose(memory: FrameMemory, taxels: ActiveTaxels) -> RigidTransform | None:
-    """The last output pose carried along by the motion of the taxels active in this frame and the
-    last (the object moves with the hand that holds it): their rigid motion when they are spread out,
-    else their mean motion. None when no taxel is active in both frames."""
+    """The last output pose carried along by the motion of the taxels (the object moves with the hand
+    that holds it): their rigid motion when they are spread out, else their mean motion. A vision
+    pose is the backbone's pose of the frame before it (one frame of latency), so it is carried from
+    the taxels of that frame when they are remembered. None when no taxel is active in both."""
     if not memory.has_pose or len(taxels) == 0:
         return None
-    common, now, prev = np.intersect1d(taxels.indices, memory.taxel_indices, return_indices=True)
+    indices, p_WS = memory.taxel_indices, memory.p_WS
+    if memory.pose_source == "vision" and len(np.intersect1d(taxels.indices, memory.previous_taxel_indices)):
+        indices, p_WS = memory.previous_taxel_indices, memory.previous_p_WS
+    common, now, prev = np.intersect1d(taxels.indices, indices, return_indices=True)
     if len(common) == 0:
         return None
-    p_now, p_prev = taxels.p_WS[now], memory.p_WS[prev]
+    p_now, p_prev = taxels.p_WS[now], p_WS[prev]
     spread = np.linalg.svd(p_prev - p_prev.mean(axis=0), compute_uv=False) if len(common) >= 3 else np.zeros(3)
     if spread[1] / np.sqrt(len(common)) < RIGID_FIT_MIN_SPREAD_M:
         return motion_initialization(memory.X_WO, p_now, p_prev)

@@ -43,6 +43,12 @@ class FrameMemory:
     taxel_indices: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))
     p_WS: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     frame: int = 0
+    # Where X_WO came from (a POSE_SOURCES name), and the active taxels of the frame before the last:
+    # a vision pose is the backbone's pose of the frame before (one frame of latency, see
+    # backbones.contract), so touch carries it over two frames' motion when it takes over.
+    pose_source: str = "none"
+    previous_taxel_indices: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))
+    previous_p_WS: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
 
 
 @dataclasses.dataclass
