@@ -1,7 +1,8 @@
 # Pick, occluded: sim_pick's grasp, lift and carry (2 s here) watched by a camera straight above the
-# object. It sees the object on the table at the start; from the moment the hand comes down over it
-# the hand and the arm hide it, through the lift and the whole carry. The DepthTracker loses it; the
-# estimator holds the pose by touch (pose source held_by_touch) and reseeds the tracker from it.
+# object. It sees the object on the table at the start; as the hand comes down over it the hand and
+# the arm hide it, and again through the whole carry (the lifted object shows beside the palm for a
+# moment). The DepthTracker loses it; the estimator holds the pose by touch (pose source
+# held_by_touch) and reseeds the tracker from it.
 # Run: vitadrake simulate --scenario diagrams/sim_pick_occluded.yaml
 random_seed: 0
 duration_s: 8.0
