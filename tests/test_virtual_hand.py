@@ -212,3 +212,9 @@ def test_main_prints_the_pty_path_first():
         assert reply.positions == pytest.approx((0.1, 0.2, 0.3, 0.4, 0.5, -0.6), abs=1e-4)
     t.join(3.0)
     assert result["rc"] == 0
+
+
+def test_main_names_a_bad_initial_position(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--initial-positions", "0.1", "0.2"])
+    assert exit_info.value.code == 2 and "--initial-positions: expected 6 arguments" in capsys.readouterr().err
