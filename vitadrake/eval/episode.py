@@ -16,7 +16,10 @@ Meshcat, simulates ``duration_s`` with a progress line, then computes from the p
 - ``timing_ms``: per stage (the estimator's ``tactile``, ``feasibility``, ``refinement`` (refined frames
   only) and their per-frame ``total``; the ``backbone``'s update, which in simulation includes rendering
   the images it reads), median and 90th percentile over frames, ms;
-- ``real_time_factor``: simulated over wall time of the simulation loop (building excluded).
+- ``real_time_factor``: simulated over wall time of the simulation loop (building excluded);
+- ``profile``: where that wall time went (:func:`profile_block`, ``PROFILE_BUCKETS``; always collected,
+  printed by ``vitadrake simulate --profile``): Python-level timers around the Python systems (render,
+  depth noise, backbone, estimator, taxels, logs, Meshcat view), ``plant_step`` the rest by difference.
 
 Files in ``output_dir`` (written through a temporary name and renamed, so a crash never leaves half a
 file): ``metrics.json``, ``trajectory.npz`` (per frame: ``time``, ``X_true``, ``X_visual``,

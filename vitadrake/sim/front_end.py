@@ -4,15 +4,17 @@
 
     scene (MultibodyPlant + SceneGraph, vitadrake.sim.scene)
       <- TrajectorySources: the task plan's arm and hand joint trajectories as PD desired states
-      -> RgbdSensor per camera (RenderEngineVtk): color, depth (-> DepthNoise), label, each rendered
-         only when a consumer evaluates it (the backbone at its frame instants)
+      -> render SceneGraph (vitadrake.sim.render_scene: the plant's perception geometry, posed from its
+         body poses; the only SceneGraph with a RenderEngineVtk, so the plant's steps never move it)
+         -> RgbdSensor per camera: color, depth (-> DepthNoise), label, each rendered only when a
+            consumer evaluates it (the backbone at its frame instants)
       -> robot positions (a MatrixGain selecting the robots' q from the plant state)
            -> ContactForceTaxels (the plant's contact forces on the fingertips; or SimulatedTaxels, the
               skin compression at each taxel point, with ``noise.taxels.model: penetration``):
               raw 12-bit taxel values
       ObjectTruth: the objects' true poses (ground truth, for the synthetic backbone and the logs only)
 
-and returns a :class:`SimFrontEnd` whose ``ports`` (a ``vitadrake.station.FrontEndPorts``) are what the
+and returns a :class:`SimFrontEnd` whose ``ports`` (a ``vitadrake.front_end_ports.FrontEndPorts``) are what the
 estimation half of the station consumes, the same seam the hardware and replay front ends fill.
 
 Cameras are Drake ``RgbdSensor``s without a sample-and-hold: an image is rendered when something
