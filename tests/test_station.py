@@ -12,6 +12,8 @@ import pytest
 import trimesh
 
 from conftest import assert_not_blank, coloured_share, screenshot_of
+from vitadrake.backbones.contract import BACKBONE_STATES
+from vitadrake.estimation.types import POSE_SOURCES
 from vitadrake.eval.episode import MAX_PENETRATION_M, run_episode
 from vitadrake.paths import diagrams_dir
 from vitadrake.scenario import load_scenario, with_object
@@ -64,6 +66,33 @@ def test_pick_refined_pose_beats_the_depth_tracker(pick):
     assert metrics["refined"]["add_s_auc"] > metrics["visual"]["add_s_auc"]
     assert metrics["refined"]["pe_mean_m"] < metrics["visual"]["pe_mean_m"]
     assert metrics["frames"] == len(trajectory["time"]) == 239
+
+
+# The occluded pick, its script shortened (the camera above loses the object from the grasp on).
+OCCLUDED = ("{duration_s: 5.8, task: {name: pick, parameters: {approach_s: 2.0, close_s: 0.8, lift_s: 1.0, "
+            "carry_s: 1.5}}}")
+
+
+def test_occluded_pick_the_pose_is_held_by_touch_while_the_tracker_is_lost(tmp_path_factory):
+    metrics, trajectory, _ = _run("pick_occluded", tmp_path_factory, OCCLUDED)
+    assert metrics["task_success"]["success"], metrics["task_success"]
+    t, state = trajectory["time"], trajectory["backbone_state"]
+    names = list(trajectory["pose_source_names"])
+    assert names == list(POSE_SOURCES)
+    source = np.array(names)[trajectory["pose_source"]]
+    carry = (t > 4.3) & (t < 5.8)                       # lift ends at 4.3 s, the carry at 5.8 s
+    # The camera sees the object at the start; behind the hand the DepthTracker says lost.
+    start = (t > 0.1) & (t < 0.8)
+    assert np.all(source[start] == "vision") and np.all(state[start] == BACKBONE_STATES.index("tracking"))
+    assert np.mean(state[carry] == BACKBONE_STATES.index("lost")) > 0.8, state[carry]
+    # Touch holds the pose through the carry, and says how well it determines it.
+    assert np.mean(source[carry] == "held_by_touch") > 0.8, source[carry]
+    assert np.all(trajectory["constrained_directions"][carry] >= 5)
+    pe_refined = np.linalg.norm(trajectory["X_refined"][carry, :3, 3] - trajectory["X_true"][carry, :3, 3], axis=1)
+    # The object rides 15 cm away while the camera cannot see it: the pose is kept within 2 cm.
+    assert np.mean(pe_refined) < 0.02, np.mean(pe_refined)
+    assert metrics["pose_sources"]["held_by_touch"] == int(np.sum(source == "held_by_touch"))
+    assert sum(metrics["pose_sources"].values()) == metrics["frames"]
 
 
 def test_static_control_refinement_changes_nothing(static):
