@@ -20,7 +20,8 @@ from vitadrake.replay.run import replay_session
 from vitadrake.scenario import load_scenario
 
 NPZ_KEYS = ("time", "X_true", "X_visual", "X_refined", "feasible", "contact_ok", "penetration_ok", "kinematic_ok",
-            "refined", "pose_valid", "active_taxels", "backbone_state")
+            "refined", "pose_valid", "active_taxels", "backbone_state", "pose_source", "constrained_directions",
+            "touch_sigma_min")
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +43,8 @@ def test_two_replays_give_identical_outputs(session, tmp_path):
     a = replay_session(session, tmp_path / "a")
     b = replay_session(session, tmp_path / "b", html=False)
     ta, tb = load_npz(tmp_path / "a" / "trajectory.npz"), load_npz(tmp_path / "b" / "trajectory.npz")
-    assert set(ta) == set(NPZ_KEYS)
+    assert set(ta) == set(NPZ_KEYS) | {"pose_source_names"}
+    assert list(ta["pose_source_names"]) == list(tb["pose_source_names"])
     for key in NPZ_KEYS:
         assert np.array_equal(ta[key], tb[key], equal_nan=True), key
     assert len(ta["time"]) >= 50 and np.isfinite(ta["X_refined"][:, 0, 0]).any()
