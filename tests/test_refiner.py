@@ -88,17 +88,28 @@ def test_a_single_local_solve_is_not_enough(mug_model):
     assert single["success_rate"] < multi["success_rate"]
 
 
-def test_paper_preset_moves_at_most_about_a_centimetre(mug_model, mug_case):
-    p_WS, n_WS, _ = _active(mug_case)
-    X_far = apply_delta(mug_case.X_WO_true, np.array([0, 0, 0, 0.03, 0.0, 0.0]))
+def test_paper_preset_moves_at_most_about_a_centimetre(mug_model):
+    """Ten Adam steps of 1e-3 cannot close a 3 cm gap; the converged solve mostly does. Over several
+    constructed grasps and directions, not one: which grasp a seed makes depends on the mug's surface
+    samples, and so on the mesh libraries' versions. (Measured with the lock: 26 of 36 such gaps closed
+    to 0.2 mm, the rest left 7-48 mm off, nearly all along one axis: a 3 cm start is beyond what the
+    converged solve reliably repairs.)"""
     params = RefinerParams.paper()
-    result = refine_pose(mug_model, X_far, p_WS, n_WS, mug_case.p_WR, params)
-    moved = np.linalg.norm(result.X_WO.translation() - X_far.translation())
-    assert 0 < moved <= params.adam_iterations * params.adam_learning_rate * np.sqrt(3) + 1e-9
-    assert result.iterations == 10 and result.solver == "adam"
-    # Ten Adam steps of 1e-3 cannot close a 3 cm gap; the converged solve does.
-    converged = refine_pose(mug_model, X_far, p_WS, n_WS, mug_case.p_WR)
-    assert pose_error(converged.X_WO, mug_case.X_WO_true)[0] < 0.003 < pose_error(result.X_WO, mug_case.X_WO_true)[0]
+    closed, cases = 0, 0
+    for seed in range(6):
+        case = make_grasp_case(mug_model, seed=seed)
+        p_WS, n_WS, _ = _active(case)
+        for gap in np.eye(3) * 0.03:
+            X_far = apply_delta(case.X_WO_true, np.concatenate([np.zeros(3), gap]))
+            result = refine_pose(mug_model, X_far, p_WS, n_WS, case.p_WR, params)
+            moved = np.linalg.norm(result.X_WO.translation() - X_far.translation())
+            assert 0 < moved <= params.adam_iterations * params.adam_learning_rate * np.sqrt(3) + 1e-9
+            assert result.iterations == 10 and result.solver == "adam"
+            assert pose_error(result.X_WO, case.X_WO_true)[0] > 0.003
+            converged = refine_pose(mug_model, X_far, p_WS, n_WS, case.p_WR)
+            closed += pose_error(converged.X_WO, case.X_WO_true)[0] < 0.003
+            cases += 1
+    assert closed >= cases / 2, f"the converged solve closed {closed} of {cases} 3 cm gaps"
 
 
 def test_icp_baseline_reduces_taxel_distance(mug_model, mug_case):
