@@ -262,7 +262,7 @@ def sleeping_backbone(scenario, object_model, camera_info, object_label):
 def comparable(rec):
     """The deterministic part of a record: everything but timings, hosts and process ids."""
     m = dict(rec["metrics"])
-    for key in ("timing_ms", "wall_time_s", "build_time_s", "real_time_factor"):
+    for key in ("timing_ms", "wall_time_s", "build_time_s", "real_time_factor", "profile"):
         m.pop(key, None)
     return m
 
