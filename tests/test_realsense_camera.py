@@ -9,6 +9,7 @@ intrinsics, depth aligned into the color camera (``rs.align``) and the frames in
 
 import gc
 import importlib.util
+import os
 import sys
 import time
 
@@ -138,12 +139,17 @@ PATCH = (slice(12, 18), slice(17, 23))   # depth rows 12-17, columns 17-22: cent
 
 
 def require_pyrealsense2():
-    """pyrealsense2, skipping only where the extra is not installed; an installed wheel that cannot be
-    imported (e.g. libusb-1.0 missing from the system) fails the test."""
+    """pyrealsense2. Where the wheel is installed but the system lacks the libusb-1.0 it links to (a
+    fresh machine: Debian's libusb-1.0-0, which .ci/run installs), the test skips saying so, unless
+    VITADRAKE_REQUIRE_REALSENSE is set (.ci/run sets it): there it fails. Any other import error fails."""
     if importlib.util.find_spec("pyrealsense2") is None:
         pytest.skip("pyrealsense2 is not installed: pip install -e '.[realsense]'")
-    import pyrealsense2
-
+    try:
+        import pyrealsense2
+    except ImportError as error:
+        if "libusb" in str(error) and not os.environ.get("VITADRAKE_REQUIRE_REALSENSE"):
+            pytest.skip(f"pyrealsense2 cannot load the system's libusb-1.0 ({error}): apt-get install libusb-1.0-0")
+        raise
     return pyrealsense2
 
 
