@@ -92,33 +92,10 @@ def main(argv: list[str] | None = None) -> int:
         return run_bench(output=args.output, n_cases=args.cases, seed=args.seed, starts=args.starts,
                          as_json=args.json)
     if args.command == "simulate":
-        return _run_reporting_errors("vitadrake simulate", _simulate, args)
+        from vitadrake.user_errors import run_reporting_errors
+
+        return run_reporting_errors("vitadrake simulate", lambda: _simulate(args))
     return 2
-
-
-def _run_reporting_errors(prog: str, run, args) -> int:
-    """``run(args)``, with bad input (ValueError, OSError such as a missing file, MemoryError) as one
-    line on stderr and exit code 2, and anything else (a bug) as one line and exit code 1; the traceback
-    only with VITADRAKE_TRACEBACK=1."""
-    import os
-
-    try:
-        return run(args)
-    except (ValueError, OSError, MemoryError) as error:
-        if os.environ.get("VITADRAKE_TRACEBACK"):
-            raise
-        print(f"{prog}: {_one_line(error)}", file=sys.stderr)
-        return 2
-    except Exception as error:  # noqa: BLE001 - never a traceback for the user
-        if os.environ.get("VITADRAKE_TRACEBACK"):
-            raise
-        print(f"{prog}: internal error, please report it: {type(error).__name__}: {_one_line(error)} "
-              "(VITADRAKE_TRACEBACK=1 shows the traceback)", file=sys.stderr)
-        return 1
-
-
-def _one_line(error: BaseException) -> str:
-    return " ".join(str(error).split()) or type(error).__name__
 
 
 if __name__ == "__main__":

@@ -64,6 +64,8 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from vitadrake.user_errors import INPUT_ERRORS, run_reporting_errors
+
 RECORD_VERSION = 1
 
 # ---------------------------------------------------------------------------------------------------
@@ -887,6 +889,12 @@ def run_suite(suite: Suite | str, output, workers: Optional[int] = None, ray_add
     return summary
 
 
+def _print_episode_ids(suite) -> int:
+    for spec in expand_suite(get_suite(suite)):
+        print(spec.id)
+    return 0
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="vitadrake evaluate",
                                      description="run an evaluation suite and write the paper's tables, plots and "
@@ -907,22 +915,21 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = parser.parse_args(argv)
     if args.workers is not None and args.workers < 0:
         parser.error("--workers must be >= 0")
-    try:
-        if args.list:
-            for spec in expand_suite(get_suite(args.suite)):
-                print(spec.id)
-            return 0
-        summary = run_suite(args.suite, args.output, workers=args.workers, ray_address=args.ray,
-                            timeout_s=args.timeout, retry_failed=args.retry_failed, progress=not args.quiet)
-    except (RuntimeError, ValueError, OSError) as error:
-        print(f"vitadrake evaluate: {error}", file=sys.stderr)
-        return 2
-    except Exception as error:  # noqa: BLE001 - never a traceback for the user
-        if os.environ.get("VITADRAKE_TRACEBACK"):
-            raise
-        print(f"vitadrake evaluate: internal error, please report it: {type(error).__name__}: {error} "
-              "(VITADRAKE_TRACEBACK=1 shows the traceback)", file=sys.stderr)
-        return 1
+    if args.list:
+        return run_reporting_errors("vitadrake evaluate", lambda: _print_episode_ids(args.suite))
+    outcome = {}
+
+    def run():
+        outcome["summary"] = run_suite(args.suite, args.output, workers=args.workers, ray_address=args.ray,
+                                       timeout_s=args.timeout, retry_failed=args.retry_failed,
+                                       progress=not args.quiet)
+        return 0
+
+    # RuntimeError too: a Ray cluster that cannot be reached or is not installed is the user's setting.
+    code = run_reporting_errors("vitadrake evaluate", run, INPUT_ERRORS + (RuntimeError,))
+    if code:
+        return code
+    summary = outcome["summary"]
     failed = sum(r["status"] != "ok" for r in summary["records"])
     out = Path(args.output)
     print(f"vitadrake evaluate: {summary['episodes']} episodes ({summary['ran']} run, {summary['reused']} reused, "
