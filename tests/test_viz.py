@@ -88,3 +88,28 @@ def test_recording_renders_in_a_browser(recorded, tmp_path):
     pixels = screenshot_of(html, tmp_path)
     assert pixels.shape[:2] == (480, 640)
     assert_not_blank(pixels)
+
+
+def test_a_session_recording_opens_on_where_the_object_starts():
+    """``vitadrake run`` and ``replay`` have no plan: their recording opens framed on the object's start,
+    from the side away from the robot, near enough to tell the poses apart."""
+    from types import SimpleNamespace
+
+    import msgpack
+
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import load_scenario
+    from vitadrake.viz.recording import frame_where_the_object_starts
+
+    scenario = load_scenario(diagrams_dir() / "hardware_virtual.yaml")
+    meshcat = Meshcat()
+    camera = "/Cameras/default/rotated/<object>"
+    assert meshcat._GetPackedProperty(camera, "position") == b""   # Meshcat's default view until framed
+    frame_where_the_object_starts(meshcat, scenario, SimpleNamespace(center_O=np.zeros(3)))
+    x, y, z = msgpack.unpackb(meshcat._GetPackedProperty(camera, "position"))["value"]
+    p_WC = np.array([x, -z, y])   # three.js's y-up frame of the camera's parent back to Drake's z-up W
+    p_WO = scenario.objects[0].X_WO_initial.Mean().translation()
+    p_WB = scenario.robots[0].X_WB.Mean().translation()
+    assert 0.15 < np.linalg.norm(p_WC - p_WO) < 0.6
+    assert np.linalg.norm((p_WC - p_WB)[:2]) > np.linalg.norm((p_WO - p_WB)[:2])   # beyond the object
+    assert p_WC[2] > p_WO[2]                                                         # looking down on it

@@ -39,7 +39,7 @@ from pydrake.systems.primitives import ConstantValueSource
 from vitadrake.hardware.config import validate_hardware
 from vitadrake.hardware.front_end import HardwareHandles, add_hardware_front_end
 from vitadrake.replay.front_end import connect_initial_pose, tracked_object_model
-from vitadrake.viz.recording import finish_recording, start_recording
+from vitadrake.viz.recording import finish_recording, frame_where_the_object_starts, start_recording
 
 LOG_NAME = "session.mcap"
 
@@ -177,6 +177,7 @@ def run_session(scenario, output_dir, duration_s: float | None = None, devices=N
         context = simulator.get_mutable_context()
         period = scenario.estimator.period_s
         if meshcat is not None:
+            frame_where_the_object_starts(meshcat, scenario, station.object_model)
             start_recording(meshcat, period)
         simulator.Initialize()   # connects the arms
         if devices is not None:

@@ -27,7 +27,7 @@ from vitadrake.replay.front_end import (
     tracked_object_model,
 )
 from vitadrake.replay.log_reader import SessionLog, TruncatedLogWarning
-from vitadrake.viz.recording import finish_recording, frame_workspace, start_recording
+from vitadrake.viz.recording import finish_recording, frame_where_the_object_starts, start_recording
 
 
 def replay_session(log_path, output_dir=None, html: bool = True, stream=sys.stderr) -> dict:
@@ -70,9 +70,7 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=sys.stde
         raise ValueError(f"session log {log.path}: recorded every {player.period_s} s, but its scenario's "
                          f"estimator.period_s is {period} s")
     if meshcat is not None:
-        # A session has no plan: frame where the tracked object starts, with room for the hand around it.
-        frame_workspace(meshcat, [scenario.objects[0].X_WO_initial.Mean() @ object_model.center_O],
-                        scenario.robots[0].X_WB.Mean().translation(), min_radius_m=0.15)
+        frame_where_the_object_starts(meshcat, scenario, object_model)
         start_recording(meshcat, period)
     started = time.perf_counter()
     simulator.Initialize()

@@ -57,3 +57,10 @@ def workspace_points(X_WO_initial, center_O, waypoints=(), robot: str | None = N
         X_HW = held[0].X_WH[robot].inverse()
         points += [(w.X_WH[robot] @ X_HW) @ c_W for w in held]
     return np.array(points)
+
+
+def frame_where_the_object_starts(meshcat, scenario, object_model) -> None:
+    """``frame_workspace`` for a session, which has no plan (``vitadrake run`` and ``replay``): where the
+    tracked object starts, with room for the hand around it, seen from the side away from the robot."""
+    frame_workspace(meshcat, [scenario.objects[0].X_WO_initial.Mean() @ object_model.center_O],
+                    scenario.robots[0].X_WB.Mean().translation(), min_radius_m=0.15)
