@@ -63,7 +63,7 @@ import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
 from vitadrake.geometry.object_model import ObjectModel
-from vitadrake.geometry.pose import (check_points, check_pose, delta_between, rotation_exp,
+from vitadrake.geometry.pose import (check_points, check_pose, delta_between, rigid_fit, rotation_exp,
                                     rotation_log, transform_points)
 
 METHODS = ("converged", "paper", "icp")
@@ -600,25 +600,11 @@ def _refine_icp(model, X0, p_WS, params, extra):
         if len(p_WS) == 0:
             break
         q_W = transform_points(X, model.closest_surface_points(transform_points(X.inverse(), p_WS)))
-        T = _kabsch(q_W, p_WS) if len(p_WS) >= 3 else RigidTransform(p_WS.mean(0) - q_W.mean(0))
+        T = rigid_fit(q_W, p_WS) if len(p_WS) >= 3 else RigidTransform(p_WS.mean(0) - q_W.mean(0))
         X = T @ X
         if np.linalg.norm(T.translation()) < 1e-7 and T.rotation().ToAngleAxis().angle() < 1e-7:
             break
     return RefinementResult(X, delta_between(X0, X), "icp", e0, mean_sq(X), iterations=iterations, solver="icp")
-
-
-def rigid_fit(a: np.ndarray, b: np.ndarray) -> RigidTransform:
-    """The rigid transform T minimizing sum |T a_i - b_i|^2 (Kabsch), a and b (N, 3)."""
-    return _kabsch(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
-
-
-def _kabsch(a: np.ndarray, b: np.ndarray) -> RigidTransform:
-    """The rigid transform T minimizing sum |T a_i - b_i|^2."""
-    ca, cb = a.mean(0), b.mean(0)
-    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return RigidTransform(RotationMatrix(R), cb - R @ ca)
 
 
 def _exact_check(model: ObjectModel, result: RefinementResult, p_WS, p_WR, num_points: int = 3):

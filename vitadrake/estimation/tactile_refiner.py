@@ -10,10 +10,10 @@ from pydrake.systems.framework import LeafSystem
 
 from vitadrake.backbones.contract import BackboneStatus
 from vitadrake.estimation.feasibility import FeasibilityParams, FeasibilityReport, check_feasibility
-from vitadrake.estimation.refinement import (RefinementResult, RefinerParams, motion_initialization, refine_pose,
-                                             rigid_fit)
+from vitadrake.estimation.refinement import RefinementResult, RefinerParams, motion_initialization, refine_pose
 from vitadrake.estimation.types import ActiveTaxels, FrameMemory, RobotCloud
 from vitadrake.geometry.object_model import ObjectModel
+from vitadrake.geometry.pose import rigid_fit
 
 # A rigid fit of the taxels' motion needs them spread this far (smallest extent, m); closer together
 # (one pad) their rotation is noise and only their mean motion is used.

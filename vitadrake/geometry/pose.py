@@ -138,3 +138,13 @@ def check_points(p, name: str, allow_empty: bool = True) -> np.ndarray:
         raise ValueError(f"{name}: points must be finite, got NaN or inf in rows "
                          f"{np.flatnonzero(~np.all(np.isfinite(a), axis=1)).tolist()}")
     return a
+
+
+def rigid_fit(a: np.ndarray, b: np.ndarray) -> RigidTransform:
+    """The rigid transform T minimizing sum |T a_i - b_i|^2 (Kabsch), ``a`` and ``b`` (N, 3), N >= 3."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    ca, cb = a.mean(0), b.mean(0)
+    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return RigidTransform(RotationMatrix(R), cb - R @ ca)
