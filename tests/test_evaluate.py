@@ -397,6 +397,9 @@ def _mesh_files(folder):
     (folder / "parts").mkdir(parents=True, exist_ok=True)
     write_obj_with_normals(trimesh.creation.box(extents=(0.05, 0.04, 0.07)), folder / "mine.obj")
     trimesh.creation.cylinder(radius=20.0, height=70.0, sections=32).export(folder / "parts" / "part.stl")   # mm
+    open_box = trimesh.creation.box(extents=(0.05, 0.04, 0.07))
+    open_box.update_faces(np.arange(1, len(open_box.faces)))   # one triangle missing: a hole
+    write_obj_with_normals(open_box, folder / "open.obj")
     return folder
 
 
@@ -451,6 +454,7 @@ def test_suite_objects_may_be_your_own_meshes(tmp_path):
                                  r"groups\[0\]\.objects\[0\]: 'part\.stl' is 40 x 40 x 70 m, too big for the hand"),
     ("[mine.obj, {mesh: parts/part.stl, scale: 0.001, name: mine}]", r"groups\[0\]\.objects\[1\]: the name 'mine' is taken"),
     ("[]", r"groups\[0\]\.objects: a non-empty list"),
+    ("[camera, open.obj]", r"groups\[0\]\.objects\[1\]: mesh '.*open\.obj' is not watertight"),
 ])
 def test_suite_mesh_objects_are_checked_naming_the_entry(tmp_path, objects, match):
     _mesh_files(tmp_path)

@@ -233,14 +233,16 @@ def suite_object(entry, field: str, base_dir: Optional[Path] = None, grasped: bo
         path = (base_dir or Path.cwd()) / path
     if not path.is_file():
         raise FileNotFoundError(f"{field}: mesh file {str(path)!r} does not exist")
-    from vitadrake.geometry.mesh_io import load_mesh
+    from vitadrake.geometry.mesh_io import check_watertight, load_mesh
 
     try:
         mesh = load_mesh(path, scale=entry.scale)
     except (ValueError, OSError) as error:
         raise ValueError(f"{field}: {error}") from None
-    if not mesh.is_watertight:
-        raise ValueError(f"{field}: mesh {str(path)!r} is not closed (watertight); a simulated object needs a volume")
+    try:
+        check_watertight(mesh, str(path))   # what ObjectModel.from_mesh would refuse later
+    except ValueError as error:
+        raise ValueError(f"{field}: {error}") from None
     try:
         check_object_size(mesh.extents, field, path.name, grasped=grasped)
     except ValueError as error:
