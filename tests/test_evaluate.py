@@ -154,8 +154,8 @@ def test_write_results_writes_every_table_results_and_report(tmp_path):
     records = [record("visual_only"), record("ours", refined=(40.68, 33.68, 0.05)), record("icp", refined=(30.0, 20.0, 0.1)),
                record("ours", task="static"), record("no_init", status="failed")]
     results = report.write_results(records, tmp_path, suite_name="hand", plots=False)
-    names = ["table1_backbones", "table1_vision_loss", "table2_losses", "table3_refinement", "table4_initialization",
-             "table5_runtime", "static_control", "tasks"]
+    names = ["table1_backbones", "table1_vision_loss", "per_object", "table2_losses", "table3_refinement",
+             "table4_initialization", "table5_runtime", "static_control", "tasks"]
     for name in names:
         assert (tmp_path / "tables" / f"{name}.md").read_text().startswith("**")
         assert (tmp_path / "tables" / f"{name}.csv").exists()
@@ -165,6 +165,40 @@ def test_write_results_writes_every_table_results_and_report(tmp_path):
     assert on_disk["goals"]["backbones"]["fp"]["add_s_auc_change_pct"] == pytest.approx(54.68, abs=0.01)
     text = (tmp_path / "report.md").read_text()
     assert "Table I" in text and "Table V" in text and "Static control" in text and "pick-camera-fp-no_init-s0" in text
+    assert "Per object, task and backbone" in text
+    assert on_disk["tables"]["per_object"]["rows"][0]["ADD-S diff"] == pytest.approx(40.68 - 26.30)
+
+
+def test_per_object_table_shows_each_objects_difference_and_harm():
+    records = [
+        # camera pick: two seeds, vitadrake better on average.
+        record("visual_only", seed=0, visual=(20.0, 10.0, 0.030)), record("ours", seed=0, refined=(30.0, 16.0, 0.010)),
+        record("visual_only", seed=1, visual=(30.0, 20.0, 0.020)), record("ours", seed=1, refined=(40.0, 24.0, 0.012)),
+        record("ours", seed=2, refined=(0.0, 0.0, 1.0)),               # no visual_only for seed 2: left out
+        # mug pick: vitadrake makes it worse in ADD-S and PE (the harm an average over objects hides).
+        record("visual_only", obj="mug", visual=(50.0, 40.0, 0.005)), record("ours", obj="mug", refined=(45.0, 41.0, 0.008)),
+        # camera on a vision-loss task: its own row.
+        record("visual_only", task="pick_occluded", visual=(10.0, 5.0, 0.1)),
+        record("ours", task="pick_occluded", refined=(20.0, 15.0, 0.02)),
+        # The static control and a failed episode are in no row.
+        record("ours", task="static"), record("visual_only", obj="box", status="failed"), record("ours", obj="box"),
+    ]
+    t = tb.per_object(records)
+    assert t.columns == tb.PER_OBJECT_COLUMNS
+    rows = {(r["Object"], r["Task"], r["Backbone"]): r for r in t.rows}
+    assert list(rows) == [("camera", "pick", "fp"), ("camera", "pick_occluded", "fp"), ("mug", "pick", "fp")]
+    cam = rows[("camera", "pick", "fp")]
+    assert cam["episodes"] == 2 and cam["ADD-S alone"] == pytest.approx(25.0) and cam["ADD-S + vitadrake"] == pytest.approx(35.0)
+    assert cam["ADD-S diff"] == pytest.approx(10.0) and cam["ADD diff"] == pytest.approx(5.0)
+    assert cam["PE alone (mm)"] == pytest.approx(25.0) and cam["PE diff (mm)"] == pytest.approx(-14.0)
+    assert cam["worse in"] is None
+    mug = rows[("mug", "pick", "fp")]
+    assert mug["ADD-S diff"] == pytest.approx(-5.0) and mug["ADD diff"] == pytest.approx(1.0)
+    assert mug["PE diff (mm)"] == pytest.approx(3.0) and mug["worse in"] == "ADD-S AUC, PE (mm)"
+    assert rows[("camera", "pick_occluded", "fp")]["ADD-S diff"] == pytest.approx(10.0)
+    md = t.to_markdown()
+    assert "| mug | pick | fp | 50.00 | 45.00 | -5.00 | 40.00 | 41.00 | +1.00 | 5.0 | 8.0 | +3.00 | 1 | ADD-S AUC, PE (mm) |" in md
+    assert t.to_csv().splitlines()[0] == ",".join(tb.PER_OBJECT_COLUMNS)
 
 
 # ---------------------------------------------------------------------------------------------------

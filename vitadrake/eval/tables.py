@@ -18,7 +18,9 @@ status "ok" count. How a cell is made, so that it can be checked by hand:
 Tables I-IV use the manipulation tasks (every task but ``static`` and the vision-loss tasks); the
 static control uses ``static`` only; ``table1_vision_loss`` is Table I on the vision-loss tasks
 (``VISION_LOSS_TASKS``: the camera loses the object while the hand carries it), and ``goal_figures``
-gives their changes under ``vision_loss``. Table I compares the backbone alone (the ``visual`` pose of the ``visual_only`` variant, which
+gives their changes under ``vision_loss``. ``per_object`` splits Table I by object, task and backbone
+(every task but ``static``), with the differences (+ vitadrake minus alone), so harm on one object is
+not averaged away. Table I compares the backbone alone (the ``visual`` pose of the ``visual_only`` variant, which
 never refines and so never reseeds the tracker) with the estimator's output (the ``refined`` pose of
 ``ours``). Tables II-IV compare the ``refined`` pose of each variant. A backbone made from ground truth
 (``synthetic``) is labelled so in every row that uses it.
@@ -95,6 +97,8 @@ def _format(column: str, value) -> str:
     if isinstance(value, (int, np.integer)):
         return str(int(value))
     if isinstance(value, float):
+        if column.endswith(" diff") or " diff " in column:   # a difference keeps its sign: harm stands out
+            return f"{value:+.2f}"
         if column.startswith("change") or column.startswith("vs "):
             return percent(value)
         if "(mm)" in column or "(ms)" in column:
@@ -236,6 +240,43 @@ def table1(records: Sequence[dict], vision_loss: bool = False) -> Table:
                           "Paper (FoundationPose): +55% ADD-S, +60% ADD, -80% PE."]))
 
 
+PER_OBJECT_COLUMNS = ["Object", "Task", "Backbone", "ADD-S alone", "ADD-S + vitadrake", "ADD-S diff", "ADD alone",
+                      "ADD + vitadrake", "ADD diff", "PE alone (mm)", "PE + vitadrake (mm)", "PE diff (mm)",
+                      "episodes", "worse in"]
+
+
+def per_object(records: Sequence[dict]) -> Table:
+    """Table I split by (object, task, backbone): the backbone alone vs + vitadrake and the difference
+    (+ vitadrake minus alone; AUC points, mm), over the seeds both have, so that harm on any one object
+    or task is visible rather than averaged away. Every task but ``static`` (vision-loss tasks too)."""
+    alone, ours = {}, {}
+    for backbone in backbones_of(records):
+        for store, variant in ((alone, "visual_only"), (ours, "ours")):
+            for key, r in _select(records, variant, backbone, static=False).items():
+                store.setdefault(key[:3], {})[key] = r
+    rows = []
+    for group in sorted(set(alone) & set(ours)):
+        keys = sorted(set(alone[group]) & set(ours[group]))
+        if not keys:
+            continue
+        a = summarize([alone[group][k] for k in keys], "visual")
+        o = summarize([ours[group][k] for k in keys], "refined")
+        diff = {m: (None if a[m] is None or o[m] is None else o[m] - a[m]) for m, _ in METRICS}
+        # Worse: a lower AUC or a larger position error with vitadrake than without.
+        worse = [label for (m, label), bad in zip(METRICS, (lambda d: d < 0, lambda d: d < 0, lambda d: d > 0))
+                 if diff[m] is not None and bad(diff[m])]
+        obj, task, backbone = group
+        rows.append({"Object": obj, "Task": task, "Backbone": backbone_label(records, backbone),
+                     "ADD-S alone": a["add_s_auc"], "ADD-S + vitadrake": o["add_s_auc"], "ADD-S diff": diff["add_s_auc"],
+                     "ADD alone": a["add_auc"], "ADD + vitadrake": o["add_auc"], "ADD diff": diff["add_auc"],
+                     "PE alone (mm)": a["pe_mm"], "PE + vitadrake (mm)": o["pe_mm"], "PE diff (mm)": diff["pe_mm"],
+                     "episodes": len(keys), "worse in": ", ".join(worse) or None})
+    return Table("per_object", "Per object, task and backbone: alone vs + vitadrake", list(PER_OBJECT_COLUMNS), rows,
+                 ["Backbone alone: the visual pose of the visual_only run; + vitadrake: the estimator's output of the "
+                  "ours run, over the seeds both have. diff = + vitadrake minus alone (AUC points; PE in mm): a "
+                  "negative AUC diff or a positive PE diff is harm, listed under 'worse in'."])
+
+
 def _finish(table: Table) -> Table:
     # Change rows show percentages in the metric columns.
     for row in table.rows:
@@ -370,8 +411,8 @@ def task_table(records) -> Table:
 
 
 def build_tables(records: Sequence[dict]) -> List[Table]:
-    return [table1(records), table1(records, vision_loss=True), table2(records), table3(records), table4(records),
-            table5(records), static_control(records), task_table(records)]
+    return [table1(records), table1(records, vision_loss=True), per_object(records), table2(records), table3(records),
+            table4(records), table5(records), static_control(records), task_table(records)]
 
 
 # ---------------------------------------------------------------------------------------------------
