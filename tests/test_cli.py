@@ -87,3 +87,56 @@ def test_simulate_reports_an_unexpected_error_in_one_line(monkeypatch, capsys):
     monkeypatch.setattr(cli, "_simulate", broken)
     with pytest.raises(KeyError):
         main(["simulate", "--quiet"])
+
+
+def test_simulate_compare_adds_the_backbone_alone_never_refined(tmp_path, capsys):
+    """``simulate --compare``: the same short grasp (synthetic backbone) again as evaluate's visual_only
+    variant. metrics.json keeps ``visual`` and ``refined`` and gains ``visual_only``, whose frames were
+    never refined (so the backbone was never reseeded) although the estimator's own run refined some."""
+    from test_station import SHORT_GRASP   # the cheapest episode with contact (the estimator refines)
+
+    from vitadrake.paths import diagrams_dir
+
+    out = tmp_path / "run"
+    assert main(["simulate", "--scenario", str(diagrams_dir() / "sim_grasp.yaml"), "--scenario-text", SHORT_GRASP,
+                 "--output", str(out), "--compare"]) == 0
+    printed = capsys.readouterr()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["refined_frames"] > 0 and metrics["visual"]["add_s_auc"] > 0 and metrics["refined"]["add_auc"] > 0
+    alone = metrics["visual_only"]
+    assert alone["refined_frames"] == 0 and alone["frames"] == metrics["frames"]
+    assert set(alone["pose_sources"]) == set(metrics["pose_sources"])
+    assert alone["pose_sources"]["repaired_by_touch"] == alone["pose_sources"]["held_by_touch"] == 0
+    assert alone["overrides"] == {"estimator": {"feasibility": {"contact_threshold_m": 1e6, "penetration_threshold": 2.0,
+                                                                "kinematic_threshold_m": 1e6},
+                                                "refiner": {"hold_when_lost": False}}}
+    assert 0 < alone["add_s_auc"] <= 100 and alone["pe_mean_m"] > 0 and alone["frames_with_pose"] > 0
+    # The table: the backbone alone next to visual and refined; progress for both episodes.
+    lines = printed.out.splitlines()
+    alone_line = next(line for line in lines if line.startswith("backbone alone: synthetic"))
+    assert f"{alone['add_s_auc']:.1f}" in alone_line and f"{1000 * alone['pe_mean_m']:.1f}" in alone_line
+    assert lines.index(alone_line) + 1 < len(lines) and lines[lines.index(alone_line) + 1].startswith("visual: ")
+    assert printed.err.count("1.20/1.20 s sim") == 2 and "backbone alone" in printed.err
+
+
+def test_with_variant_applies_evaluates_overrides_to_a_loaded_scenario():
+    """``with_variant`` (simulate --compare) gives the scenario an evaluation episode of that variant
+    gets from its scenario_text, and leaves the scenario it was given as it was."""
+    import pytest
+    from pydrake.common.yaml import yaml_dump_typed
+
+    from vitadrake.eval.evaluate import VARIANTS, with_variant
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import load_scenario
+
+    path = diagrams_dir() / "sim_grasp.yaml"
+    base = load_scenario(path, None, "{random_seed: 3}")
+    before = yaml_dump_typed(base)
+    variant = with_variant(base, "visual_only")
+    expected = load_scenario(path, None, json.dumps({"random_seed": 3, **VARIANTS["visual_only"]}))
+    assert yaml_dump_typed(variant) == yaml_dump_typed(expected) != before
+    assert variant.estimator.refiner.hold_when_lost is False and variant.source_file == base.source_file
+    assert yaml_dump_typed(base) == before
+    assert yaml_dump_typed(with_variant(base, "ours")) == before
+    with pytest.raises(ValueError, match="unknown estimator variant 'nope'"):
+        with_variant(base, "nope")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -23,11 +24,30 @@ def _simulate(args) -> int:
     print(f"vitadrake simulate: {filename} (task {scenario.task.name}, object {scenario.objects[0].name}, backbone "
           f"{scenario.backbone.name}) -> {output}/", file=sys.stderr)
     metrics = run_episode(scenario, str(output), progress=not args.quiet)
+    if args.compare:
+        _compare(scenario, metrics, output, progress=not args.quiet)
     print_summary(metrics)
     if args.profile:
         print_profile(metrics)
     print(f"wrote {output / 'metrics.json'}, {output / 'trajectory.npz'}, {output / 'recording.html'}")
     return 0
+
+
+def _compare(scenario, metrics: dict, output: Path, progress: bool) -> None:
+    """``simulate --compare``: the same episode (same seed, so the same scene and noise) again with the
+    backbone alone -- the ``visual_only`` variant of ``vitadrake evaluate``, which never refines and so
+    never reseeds the tracker -- and its figures added to ``metrics`` and metrics.json as ``visual_only``."""
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.eval.evaluate import _write_atomic, visual_only_block, with_variant
+
+    print("vitadrake simulate --compare: the same episode with the backbone alone (never refined, never "
+          "reseeded)", file=sys.stderr)
+    variant = with_variant(scenario, "visual_only")
+    variant.meshcat = False   # one live Meshcat (the first episode's) is enough
+    alone = run_episode(variant, None, progress=progress, record=False)
+    metrics["visual_only"] = visual_only_block(alone)
+    # Rewritten whole through a temporary name: metrics.json is never half written.
+    _write_atomic(output / "metrics.json", (json.dumps(metrics, indent=2) + "\n").encode())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,6 +72,9 @@ def main(argv: list[str] | None = None) -> int:
     simulate.add_argument("--output", default="vitadrake_output", help="output folder (default ./vitadrake_output)")
     simulate.add_argument("--meshcat", action="store_true", help="print the live Meshcat URL")
     simulate.add_argument("--quiet", action="store_true", help="no progress bar")
+    simulate.add_argument("--compare", action="store_true",
+                          help="run the same episode again with the backbone alone (never refined, never reseeded) "
+                               "and add it to the table and to metrics.json as 'visual_only'")
     simulate.add_argument("--profile", action="store_true",
                           help="print where the wall time went (plant step, render, depth noise, backbone, estimator, "
                                "...; always in metrics.json's 'profile')")

@@ -382,19 +382,24 @@ def write_episode_files(output_dir, metrics: dict, rows: np.ndarray, times: np.n
 
 
 def print_summary(metrics: dict, stream=None) -> None:
-    """The table ``vitadrake simulate`` prints: visual vs refined ADD-S AUC, ADD AUC, mean PE, and the
-    task's outcome with its reason (``stream``: default the sys.stdout of the call)."""
+    """The table ``vitadrake simulate`` prints: visual vs refined ADD-S AUC, ADD AUC, mean PE (after
+    ``--compare`` the backbone alone first), and the task's outcome with its reason (``stream``:
+    default the sys.stdout of the call)."""
     stream = sys.stdout if stream is None else stream
     label = metrics["backbone"] + (" (synthetic: ground truth + noise)" if metrics.get("backbone_synthetic") else "")
     rows = [("visual: " + label, metrics["visual"]), ("refined: vitadrake", metrics["refined"])]
+    if metrics.get("visual_only") and metrics["visual_only"].get("add_s_auc") is not None:
+        # simulate --compare: the same episode with the backbone alone (never reseeded) first.
+        rows.insert(0, ("backbone alone: " + metrics["backbone"], metrics["visual_only"]))
     if metrics["visual"] is None:
         stream.write("no ground truth in this run: accuracy cannot be measured\n")
         rows = []
-    else:
-        stream.write(f"{'':44s} {'ADD-S AUC':>10s} {'ADD AUC':>9s} {'PE mean (mm)':>13s}\n")
+    width = max([44] + [len(name) for name, _ in rows])
+    if rows:
+        stream.write(f"{'':{width}s} {'ADD-S AUC':>10s} {'ADD AUC':>9s} {'PE mean (mm)':>13s}\n")
     for name, m in rows:
         pe = "n/a" if m["pe_mean_m"] is None else f"{1000 * m['pe_mean_m']:.1f}"
-        stream.write(f"{name:44s} {m['add_s_auc']:10.1f} {m['add_auc']:9.1f} {pe:>13s}\n")
+        stream.write(f"{name:{width}s} {m['add_s_auc']:10.1f} {m['add_auc']:9.1f} {pe:>13s}\n")
     sources = metrics.get("pose_sources")
     if sources:
         stream.write("pose source per frame: " + ", ".join(f"{k} {v}" for k, v in sources.items() if v) + "\n")

@@ -29,6 +29,7 @@ Estimator variants (``VARIANTS``) are scenario overrides:
   backbone's pose is not held by touch (``hold_when_lost`` off), so no frame is ever refined and the
   backbone is never reseeded: its pose is what the backbone does by itself
   (the ``visual`` pose of an ``ours`` run is not, because the refined pose seeds the tracker);
+  ``vitadrake simulate --compare`` runs it beside its episode (``with_variant``, ``visual_only_block``);
 - ``no_attraction`` / ``no_repulsion`` / ``no_regularization``: one energy term off (Table II);
 - ``icp``: point-to-point ICP of the object surface onto the contact points (Table III);
 - ``paper_adam``: the paper's literal optimizer (Adam, lr 1e-3, 10 iterations; Table III, extra row);
@@ -83,6 +84,36 @@ VARIANTS: Dict[str, dict] = {
     "paper_adam": {"estimator": {"refiner": {"method": "paper"}}},
     "no_init": {"estimator": {"refiner": {"motion_initialization": False}}},
 }
+
+
+def with_variant(scenario, variant: str):
+    """A copy of a loaded ``scenario`` with the estimator variant's overrides (``VARIANTS``) applied on
+    top, as an evaluation episode applies them to its scenario_text (``vitadrake simulate --compare``
+    runs ``visual_only`` this way). ``scenario`` itself is left unchanged."""
+    import copy
+
+    from pydrake.common.yaml import yaml_dump, yaml_load_typed
+
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown estimator variant {variant!r}; known: {', '.join(VARIANTS)}")
+    out = (yaml_load_typed(schema=type(scenario), data=yaml_dump(VARIANTS[variant]), defaults=scenario)
+           if VARIANTS[variant] else copy.deepcopy(scenario))
+    out.source_file = scenario.source_file   # not a YAML field: the loader would drop it
+    return out
+
+
+def visual_only_block(metrics: dict) -> dict:
+    """metrics.json's ``visual_only`` block (``vitadrake simulate --compare``) from the metrics of the
+    ``visual_only`` run of the same episode: the backbone's own pose (its ``visual`` figures: ADD-S AUC,
+    ADD AUC, mean PE), with the frame counts that show it was never refined, hence never reseeded."""
+    return {**(metrics.get("visual") or {"add_s_auc": None, "add_auc": None, "pe_mean_m": None,
+                                          "frames_with_pose": 0}),
+            "backbone": metrics.get("backbone"), "frames": metrics.get("frames"),
+            "refined_frames": metrics.get("refined_frames"), "pose_sources": metrics.get("pose_sources"),
+            "task_success": (metrics.get("task_success") or {}).get("success"),
+            "wall_time_s": metrics.get("wall_time_s"), "overrides": VARIANTS["visual_only"]}
+
+
 VARIANT_LABELS = {
     "ours": "vitadrake (all losses, converged solve)",
     "visual_only": "backbone alone",
