@@ -117,6 +117,25 @@ def test_values_arrive_unchanged_at_the_estimator_and_in_the_log(live_run):
     assert s["camera"]["frames"] > 30
 
 
+def test_the_log_carries_each_frames_estimate(live_run):
+    """session.mcap records the estimator's output with every frame: at each frame's time, the pose
+    source, constrained directions, touch singular values and pose trajectory.npz holds for it."""
+    log = SessionLog(live_run["out"] / "session.mcap")
+    live = np.load(live_run["out"] / "trajectory.npz")
+    assert log.has_estimate and log.estimates[0].pose_source == "none"   # t = 0: nothing latched yet
+    by_time = dict(zip(log.frame_times_s.tolist(), log.estimates))
+    estimates = [by_time[t] for t in live["time"].tolist()]
+    names = [str(n) for n in live["pose_source_names"]]
+    assert [names.index(e.pose_source) for e in estimates] == live["pose_source"].tolist()
+    assert [e.constrained_directions for e in estimates] == live["constrained_directions"].tolist()
+    assert [e.pose_valid for e in estimates] == live["pose_valid"].tolist()
+    assert np.array_equal([e.touch_singular_values[-1] for e in estimates], live["touch_sigma_min"])
+    for e, X in zip(estimates, live["X_refined"]):
+        if e.pose_valid:
+            assert np.array_equal(e.X_WO.GetAsMatrix4(), X)
+    assert sum(e.pose_valid for e in estimates) > 0.5 * len(estimates)
+
+
 def test_default_configuration_sends_no_motion(live_run):
     for robot, state in live_run["ur"].items():
         counters = state["counters"]

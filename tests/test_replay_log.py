@@ -1,5 +1,5 @@
-"""Session logs: SessionRecorder -> MCAP -> SessionLog round trip, bit for bit; a valid MCAP for other
-readers; truncated files (cut at any byte, or a recording killed with SIGKILL) keep every flushed
+"""Session logs: SessionRecorder -> MCAP -> SessionLog round trip, bit for bit (the estimator's inputs
+and each frame's estimate: pose, pose source, touch singular values); a valid MCAP for other readers; truncated files (cut at any byte, or a recording killed with SIGKILL) keep every flushed
 frame; clear errors for files that are not logs; an existing log is never overwritten."""
 
 import base64
@@ -28,7 +28,10 @@ from pydrake.systems.sensors import (
     ImageRgba8U,
 )
 
+from vitadrake.backbones.contract import nan_pose
+from vitadrake.estimation.types import POSE_SOURCES, FrameResult
 from vitadrake.replay import (
+    FrameEstimate,
     LogPlayer,
     SessionLog,
     SessionLogError,
@@ -61,7 +64,21 @@ def expected_frame(k: int) -> dict:
         "X_WC": RigidTransform(RollPitchYaw(0.1 * k, -0.7, 1 / 3), [k / 7, -1e-17 * k, 1.0 + k]),
         "q": rng.normal(size=len(JOINTS)) / 3,
         "taxels": taxels,
+        # The estimator's output: every pose source in turn, 0..6 constrained directions, a visual pose
+        # that is sometimes missing (NaN).
+        "estimate": FrameEstimate(
+            pose_source=POSE_SOURCES[k % len(POSE_SOURCES)], constrained_directions=k % 7,
+            touch_singular_values=np.sort(rng.uniform(0.0, 0.3, 6))[::-1], pose_valid=k % 5 != 4,
+            refined=k % 5 == 1, X_WO=RigidTransform(RollPitchYaw(0.3, 0.1 * k, -1 / 7), [0.5, k / 3, 1e-300]),
+            X_WO_visual=nan_pose() if k % 3 == 0 else RigidTransform(RollPitchYaw(0.2, 0.1 * k, 0.0), [0.5, k, 0.1])),
     }
+
+
+def frame_result(e: FrameEstimate) -> FrameResult:
+    """The estimator's FrameResult that carries estimate ``e``."""
+    return FrameResult(X_WO_visual=e.X_WO_visual, X_WO_refined=e.X_WO, pose_valid=e.pose_valid, refined=e.refined,
+                       pose_source=e.pose_source, constrained_directions=e.constrained_directions,
+                       touch_singular_values=e.touch_singular_values)
 
 
 class FrameSource(LeafSystem):
@@ -86,6 +103,9 @@ class FrameSource(LeafSystem):
                                      prerequisites_of_calc=time_only)
         self.DeclareVectorOutputPort("taxel_values", TAXELS, lambda c, o: o.SetFromVector(self._at(c)["taxels"]),
                                      prerequisites_of_calc=time_only)
+        self.DeclareAbstractOutputPort("frame_result", lambda: AbstractValue.Make(FrameResult()),
+                                       lambda c, o: o.set_value(frame_result(self._at(c)["estimate"])),
+                                       prerequisites_of_calc=time_only)
 
     @staticmethod
     def _at(context):
@@ -95,14 +115,14 @@ class FrameSource(LeafSystem):
 PORTS = ("color_image", "depth_image", "label_image", "X_WC", "robot_positions", "taxel_values")
 
 
-def record(path, frames: int, label_image: bool = True, **writer_args) -> SessionLogWriter:
+def record(path, frames: int, label_image: bool = True, estimate: bool = True, **writer_args) -> SessionLogWriter:
     """Records ``frames`` frames from a FrameSource through a SessionRecorder in a Simulator."""
     builder = DiagramBuilder()
     source = builder.AddSystem(FrameSource())
     writer = SessionLogWriter(path, **writer_args)
     recorder = builder.AddSystem(SessionRecorder(writer, PERIOD, CAMERA, JOINTS, TAXELS, SCENARIO,
-                                                 label_image=label_image, metadata=METADATA))
-    for name in PORTS:
+                                                 label_image=label_image, metadata=METADATA, estimate=estimate))
+    for name in PORTS + (("frame_result",) if estimate else ()):
         if name != "label_image" or label_image:
             builder.Connect(source.GetOutputPort(name), recorder.GetInputPort(name))
     simulator = Simulator(builder.Build())
@@ -115,7 +135,7 @@ def bits(a) -> bytes:
     return np.ascontiguousarray(a).tobytes()
 
 
-def assert_frame_is(frame, k: int, label_image: bool = True):
+def assert_frame_is(frame, k: int, label_image: bool = True, estimate: bool = True):
     e = expected_frame(k)
     assert frame.index == k
     assert bits(frame.color) == bits(e["color"])
@@ -127,6 +147,18 @@ def assert_frame_is(frame, k: int, label_image: bool = True):
     assert bits(frame.X_WC.GetAsMatrix4()) == bits(e["X_WC"].GetAsMatrix4())
     assert bits(frame.robot_positions) == bits(e["q"])
     assert_taxels_are(frame.taxel_values, e["taxels"])
+    if estimate:
+        assert_estimate_is(frame.estimate, e["estimate"])
+    else:
+        assert frame.estimate is None
+
+
+def assert_estimate_is(got, expected):
+    assert (got.pose_source, got.constrained_directions, got.pose_valid, got.refined) == (
+        expected.pose_source, expected.constrained_directions, expected.pose_valid, expected.refined)
+    assert bits(got.touch_singular_values) == bits(expected.touch_singular_values)
+    assert bits(got.X_WO.GetAsMatrix4()) == bits(expected.X_WO.GetAsMatrix4())
+    np.testing.assert_array_equal(got.X_WO_visual.GetAsMatrix4(), expected.X_WO_visual.GetAsMatrix4())  # NaN too
 
 
 def assert_taxels_are(values, expected):
@@ -157,7 +189,11 @@ def test_round_trip_through_the_recorder_is_bit_identical(recorded):
     assert list(log.frame_times_s) == [k * PERIOD for k in range(12)]
     assert log.scenario_text == SCENARIO
     assert log.metadata == METADATA
-    assert log.joint_names == JOINTS and log.taxel_count == TAXELS and log.has_label_image
+    assert log.joint_names == JOINTS and log.taxel_count == TAXELS and log.has_label_image and log.has_estimate
+    # Every pose source made the trip; the estimates read without the images agree with the frames'.
+    assert [e.pose_source for e in log.estimates] == [POSE_SOURCES[k % len(POSE_SOURCES)] for k in range(12)]
+    for k, estimate in enumerate(log.estimates):
+        assert_estimate_is(estimate, expected_frame(k)["estimate"])
     assert log.period_s == PERIOD and log.end_time_s == 11 * PERIOD
     assert bits(log.X_WC.GetAsMatrix4()) == bits(expected_frame(0)["X_WC"].GetAsMatrix4())
     K = np.array(CAMERA.intrinsic_matrix())
@@ -168,12 +204,13 @@ def test_round_trip_through_the_recorder_is_bit_identical(recorded):
     assert bits(log.frame(3).label_image().data) == bits(expected_frame(3)["label"])
 
 
-def test_without_label_images(tmp_path):
-    record(tmp_path / "nolabel.mcap", 3, label_image=False)
+def test_without_label_images_or_estimates(tmp_path):
+    record(tmp_path / "nolabel.mcap", 3, label_image=False, estimate=False)
     log = SessionLog(tmp_path / "nolabel.mcap")
-    assert not log.has_label_image and len(log) == 3
+    assert not log.has_label_image and not log.has_estimate and len(log) == 3
+    assert log.estimates == [None] * 3
     for k, frame in enumerate(log):
-        assert_frame_is(frame, k, label_image=False)
+        assert_frame_is(frame, k, label_image=False, estimate=False)
 
 
 def test_the_log_is_a_valid_mcap_for_third_party_readers(recorded):
@@ -190,14 +227,23 @@ def test_the_log_is_a_valid_mcap_for_third_party_readers(recorded):
             assert json.loads(schema.data)["title"] == schema.name
         for topic in (lf.TOPIC_COLOR, lf.TOPIC_DEPTH, lf.TOPIC_CALIBRATION, lf.TOPIC_TF):
             assert topics[topic].topic and summary.schemas[topics[topic].schema_id].name.startswith("foxglove.")
-        assert summary.statistics.message_count == 3 + 12 * 7
+        assert summary.statistics.message_count == 3 + 12 * 8
         # A Foxglove RawImage as any JSON reader sees it: base64 little-endian float32 metres.
         depth = [json.loads(m.data) for _, c, m in reader.iter_messages(topics=[lf.TOPIC_DEPTH])]
+        # The estimate as any JSON reader sees it: the pose source by name, one message a frame.
+        estimates = [json.loads(m.data) for _, c, m in reader.iter_messages(topics=[lf.TOPIC_ESTIMATE])]
     assert len(depth) == 12
     m = depth[4]
     assert (m["width"], m["height"], m["encoding"], m["step"]) == (W, H, "32FC1", 4 * W)
     assert base64.b64decode(m["data"]) == bits(expected_frame(4)["depth"].astype("<f4"))
     assert m["timestamp"] == {"sec": 0, "nsec": 200_000_000}
+    assert len(estimates) == 12
+    e = estimates[6]
+    assert (e["frame"], e["pose_source"], e["constrained_directions"], e["refined"]) == (6, "repaired_by_touch", 6, True)
+    assert e["touch_singular_values"] == expected_frame(6)["estimate"].touch_singular_values.tolist()
+    assert estimates[3]["X_WO_visual"] == ["NaN"] * 12 + [0.0, 0.0, 0.0, 1.0]   # no visual pose: NaN
+    schema = json.loads(lf.schema_bytes("vitadrake.Estimate"))
+    assert schema["properties"]["pose_source"]["enum"] == list(POSE_SOURCES)
 
 
 def test_a_log_cut_at_any_byte_keeps_every_flushed_frame(tmp_path):
@@ -282,7 +328,7 @@ def test_a_recording_killed_with_sigkill_keeps_every_flushed_frame(tmp_path):
     assert log.truncated and len(log) >= flushed
     assert log.scenario_text == SCENARIO
     for k, frame in enumerate(log):
-        assert_frame_is(frame, k)
+        assert_frame_is(frame, k, estimate=False)
         assert frame.time_s == k * PERIOD
 
 
@@ -330,8 +376,31 @@ def test_a_bad_frame_is_refused_whole(tmp_path):
             writer.write_frame(0.05, e["color"], e["depth"], e["X_WC"], e["q"], e["taxels"])
         with pytest.raises(ValueError, match="without label images"):
             writer.write_frame(0.1, e["color"], e["depth"], e["X_WC"], e["q"], e["taxels"], label_image=e["label"])
+        with pytest.raises(ValueError, match="without the estimate"):
+            writer.write_frame(0.1, e["color"], e["depth"], e["X_WC"], e["q"], e["taxels"], estimate=e["estimate"])
     log = SessionLog(path)
     assert len(log) == 1 and not log.truncated
+    assert_frame_is(log.frame(0), 0, label_image=False, estimate=False)
+
+
+def test_a_bad_estimate_is_refused_naming_the_field(tmp_path):
+    import dataclasses
+
+    path = tmp_path / "bad_estimate.mcap"
+    with SessionLogWriter(path) as writer:
+        writer.write_header(SCENARIO, CAMERA, JOINTS, TAXELS, estimate=True)
+        e = expected_frame(0)
+        frame = (0.1, e["color"], e["depth"], e["X_WC"], e["q"], e["taxels"])
+        with pytest.raises(ValueError, match="records the estimate: frame 0 has none"):
+            writer.write_frame(*frame)
+        for change, message in (({"pose_source": "guess"}, "estimate.pose_source 'guess' is not one of vision"),
+                                ({"constrained_directions": 7}, "estimate.constrained_directions must be an integer 0..6"),
+                                ({"touch_singular_values": np.zeros(3)}, "estimate.touch_singular_values must hold 6")):
+            with pytest.raises(ValueError, match=message):
+                writer.write_frame(*frame, estimate=dataclasses.replace(e["estimate"], **change))
+        writer.write_frame(*frame, estimate=e["estimate"])
+    log = SessionLog(path)
+    assert len(log) == 1 and log.has_estimate
     assert_frame_is(log.frame(0), 0, label_image=False)
 
 
@@ -421,4 +490,4 @@ def test_replaying_a_log_reproduces_it_and_two_replays_agree(player, tmp_path, r
         assert len(replayed) == 12 and replayed.scenario_text == SCENARIO
         assert list(replayed.frame_times_s) == list(original.frame_times_s)
         for k, frame in enumerate(replayed):
-            assert_frame_is(frame, k)
+            assert_frame_is(frame, k, estimate=False)   # this replay records the inputs only

@@ -6,7 +6,8 @@ Builds one Diagram: the hardware front end (vitadrake.hardware.front_end: UR arm
 Hands over pyserial, the RealSense camera, and the FrameSampler that hands the estimator one consistent
 frame per camera period), the scenario's backbone and the ViTa-Zero estimator behind the station's seam
 (``vitadrake.station.add_estimation``), and a SessionRecorder that writes every estimator input
-(images, joint angles, taxel values, times, calibration, the scenario) to ``OUTPUT/session.mcap``. The
+(images, joint angles, taxel values, times, calibration, the scenario) and each frame's estimate (the
+pose, its source, how well touch determines it) to ``OUTPUT/session.mcap``. The
 Simulator is paced at real time (``set_target_realtime_rate(1.0)``): the camera drives the backbone at
 ``estimator.period_s``, the arm receivers and hand drivers run at their own periods.
 
@@ -117,9 +118,12 @@ def build_hardware_station(scenario, output_dir=None, camera_source=None, meshca
             recorder = builder.AddSystem(SessionRecorder(
                 writer, scenario.estimator.period_s, ports.camera_info, robot_model.position_names(),
                 robot_model.num_taxels(), scenario_yaml(log_scenario or scenario),
-                metadata={"front_end": "hardware", "virtual": bool(hw.virtual), "scenario_file": source or ""}))
+                metadata={"front_end": "hardware", "virtual": bool(hw.virtual), "scenario_file": source or ""},
+                estimate=True))
             for name in ("color_image", "depth_image", "robot_positions", "taxel_values"):
                 builder.Connect(getattr(ports, name), recorder.GetInputPort(name))
+            # Each frame's estimate too (pose, pose source, how well touch determines it).
+            builder.Connect(estimation.estimator.GetOutputPort("frame_result"), recorder.GetInputPort("frame_result"))
             x_wc = builder.AddNamedSystem("recorded_X_WC", ConstantValueSource(AbstractValue.Make(ports.X_WC)))
             builder.Connect(x_wc.get_output_port(), recorder.GetInputPort("X_WC"))
         diagram = builder.Build()

@@ -37,12 +37,25 @@ topic                  schema                      content
                                                    for display only: a quaternion is not bit-exact
 /robot/positions       vitadrake.JointPositions    joint angles (rad or m), plant order, with names
 /hand/taxels           vitadrake.TaxelValues       raw taxel readings (sensor units), hand order
+/vitadrake/estimate    vitadrake.Estimate          the estimator's output at the frame's time (only
+                       (only if recorded)          if recorded; ``vitadrake run`` does): the pose
+                                                   (X_WO, and the backbone's X_WO_visual) as
+                                                   row-major 4x4s, pose_valid, refined, the pose
+                                                   source (vision, repaired_by_touch, held_by_touch,
+                                                   last_good_pose, none), how well touch determines
+                                                   it (constrained directions 0..6 and the six
+                                                   singular values, m, largest first)
 /vitadrake/frame       vitadrake.Frame             the frame's Drake time (s, exact float), host
                                                    wall-clock time (s), X_WC as a row-major 4x4
                                                    (exact), the frame's topics. Written last: a
                                                    frame is complete when its marker and every topic
                                                    it lists were read
 =====================  ==========================  ================================================
+
+The estimate is what the estimator outputs at the frame's instant, so it is the row trajectory.npz
+holds for that time. Drake runs an instant's publish events before its updates, so it is the result
+of the estimator's update at the previous frame instant (at the first frame: no pose yet, ``none``);
+a replay of the log reproduces it (``vitadrake replay`` writes it to its own trajectory.npz).
 
 MCAP times: a per-frame message's log time is the frame's Drake time (ns, from the start of the run),
 its publish time the host's wall-clock time (ns since the Unix epoch) when it was written; the
@@ -56,6 +69,7 @@ marker's ``time_s``.
 """
 
 import base64
+import dataclasses
 import json
 import math
 from collections.abc import Iterable
@@ -69,7 +83,10 @@ from pydrake.systems.sensors import (
     ImageRgba8U,
 )
 
-FORMAT_VERSION = 1
+from vitadrake.estimation.types import POSE_SOURCES
+
+# 2: the optional /vitadrake/estimate topic (a version 1 reader would take its frames for incomplete).
+FORMAT_VERSION = 2
 PROFILE = "vitadrake"            # MCAP header profile (free-form: no well-known profile fits JSON logs)
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
@@ -83,10 +100,12 @@ TOPIC_LABEL = "/camera/label"
 TOPIC_TF = "/tf"
 TOPIC_POSITIONS = "/robot/positions"
 TOPIC_TAXELS = "/hand/taxels"
+TOPIC_ESTIMATE = "/vitadrake/estimate"
 TOPIC_FRAME = "/vitadrake/frame"
 
 STATIC_TOPICS = (TOPIC_SESSION, TOPIC_SCENARIO, TOPIC_CALIBRATION)
-FRAME_TOPICS = (TOPIC_COLOR, TOPIC_DEPTH, TOPIC_LABEL, TOPIC_TF, TOPIC_POSITIONS, TOPIC_TAXELS, TOPIC_FRAME)
+FRAME_TOPICS = (TOPIC_COLOR, TOPIC_DEPTH, TOPIC_LABEL, TOPIC_TF, TOPIC_POSITIONS, TOPIC_TAXELS, TOPIC_ESTIMATE,
+                TOPIC_FRAME)
 IMAGE_TOPICS = (TOPIC_COLOR, TOPIC_DEPTH, TOPIC_LABEL)
 
 WORLD_FRAME_ID = "world"
@@ -139,6 +158,7 @@ SCHEMAS = {
                         "description": "robot_positions entries, in the robot plant's order"},
         "taxel_count": {"type": "integer", "minimum": 0, "description": "taxel_values entries"},
         "label_image": {"type": "boolean", "description": "whether /camera/label is recorded"},
+        "estimate": {"type": "boolean", "description": "whether /vitadrake/estimate is recorded"},
         "period_s": {"type": ["number", "null"], "description": "recording period, seconds"},
         "metadata": {"type": "object", "description": "free-form (host, operator, notes, ...)"}}),
     "vitadrake.Scenario": _object("vitadrake.Scenario", "The scenario the session ran", {
@@ -150,6 +170,20 @@ SCHEMAS = {
     "vitadrake.TaxelValues": _object("vitadrake.TaxelValues", "taxel_values of one frame", {
         "timestamp": _TIME, "frame": {"type": "integer"},
         "values": {**_FLOATS, "description": "raw readings, one per taxel, the hand's own order"}}),
+    "vitadrake.Estimate": _object("vitadrake.Estimate", "The estimator's output at one frame's time", {
+        "timestamp": _TIME, "frame": {"type": "integer"},
+        "pose_source": {"type": "string", "enum": list(POSE_SOURCES),
+                        "description": "where X_WO came from: vision agreed with touch, repaired by touch, held "
+                                       "by touch alone (vision lost), the last good pose, or none yet"},
+        "constrained_directions": {"type": "integer", "minimum": 0, "maximum": 6,
+                                   "description": "pose directions the active taxels determine"},
+        "touch_singular_values": {**_FLOATS, "minItems": 6, "maxItems": 6,
+                                  "description": "of the contact Jacobian, m, largest first"},
+        "pose_valid": {"type": "boolean", "description": "whether X_WO is a pose"},
+        "refined": {"type": "boolean", "description": "whether the refiner ran on this frame"},
+        "X_WO": {**_FLOATS, "minItems": 16, "maxItems": 16, "description": "output pose in W, row-major 4x4"},
+        "X_WO_visual": {**_FLOATS, "minItems": 16, "maxItems": 16,
+                        "description": "the backbone's pose in W, row-major 4x4 (NaN: none)"}}),
     "vitadrake.Frame": _object("vitadrake.Frame", "One frame's timing and camera pose; written last", {
         "timestamp": _TIME, "frame": {"type": "integer"},
         "time_s": {**_FLOAT, "description": "Drake time of the frame, seconds (exact)"},
@@ -163,7 +197,7 @@ TOPIC_SCHEMAS = {
     TOPIC_CALIBRATION: "foxglove.CameraCalibration", TOPIC_COLOR: "foxglove.RawImage",
     TOPIC_DEPTH: "foxglove.RawImage", TOPIC_LABEL: "foxglove.RawImage", TOPIC_TF: "foxglove.FrameTransform",
     TOPIC_POSITIONS: "vitadrake.JointPositions", TOPIC_TAXELS: "vitadrake.TaxelValues",
-    TOPIC_FRAME: "vitadrake.Frame",
+    TOPIC_ESTIMATE: "vitadrake.Estimate", TOPIC_FRAME: "vitadrake.Frame",
 }
 
 
@@ -268,11 +302,12 @@ def drake_image(topic: str, pixels: np.ndarray):
 # Static messages.
 
 def encode_session(joint_names: Iterable[str], taxel_count: int, label_image: bool,
-                   period_s: float | None, metadata: dict | None, vitadrake_version: str) -> bytes:
+                   period_s: float | None, metadata: dict | None, vitadrake_version: str,
+                   estimate: bool = False) -> bytes:
     return dumps({"format_version": FORMAT_VERSION, "vitadrake_version": vitadrake_version,
                   "joint_names": [str(n) for n in joint_names], "taxel_count": int(taxel_count),
-                  "label_image": bool(label_image), "period_s": None if period_s is None else float(period_s),
-                  "metadata": dict(metadata or {})})
+                  "label_image": bool(label_image), "estimate": bool(estimate),
+                  "period_s": None if period_s is None else float(period_s), "metadata": dict(metadata or {})})
 
 
 def encode_scenario(yaml_text: str) -> bytes:
@@ -339,3 +374,63 @@ def decode_frame_marker(data: bytes) -> dict:
     return {"frame": int(m["frame"]), "time_s": decode_float(m["time_s"]),
             "host_time_s": decode_float(m["host_time_s"]),
             "X_WC": RigidTransform(decode_floats(m["X_WC"]).reshape(4, 4)), "topics": tuple(m["topics"])}
+
+
+# ---------------------------------------------------------------------------------------------------
+# The estimate.
+
+@dataclasses.dataclass(frozen=True)
+class FrameEstimate:
+    """What /vitadrake/estimate records of a frame: the estimator's output pose ``X_WO`` (its
+    ``X_WO_refined``) and the backbone's ``X_WO_visual`` (RigidTransforms; NaN where there is none),
+    ``pose_valid``, ``refined``, ``pose_source`` (one of POSE_SOURCES), ``constrained_directions``
+    (0..6) and ``touch_singular_values`` (6,), as ``refinement.touch_determination`` gives them."""
+
+    pose_source: str
+    constrained_directions: int
+    touch_singular_values: np.ndarray
+    pose_valid: bool
+    refined: bool
+    X_WO: RigidTransform
+    X_WO_visual: RigidTransform
+
+    @classmethod
+    def from_result(cls, result) -> "FrameEstimate":
+        """The estimate of an estimator's FrameResult (vitadrake.estimation.types)."""
+        return cls(pose_source=result.pose_source, constrained_directions=int(result.constrained_directions),
+                   touch_singular_values=np.array(result.touch_singular_values, dtype=np.float64),
+                   pose_valid=bool(result.pose_valid), refined=bool(result.refined),
+                   X_WO=RigidTransform(result.X_WO_refined), X_WO_visual=RigidTransform(result.X_WO_visual))
+
+
+def check_estimate(estimate: FrameEstimate, where: str) -> None:
+    """ValueError naming the field when ``estimate`` cannot be recorded as a vitadrake.Estimate."""
+    if not isinstance(estimate, FrameEstimate):
+        raise ValueError(f"{where}: estimate must be a FrameEstimate, got {type(estimate).__name__}")
+    if estimate.pose_source not in POSE_SOURCES:
+        raise ValueError(f"{where}: estimate.pose_source {estimate.pose_source!r} is not one of {', '.join(POSE_SOURCES)}")
+    d = estimate.constrained_directions
+    if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or not 0 <= d <= 6:
+        raise ValueError(f"{where}: estimate.constrained_directions must be an integer 0..6, got {d!r}")
+    if np.shape(estimate.touch_singular_values) != (6,):
+        raise ValueError(f"{where}: estimate.touch_singular_values must hold 6 values, got shape "
+                         f"{np.shape(estimate.touch_singular_values)}")
+
+
+def encode_estimate(frame: int, estimate: FrameEstimate, t_ns: int) -> bytes:
+    return dumps({"timestamp": foxglove_time(t_ns), "frame": int(frame), "pose_source": estimate.pose_source,
+                  "constrained_directions": int(estimate.constrained_directions),
+                  "touch_singular_values": encode_floats(estimate.touch_singular_values),
+                  "pose_valid": bool(estimate.pose_valid), "refined": bool(estimate.refined),
+                  "X_WO": encode_floats(estimate.X_WO.GetAsMatrix4()),
+                  "X_WO_visual": encode_floats(estimate.X_WO_visual.GetAsMatrix4())})
+
+
+def decode_estimate(data: bytes) -> FrameEstimate:
+    m = loads(data)
+    sigma = decode_floats(m["touch_singular_values"])
+    sigma.flags.writeable = False
+    return FrameEstimate(pose_source=str(m["pose_source"]), constrained_directions=int(m["constrained_directions"]),
+                         touch_singular_values=sigma, pose_valid=bool(m["pose_valid"]), refined=bool(m["refined"]),
+                         X_WO=RigidTransform(decode_floats(m["X_WO"]).reshape(4, 4)),
+                         X_WO_visual=RigidTransform(decode_floats(m["X_WO_visual"]).reshape(4, 4)))

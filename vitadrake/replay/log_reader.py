@@ -45,7 +45,9 @@ class TruncatedLogWarning(UserWarning):
 @dataclasses.dataclass(frozen=True)
 class LogFrame:
     """One recorded frame. The arrays are read-only: ``color`` (H, W, 4) uint8, ``depth`` (H, W, 1)
-    float32 metres, ``label`` (H, W, 1) int16 or None, ``robot_positions`` (n,), ``taxel_values`` (m,)."""
+    float32 metres, ``label`` (H, W, 1) int16 or None, ``robot_positions`` (n,), ``taxel_values`` (m,).
+    ``estimate``: the estimator's output at the frame's time (a log_format.FrameEstimate: pose, pose
+    source, constrained directions, touch singular values), None when the log does not record it."""
 
     index: int                 # the frame index the recorder gave it (0, 1, ...)
     time_s: float              # Drake time of the frame
@@ -56,6 +58,7 @@ class LogFrame:
     color: np.ndarray
     depth: np.ndarray
     label: np.ndarray | None = None
+    estimate: lf.FrameEstimate | None = None
 
     def color_image(self):
         return lf.drake_image(lf.TOPIC_COLOR, self.color)
@@ -73,6 +76,7 @@ class _FrameEntry:   # what the scan keeps of a frame: everything but the pixels
     robot_positions: np.ndarray
     taxel_values: np.ndarray
     image_chunks: dict[str, int]   # topic -> index into SessionLog._chunks
+    estimate: lf.FrameEstimate | None = None
 
 
 def _read_chunk(body: bytes, validate_crc: bool = True):
@@ -83,7 +87,8 @@ def _read_chunk(body: bytes, validate_crc: bool = True):
 class SessionLog:
     """A session log opened for reading. ``len(log)`` frames, in time order: ``log.frame(i)``,
     ``iter(log)``; static data: ``scenario_text``, ``camera_info``, ``X_WC`` (of the first frame),
-    ``joint_names``, ``taxel_count``, ``has_label_image``, ``period_s``, ``metadata``; ``truncated``
+    ``joint_names``, ``taxel_count``, ``has_label_image``, ``has_estimate``, ``period_s``, ``metadata``;
+    ``estimates``: every frame's estimate (read without the images); ``truncated``
     tells whether the recording was cut short (a :class:`TruncatedLogWarning` is issued on opening one
     unless ``warn=False``)."""
 
@@ -109,6 +114,7 @@ class SessionLog:
         self.joint_names: tuple[str, ...] = tuple(session["joint_names"])
         self.taxel_count: int = int(session["taxel_count"])
         self.has_label_image: bool = bool(session["label_image"])
+        self.has_estimate: bool = bool(session.get("estimate", False))   # format version 2 on
         self.metadata: dict = dict(session.get("metadata", {}))
         self.scenario_text: str = lf.loads(self._static[lf.TOPIC_SCENARIO])["yaml"] \
             if lf.TOPIC_SCENARIO in self._static else ""
@@ -143,6 +149,12 @@ class SessionLog:
 
     def __iter__(self) -> Iterator[LogFrame]:
         return (self.frame(i) for i in range(len(self)))
+
+    @property
+    def estimates(self) -> list:
+        """Each frame's estimate (log_format.FrameEstimate, time order; None for every frame of a log
+        that does not record it), read without decoding any image."""
+        return [e.estimate for e in self._entries]
 
     @property
     def X_WC(self) -> RigidTransform:
@@ -181,7 +193,7 @@ class SessionLog:
         return LogFrame(index=frame, time_s=e.marker["time_s"], host_time_s=e.marker["host_time_s"],
                         X_WC=e.marker["X_WC"], robot_positions=e.robot_positions, taxel_values=e.taxel_values,
                         color=pixels[lf.TOPIC_COLOR], depth=pixels[lf.TOPIC_DEPTH],
-                        label=pixels.get(lf.TOPIC_LABEL))
+                        label=pixels.get(lf.TOPIC_LABEL), estimate=e.estimate)
 
     # -- file ------------------------------------------------------------------------------------------
     def _records(self, f):
@@ -258,6 +270,8 @@ class SessionLog:
             e.robot_positions = _readonly(lf.decode_joint_positions(m.data))
         elif topic == lf.TOPIC_TAXELS:
             e.taxel_values = _readonly(lf.decode_taxel_values(m.data))
+        elif topic == lf.TOPIC_ESTIMATE:
+            e.estimate = lf.decode_estimate(m.data)
         elif topic == lf.TOPIC_FRAME:
             e.marker = lf.decode_frame_marker(m.data)
 
@@ -285,6 +299,8 @@ def _is_complete(e: _FrameEntry) -> bool:
     if e.marker is None or e.robot_positions is None or e.taxel_values is None:
         return False
     read = set(e.image_chunks) | {lf.TOPIC_TF, lf.TOPIC_POSITIONS, lf.TOPIC_TAXELS}
+    if e.estimate is not None:
+        read.add(lf.TOPIC_ESTIMATE)
     return set(e.marker["topics"]) <= read
 
 

@@ -62,7 +62,7 @@ class SessionLogWriter:
         self._mcap = Writer(self._file, chunk_size=2**62, compression=COMPRESSION[compression])
         self._mcap.start(profile=lf.PROFILE, library=f"vitadrake {vitadrake.__version__}")
         self._channels = {}
-        self._header = None          # (joint_names, taxel_count, label_image, camera size) once written
+        self._header = None          # (joint_names, taxel_count, label_image, camera size, estimate) once written
         self._frames_written = 0
         self._frames_flushed = 0
         self._last_time_s = -float("inf")
@@ -87,33 +87,38 @@ class SessionLogWriter:
     # -- writing ---------------------------------------------------------------------------------------
     def write_header(self, scenario_text: str, camera_info: CameraInfo, joint_names: Iterable[str],
                      taxel_count: int, *, label_image: bool = False, period_s: float | None = None,
-                     metadata: dict | None = None) -> None:
-        """The static messages, once, before the first frame; flushed at once."""
+                     metadata: dict | None = None, estimate: bool = False) -> None:
+        """The static messages, once, before the first frame; flushed at once. ``estimate``: every
+        frame carries the estimator's output (``write_frame``'s ``estimate``) on /vitadrake/estimate."""
         self._check_open()
         if self._header is not None:
             raise RuntimeError(f"session log {self.path}: write_header was already called")
         joint_names = tuple(str(n) for n in joint_names)
         schema_ids = {name: self._mcap.register_schema(name, lf.SCHEMA_ENCODING, lf.schema_bytes(name))
                       for name in sorted(set(lf.TOPIC_SCHEMAS.values()))}
-        topics = lf.STATIC_TOPICS + tuple(t for t in lf.FRAME_TOPICS if label_image or t != lf.TOPIC_LABEL)
+        topics = lf.STATIC_TOPICS + tuple(t for t in lf.FRAME_TOPICS if (label_image or t != lf.TOPIC_LABEL)
+                                          and (estimate or t != lf.TOPIC_ESTIMATE))
         for topic in topics:
             self._channels[topic] = self._mcap.register_channel(topic, lf.MESSAGE_ENCODING,
                                                                 schema_ids[lf.TOPIC_SCHEMAS[topic]])
         self._add(lf.TOPIC_SESSION, 0, 0, lf.encode_session(joint_names, taxel_count, label_image, period_s,
-                                                            metadata, vitadrake.__version__))
+                                                            metadata, vitadrake.__version__, estimate))
         self._add(lf.TOPIC_SCENARIO, 0, 0, lf.encode_scenario(scenario_text))
         self._add(lf.TOPIC_CALIBRATION, 0, 0, lf.encode_camera_calibration(camera_info))
-        self._header = (joint_names, int(taxel_count), bool(label_image), (camera_info.width(), camera_info.height()))
+        self._header = (joint_names, int(taxel_count), bool(label_image), (camera_info.width(), camera_info.height()),
+                        bool(estimate))
         self.flush()
 
     def write_frame(self, time_s: float, color_image, depth_image, X_WC: RigidTransform, robot_positions,
-                    taxel_values, label_image=None, host_time_s: float | None = None) -> int:
-        """Writes one frame (Drake images or arrays; ``label_image`` iff the header said so); returns
-        its index. Flushes when the chunk is full or ``flush_interval_s`` has passed."""
+                    taxel_values, label_image=None, host_time_s: float | None = None,
+                    estimate: lf.FrameEstimate | None = None) -> int:
+        """Writes one frame (Drake images or arrays; ``label_image`` and ``estimate``, a
+        log_format.FrameEstimate, iff the header said so); returns its index. Flushes when the chunk is
+        full or ``flush_interval_s`` has passed."""
         self._check_open()
         if self._header is None:
             raise RuntimeError(f"session log {self.path}: write_header must come before write_frame")
-        joint_names, taxel_count, has_label, size = self._header
+        joint_names, taxel_count, has_label, size, has_estimate = self._header
         frame = self._frames_written
         t_ns = lf.time_ns(time_s)
         if time_s < self._last_time_s:   # e.g. a second Simulator run into the same log
@@ -127,6 +132,12 @@ class SessionLogWriter:
             images[lf.TOPIC_LABEL] = label_image
         elif label_image is not None:
             raise ValueError(f"session log {self.path} was opened without label images (write_header label_image)")
+        if has_estimate and estimate is None:
+            raise ValueError(f"session log {self.path} records the estimate: frame {frame} has none")
+        if not has_estimate and estimate is not None:
+            raise ValueError(f"session log {self.path} was opened without the estimate (write_header estimate)")
+        if estimate is not None:
+            lf.check_estimate(estimate, f"session log {self.path} frame {frame}")
         # Validate the whole frame before writing any of it, so a bad frame never leaves a partial one.
         arrays = {topic: lf.image_array(image, topic) for topic, image in images.items()}
         for topic, a in arrays.items():
@@ -147,6 +158,9 @@ class SessionLogWriter:
         self._add(lf.TOPIC_POSITIONS, t_ns, pub_ns, lf.encode_joint_positions(frame, joint_names, q, t_ns), frame)
         self._add(lf.TOPIC_TAXELS, t_ns, pub_ns, lf.encode_taxel_values(frame, taxels, t_ns), frame)
         topics = tuple(arrays) + (lf.TOPIC_TF, lf.TOPIC_POSITIONS, lf.TOPIC_TAXELS)
+        if estimate is not None:
+            self._add(lf.TOPIC_ESTIMATE, t_ns, pub_ns, lf.encode_estimate(frame, estimate, t_ns), frame)
+            topics += (lf.TOPIC_ESTIMATE,)
         self._add(lf.TOPIC_FRAME, t_ns, pub_ns,
                   lf.encode_frame_marker(frame, time_s, host_time_s, X_WC, topics, t_ns), frame)
         self._frames_written += 1
