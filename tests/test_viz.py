@@ -82,6 +82,34 @@ def test_recording_is_a_static_page_with_the_animation(recorded):
     assert not re.search(r"<script[^>]+src=[\"']https?://", text)   # ... and the page needs no network
 
 
+def test_the_recording_shows_each_frames_pose_source(recorded):
+    """recording.html's animation holds, per frame, which pose-source marker is visible: the one of
+    the frame's pose source, and only it (decoded from the page's embedded Meshcat commands)."""
+    import base64
+
+    import msgpack
+
+    verdicts, html = recorded
+    commands = [msgpack.unpackb(base64.b64decode(data), raw=False) for data in
+                re.findall(r"data:application/octet-binary;base64,([A-Za-z0-9+/=]+)", html.read_text())]
+    animation = next(c for c in commands if c.get("type") == "set_animation")
+    shown = {}   # animation frame -> the sources whose marker is visible
+    for track in animation["animations"]:
+        source = track["path"].rsplit("/", 1)[-1]
+        if "/verdict/" not in track["path"]:
+            continue
+        for clip in track["clip"]["tracks"]:
+            if clip["name"] == ".visible":
+                for key in clip["keys"]:
+                    if key["value"]:
+                        shown.setdefault(int(round(key["time"])), set()).add(source)
+    # The view draws at each frame's instant, where Drake publishes before the estimator's update: the
+    # marker at frame k is the pose source of the result latched at frame k - 1 (as trajectory.npz's row
+    # at that time), drawn with the pose it belongs to; frame 0 has none yet.
+    assert [shown.get(k) for k in range(3)] == [{"none"}] + [{s} for _, s in verdicts[:2]]
+    assert verdicts[1][1] == "repaired_by_touch"
+
+
 def test_recording_renders_in_a_browser(recorded, tmp_path):
     """Headless Chromium renders the recording to a picture that is not blank."""
     _, html = recorded
