@@ -526,6 +526,7 @@ def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
         if not getattr(s.estimator.feasibility, name) > 0:
             raise ValueError(f"scenario field 'estimator.feasibility.{name}': must be positive, got "
                              f"{getattr(s.estimator.feasibility, name)}")
+    s.estimator.validate_tactile_period()
     try:
         s.estimator.refiner.validate()
     except ValueError as error:

@@ -10,6 +10,8 @@ the scenario's backbone and the estimator behind them:
     estimator.reseed_pose --> backbone.reseed_pose (the paper's loop: track from the refined pose)
     ground truth --> synthetic backbone only, the Meshcat view and the episode log; never the estimator
     EpisodeMonitor --> VectorLogSinks: a flat row per frame (poses, feasibility, taxels, status, times)
+    TactileRateMonitor --> VectorLogSink (with estimator.tactile_period_s): a row per tactile step (truth,
+              the tactile-rate pose, the camera frame's pose held, the step's time)
 
 ``build_station(scenario)`` builds the simulated station (vitadrake.sim.front_end). Hardware and
 replay front ends fill the same ports.
@@ -28,6 +30,7 @@ from pydrake.systems.primitives import ConstantValueSource, VectorLogSink
 
 from vitadrake.backbones.contract import BACKBONE_STATES, BackboneStatus, nan_pose
 from vitadrake.estimation.estimator import VitaZeroEstimator
+from vitadrake.estimation.tactile_rate import TICK_SOURCES, TactileTick
 from vitadrake.estimation.types import POSE_SOURCES, FrameResult
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.robot_model import RobotModel, RobotSpec
@@ -126,6 +129,37 @@ class EpisodeMonitor(LeafSystem):
         output.SetFromVector(row)
 
 
+class TactileRateMonitor(LeafSystem):
+    """One flat vector a tactile step for the tactile-rate log (``FIELDS``): the ground truth, the
+    estimator's ``X_WO_refined`` (published at the tactile rate), the last camera frame's output pose
+    (``frame_result``, held between frames: the baseline the tactile rate must beat) and what the
+    step did (``tactile_tick``)."""
+
+    FIELDS = (tuple(f"X_true_{i}" for i in range(12)) + tuple(f"X_tactile_{i}" for i in range(12))
+              + tuple(f"X_camera_{i}" for i in range(12))
+              + ("tactile_valid", "camera_valid", "step_ms", "step_cpu_ms", "source", "from_camera", "active_taxels"))
+
+    def __init__(self):
+        super().__init__()
+        self.DeclareAbstractInputPort("X_WO_refined", AbstractValue.Make(RigidTransform()))
+        self.DeclareAbstractInputPort("frame_result", AbstractValue.Make(FrameResult()))
+        self.DeclareAbstractInputPort("tactile_tick", AbstractValue.Make(TactileTick()))
+        self.DeclareAbstractInputPort("X_WO_true", AbstractValue.Make(RigidTransform()))
+        self.DeclareVectorOutputPort("row", len(self.FIELDS), self._calc)
+
+    def _calc(self, context, output: BasicVector):
+        with section("episode_log"):
+            X_tactile = self.get_input_port(0).Eval(context)
+            result: FrameResult = self.get_input_port(1).Eval(context)
+            tick: TactileTick = self.get_input_port(2).Eval(context)
+            truth = self.get_input_port(3)
+            X_true = truth.Eval(context) if truth.HasValue(context) else nan_pose()
+            output.SetFromVector(np.concatenate([
+                _pose_vector(X_true), _pose_vector(X_tactile), _pose_vector(result.X_WO_refined),
+                [float(result.pose_valid or tick.pose_valid), float(result.pose_valid), tick.time_ms, tick.cpu_ms,
+                 float(TICK_SOURCES.index(tick.source)), float(tick.from_camera), float(tick.active_taxels)]]))
+
+
 @dataclasses.dataclass
 class Estimation:
     """The estimation half ``add_estimation`` built."""
@@ -136,6 +170,7 @@ class Estimation:
     monitor: EpisodeMonitor
     monitor_log: VectorLogSink
     penetration_log: Optional[VectorLogSink]
+    tactile_log: Optional[VectorLogSink] = None   # TactileRateMonitor rows, with estimator.tactile_period_s
 
 
 def robot_model_of(scenario: Scenario) -> RobotModel:
@@ -227,6 +262,17 @@ def add_estimation(builder, scenario: Scenario, ports: FrontEndPorts, object_mod
     if penetration_period_s:
         penetration_log = builder.AddNamedSystem("penetration_log", VectorLogSink(1, penetration_period_s))
         builder.Connect(monitor.GetOutputPort("max_penetration_m"), penetration_log.get_input_port())
+    tactile_log = None
+    if scenario.estimator.tactile_period_s is not None:
+        # Sampled at the tactile steps, after the step's update: the pose published at that instant.
+        tactile_monitor = builder.AddNamedSystem("tactile_rate_monitor", TactileRateMonitor())
+        for name in ("X_WO_refined", "frame_result", "tactile_tick"):
+            builder.Connect(estimator.GetOutputPort(name), tactile_monitor.GetInputPort(name))
+        if ports.X_WO_true is not None:
+            builder.Connect(ports.X_WO_true, tactile_monitor.GetInputPort("X_WO_true"))
+        tactile_log = builder.AddNamedSystem("tactile_rate_log", VectorLogSink(len(TactileRateMonitor.FIELDS),
+                                                                               scenario.estimator.tactile_period_s))
+        builder.Connect(tactile_monitor.get_output_port(0), tactile_log.get_input_port())
     if meshcat is not None:
         from vitadrake.viz.estimate_view import EstimateView
 
@@ -234,7 +280,7 @@ def add_estimation(builder, scenario: Scenario, ports: FrontEndPorts, object_mod
         builder.Connect(estimator.GetOutputPort("frame_result"), view.GetInputPort("frame_result"))
         if ports.X_WO_true is not None:
             builder.Connect(ports.X_WO_true, view.GetInputPort("X_WO_true"))
-    return Estimation(backbone, scenario.backbone.name, estimator, monitor, monitor_log, penetration_log)
+    return Estimation(backbone, scenario.backbone.name, estimator, monitor, monitor_log, penetration_log, tactile_log)
 
 
 @dataclasses.dataclass

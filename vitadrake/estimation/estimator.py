@@ -15,10 +15,19 @@ pose), ``active_taxels_W`` (N x 3), ``frame_result`` (everything, including the 
 stage timings), ``timings_ms``, and ``reseed_pose`` (Reseed: the refined pose for the backbone to track
 from on the next frame; valid only after a refinement). The feedback from FrameMemory goes through
 state, so there is no algebraic loop.
+
+With ``tactile_period_s`` set (None by default: off), a TactileRateStep (tactile_rate.py) runs every
+tactile period between camera frames: it reads the tactile sensor and the robot point cloud at that
+instant, carries the last pose by the held object's motion with the hand, checks it and repairs it by
+touch, and takes the camera frame's pose when FrameMemory latches one. ``X_WO_refined`` is then its
+output, published at the tactile rate; the other outputs stay the camera frame's, and
+``tactile_tick`` (TactileTick) says what the last tactile step did.
 """
 
 import dataclasses
+from typing import Optional
 
+import numpy as np
 from pydrake.systems.framework import Diagram, DiagramBuilder
 
 from vitadrake.estimation.feasibility import FeasibilityParams
@@ -28,6 +37,7 @@ from vitadrake.estimation.pose_selector import PoseSelector
 from vitadrake.estimation.refinement import RefinerParams
 from vitadrake.estimation.robot_cloud import RobotPointCloud
 from vitadrake.estimation.tactile_refiner import TactileRefiner
+from vitadrake.estimation.tactile_rate import TactileRateStep
 from vitadrake.estimation.tactile_sensor import TactileSensor
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.robot_model import RobotModel
@@ -38,6 +48,20 @@ class EstimatorParams:
     period_s: float = 1.0 / 30.0        # the camera frame period
     feasibility: FeasibilityParams = dataclasses.field(default_factory=FeasibilityParams)
     refiner: RefinerParams = dataclasses.field(default_factory=RefinerParams)
+    # The tactile-rate pose between camera frames (tactile_rate.py), s: None (off) or a period shorter
+    # than ``period_s``, e.g. 0.005-0.01.
+    tactile_period_s: Optional[float] = None
+
+    def validate_tactile_period(self) -> None:
+        """ValueError naming ``estimator.tactile_period_s`` unless it is None or a positive period
+        shorter than the camera's (``period_s``)."""
+        t = self.tactile_period_s
+        if t is None:
+            return
+        if not (isinstance(t, (int, float)) and np.isfinite(t) and 0 < t < self.period_s):
+            raise ValueError(f"scenario field 'estimator.tactile_period_s': expected a period in seconds, positive "
+                             f"and shorter than a camera frame (estimator.period_s = {self.period_s:.6g} s), e.g. "
+                             f"0.005, or omit it to keep the pose at the camera rate; got {t!r}")
 
 
 OUTPUTS = ("X_WO_refined", "X_WO_visual", "feasibility", "active_taxels_W", "frame_result", "timings_ms",
@@ -49,6 +73,7 @@ class VitaZeroEstimator(Diagram):
                  params: EstimatorParams = EstimatorParams()):
         super().__init__()
         params.refiner.validate()
+        params.validate_tactile_period()
         builder = DiagramBuilder()
         tactile = builder.AddNamedSystem("tactile_sensor", TactileSensor(robot_model))
         cloud = builder.AddNamedSystem("robot_point_cloud", RobotPointCloud(robot_model))
@@ -58,7 +83,7 @@ class VitaZeroEstimator(Diagram):
         selector = builder.AddNamedSystem("pose_selector", PoseSelector(object_model, params.refiner))
         memory = builder.AddNamedSystem("frame_memory", FrameMemorySystem(object_model, params.period_s))
 
-        builder.ExportInput(tactile.GetInputPort("taxel_values"), "taxel_values")
+        values = builder.ExportInput(tactile.GetInputPort("taxel_values"), "taxel_values")
         q = builder.ExportInput(tactile.GetInputPort("robot_positions"), "robot_positions")
         builder.ConnectInput(q, cloud.GetInputPort("robot_positions"))
         X_visual = builder.ExportInput(checker.GetInputPort("X_WO"), "X_WO_visual")
@@ -76,8 +101,22 @@ class VitaZeroEstimator(Diagram):
         builder.Connect(selector.GetOutputPort("frame_result"), memory.GetInputPort("frame_result"))
         for system in (checker, refiner, selector):
             builder.Connect(memory.GetOutputPort("memory"), system.GetInputPort("memory"))
+        tactile_rate = None
+        if params.tactile_period_s is not None:
+            tactile_rate = builder.AddNamedSystem("tactile_rate", TactileRateStep(
+                object_model, params.tactile_period_s, robot_model.num_taxels(), robot_model.num_positions(),
+                params.refiner, params.feasibility))
+            builder.ConnectInput(values, tactile_rate.GetInputPort("taxel_values"))
+            builder.ConnectInput(q, tactile_rate.GetInputPort("robot_positions"))
+            builder.Connect(tactile.GetOutputPort("active_taxels"), tactile_rate.GetInputPort("active_taxels"))
+            builder.Connect(cloud.GetOutputPort("robot_points_W"), tactile_rate.GetInputPort("robot_points_W"))
+            builder.Connect(memory.GetOutputPort("memory"), tactile_rate.GetInputPort("memory"))
+            builder.Connect(memory.GetOutputPort("frame_result"), tactile_rate.GetInputPort("frame_result"))
         for name in OUTPUTS:
-            builder.ExportOutput(memory.GetOutputPort(name), name)
+            source = tactile_rate if tactile_rate is not None and name == "X_WO_refined" else memory
+            builder.ExportOutput(source.GetOutputPort(name), name)
+        if tactile_rate is not None:
+            builder.ExportOutput(tactile_rate.GetOutputPort("tactile_tick"), "tactile_tick")
         builder.BuildInto(self)
         self.set_name("vitazero_estimator")
         self.object_model = object_model

@@ -28,7 +28,9 @@ file): ``metrics.json``, ``trajectory.npz`` (per frame: ``time``, ``X_true``, ``
 (an index into ``pose_source_names``, vitadrake.estimation.types.POSE_SOURCES), ``constrained_directions``
 (0..6) and ``touch_sigma_min``), ``recording.html`` (Meshcat's ``StaticHtml``, opening framed on the
 workspace). metrics.json also counts the frames per pose source (``pose_sources``) and sums up how
-well touch determined the pose (``touch``).
+well touch determined the pose (``touch``). With ``estimator.tactile_period_s`` set it also has
+``tactile_rate`` (:func:`tactile_rate_metrics`): PE at every tactile step of the tactile-rate pose
+against holding the last camera frame's pose, the carry's speed, and the step's wall and CPU time.
 """
 
 from __future__ import annotations
@@ -46,10 +48,12 @@ from pydrake.systems.analysis import Simulator
 from vitadrake.estimation.types import POSE_SOURCES
 from vitadrake.eval.metrics import add_error, adds_error, auc, position_error
 from vitadrake.profiling import Profile
-from vitadrake.station import EpisodeMonitor, STAGES, build_station, pose_from_vector
+from vitadrake.estimation.tactile_rate import TICK_SOURCES
+from vitadrake.station import EpisodeMonitor, STAGES, TactileRateMonitor, build_station, pose_from_vector
 from vitadrake.viz.recording import finish_recording, frame_workspace, start_recording, workspace_points
 
 FIELD = {name: i for i, name in enumerate(EpisodeMonitor.FIELDS)}
+TACTILE_FIELD = {name: i for i, name in enumerate(TactileRateMonitor.FIELDS)}
 # The issue's bar for physical contacts: robot-object penetration under 2 mm at every (sampled) step.
 MAX_PENETRATION_M = 0.002
 HELD_MAX_DISTANCE_M = 0.005     # the object counts as held when it touches (or is within this of) the hand
@@ -241,6 +245,9 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
         "real_time_factor": float(context.get_time()) / wall if wall > 0 else None,
         "random_seed": int(scenario.random_seed),
     }
+    if station.estimation.tactile_log is not None:
+        metrics["tactile_rate"] = tactile_rate_metrics(station.estimation.tactile_log.FindLog(context),
+                                                       scenario.estimator.tactile_period_s, station.plan.phases)
     html = None
     if meshcat is not None and record:
         html = finish_recording(meshcat)
@@ -302,6 +309,57 @@ def station_workspace(station) -> np.ndarray:
     t_from = next((start for name, start, _ in plan.phases if name != "approach"), 0.0)
     return workspace_points(station.scene.objects[0].X_WO_initial, station.object_model.center_O,
                             plan.waypoints if plan.name != "static" else (), station.scene.robots[0].name, t_from)
+
+
+def _tactile_pe(rows: np.ndarray, prefix: str) -> np.ndarray:
+    """Position error of each tactile-rate log row's ``prefix`` pose (X_tactile, X_camera), m."""
+    start, truth = TACTILE_FIELD[f"{prefix}_0"] + 9, TACTILE_FIELD["X_true_0"] + 9
+    return np.linalg.norm(rows[:, start:start + 3] - rows[:, truth:truth + 3], axis=1)
+
+
+def tactile_rate_metrics(log, period_s: float, phases=()) -> dict:
+    """metrics.json's ``tactile_rate`` (with ``estimator.tactile_period_s``): PE at every tactile step
+    of the pose the estimator publishes (``pe_mean_m``) and of the last camera frame's pose held until
+    the next (``hold_last_pe_mean_m``, the baseline), over the steps where both have a pose and the
+    ground truth is known; the same over the ``carry`` phase (a pick's), with the object's speed there
+    (from the ground truth at the steps: mean and max, m/s); the step's wall and CPU time (median, p90,
+    ms; ``half_period``: the budget a step must stay within at p90) and
+    how the steps got their pose (``sources``: TICK_SOURCES, and ``from_camera``: steps that took a
+    newly latched camera frame)."""
+    rows, times = log.data().T, log.sample_times()
+    keep = times > 0.5 * period_s                                  # t = 0: nothing latched yet
+    rows, times = rows[keep], times[keep]
+    truth = rows[:, TACTILE_FIELD["X_true_0"]:TACTILE_FIELD["X_true_0"] + 12] if len(rows) else np.zeros((0, 12))
+    usable = (np.all(np.isfinite(truth), axis=1) & (rows[:, TACTILE_FIELD["tactile_valid"]] > 0.5)
+              & (rows[:, TACTILE_FIELD["camera_valid"]] > 0.5)) if len(rows) else np.zeros(0, dtype=bool)
+    pe, hold = _tactile_pe(rows, "X_tactile"), _tactile_pe(rows, "X_camera")
+    p_true = truth[:, 9:12]
+    speed = np.r_[np.linalg.norm(np.diff(p_true, axis=0), axis=1) / np.diff(times), np.nan] if len(rows) > 1 \
+        else np.full(len(rows), np.nan)
+
+    def mean(values, where):
+        return float(np.mean(values[where])) if np.any(where) else None
+
+    out = {"period_s": float(period_s), "ticks": int(np.sum(usable)),
+           "pe_mean_m": mean(pe, usable), "hold_last_pe_mean_m": mean(hold, usable)}
+    carry = next(((t0, t1) for name, t0, t1 in phases if name == "carry"), None)
+    if carry is not None:
+        during = usable & (times >= carry[0]) & (times <= carry[1])
+        out["carry"] = {"t_s": [float(carry[0]), float(carry[1])], "ticks": int(np.sum(during)),
+                        "pe_mean_m": mean(pe, during), "hold_last_pe_mean_m": mean(hold, during),
+                        "speed_mean_m_per_s": mean(speed, during & np.isfinite(speed)),
+                        "speed_max_m_per_s": float(np.nanmax(speed[during])) if np.any(during & np.isfinite(speed))
+                        else None}
+    wall = rows[:, TACTILE_FIELD["step_ms"]] if len(rows) else np.zeros(0)
+    cpu = rows[:, TACTILE_FIELD["step_cpu_ms"]] if len(rows) else np.zeros(0)
+    out["step_ms"] = ({"median": float(np.median(wall)), "p90": float(np.percentile(wall, 90)),
+                       "cpu_median": float(np.median(cpu)), "cpu_p90": float(np.percentile(cpu, 90)),
+                       "ticks": int(len(wall)), "half_period": 500.0 * period_s}
+                      if len(wall) else None)
+    codes = rows[:, TACTILE_FIELD["source"]].astype(int) if len(rows) else np.zeros(0, dtype=int)
+    out["sources"] = {name: int(np.sum(codes == i)) for i, name in enumerate(TICK_SOURCES)}
+    out["from_camera"] = int(np.sum(rows[:, TACTILE_FIELD["from_camera"]] > 0.5)) if len(rows) else 0
+    return out
 
 
 def frame_rows(estimation, context, period_s: float) -> tuple:

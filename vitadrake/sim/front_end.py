@@ -232,14 +232,17 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model) -> SimFrontEnd:
     builder.Connect(plant.get_state_output_port(), robot_q.get_input_port())
 
     taxel_noise = scenario.noise.taxels
+    # The taxels are read whenever the estimator asks (stateless, from the plant's state); their noise is
+    # drawn afresh each reading period: the camera frame's, or the tactile step's when that is on.
+    taxel_period = scenario.estimator.tactile_period_s or period
     if taxel_noise.model == "force":
         taxels = builder.AddNamedSystem("simulated_taxels", ContactForceTaxels(
             robot_model, _taxel_bodies_in(plant, robot_model), [int(b.index()) for b in scene.object_bodies],
             plant.get_contact_results_output_port().Allocate().get_value(),
-            sensor_params(ContactForceTaxelParams, taxel_noise, seed=int(scenario.random_seed), period_s=period)))
+            sensor_params(ContactForceTaxelParams, taxel_noise, seed=int(scenario.random_seed), period_s=taxel_period)))
         builder.Connect(plant.get_contact_results_output_port(), taxels.GetInputPort("contact_results"))
     else:
-        taxel_params = sensor_params(SimulatedTaxelParams, taxel_noise, seed=int(scenario.random_seed), period_s=period)
+        taxel_params = sensor_params(SimulatedTaxelParams, taxel_noise, seed=int(scenario.random_seed), period_s=taxel_period)
         taxels = builder.AddNamedSystem("simulated_taxels", SimulatedTaxels(robot_model, object_models, taxel_params))
         builder.Connect(truth.GetOutputPort("object_poses"), taxels.GetInputPort("object_poses"))
     builder.Connect(robot_q.get_output_port(), taxels.GetInputPort("robot_positions"))

@@ -1,0 +1,152 @@
+"""TactileRateStep: the object pose at the tactile rate, between camera frames.
+
+With ``EstimatorParams.tactile_period_s`` set, the estimator runs this step every tactile period:
+the tactile sensor and the robot point cloud are evaluated at that instant, the last pose is carried
+by the held object's motion with the hand (``carried_pose``: the active taxels' rigid motion since the
+pose was made, the motion initialization of the touch hold), checked against touch and the robot's
+geometry (contact, penetration, kinematic, as a visual pose is) and, when infeasible, repaired by touch
+alone (``hold_by_touch``, the refiner the estimator uses when the backbone is lost). When a camera
+frame has been latched by FrameMemory since the last step, its pose enters instead: the step starts
+from the camera frame's output pose and that frame's taxels (a vision pose is the backbone's of the
+frame before, so it is carried from that frame's taxels, see ``carried_pose``).
+
+State (abstract, in the Context): a :class:`TactileTick`, the last step's pose, the FrameMemory that
+carries it (its taxels and contact patch, for the next step's carry and kinematic check) and the
+camera frame it has consumed. Output ``X_WO_refined`` is the newer of the camera frame's output pose
+(latched since the last step) and the last step's pose, so the pose a consumer reads is never older
+than the camera's; ``tactile_tick`` is the last step's :class:`TactileTick` (pose, where it came from,
+its wall time). Outputs depend on state and on FrameMemory's state-only outputs: no algebraic loop.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import time
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+
+from vitadrake.estimation.feasibility import FeasibilityParams
+from vitadrake.estimation.frame_memory import remember
+from vitadrake.estimation.refinement import RefinerParams
+from vitadrake.estimation.tactile_refiner import hold_by_touch
+from vitadrake.estimation.types import ActiveTaxels, FrameMemory, FrameResult, RobotCloud
+from vitadrake.geometry.object_model import ObjectModel
+from vitadrake.profiling import section
+
+# Where a step's pose came from (TactileTick.source):
+#   carried  the last pose carried by the taxels' motion, feasible as it is
+#   refined  the carried pose was infeasible and touch repaired it
+#   held     no taxel usable (nothing touches, bad input): the last pose, unchanged
+#   none     no pose yet (no camera frame has given one)
+TICK_SOURCES = ("carried", "refined", "held", "none")
+
+
+@dataclasses.dataclass
+class TactileTick:
+    """One tactile-rate step: its pose and what it remembers for the next step."""
+
+    X_WO: RigidTransform = dataclasses.field(default_factory=RigidTransform)
+    pose_valid: bool = False
+    source: str = "none"                     # one of TICK_SOURCES
+    from_camera: bool = False                # the step started from a newly latched camera frame
+    camera_frame: int = 0                    # FrameMemory.frame of the last camera frame consumed
+    memory: FrameMemory = dataclasses.field(default_factory=FrameMemory)   # carries X_WO to the next step
+    active_taxels: int = 0
+    # The step's cost (tactile sensor, robot cloud, carry, check, repair; not the reading of the raw
+    # inputs, which is the front end's): wall time, and this thread's CPU time (what other processes
+    # on a loaded machine do not inflate).
+    time_ms: float = 0.0
+    cpu_ms: float = 0.0
+    t: float = 0.0                           # the step's time in the simulation
+
+
+def tactile_step(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, camera: FrameMemory,
+                 last: TactileTick, params: RefinerParams, feasibility_params: FeasibilityParams) -> TactileTick:
+    """The next :class:`TactileTick` from the last one, the active taxels and robot cloud now, and
+    ``camera`` (FrameMemory's memory: the last camera frame's pose, taxels and contact patch). A camera
+    frame newer than ``last`` is where the step starts; otherwise the last step's pose is."""
+    from_camera = camera.frame != last.camera_frame
+    base = camera if from_camera else last.memory
+    tick = TactileTick(camera_frame=camera.frame, from_camera=from_camera, active_taxels=len(taxels))
+    if not base.has_pose:
+        tick.memory = copy.copy(base)
+        return tick
+    refinement = hold_by_touch(model, taxels, cloud, base, params, feasibility_params)
+    if refinement.result is None:
+        # Nothing to carry it by: the pose stays; the memory keeps the last taxels and contact patch.
+        tick.X_WO, tick.pose_valid, tick.source = RigidTransform(base.X_WO), True, "held"
+        tick.memory = copy.copy(base)   # a copy: ``base`` may be FrameMemory's latched state
+        return tick
+    carried = refinement.result.chosen_start == "held: carried"
+    tick.X_WO, tick.pose_valid = RigidTransform(refinement.result.X_WO), True
+    tick.source = "carried" if carried else "refined"
+    result = FrameResult(X_WO_refined=tick.X_WO, pose_valid=True, refined=not carried,
+                         feasibility=refinement.feasibility, active_taxels=taxels, pose_source="held_by_touch")
+    tick.memory = remember(model, result, base)
+    return tick
+
+
+class TactileRateStep(LeafSystem):
+    """Inputs ``active_taxels`` (TactileSensor), ``robot_points_W`` (RobotPointCloud), ``memory`` and
+    ``frame_result`` (FrameMemory's, latched at the camera rate), and the raw ``taxel_values`` and
+    ``robot_positions`` the sensor and cloud read (evaluated first, so that the step's time excludes
+    the front end's work of producing them); a periodic unrestricted update every
+    ``tactile_period_s`` (:func:`tactile_step`); outputs ``X_WO_refined`` (RigidTransform, see the
+    module docstring) and ``tactile_tick`` (:class:`TactileTick`)."""
+
+    def __init__(self, model: ObjectModel, tactile_period_s: float, num_taxels: int, num_positions: int,
+                 params: RefinerParams = RefinerParams(), feasibility_params: FeasibilityParams = FeasibilityParams()):
+        super().__init__()
+        if not (np.isfinite(tactile_period_s) and tactile_period_s > 0):
+            raise ValueError(f"estimator.tactile_period_s must be a positive number of seconds, got "
+                             f"{tactile_period_s}")
+        self._model = model
+        self._params = params
+        self._feasibility_params = feasibility_params
+        self._taxels = self.DeclareAbstractInputPort("active_taxels", AbstractValue.Make(ActiveTaxels()))
+        self._cloud = self.DeclareAbstractInputPort("robot_points_W", AbstractValue.Make(RobotCloud()))
+        self._memory = self.DeclareAbstractInputPort("memory", AbstractValue.Make(FrameMemory()))
+        self._frame = self.DeclareAbstractInputPort("frame_result", AbstractValue.Make(FrameResult()))
+        self._raw = (self.DeclareVectorInputPort("taxel_values", num_taxels),
+                     self.DeclareVectorInputPort("robot_positions", num_positions))
+        self._tick_index = self.DeclareAbstractState(AbstractValue.Make(TactileTick()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(tactile_period_s, 0.0, self._update)
+        # The camera side's ports are FrameMemory's state-only outputs; the taxels are never read here.
+        needs = {self.all_state_ticket(), self._memory.ticket(), self._frame.ticket()}
+        self.DeclareAbstractOutputPort("X_WO_refined", lambda: AbstractValue.Make(RigidTransform()),
+                                       self._calc_pose, prerequisites_of_calc=needs)
+        self.DeclareAbstractOutputPort("tactile_tick", lambda: AbstractValue.Make(TactileTick()),
+                                       lambda c, o: o.set_value(self._tick(c)),
+                                       prerequisites_of_calc={self.all_state_ticket()})
+
+    def _tick(self, context) -> TactileTick:
+        return context.get_abstract_state(self._tick_index).get_value()
+
+    def _calc_pose(self, context, output):
+        tick = self._tick(context)
+        camera: FrameMemory = self._memory.Eval(context)
+        if camera.frame != tick.camera_frame or not tick.pose_valid:
+            # A camera frame latched since the last step (or no step pose yet): the camera's pose is newer.
+            output.set_value(RigidTransform(self._frame.Eval(context).X_WO_refined))
+        else:
+            output.set_value(RigidTransform(tick.X_WO))
+
+    def _update(self, context, state):
+        with section("estimator"):
+            for port in self._raw:
+                port.Eval(context)   # the front end's readings now (simulated taxels: contact forces)
+            start, start_cpu = time.perf_counter(), time.thread_time()
+            tick = tactile_step(self._model, self._taxels.Eval(context), self._cloud.Eval(context),
+                                self._memory.Eval(context), self._tick(context), self._params,
+                                self._feasibility_params)
+            tick.time_ms = (time.perf_counter() - start) * 1e3
+            tick.cpu_ms = (time.thread_time() - start_cpu) * 1e3
+            tick.t = float(context.get_time())
+        state.get_mutable_abstract_state(self._tick_index).set_value(tick)
+
+
+__all__ = ["TICK_SOURCES", "TactileRateStep", "TactileTick", "tactile_step"]
