@@ -21,14 +21,20 @@ def test_bench_writes_its_report(tmp_path, capsys):
     assert report["cases"]["object_triangles"] >= 2000 and report["cases"]["robot_points"] >= 1000
     assert all(3 <= n <= 12 for n in report["cases"]["active_taxels"])
     assert report["machine"]["cores"] >= 1 and report["machine"]["cpu"]
-    # The whole estimator per camera frame, its stages' shares adding up to 1, and the tactile-rate hook.
+    # The whole estimator per camera frame, its stages' shares adding up to 1, and the tactile-rate step.
     frame = report["estimator_frame"]
     assert frame["frames"] == 3 and frame["total"]["n"] == 3 and frame["total"]["median_ms"] > 0
+    assert set(frame["frame_share"]) == {"tactile", "feasibility", "refinement", "other"}
+    assert abs(sum(frame["frame_share"].values()) - 1.0) < 1e-9
     shares = frame["share"]
     assert set(shares) == {"tactile", "feasibility", "refinement", "other", "tactile_rate_step"}
-    assert shares["tactile_rate_step"] is None and frame["tactile_rate_step"] is None
-    assert all(v >= 0 for k, v in shares.items() if v is not None)
-    assert abs(sum(v for v in shares.values() if v is not None) - 1.0) < 1e-9
+    assert all(v >= 0 for v in shares.values()) and abs(sum(shares.values()) - 1.0) < 1e-9
+    # Every 5 ms between 30 Hz frames: 6 steps a case before the next frame, each timed.
+    step = frame["tactile_rate_step"]
+    assert step["period_s"] == 0.005 and step["n"] == 3 * 6 and abs(step["steps_per_frame"] - 20 / 3) < 1e-9
+    assert 0 < step["median_ms"] <= step["p90_ms"] and 0 < step["cpu_median_ms"] <= step["cpu_p90_ms"]
+    assert 0 <= step["refined"] <= step["n"] and isinstance(step["p90_within_half_period"], bool)
+    assert 0 < shares["tactile_rate_step"] < 1
     printed = capsys.readouterr().out
     assert "refinement" in printed and "robustness" in printed and "machine" in printed
     assert "estimator_frame" in printed and "tactile_rate_step" in printed
@@ -43,7 +49,8 @@ def test_bench_json_prints_the_report(capsys, monkeypatch):
     monkeypatch.setattr(bench, "robustness", lambda *a, **k: {"success_rate": 1.0, "starts": 2})
     assert main(["bench", "--cases", "2", "--starts", "2", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert abs(sum(v for v in report["estimator_frame"]["share"].values() if v is not None) - 1.0) < 1e-9
+    assert abs(sum(report["estimator_frame"]["share"].values()) - 1.0) < 1e-9
+    assert report["estimator_frame"]["tactile_rate_step"]["n"] == 2 * 6
     assert report["stages"]["refinement"]["n"] == 2
 
 

@@ -14,9 +14,13 @@ pose, which the checker rejects and the refiner repairs with the previous frame 
 tracked frame in an episode. Timed from outside (one Simulator step over the frame's update, the
 Drake framework included), with the stage times the frame reports (``tactile``, ``feasibility``,
 ``refinement``) and ``other`` (robot point cloud, pose selection, frame memory, framework) = total
-minus those. ``share``: each stage's sum over the frames divided by the totals' sum (they add up to
-1). ``tactile_rate_step`` is the hook for the tactile-rate pose between camera frames (issue 14,
-item 3): None until that step exists; :func:`time_tactile_rate_step` is where it is to be timed.
+minus those. ``frame_share``: each stage's sum over the frames divided by the totals' sum (they add up
+to 1). ``tactile_rate_step``: the tactile-rate pose's step between camera frames
+(vitadrake.estimation.tactile_rate, :func:`time_tactile_rate_step`), every 5 ms on each case with the
+hand carrying the object at 0.6 m/s: wall time median and p90 (and this thread's CPU time, which a
+loaded machine does not inflate), how many steps needed a repair, and whether p90 is within half the
+period. ``share``: the estimator's time per camera frame with the tactile rate on, the frame's stages
+and the steps between frames (``steps_per_frame`` times the mean step), adding up to 1.
 
 The backbone stage times one ``DepthTracker`` tracking step on rendered 320x240 depth (with the
 simulated camera's noise) of the mug moving 1 mm and 0.5 degrees a frame, 60 cm from the camera, and
@@ -173,13 +177,65 @@ FRAME_STAGES = ("tactile", "feasibility", "refinement")
 TACTILE_RATE_STAGE = "tactile_rate_step"
 
 
-def time_tactile_rate_step(model, cases) -> list[float] | None:
-    """Per-step times (ms) of the estimator's tactile-rate step between camera frames (issue 14, item 3).
+TACTILE_RATE_PERIOD_S = 0.005            # the step timed: every 5 ms (sim_fast_carry's)
+TACTILE_RATE_SPEED_M_PER_S = 0.6          # the hand's motion between steps: a fast carry
+TACTILE_RATE_TURN_RAD_PER_S = 0.5
 
-    Hook: that step does not exist yet, so this returns None and the report says so (a row
-    ``tactile_rate_step`` with no figures, and ``share.tactile_rate_step`` None). Whoever builds it
-    times it here on ``cases`` (``(GraspCase, X_WO_perturbed)`` pairs) and returns the milliseconds."""
-    return None
+
+def time_tactile_rate_step(model, cases, period_s: float = 1.0 / 30.0,
+                           tactile_period_s: float = TACTILE_RATE_PERIOD_S) -> dict:
+    """The estimator's tactile-rate step (vitadrake.estimation.tactile_rate) on ``cases``
+    (``(GraspCase, X_WO_perturbed)`` pairs): per case, the camera frame's pose at the true pose, then
+    the steps until the next camera frame, the hand carrying the object at 0.6 m/s and 0.5 rad/s. Each
+    step timed: the tactile sensor (thresholds and forward kinematics of the taxels) and the robot
+    cloud at the step's joint angles, the carry, the check and, when the check fails, the repair.
+    Returns ``{"wall_ms": [...], "cpu_ms": [...], "refined": count}`` (cpu: this thread's CPU time)."""
+    import tempfile
+
+    from pydrake.math import RigidTransform, RollPitchYaw
+
+    from vitadrake.estimation.feasibility import FeasibilityParams
+    from vitadrake.estimation.frame_memory import remember
+    from vitadrake.estimation.refinement import RefinerParams
+    from vitadrake.estimation.tactile_rate import TactileTick, tactile_step
+    from vitadrake.estimation.tactile_sensor import active_taxels
+    from vitadrake.estimation.types import ActiveTaxels, FrameMemory, FrameResult, RobotCloud
+    from vitadrake.eval.cases import write_case_robot
+    from vitadrake.geometry.pose import transform_points
+    from vitadrake.geometry.robot_model import RobotModel, RobotSpec
+
+    steps = max(1, int(np.floor(period_s / tactile_period_s + 1e-9)))   # the steps before the next frame
+    params, feasibility = RefinerParams(), FeasibilityParams()
+    wall, cpu, refined = [], [], 0
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory(prefix="vitadrake_bench_rate_") as folder:
+        for k, (case, _) in enumerate(cases):
+            robot = RobotModel([RobotSpec(hand=write_case_robot(case, Path(folder) / f"case{k}"))])
+            q = robot.default_positions()
+            frame_taxels = active_taxels(robot, case.taxel_values, q)
+            camera = remember(model, FrameResult(X_WO_refined=case.X_WO_true, pose_valid=True,
+                                                 active_taxels=frame_taxels, pose_source="repaired_by_touch"),
+                              FrameMemory())
+            direction = rng.standard_normal(3)
+            axis = rng.standard_normal(3)
+            v = TACTILE_RATE_SPEED_M_PER_S * direction / np.linalg.norm(direction)
+            w = TACTILE_RATE_TURN_RAD_PER_S * axis / np.linalg.norm(axis)
+            tick = TactileTick()
+            for j in range(1, steps + 1):
+                t = j * tactile_period_s
+                motion = RigidTransform(RollPitchYaw(*(w * t)), v * t)   # the hand since the camera frame
+                start, start_cpu = time.perf_counter(), time.thread_time()
+                taxels = active_taxels(robot, case.taxel_values, q)
+                p_WR = robot.robot_points_W(q)
+                moved = ActiveTaxels(indices=taxels.indices, p_WS=transform_points(motion, taxels.p_WS),
+                                     n_WS=taxels.n_WS @ motion.rotation().matrix().T)
+                tick = tactile_step(model, moved, RobotCloud(p_WR=transform_points(motion, p_WR)), camera, tick,
+                                    params, feasibility)
+                wall.append((time.perf_counter() - start) * 1e3)
+                cpu.append((time.thread_time() - start_cpu) * 1e3)
+                refined += tick.source == "refined"
+    return {"wall_ms": wall, "cpu_ms": cpu, "refined": refined, "steps_per_frame": period_s / tactile_period_s,
+            "period_s": tactile_period_s}
 
 
 def time_estimator_frames(model, cases, period_s: float = 1.0 / 30.0, progress: bool = True) -> dict:
@@ -214,17 +270,24 @@ def time_estimator_frames(model, cases, period_s: float = 1.0 / 30.0, progress: 
             if progress:
                 _progress("estimator frames", k + 1, len(cases))
     total_sum = float(np.sum(totals))
-    share = {s: float(np.sum(v)) / total_sum for s, v in stages.items()}
-    share["other"] = max(0.0, 1.0 - sum(share.values()))
-    tactile_rate = time_tactile_rate_step(model, cases)
-    share[TACTILE_RATE_STAGE] = None   # a step between frames, not part of the frame: no share yet
+    frame_share = {s: float(np.sum(v)) / total_sum for s, v in stages.items()}
+    frame_share["other"] = max(0.0, 1.0 - sum(frame_share.values()))
+    rate = time_tactile_rate_step(model, cases, period_s)
+    # Per camera frame with the tactile rate on: the frame's stages plus the steps between frames.
+    steps_sum = float(np.mean(rate["wall_ms"])) * rate["steps_per_frame"] * len(totals)
+    share = {s: v * total_sum / (total_sum + steps_sum) for s, v in frame_share.items()}
+    share[TACTILE_RATE_STAGE] = steps_sum / (total_sum + steps_sum)
     refined_ms = [v for v in stages["refinement"] if v > 0]          # the refined frames' refinement
     other = np.maximum(np.asarray(totals) - np.sum([stages[s] for s in FRAME_STAGES], axis=0), 0.0)
+    step = _stats(rate["wall_ms"])
+    cpu = _stats(rate["cpu_ms"])
+    step.update({"cpu_median_ms": cpu["median_ms"], "cpu_p90_ms": cpu["p90_ms"], "refined": rate["refined"],
+                 "period_s": rate["period_s"], "steps_per_frame": rate["steps_per_frame"],
+                 "p90_within_half_period": step["p90_ms"] <= 500.0 * rate["period_s"]})
     return {"frames": len(totals), "refined_frames": refined, "total": _stats(totals),
             "stages": {"tactile": _stats(stages["tactile"]), "feasibility": _stats(stages["feasibility"]),
                        "refinement": _stats(refined_ms) if refined_ms else None, "other": _stats(other)},
-            "share": share,
-            TACTILE_RATE_STAGE: _stats(tactile_rate) if tactile_rate else None}
+            "share": share, "frame_share": frame_share, TACTILE_RATE_STAGE: step}
 
 
 def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, starts: int = ROBUSTNESS_STARTS,
@@ -293,10 +356,11 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
     for name, s, share in rows:
         figures = "" if s is None else f"{s['median_ms']:>11.3f}{s['p90_ms']:>9.3f}{s['n']:>6d}"
         print(f"{name:<22}{figures}" + ("" if share is None else f"   share {100 * share:5.1f}%"))
-    tactile_rate = frames[TACTILE_RATE_STAGE]
-    print(f"{TACTILE_RATE_STAGE:<22}" + (f"{tactile_rate['median_ms']:>11.3f}{tactile_rate['p90_ms']:>9.3f}"
-                                         f"{tactile_rate['n']:>6d}" if tactile_rate else
-                                         "   not built yet (issue 14, item 3)"))
+    rate = frames[TACTILE_RATE_STAGE]
+    print(f"{TACTILE_RATE_STAGE:<22}{rate['median_ms']:>11.3f}{rate['p90_ms']:>9.3f}{rate['n']:>6d}   share "
+          f"{100 * frames['share'][TACTILE_RATE_STAGE]:5.1f}% (every {1e3 * rate['period_s']:.0f} ms, "
+          f"{rate['steps_per_frame']:.1f} a frame; cpu median {rate['cpu_median_ms']:.3f}, p90 {rate['cpu_p90_ms']:.3f} ms; "
+          f"{rate['refined']} repaired)")
     print(f"robustness: {100 * robust['success_rate']:.1f}% of {robust['starts']} starts within "
           f"{SUCCESS_TRANSLATION_M * 1e3:.0f} mm / {SUCCESS_ROTATION_DEG:.0f} deg "
           f"(perturbed {ROBUSTNESS_TRANSLATION_M * 1e2:.0f} cm / {ROBUSTNESS_ROTATION_DEG:.0f} deg)")
