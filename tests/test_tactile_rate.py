@@ -56,6 +56,10 @@ def test_the_step_carries_the_pose_with_a_rigidly_moving_hand(box_model):
         assert tick.from_camera == (k == 0) and tick.camera_frame == 1
         assert tick.pose_valid and tick.source == "carried"
         np.testing.assert_allclose(tick.X_WO.GetAsMatrix4(), X_true.GetAsMatrix4(), atol=1e-9)
+        # It remembers the taxels and their contact patch on the object for the next step's check.
+        np.testing.assert_array_equal(tick.memory.taxel_indices, idx)
+        np.testing.assert_allclose(tick.memory.contact_points_O, box_model.closest_surface_points(
+            transform_points(tick.X_WO.inverse(), p_WS)), atol=1e-12)
     # Nothing touches: the pose is held where the last step left it.
     held = tactile_step(box_model, _taxels(np.zeros(0, dtype=int), np.zeros((0, 3))), cloud, camera, tick, params,
                         feasibility)

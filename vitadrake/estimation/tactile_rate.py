@@ -30,7 +30,6 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from vitadrake.estimation.feasibility import FeasibilityParams
-from vitadrake.estimation.frame_memory import remember
 from vitadrake.estimation.refinement import RefinerParams
 from vitadrake.estimation.tactile_refiner import hold_by_touch
 from vitadrake.estimation.types import ActiveTaxels, FrameMemory, FrameResult, RobotCloud
@@ -84,9 +83,13 @@ def tactile_step(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, ca
     carried = refinement.result.chosen_start == "held: carried"
     tick.X_WO, tick.pose_valid = RigidTransform(refinement.result.X_WO), True
     tick.source = "carried" if carried else "refined"
-    result = FrameResult(X_WO_refined=tick.X_WO, pose_valid=True, refined=not carried,
-                         feasibility=refinement.feasibility, active_taxels=taxels, pose_source="held_by_touch")
-    tick.memory = remember(model, result, base)
+    # What FrameMemory's ``remember`` keeps of a frame, with the contact patch the check has just found
+    # at this pose (the same closest surface points, not computed twice).
+    tick.memory = FrameMemory(has_pose=True, X_WO=tick.X_WO, refined=not carried, pose_source="held_by_touch",
+                              frame=base.frame, taxel_indices=taxels.indices.copy(), p_WS=taxels.p_WS.copy(),
+                              contact_indices=taxels.indices.copy(),
+                              contact_points_O=np.asarray(refinement.feasibility.contact_points_O).copy(),
+                              previous_taxel_indices=base.taxel_indices, previous_p_WS=base.p_WS)
     return tick
 
 
