@@ -64,6 +64,10 @@ def test_the_step_carries_the_pose_with_a_rigidly_moving_hand(box_model):
     held = tactile_step(box_model, _taxels(np.zeros(0, dtype=int), np.zeros((0, 3))), cloud, camera, tick, params,
                         feasibility)
     assert held.source == "held" and np.allclose(held.X_WO.GetAsMatrix4(), X_true.GetAsMatrix4())
+    # A step that fails (here: a NaN robot cloud) holds the pose and says why, without raising.
+    broken = tactile_step(box_model, _taxels(idx, p_WS), RobotCloud(p_WR=np.full((2, 3), np.nan)), camera, tick,
+                          params, feasibility)
+    assert broken.source == "held" and "tactile-rate step failed" in broken.problems[0]
     # No pose from a camera frame yet: none to carry.
     none = tactile_step(box_model, _taxels(idx, p_WS), cloud, FrameMemory(frame=1), TactileTick(), params, feasibility)
     assert not none.pose_valid and none.source == "none"

@@ -31,7 +31,7 @@ from pydrake.systems.framework import LeafSystem
 
 from vitadrake.estimation.feasibility import FeasibilityParams
 from vitadrake.estimation.refinement import RefinerParams
-from vitadrake.estimation.tactile_refiner import hold_by_touch
+from vitadrake.estimation.tactile_refiner import Refinement, hold_by_touch
 from vitadrake.estimation.types import ActiveTaxels, FrameMemory, FrameResult, RobotCloud
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.profiling import section
@@ -39,7 +39,8 @@ from vitadrake.profiling import section
 # Where a step's pose came from (TactileTick.source):
 #   carried  the last pose carried by the taxels' motion, feasible as it is
 #   refined  the carried pose was infeasible and touch repaired it
-#   held     no taxel usable (nothing touches, bad input): the last pose, unchanged
+#   held     no taxel usable (nothing touches, bad input) or the step failed (``problems`` says why):
+#            the last pose, unchanged
 #   none     no pose yet (no camera frame has given one)
 TICK_SOURCES = ("carried", "refined", "held", "none")
 
@@ -61,6 +62,7 @@ class TactileTick:
     time_ms: float = 0.0
     cpu_ms: float = 0.0
     t: float = 0.0                           # the step's time in the simulation
+    problems: list = dataclasses.field(default_factory=list)   # why a step held the pose, if it failed
 
 
 def tactile_step(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, camera: FrameMemory,
@@ -74,7 +76,11 @@ def tactile_step(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, ca
     if not base.has_pose:
         tick.memory = copy.copy(base)
         return tick
-    refinement = hold_by_touch(model, taxels, cloud, base, params, feasibility_params)
+    try:
+        refinement = hold_by_touch(model, taxels, cloud, base, params, feasibility_params)
+    except Exception as e:  # noqa: BLE001 - one bad step must not stop a running Diagram: hold the pose
+        refinement = Refinement(error=f"tactile-rate step failed: {type(e).__name__}: {e}")
+        tick.problems.append(refinement.error)
     if refinement.result is None:
         # Nothing to carry it by: the pose stays; the memory keeps the last taxels and contact patch.
         tick.X_WO, tick.pose_valid, tick.source = RigidTransform(base.X_WO), True, "held"
