@@ -13,8 +13,9 @@ Static topics (one message each, written first, log time 0):
 topic                  schema                      content
 =====================  ==========================  ================================================
 /vitadrake/session     vitadrake.Session           format version, joint names (plant order), taxel
-                                                   count, whether a label image is recorded, the
-                                                   frame period (s), free-form metadata (JSON object)
+                                                   count, whether a label image and the estimate are
+                                                   recorded, the frame period (s), free-form
+                                                   metadata (JSON object)
 /vitadrake/scenario    vitadrake.Scenario          the scenario YAML text, verbatim
 /camera/calibration    foxglove.CameraCalibration  width, height (px), K (3x3 row-major, px), P, no
                                                    distortion (Drake's pinhole camera)
@@ -37,8 +38,8 @@ topic                  schema                      content
                                                    for display only: a quaternion is not bit-exact
 /robot/positions       vitadrake.JointPositions    joint angles (rad or m), plant order, with names
 /hand/taxels           vitadrake.TaxelValues       raw taxel readings (sensor units), hand order
-/vitadrake/estimate    vitadrake.Estimate          the estimator's output at the frame's time (only
-                       (only if recorded)          if recorded; ``vitadrake run`` does): the pose
+/vitadrake/estimate    vitadrake.Estimate          the estimator's output at the frame's time
+                       (only if recorded)          (``vitadrake run`` records it): the pose
                                                    (X_WO, and the backbone's X_WO_visual) as
                                                    row-major 4x4s, pose_valid, refined, the pose
                                                    source (vision, repaired_by_touch, held_by_touch,
