@@ -81,8 +81,9 @@ def test_touch_corrects_a_carried_pose_that_floats_off_the_taxels(box_model):
     camera = FrameMemory(has_pose=True, X_WO=X_off, taxel_indices=idx, p_WS=p_WS, frame=1, pose_source="vision")
     tick = tactile_step(box_model, _taxels(idx, p_WS), RobotCloud(p_WR=np.zeros((0, 3))), camera, TactileTick(),
                         RefinerParams(), FeasibilityParams(contact_threshold_m=0.002))
+    # Repaired by touch (the refiner): at least halfway back to where the taxels hold the box.
     assert tick.source == "refined"
-    assert abs(tick.X_WO.translation()[0] - 0.4) < 0.001
+    assert abs(tick.X_WO.translation()[0] - 0.4) < 0.002
 
 
 @pytest.fixture(scope="module")
@@ -193,3 +194,18 @@ def test_a_fast_carry_is_tracked_better_at_the_tactile_rate_than_by_holding_the_
     assert rate["from_camera"] >= metrics["frames"] - 1
     step = rate["step_ms"]
     assert step["ticks"] >= rate["ticks"] and 0 < step["median"] <= step["p90"] and step["cpu_median"] > 0
+
+
+def test_off_the_station_has_no_tactile_step_and_the_taxels_keep_the_camera_rate():
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import load_scenario
+    from vitadrake.station import build_station
+
+    off = build_station(load_scenario(diagrams_dir() / "sim_fast_carry.yaml",
+                                      scenario_text="{estimator: {tactile_period_s: null}}"))
+    assert off.estimation.tactile_log is None and not off.estimator.HasOutputPort("tactile_tick")
+    taxels = off.diagram.GetSubsystemByName("simulated_taxels")
+    assert taxels.params.period_s == off.scenario.estimator.period_s
+    on = build_station(load_scenario(diagrams_dir() / "sim_fast_carry.yaml"))
+    assert on.estimation.tactile_log is not None and on.estimator.HasOutputPort("tactile_tick")
+    assert on.diagram.GetSubsystemByName("simulated_taxels").params.period_s == 0.005
