@@ -209,3 +209,21 @@ def test_off_the_station_has_no_tactile_step_and_the_taxels_keep_the_camera_rate
     on = build_station(load_scenario(diagrams_dir() / "sim_fast_carry.yaml"))
     assert on.estimation.tactile_log is not None and on.estimator.HasOutputPort("tactile_tick")
     assert on.diagram.GetSubsystemByName("simulated_taxels").params.period_s == 0.005
+
+
+def test_the_steps_robot_cloud_is_the_part_of_the_robot_near_the_object():
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import load_scenario
+    from vitadrake.station import robot_model_of
+
+    robot = robot_model_of(load_scenario(diagrams_dir() / "sim_fast_carry.yaml"))
+    q = robot.default_positions()
+    full = robot.robot_points_W(q)
+    center = robot.taxels_W(q)[0].mean(axis=0)          # among the fingers
+    near = robot.robot_points_near_W(q, center, 0.1)
+    inside = np.linalg.norm(full - center, axis=1) <= 0.1
+    # Every point within the sphere, and far fewer points: the arm's links are not posed.
+    assert len(near) < 0.5 * len(full)
+    np.testing.assert_array_equal(np.sort(near[np.linalg.norm(near - center, axis=1) <= 0.1], axis=0),
+                                  np.sort(full[inside], axis=0))
+    assert inside.sum() > 100

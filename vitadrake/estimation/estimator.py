@@ -104,12 +104,10 @@ class VitaZeroEstimator(Diagram):
         tactile_rate = None
         if params.tactile_period_s is not None:
             tactile_rate = builder.AddNamedSystem("tactile_rate", TactileRateStep(
-                object_model, params.tactile_period_s, robot_model.num_taxels(), robot_model.num_positions(),
-                params.refiner, params.feasibility))
+                object_model, robot_model, params.tactile_period_s, params.refiner, params.feasibility))
             builder.ConnectInput(values, tactile_rate.GetInputPort("taxel_values"))
             builder.ConnectInput(q, tactile_rate.GetInputPort("robot_positions"))
             builder.Connect(tactile.GetOutputPort("active_taxels"), tactile_rate.GetInputPort("active_taxels"))
-            builder.Connect(cloud.GetOutputPort("robot_points_W"), tactile_rate.GetInputPort("robot_points_W"))
             builder.Connect(memory.GetOutputPort("memory"), tactile_rate.GetInputPort("memory"))
             builder.Connect(memory.GetOutputPort("frame_result"), tactile_rate.GetInputPort("frame_result"))
         for name in OUTPUTS:

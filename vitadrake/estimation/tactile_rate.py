@@ -34,7 +34,12 @@ from vitadrake.estimation.refinement import RefinerParams
 from vitadrake.estimation.tactile_refiner import Refinement, hold_by_touch
 from vitadrake.estimation.types import ActiveTaxels, FrameMemory, FrameResult, RobotCloud
 from vitadrake.geometry.object_model import ObjectModel
+from vitadrake.geometry.robot_model import RobotModel
 from vitadrake.profiling import section
+
+# The step's robot cloud covers the object's bounding sphere (about the pose it starts from) grown by
+# this much, m: more than the object moves in a camera frame plus what a repair may move it.
+CLOUD_MARGIN_M = 0.05
 
 # Where a step's pose came from (TactileTick.source):
 #   carried  the last pose carried by the taxels' motion, feasible as it is
@@ -65,13 +70,19 @@ class TactileTick:
     problems: list = dataclasses.field(default_factory=list)   # why a step held the pose, if it failed
 
 
+def start_memory(camera: FrameMemory, last: TactileTick) -> tuple[FrameMemory, bool]:
+    """Where a step starts: (the memory of the pose it carries, whether that is a newly latched camera
+    frame's) — the camera frame's when FrameMemory has latched one since ``last``, else the last step's."""
+    from_camera = camera.frame != last.camera_frame
+    return (camera if from_camera else last.memory), from_camera
+
+
 def tactile_step(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, camera: FrameMemory,
                  last: TactileTick, params: RefinerParams, feasibility_params: FeasibilityParams) -> TactileTick:
     """The next :class:`TactileTick` from the last one, the active taxels and robot cloud now, and
     ``camera`` (FrameMemory's memory: the last camera frame's pose, taxels and contact patch). A camera
     frame newer than ``last`` is where the step starts; otherwise the last step's pose is."""
-    from_camera = camera.frame != last.camera_frame
-    base = camera if from_camera else last.memory
+    base, from_camera = start_memory(camera, last)
     tick = TactileTick(camera_frame=camera.frame, from_camera=from_camera, active_taxels=len(taxels))
     if not base.has_pose:
         tick.memory = copy.copy(base)
@@ -100,28 +111,30 @@ def tactile_step(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, ca
 
 
 class TactileRateStep(LeafSystem):
-    """Inputs ``active_taxels`` (TactileSensor), ``robot_points_W`` (RobotPointCloud), ``memory`` and
-    ``frame_result`` (FrameMemory's, latched at the camera rate), and the raw ``taxel_values`` and
-    ``robot_positions`` the sensor and cloud read (evaluated first, so that the step's time excludes
-    the front end's work of producing them); a periodic unrestricted update every
+    """Inputs ``active_taxels`` (TactileSensor), ``memory`` and ``frame_result`` (FrameMemory's,
+    latched at the camera rate), and the raw ``taxel_values`` and ``robot_positions`` (evaluated first,
+    so that the step's time excludes the front end's work of producing them). The robot cloud is the
+    step's own: ``RobotModel.robot_points_near_W`` around the pose it carries (the bodies within
+    ``CLOUD_MARGIN_M`` of the object's bounding sphere; an arm's links far from the held object are not
+    posed, which the penetration check would not count anyway). A periodic unrestricted update every
     ``tactile_period_s`` (:func:`tactile_step`); outputs ``X_WO_refined`` (RigidTransform, see the
     module docstring) and ``tactile_tick`` (:class:`TactileTick`)."""
 
-    def __init__(self, model: ObjectModel, tactile_period_s: float, num_taxels: int, num_positions: int,
+    def __init__(self, model: ObjectModel, robot: RobotModel, tactile_period_s: float,
                  params: RefinerParams = RefinerParams(), feasibility_params: FeasibilityParams = FeasibilityParams()):
         super().__init__()
         if not (np.isfinite(tactile_period_s) and tactile_period_s > 0):
             raise ValueError(f"estimator.tactile_period_s must be a positive number of seconds, got "
                              f"{tactile_period_s}")
         self._model = model
+        self._robot = robot
         self._params = params
         self._feasibility_params = feasibility_params
         self._taxels = self.DeclareAbstractInputPort("active_taxels", AbstractValue.Make(ActiveTaxels()))
-        self._cloud = self.DeclareAbstractInputPort("robot_points_W", AbstractValue.Make(RobotCloud()))
         self._memory = self.DeclareAbstractInputPort("memory", AbstractValue.Make(FrameMemory()))
         self._frame = self.DeclareAbstractInputPort("frame_result", AbstractValue.Make(FrameResult()))
-        self._raw = (self.DeclareVectorInputPort("taxel_values", num_taxels),
-                     self.DeclareVectorInputPort("robot_positions", num_positions))
+        self._raw = (self.DeclareVectorInputPort("taxel_values", robot.num_taxels()),
+                     self.DeclareVectorInputPort("robot_positions", robot.num_positions()))
         self._tick_index = self.DeclareAbstractState(AbstractValue.Make(TactileTick()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(tactile_period_s, 0.0, self._update)
         # The camera side's ports are FrameMemory's state-only outputs; the taxels are never read here.
@@ -131,6 +144,16 @@ class TactileRateStep(LeafSystem):
         self.DeclareAbstractOutputPort("tactile_tick", lambda: AbstractValue.Make(TactileTick()),
                                        lambda c, o: o.set_value(self._tick(c)),
                                        prerequisites_of_calc={self.all_state_ticket()})
+
+    def _cloud_near(self, q, camera: FrameMemory, last: TactileTick) -> RobotCloud:
+        base, _ = start_memory(camera, last)
+        if not base.has_pose:
+            return RobotCloud(p_WR=np.zeros((0, 3)))
+        try:
+            return RobotCloud(p_WR=self._robot.robot_points_near_W(q, base.X_WO.translation(),
+                                                                   self._model.radius + CLOUD_MARGIN_M))
+        except ValueError as e:   # wrong-sized or non-finite positions: the step holds the pose
+            return RobotCloud(p_WR=np.zeros((0, 3)), valid=False, problems=[str(e)])
 
     def _tick(self, context) -> TactileTick:
         return context.get_abstract_state(self._tick_index).get_value()
@@ -146,16 +169,15 @@ class TactileRateStep(LeafSystem):
 
     def _update(self, context, state):
         with section("estimator"):
-            for port in self._raw:
-                port.Eval(context)   # the front end's readings now (simulated taxels: contact forces)
+            _, q = (port.Eval(context) for port in self._raw)   # the front end's readings now
             start, start_cpu = time.perf_counter(), time.thread_time()
-            tick = tactile_step(self._model, self._taxels.Eval(context), self._cloud.Eval(context),
-                                self._memory.Eval(context), self._tick(context), self._params,
-                                self._feasibility_params)
+            camera, last = self._memory.Eval(context), self._tick(context)
+            tick = tactile_step(self._model, self._taxels.Eval(context), self._cloud_near(q, camera, last), camera,
+                                last, self._params, self._feasibility_params)
             tick.time_ms = (time.perf_counter() - start) * 1e3
             tick.cpu_ms = (time.thread_time() - start_cpu) * 1e3
             tick.t = float(context.get_time())
         state.get_mutable_abstract_state(self._tick_index).set_value(tick)
 
 
-__all__ = ["TICK_SOURCES", "TactileRateStep", "TactileTick", "tactile_step"]
+__all__ = ["CLOUD_MARGIN_M", "TICK_SOURCES", "TactileRateStep", "TactileTick", "start_memory", "tactile_step"]

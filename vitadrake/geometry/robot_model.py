@@ -94,6 +94,8 @@ class RobotModel:
         self._couplings = self._resolve_couplings()
         self.point_spacing = point_spacing
         self._points_B, self._point_body = self._sample_points(point_spacing, seed)
+        # Each body's points bounded by a sphere in its frame (centre, radius), for robot_points_near_W.
+        self._body_spheres = self._bounding_spheres()
 
     # --- sizes and names -------------------------------------------------------------------------
     def num_positions(self) -> int:
@@ -171,6 +173,27 @@ class RobotModel:
             if stop > start:
                 out[start:stop] = self._points_B[start:stop] @ R[i].T + p[i]
         return out
+
+    def robot_points_near_W(self, q, center_W, radius: float, poses=None) -> np.ndarray:
+        """The points of P_R (``robot_points_W``) on the bodies that can reach within ``radius`` of
+        ``center_W``: every point inside that sphere is among them, and the bodies that cannot reach it
+        (an arm's links, far from a held object) are not posed. Body order, as in robot_points_W."""
+        R, p = poses if poses is not None else self.body_poses(q)
+        centers_B, radii = self._body_spheres
+        near = np.linalg.norm(np.einsum("bij,bj->bi", R, centers_B) + p - np.asarray(center_W, dtype=float),
+                              axis=1) <= radius + radii
+        chunks = [self._points_B[start:stop] @ R[i].T + p[i] for i, (start, stop) in enumerate(self._point_body)
+                  if near[i] and stop > start]
+        return np.concatenate(chunks) if chunks else np.zeros((0, 3))
+
+    def _bounding_spheres(self) -> tuple[np.ndarray, np.ndarray]:
+        centers, radii = np.zeros((len(self._point_body), 3)), np.full(len(self._point_body), -np.inf)
+        for i, (start, stop) in enumerate(self._point_body):
+            if stop > start:
+                points = self._points_B[start:stop]
+                centers[i] = 0.5 * (points.min(axis=0) + points.max(axis=0))
+                radii[i] = np.max(np.linalg.norm(points - centers[i], axis=1))
+        return centers, radii
 
     def taxels_W(self, q, poses=None) -> tuple[np.ndarray, np.ndarray]:
         """Positions p_WS and unit normals n_WS of every taxel at q, each (N, 3), in layout order."""
