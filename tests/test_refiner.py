@@ -1,5 +1,7 @@
 """The test-time optimization on constructed grasps with known ground truth (vitadrake.eval.cases)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform
@@ -9,6 +11,13 @@ from vitadrake.estimation.refinement import RefinerParams, refine_pose
 from vitadrake.eval.bench import robustness
 from vitadrake.eval.cases import make_grasp_case, perturb_pose
 from vitadrake.geometry.pose import apply_delta, pose_error, transform_points
+
+
+# The constructed grasps' taxels are point sensors: each active taxel lies on the surface at the
+# contact. The solver's precision on them is measured with the point sensing model (no patches, no
+# penetration tolerance); the shipped default reads a taxel as touching anywhere on its patch, which
+# cannot place a pose to 2 mm (tests of that model are at the end of this file).
+POINT = RefinerParams(taxel_patch_radius_m=0.0, penetration_tolerance_m=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -54,16 +63,20 @@ def test_penetrating_pose_is_repaired(mug_model, mug_case):
     assert result.exact_penetration_max_m < 0.002
 
 
-def test_offset_pose_is_pulled_into_contact(mug_model, mug_case):
+@pytest.mark.parametrize("model,bound", [("point", 0.002), ("patch", 0.0025)])
+def test_offset_pose_is_pulled_into_contact(mug_model, mug_case, model, bound):
+    """The point model puts every taxel centre on the surface; the patch model (the default) only
+    its patch, to its contact tolerance, so a centre may stay a little farther off (2.03 mm here)."""
+    params = POINT if model == "point" else RefinerParams()
     p_WS, n_WS, _ = _active(mug_case)
     # n_WS points from the pad into the object: moving the object 6 mm along it opens a gap under that
     # pad; a small rotation on top moves the other contacts too.
     X_off = perturb_pose(RigidTransform(mug_case.X_WO_true.rotation(), mug_case.X_WO_true.translation() + 0.006 * n_WS[0]),
                          np.random.default_rng(3), 0.0, np.radians(2), mug_model.center_O)
     assert _exact_taxel_distances(mug_model, X_off, p_WS).max() > 0.004
-    result = refine_pose(mug_model, X_off, p_WS, n_WS, mug_case.p_WR)
-    assert _exact_taxel_distances(mug_model, result.X_WO, p_WS).max() < 0.002
-    assert result.exact_contact_max_m < 0.002
+    result = refine_pose(mug_model, X_off, p_WS, n_WS, mug_case.p_WR, params)
+    assert _exact_taxel_distances(mug_model, result.X_WO, p_WS).max() < bound
+    assert result.exact_contact_max_m < bound
     assert result.energy_final < result.energy_initial
 
 
@@ -77,14 +90,15 @@ def test_true_pose_is_a_rest_state(mug_model, mug_case):
 def test_robustness_of_the_converged_solve(mug_model):
     """200 seeded starts, 1 cm and 5 degrees around the truth of a mug grasped by five fingers:
     at least 90% land within 2 mm and 2 degrees."""
-    report = robustness(mug_model, starts=200)
+    report = robustness(mug_model, POINT, starts=200)
     assert report["success_rate"] >= 0.90, report
 
 
 def test_a_single_local_solve_is_not_enough(mug_model):
     """The multi-start is what buys the robustness above: one start and no screening lands far less often."""
-    single = robustness(mug_model, RefinerParams(num_starts=1, coarse_iterations=0, screen_iterations=0), starts=60)
-    multi = robustness(mug_model, starts=60)
+    single = robustness(mug_model, dataclasses.replace(POINT, num_starts=1, coarse_iterations=0, screen_iterations=0),
+                        starts=60)
+    multi = robustness(mug_model, POINT, starts=60)
     assert single["success_rate"] < multi["success_rate"]
 
 
@@ -106,7 +120,7 @@ def test_paper_preset_moves_at_most_about_a_centimetre(mug_model):
             assert 0 < moved <= params.adam_iterations * params.adam_learning_rate * np.sqrt(3) + 1e-9
             assert result.iterations == 10 and result.solver == "adam"
             assert pose_error(result.X_WO, case.X_WO_true)[0] > 0.003
-            converged = refine_pose(mug_model, X_far, p_WS, n_WS, case.p_WR)
+            converged = refine_pose(mug_model, X_far, p_WS, n_WS, case.p_WR, POINT)
             closed += pose_error(converged.X_WO, case.X_WO_true)[0] < 0.003
             cases += 1
     assert closed >= cases / 2, f"the converged solve closed {closed} of {cases} 3 cm gaps"
@@ -154,3 +168,119 @@ def test_motion_initialization_is_used(mug_model, mug_case):
 def test_bad_parameters_are_named(field, value):
     with pytest.raises(ValueError, match=field.split("_")[0]):
         RefinerParams(**{field: value}).validate()
+
+
+# --- The patch sensing model (the default): contacts at a pad's edge, rejection, least motion --------
+
+def _pad(center, normal_in, radius=0.009, spacing=0.0025):
+    """Points of a flat round pad (robot points) centred at ``center`` whose taxel normal (pointing
+    into the object) is ``normal_in``."""
+    n = np.asarray(normal_in, float) / np.linalg.norm(normal_in)
+    e1 = np.cross(n, [0.0, 0.0, 1.0]) if abs(n[2]) < 0.9 else np.cross(n, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    g = np.arange(-radius, radius + 1e-9, spacing)
+    u, v = [a.reshape(-1) for a in np.meshgrid(g, g)]
+    keep = u**2 + v**2 <= radius**2 + 1e-12
+    return center + u[keep, None] * e1 + v[keep, None] * e2, n
+
+
+def _edge_grasp(box_model, tilt=np.radians(20), radius=0.009):
+    """The box at the identity, pinched on its +-x faces by pads tilted by ``tilt`` about z (each
+    touching the face only at its rim, its taxel centre radius * sin(tilt) off the face) and resting
+    flat on its +y face: taxel centres (N, 3), normals (N, 3), robot points."""
+    lo, hi = box_model.mesh.bounds
+    off = radius * np.sin(tilt)
+    pads = [_pad(np.array([hi[0] + off, 0.0, 0.01]), [-np.cos(tilt), np.sin(tilt), 0.0], radius),
+            _pad(np.array([lo[0] - off, 0.0, 0.01]), [np.cos(tilt), -np.sin(tilt), 0.0], radius),
+            _pad(np.array([0.0, hi[1], 0.01]), [0.0, -1.0, 0.0], radius)]
+    centres = np.array([[hi[0] + off, 0.0, 0.01], [lo[0] - off, 0.0, 0.01], [0.0, hi[1], 0.01]])
+    return centres, np.array([n for _, n in pads]), np.concatenate([p for p, _ in pads])
+
+
+def test_pad_edge_contacts_leave_the_true_pose_in_place(box_model):
+    """A pad touching a face at its rim leaves its taxel centre 3 mm off the face. The point model
+    (every centre onto the surface) turns the true pose by degrees; the patch model leaves it
+    within 0.3 mm (measured: the point model moved it 2-3 mm at the surface)."""
+    p_WS, n_WS, p_WR = _edge_grasp(box_model)
+    X_true = RigidTransform()
+    phi, _ = box_model.signed_distance(p_WS)
+    assert phi[:2].min() > 0.002   # the tilted pads: their taxel centres are off the surface at the truth
+    new = refine_pose(box_model, X_true, p_WS, n_WS, p_WR)
+    dt, angle = pose_error(new.X_WO, X_true)
+    assert dt < 0.0003 and angle * box_model.radius < 0.0003, (dt, np.degrees(angle))
+    old = refine_pose(box_model, X_true, p_WS, n_WS, p_WR, POINT)
+    dt_old, angle_old = pose_error(old.X_WO, X_true)
+    assert max(dt_old, angle_old * box_model.radius) > 0.001, (dt_old, np.degrees(angle_old))
+
+
+def test_a_refinement_that_does_not_explain_the_touch_better_is_rejected(box_model):
+    from vitadrake.estimation.refinement import acceptance
+
+    p_WS, n_WS, p_WR = _edge_grasp(box_model)
+    X_true = RigidTransform()
+    # The point model's pose from the truth: its springs are at rest, the patches' are not better.
+    moved = refine_pose(box_model, X_true, p_WS, n_WS, p_WR, POINT)
+    verdict = acceptance(box_model, X_true, moved, p_WS, n_WS, p_WR)
+    assert not verdict.accepted and "rejected" in verdict.notes[-1]
+    # A visual pose 4 mm into the +x pad is repaired: the touch energy drops, the pose is accepted.
+    X_bad = RigidTransform([0.004, 0.0, 0.0])
+    repaired = acceptance(box_model, X_bad, refine_pose(box_model, X_bad, p_WS, n_WS, p_WR), p_WS, n_WS, p_WR)
+    assert repaired.accepted and repaired.touch_energy_refined < repaired.touch_energy_visual - 1.0
+    assert pose_error(repaired.X_WO, X_true)[0] < pose_error(X_bad, X_true)[0]
+    # Far outside the visual estimate's uncertainty (3 sigma: 3 cm), a pose is rejected however well it fits.
+    far = dataclasses.replace(repaired, X_WO=RigidTransform([0.0, 0.0, 0.05]), notes=[])
+    assert not acceptance(box_model, X_true, far, p_WS, n_WS, p_WR).accepted
+
+
+def test_touch_on_one_face_moves_the_pose_only_along_its_normal(box_model):
+    """One flat pad on the +x face determines the motion along x (and the tilts), not the slide
+    along y and z nor the turn about x: a visual pose 4 mm into the pad is pushed out along x and
+    kept where vision put it in the rest (least motion)."""
+    lo, hi = box_model.mesh.bounds
+    p_WR, n = _pad(np.array([hi[0], 0.0, 0.01]), [-1.0, 0.0, 0.0])
+    p_WS, n_WS = np.array([[hi[0], 0.0, 0.01]]), n[None]
+    X_visual = RigidTransform([0.004, 0.0015, -0.002])   # 4 mm into the pad, off in y and z as vision may be
+    result = refine_pose(box_model, X_visual, p_WS, n_WS, p_WR)
+    motion = result.X_WO.translation() - X_visual.translation()
+    assert 0.001 < -motion[0] < 0.0045, motion           # out of the pad, by no more than needed
+    assert np.all(np.abs(motion[1:]) < 0.0003), motion   # the free slide is left to vision
+    rotation = result.X_WO.rotation().multiply(X_visual.rotation().inverse()).ToAngleAxis()
+    assert rotation.angle() * box_model.radius < 0.0005
+
+
+def test_a_rejected_refinement_keeps_the_visual_pose_and_does_not_reseed(box_model):
+    from vitadrake.estimation.feasibility import FeasibilityReport
+    from vitadrake.estimation.pose_selector import select_pose
+    from vitadrake.estimation.tactile_refiner import Refinement
+    from vitadrake.estimation.types import ActiveTaxels, FrameMemory
+
+    X_visual = RigidTransform([0.3, 0.0, 0.1])
+    rejected = refine_pose(box_model, X_visual, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
+    rejected.X_WO, rejected.accepted = RigidTransform([0.3, 0.01, 0.1]), False
+    rejected.notes.append("refined pose rejected, the visual pose kept: ...")
+    report = FeasibilityReport(feasible=False, penetration_ok=False)
+    result = select_pose(X_visual, report, Refinement(rejected), ActiveTaxels(), FrameMemory())
+    assert result.pose_source == "vision" and not result.refined and result.pose_valid
+    assert np.allclose(result.X_WO_refined.GetAsMatrix4(), X_visual.GetAsMatrix4())
+    assert result.refinement is rejected and "rejected" in result.problems[-1]
+
+
+def test_least_motion_gives_back_a_slide_touch_does_not_ask_for(box_model):
+    """A solve that pushed the box out of the pad and also slid it 6 mm along the face (a direction
+    one flat pad leaves free) is moved back towards the visual pose as far as the touch allows:
+    half way, where the pad is within the 2 mm penetration tolerance."""
+    from vitadrake.estimation.refinement import _least_motion, taxel_patches
+
+    lo, hi = box_model.mesh.bounds
+    p_WR, n = _pad(np.array([hi[0], 0.0, 0.01]), [-1.0, 0.0, 0.0])
+    p_WS, n_WS = np.array([[hi[0], 0.0, 0.01]]), n[None]
+    params = RefinerParams()
+    X_visual = RigidTransform([0.004, 0.0, 0.0])   # 4 mm into the pad
+    X_opt = RigidTransform([0.0, 0.006, 0.0])      # out of it, and slid 6 mm
+    patches = taxel_patches(p_WS, p_WR, params.taxel_patch_radius_m)
+    X = _least_motion(box_model, X_visual, X_opt, p_WS, n_WS, p_WR, patches, params)
+    assert 0.0015 < X.translation()[0] <= 0.0021 and X.translation()[1] < 0.0035, X.translation()
+    off = dataclasses.replace(params, least_motion_slack=-1.0)
+    X_rest = refine_pose(box_model, X_visual, p_WS, n_WS, p_WR, off).X_WO
+    assert X_rest.translation()[0] <= 0.0021   # without it the solve, too, stops at the tolerance

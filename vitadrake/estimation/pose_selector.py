@@ -47,6 +47,14 @@ def _select(X_WO_visual, report, refinement, taxels, memory, lost: bool) -> Fram
     if report.valid and report.feasible:
         result.X_WO_refined, result.pose_valid, result.pose_source = X_WO_visual, True, "vision"
         return result
+    if report.valid and refinement.result is not None and not refinement.result.accepted:
+        # The refinement did not explain the touch better (refinement.acceptance): keep the visual
+        # pose, and do not reseed the backbone with it.
+        result.X_WO_refined, result.pose_valid, result.pose_source = X_WO_visual, True, "vision"
+        result.refinement = refinement.result
+        timings["refinement"] = refinement.result.time_ms
+        result.problems.extend(refinement.result.notes[-1:])
+        return result
     if report.valid and refinement.result is not None and is_valid_pose(refinement.result.X_WO):
         _take_refinement(result, refinement, timings)
         result.pose_source = "repaired_by_touch"

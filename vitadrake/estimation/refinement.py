@@ -6,11 +6,18 @@ The unknown is the relative pose ``X_delta`` around the visual estimate ``X_WO``
 the motion ``t`` of that centre. The energy, with signed distance ``phi`` to the object surface
 (negative inside), taxel positions ``S_j`` and outward pad normals ``n_j``, is
 
-    E(x) = 1/2 sum_j (phi(S_j) / s_c)^2                           attractive springs: taxels onto the surface
-         + 1/2 sum_j ((phi(S_j + d n_j) + d) / s_c)^2             oriented probes: solid just behind the pad,
-         + 1/2 sum_j ((phi(S_j - d n_j) - d) / s_c)^2               free just in front of it (d = 1.5 mm)
-         + 1/2 sum_i (min(phi(R_i), 0) / s_r)^2                   repulsive springs: robot points R_i out
+    E(x) = 1/2 sum_j (max(min_k phi(P_jk) - e_c, 0) / s_c)^2      attractive springs: each taxel's patch
+                                                                   P_j (its centre S_j and the hand's points
+                                                                   within r_p of it) onto the surface
+         + 1/2 sum_i (min(phi(R_i) + e_r, 0) / s_r)^2             repulsive springs: robot points R_i deeper
+                                                                   than e_r pushed out
          + 1/2 (|w| / s_w)^2 + 1/2 (|t| / s_t)^2                  L2 regularizer on the six parameters
+
+(``taxel_patch_radius_m`` r_p 12 mm, ``contact_tolerance_m`` e_c 1 mm, ``penetration_tolerance_m`` e_r
+2 mm; see taxel_patches for why a taxel is a patch.) With r_p = 0, the point model, the attractive
+springs are two-sided on the centres, ``1/2 sum_j (phi(S_j) / s_c)^2``, with oriented probes
+``1/2 sum_j ((phi(S_j + d n_j) + d) / s_c)^2 + 1/2 sum_j ((phi(S_j - d n_j) - d) / s_c)^2`` (solid just
+behind the pad, free just in front of it, d = 1.5 mm).
 
 Differences from the paper, and why:
 
@@ -49,7 +56,10 @@ Methods:
   from, so a lost visual pose does not drag the motion start back. The final pose is checked with
   Drake's exact signed-distance query at the worst taxels and the deepest robot point.
   The probes, the staging and the normal check are not in the paper; they are what makes a converged
-  solve land in the right minimum (see ``vitadrake bench``'s robustness figure).
+  solve land in the right minimum (see ``vitadrake bench``'s robustness figure). Last, the pose is
+  moved back towards the visual one as far as the touch energy allows (``_least_motion``), and
+  ``acceptance`` (called by the TactileRefiner) keeps the visual pose unless the refined one
+  explains the touch better within the visual estimate's uncertainty.
 * ``paper``: ten Adam steps of lr 1e-3 on the same energy terms with the paper's weights, started
   from the motion initialization.
 * ``icp``: point-to-point ICP of the active taxels onto the surface (the paper's Table III baseline).
@@ -100,8 +110,33 @@ class RefinerParams:
     screen_iterations: int = 3
     screen_robot_point_spacing_m: float = 0.008
     normal_consistency_weight: float = 4.0
-    # Depth of the oriented probes behind and in front of each taxel (0 turns them off).
+    # Depth of the oriented probes behind and in front of each taxel (0 turns them off; the patch
+    # model has none, see RefinementProblem).
     probe_depth_m: float = 0.0015
+    # The sensing model (see taxel_patches): an active taxel's contact lies on the hand within this
+    # radius of its centre (0: at the centre, the paper's point model, with two-sided springs).
+    taxel_patch_radius_m: float = 0.012
+    # A patch counts as touching within this distance of the surface: the robot cloud samples the hand
+    # 5 mm apart, so a contact between samples leaves the nearest one up to about a millimetre off (at
+    # the ground-truth pose of the shipped pick task the median patch is 0.2-1.1 mm off).
+    contact_tolerance_m: float = 0.001
+    # Robot points count as penetrating only deeper than this: a gripping pad's contact compresses
+    # (the simulator's compliant contact and a real skin alike) and the object's grid is exact to
+    # about a millimetre near edges; at the ground-truth pose of the shipped pick task the deepest
+    # robot point is 1.9-2.3 mm inside the object in half of the frames.
+    penetration_tolerance_m: float = 0.002
+    # Acceptance (tactile_refiner.refine_frame): a refined pose replaces the visual one only when it
+    # explains the touch better, its touch energy (the springs without the regularizer, in units of
+    # their scales) lower by at least ``accept_min_improvement``, and stays within ``accept_max_sigma``
+    # standard deviations of the visual estimate (``visual_translation_sigma_m`` for the centre,
+    # ``visual_rotation_sigma_rad`` for the rotation about it). Otherwise the visual pose is kept.
+    accept_min_improvement: float = 1.0
+    visual_translation_sigma_m: float = 0.01
+    visual_rotation_sigma_rad: float = 0.05
+    accept_max_sigma: float = 3.0
+    # Least motion (converged solve): the refined pose is moved back towards the visual one as far as
+    # the touch energy rises by at most this much (negative: off). See _least_motion.
+    least_motion_slack: float = 0.5
     seed: int = 0
     # Final solve: trust-region Gauss-Newton, each step a MathematicalProgram QP solved by this solver.
     solver: str = "clarabel"
@@ -161,6 +196,11 @@ class RefinementResult:
     time_ms: float = 0.0
     exact_check_ms: float = 0.0
     notes: List[str] = dataclasses.field(default_factory=list)
+    # Set by acceptance (see acceptance()): whether the refined pose replaces the visual one.
+    accepted: bool = True
+    touch_energy_visual: float = float("nan")
+    touch_energy_refined: float = float("nan")
+    visual_sigmas: float = float("nan")   # how far from the visual estimate, in its standard deviations
 
 
 class RefinementProblem:
@@ -168,7 +208,8 @@ class RefinementProblem:
 
     def __init__(self, model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS: np.ndarray,
                  p_WR: np.ndarray, params: RefinerParams, weights: Optional[tuple] = None,
-                 robot_point_spacing_m: Optional[float] = None, presorted: bool = False):
+                 robot_point_spacing_m: Optional[float] = None, presorted: bool = False,
+                 patch_points_W: Optional[np.ndarray] = None):
         self.model = model
         self.X0 = X_WO
         self.params = params
@@ -182,18 +223,32 @@ class RefinementProblem:
             p_WR = cull_robot_points(model, X_WO, p_WR, params.cull_distance_m)
         spacing = params.robot_point_spacing_m if robot_point_spacing_m is None else robot_point_spacing_m
         self.p_WR = _voxel_subsample(p_WR, spacing)
-        # Oriented probes: a pad presses from outside, so a point just behind the taxel (along its
-        # normal) must be inside the object and one just in front of it outside. They tell the
-        # right side of a thin wall from the wrong one, which the taxel alone cannot.
-        delta = params.probe_depth_m
+        # Contact patches: an active taxel says the object touches its pad somewhere within
+        # ``taxel_patch_radius_m`` of the taxel's centre, not at the centre (see taxel_patches). With
+        # radius 0 the centre is the contact (the point model, the paper's).
+        self.patch_model = params.taxel_patch_radius_m > 0
+        if patch_points_W is None:
+            patch_points_W = taxel_patches(self.p_WS, p_WR, params.taxel_patch_radius_m)
+        patch_points_W = np.asarray(patch_points_W, dtype=float)[: len(self.p_WS)]
+        self.patch_size = patch_points_W.shape[1] if len(self.p_WS) else 1
+        # Oriented probes (point model only): a pad presses from outside, so a point just behind the
+        # taxel (along its normal) must be inside the object and one just in front of it outside. They
+        # tell the right side of a thin wall from the wrong one, which the taxel alone cannot. They
+        # assume the contact at the taxel's centre and along its normal, which a pad-edge contact or a
+        # neighbour's load breaks (see taxel_patches), so the patch model has none.
+        delta = 0.0 if self.patch_model else params.probe_depth_m
         if delta > 0 and len(self.p_WS):
             probes = [self.p_WS + delta * self.n_WS, self.p_WS - delta * self.n_WS]
-            targets = [np.zeros(len(self.p_WS)), np.full(len(self.p_WS), -delta), np.full(len(self.p_WS), delta)]
+            targets = [np.full(len(self.p_WS), -delta), np.full(len(self.p_WS), delta)]
         else:
-            probes, targets = [], [np.zeros(len(self.p_WS))]
-        self.points_W = np.concatenate([self.p_WS, *probes, self.p_WR])
-        self.targets = np.concatenate(targets)
-        self.num_taxels = len(self.targets)
+            probes, targets = [], []
+        self.num_patch_points = len(self.p_WS) * self.patch_size
+        self.points_W = np.concatenate([patch_points_W.reshape(-1, 3), *probes, self.p_WR])
+        self.probe_targets = np.concatenate(targets) if targets else np.zeros(0)
+        # Residuals: one per taxel (its patch's nearest point), one per probe, one per robot point.
+        self.num_taxels = len(self.p_WS) + len(self.probe_targets)
+        self.penetration_tolerance = params.penetration_tolerance_m
+        self.contact_tolerance = params.contact_tolerance_m
         if weights is None:  # (attraction, repulsion, rotation prior, translation prior), as 1/scale^2
             weights = (1.0 / params.contact_scale_m**2, 1.0 / params.penetration_scale_m**2,
                        1.0 / params.prior_rotation_scale_rad**2, 1.0 / params.prior_translation_scale_m**2)
@@ -203,10 +258,37 @@ class RefinementProblem:
         self.sqrt_k_a, self.sqrt_k_r = np.sqrt(k_a), np.sqrt(k_r)
         self.prior_weights = np.array([k_w] * 3 + [k_t] * 3)
         self._prior_hessian = np.diag(self.prior_weights)[None]
-        n, m = self.num_taxels, len(self.p_WR)
-        self.is_taxel = np.concatenate([np.ones(n, dtype=bool), np.zeros(m, dtype=bool)])
-        self.point_weights = np.concatenate([np.full(n, self.sqrt_k_a), np.full(m, self.sqrt_k_r)])
-        self.point_targets = np.concatenate([self.targets, np.zeros(m)])
+
+    def _residuals(self, phi: np.ndarray, J: Optional[np.ndarray]):
+        """Weighted residuals (K, n + m) of the taxels and probes (n) and the robot points (m), and
+        their Jacobians (K, n + m, 6) when ``J`` (the per-point d phi / d x, (K, P, 6)) is given, from
+        the signed distances ``phi`` (K, P) of ``points_W``."""
+        K, N, S = len(phi), len(self.p_WS), self.patch_size
+        a = self.num_patch_points
+        b = a + len(self.probe_targets)
+        patch = phi[:, :a].reshape(K, N, S)
+        nearest = np.argmin(patch, axis=2)                                   # (K, N)
+        phi_c = np.take_along_axis(patch, nearest[..., None], axis=2)[..., 0]
+        if self.patch_model:
+            # One-sided: touching (or inside: the repulsive springs see that) is at rest, and so is a
+            # patch within the contact tolerance (the contact lies between the cloud's samples).
+            gap = phi_c - self.contact_tolerance
+            on = gap > 0.0
+            r_c = np.where(on, gap, 0.0)
+        else:
+            on = np.ones_like(phi_c, dtype=bool)
+            r_c = phi_c
+        r_p = phi[:, a:b] - self.probe_targets
+        depth = phi[:, b:] + self.penetration_tolerance
+        inside = depth < 0.0
+        r_r = np.where(inside, depth, 0.0)
+        r = np.concatenate([self.sqrt_k_a * r_c, self.sqrt_k_a * r_p, self.sqrt_k_r * r_r], axis=1)
+        if J is None:
+            return r, None
+        J_c = np.take_along_axis(J[:, :a].reshape(K, N, S, 6), nearest[..., None, None], axis=2)[:, :, 0]
+        J_c = J_c * (self.sqrt_k_a * on)[..., None]
+        J_r = J[:, b:] * (self.sqrt_k_r * inside)[..., None]
+        return r, np.concatenate([J_c, self.sqrt_k_a * J[:, a:b], J_r], axis=1)
 
     def evaluate(self, R: np.ndarray, p: np.ndarray, x: np.ndarray, jacobian: bool = True):
         """Energies (K,) of poses (R (K,3,3), p (K,3)) whose parameters around the visual pose are
@@ -217,13 +299,10 @@ class RefinementProblem:
         p_O += self.c_O                                                 # ... from the centre
         phi, g_O = self.model.signed_distance(p_O.reshape(-1, 3))
         phi = phi.reshape(K, -1)
-        # Taxel springs always pull; robot springs act only while the point is inside.
-        scale = self.point_weights * (self.is_taxel | (phi < 0.0))
-        r = scale * (phi - self.point_targets)
         prior = x * self.prior_weights
-        energy = 0.5 * (np.einsum("kp,kp->k", r, r) + np.einsum("kc,kc->k", prior, x))
         if not jacobian:
-            return energy
+            r, _ = self._residuals(phi, None)
+            return 0.5 * (np.einsum("kp,kp->k", r, r) + np.einsum("kc,kc->k", prior, x))
         g_W = np.matmul(g_O.reshape(K, -1, 3), R.transpose(0, 2, 1))
         J = np.empty(phi.shape + (6,))
         # d phi / d w = g_W x d (written out: np.cross is slow on small arrays), d phi / d t = -g_W.
@@ -233,7 +312,8 @@ class RefinementProblem:
         J[..., 1] = gz * dx - gx * dz
         J[..., 2] = gx * dy - gy * dx
         J[..., 3:] = -g_W
-        J *= scale[..., None]
+        r, J = self._residuals(phi, J)
+        energy = 0.5 * (np.einsum("kp,kp->k", r, r) + np.einsum("kc,kc->k", prior, x))
         Jt = J.transpose(0, 2, 1)
         grad = np.matmul(Jt, r[..., None])[..., 0] + prior
         H = np.matmul(Jt, J) + self._prior_hessian
@@ -274,12 +354,9 @@ class RefinementProblem:
         phi, g_O = self.model.signed_distance(p_O)
         g_W = g_O @ R[0].T
         J = np.concatenate([np.cross(g_W, d), -g_W], axis=1)
+        r, J = self._residuals(phi[None], J[None])
         n = self.num_taxels
-        r_a = self.sqrt_k_a * (phi[:n] - self.targets)
-        J_a = self.sqrt_k_a * J[:n]
-        pen = phi[n:] < 0.0
-        r_r = self.sqrt_k_r * phi[n:][pen]
-        J_r = self.sqrt_k_r * J[n:][pen]
+        r_a, J_a, r_r, J_r = r[0, :n], J[0, :n], r[0, n:], J[0, n:]
         Wp = np.diag(self.prior_weights)
         terms = [(J_a.T @ J_a, J_a.T @ r_a, 0.5 * r_a @ r_a),
                  (J_r.T @ J_r, J_r.T @ r_r, 0.5 * r_r @ r_r),
@@ -299,6 +376,39 @@ class RefinementProblem:
         # The Jacobian is for rotation increments on the left of the current rotation: exact at
         # dx = 0, and the optimizers re-linearize around their iterates.
         return float(e[0]), g[0]
+
+
+def taxel_patches(p_WS: np.ndarray, p_WR: np.ndarray, radius: float, max_points: int = 24) -> np.ndarray:
+    """The contact patch of each active taxel: its centre and the robot points (the hand's surface)
+    within ``radius`` of it, nearest first, (N, K, 3) with short patches padded by the centre.
+
+    Why: a taxel reads the load of a contact anywhere on its pad, not only at its centre. A pad that
+    meets a face at a slight angle touches it at the pad's edge, millimetres from every taxel centre,
+    and the skin spreads a contact's load onto the neighbouring taxels (on the Ability Hand a side
+    taxel reads a load on the palmar pad). Measured on the shipped pick task at the ground-truth pose:
+    the median active taxel centre is 3.8 mm off the surface, 42% are more than 5 mm off and 35% have
+    a normal that does not oppose the surface's. Springs pulling every centre onto the surface move a
+    correct pose the wrong way. What the reading does say is that the object touches the hand near
+    the taxel: the nearest point of the patch is on the surface. The patch is taken from the robot
+    cloud (points on the hand's collision surface) rather than a disc in the taxel's tangent plane,
+    which would stand off a curved fingertip at its rim. ``radius`` 0 gives the centres alone."""
+    p_WS = np.asarray(p_WS, dtype=float).reshape(-1, 3)
+    p_WR = np.asarray(p_WR, dtype=float).reshape(-1, 3)
+    n = len(p_WS)
+    if radius <= 0 or n == 0 or len(p_WR) == 0:
+        return p_WS[:, None, :].copy()
+    # Only robot points within the radius of some taxel matter: cull before the (N, M) distances.
+    lo, hi = p_WS.min(axis=0) - radius, p_WS.max(axis=0) + radius
+    near = p_WR[np.all((p_WR >= lo) & (p_WR <= hi), axis=1)]
+    if len(near) == 0:
+        return p_WS[:, None, :].copy()
+    d2 = np.einsum("nmc,nmc->nm", p_WS[:, None] - near[None], p_WS[:, None] - near[None])
+    k = min(max_points - 1, len(near))
+    order = np.argsort(d2, axis=1)[:, :k]
+    chosen = near[order]                                                  # (N, k, 3)
+    inside = np.take_along_axis(d2, order, axis=1) <= radius**2
+    chosen = np.where(inside[..., None], chosen, p_WS[:, None, :])
+    return np.concatenate([p_WS[:, None, :], chosen], axis=1)
 
 
 def cull_robot_points(model: ObjectModel, X_WO: RigidTransform, p_WR: np.ndarray, distance: float,
@@ -391,6 +501,41 @@ def touch_determination(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarr
     return int(np.sum(sigma >= threshold)), sigma
 
 
+def acceptance(model: ObjectModel, X_visual: RigidTransform, result: RefinementResult, p_WS: np.ndarray,
+               n_WS: np.ndarray, p_WR: np.ndarray, params: RefinerParams = RefinerParams()) -> RefinementResult:
+    """Decide whether ``result`` (refined from ``X_visual``) replaces the visual pose; sets its
+    ``accepted``, ``touch_energy_visual``, ``touch_energy_refined`` and ``visual_sigmas`` (and a note
+    when rejected) and returns it.
+
+    Why: a visual pose the touch cannot fault must not be moved. The feasibility check that starts a
+    refinement is coarse (a taxel centre up to theta_c off the surface, a share of voxels), and the
+    optimum of the energy is a compromise of its springs; a refined pose that does not explain the
+    touch better, in the refiner's own sensing model (contact patches, penetration beyond the
+    tolerance), or that jumps outside what the visual estimate can be off by, is more likely a new
+    error than a repair, so the visual pose is kept."""
+    p_WS = np.asarray(p_WS, dtype=float).reshape(-1, 3)
+    p_WR = np.asarray(p_WR, dtype=float).reshape(-1, 3)
+    if len(p_WR):
+        p_WR = cull_robot_points(model, X_visual, p_WR, params.cull_distance_m)
+    data = dataclasses.replace(params, regularization=False, attraction=True, repulsion=True)
+    problem = RefinementProblem(model, X_visual, p_WS, n_WS, p_WR, data, presorted=True)
+    R, p = problem.pivot_poses([X_visual, result.X_WO])
+    e_visual, e_refined = problem.evaluate(R, p, np.zeros((2, 6)), jacobian=False)
+    x = problem.delta(result.X_WO)
+    sigmas = float(np.sqrt(np.sum((x[:3] / params.visual_rotation_sigma_rad) ** 2)
+                           + np.sum((x[3:] / params.visual_translation_sigma_m) ** 2)))
+    result.touch_energy_visual, result.touch_energy_refined = float(e_visual), float(e_refined)
+    result.visual_sigmas = sigmas
+    gain = e_visual - e_refined
+    result.accepted = bool(gain >= params.accept_min_improvement and sigmas <= params.accept_max_sigma)
+    if not result.accepted:
+        result.notes.append(f"refined pose rejected, the visual pose kept: touch energy {e_visual:.2f} -> "
+                            f"{e_refined:.2f} (needs a gain of {params.accept_min_improvement:g}), "
+                            f"{sigmas:.1f} standard deviations from the visual estimate "
+                            f"(at most {params.accept_max_sigma:g})")
+    return result
+
+
 def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS: np.ndarray,
                 p_WR: np.ndarray, params: RefinerParams = RefinerParams(),
                 extra_starts: Sequence[RigidTransform] = (), exact_check: bool = True) -> RefinementResult:
@@ -413,14 +558,16 @@ def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS
     p_WR = check_points(p_WR, "p_WR (robot point cloud)")
     if len(p_WR):
         p_WR = cull_robot_points(model, X_WO, p_WR, params.cull_distance_m, params.robot_point_spacing_m)
+    # The taxels' contact patches, from the robot cloud near them (fixed: only the object moves).
+    patches = taxel_patches(p_WS, p_WR, params.taxel_patch_radius_m)
     if params.method == "icp":
         result = _refine_icp(model, X_WO, p_WS, params, extra)
     elif params.method == "paper":
-        result = _refine_paper(model, X_WO, p_WS, n_WS, p_WR, params, extra)
+        result = _refine_paper(model, X_WO, p_WS, n_WS, p_WR, params, extra, patches)
     else:
         # The converged solve narrows the robot cloud to the points near the surface at its last
         # stage; those are the ones that can penetrate the result.
-        result, p_WR = _refine_converged(model, X_WO, p_WS, n_WS, p_WR, params, extra)
+        result, p_WR = _refine_converged(model, X_WO, p_WS, n_WS, p_WR, params, extra, patches)
     if exact_check:
         check_start = time.perf_counter()
         # p_WR holds the robot points near the object by now (culled above).
@@ -430,11 +577,11 @@ def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS
     return result
 
 
-def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra):
-    problem = RefinementProblem(model, X0, p_WS, n_WS, p_WR, params, presorted=True)
+def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra, patches):
+    problem = RefinementProblem(model, X0, p_WS, n_WS, p_WR, params, presorted=True, patch_points_W=patches)
     # Coarse to fine: starts are screened against a thinner robot cloud.
     screening = RefinementProblem(model, X0, p_WS, n_WS, p_WR, params, presorted=True,
-                                  robot_point_spacing_m=params.screen_robot_point_spacing_m)
+                                  robot_point_spacing_m=params.screen_robot_point_spacing_m, patch_points_W=patches)
     e0 = problem.evaluate(*problem.pivot_poses([X0]), np.zeros((1, 6)), jacobian=False)[0]
     if len(problem.points_W) == 0:
         return RefinementResult(X0, np.zeros(6), "converged", float(e0), float(e0),
@@ -464,7 +611,8 @@ def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra):
     # surface, and it costs little (a few dozen points per start), so many starts are affordable.
     if params.coarse_iterations > 0 and params.attraction and len(problem.p_WS):
         touch = RefinementProblem(model, X0, p_WS, n_WS, np.zeros((0, 3)),
-                                  dataclasses.replace(params, repulsion=False, probe_depth_m=params.coarse_probe_depth_m))
+                                  dataclasses.replace(params, repulsion=False, probe_depth_m=params.coarse_probe_depth_m),
+                                  patch_points_W=patches)
         R, p, x, energy = _levenberg_marquardt(touch, R, p, x, params.coarse_iterations)
         score = energy + params.normal_consistency_weight * touch.normal_penalty(R, p)
         keep = np.argsort(score)[:params.num_screened]
@@ -478,8 +626,10 @@ def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra):
     # left to move is millimetres, so only robot points near the surface there can matter.
     final = RefinementProblem(model, X0, p_WS, n_WS,
                               cull_robot_points(model, X_best, problem.p_WR, params.final_cull_distance_m),
-                              params, presorted=True, robot_point_spacing_m=0.0)
+                              params, presorted=True, robot_point_spacing_m=0.0, patch_points_W=patches)
     X_opt, solver_name, success, iterations = _solve_program(final, X_best, x[best], model.radius, params)
+    if params.least_motion_slack >= 0:
+        X_opt = _least_motion(model, X0, X_opt, p_WS, n_WS, problem.p_WR, patches, params)
     # What the exact check looks at: the robot points that were near the surface for the final solve.
     p_WR_final = final.p_WR
     best = int(index[best])
@@ -489,6 +639,28 @@ def _refine_converged(model, X0, p_WS, n_WS, p_WR, params, extra):
                               num_starts=len(labels), chosen_start=labels[best], iterations=iterations,
                               solver=solver_name, solver_success=success, notes=notes)
     return result, p_WR_final
+
+
+def _least_motion(model, X0, X_opt, p_WS, n_WS, p_WR, patches, params, steps: int = 20) -> RigidTransform:
+    """The pose nearest the visual one, on the way from it to ``X_opt``, that explains the touch about
+    as well as ``X_opt`` (touch energy within ``least_motion_slack`` of it).
+
+    Why: the patch model's touch energy is flat wherever every patch touches and no robot point is
+    deeper than the tolerance, and the regularizer is too weak (it must let a lost pose be repaired)
+    to choose within that set: the solve stops wherever its start slid to. Among the poses that
+    explain the touch equally well the visual estimate's evidence favours the nearest; motion along
+    directions the touch leaves free is not needed and is given back."""
+    data = RefinementProblem(model, X0, p_WS, n_WS, p_WR, dataclasses.replace(params, regularization=False),
+                             presorted=True, patch_points_W=patches)
+    x = data.delta(X_opt)
+    alpha = np.linspace(0.0, 1.0, steps + 1)
+    R0, p0 = data.pivot_poses([X0])
+    R = rotation_exp(alpha[:, None] * x[None, :3]) @ R0[0]
+    p = p0[0] + alpha[:, None] * x[None, 3:]
+    energy = data.evaluate(R, p, np.zeros((len(alpha), 6)), jacobian=False)
+    # The end of the path is X_opt itself (the same parameters), so some alpha always qualifies.
+    first = int(np.flatnonzero(energy <= energy[-1] + params.least_motion_slack)[0])
+    return X_opt if first == steps else data.pose_from_pivot(R[first], p[first])
 
 
 class _TrustRegionProgram:
@@ -567,9 +739,10 @@ def _solve_program(problem: RefinementProblem, X_start: RigidTransform, x_start:
         converged, iterations
 
 
-def _refine_paper(model, X0, p_WS, n_WS, p_WR, params, extra):
+def _refine_paper(model, X0, p_WS, n_WS, p_WR, params, extra, patches):
     weights = (params.paper_k_a, params.paper_k_r, params.paper_lambda, params.paper_lambda)
-    problem = RefinementProblem(model, X0, p_WS, n_WS, p_WR, params, weights=weights, presorted=True)
+    problem = RefinementProblem(model, X0, p_WS, n_WS, p_WR, params, weights=weights, presorted=True,
+                                patch_points_W=patches)
     x = problem.delta(extra[0]) if extra else np.zeros(6)
     e0, _ = problem.energy_and_gradient(np.zeros(6))
     m = np.zeros(6)

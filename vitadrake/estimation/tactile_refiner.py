@@ -10,7 +10,8 @@ from pydrake.systems.framework import LeafSystem
 
 from vitadrake.backbones.contract import BackboneStatus
 from vitadrake.estimation.feasibility import FeasibilityParams, FeasibilityReport, check_feasibility
-from vitadrake.estimation.refinement import RefinementResult, RefinerParams, motion_initialization, refine_pose
+from vitadrake.estimation.refinement import (RefinementResult, RefinerParams, acceptance, motion_initialization,
+                                             refine_pose)
 from vitadrake.estimation.types import ActiveTaxels, FrameMemory, RobotCloud
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.pose import rigid_fit
@@ -101,6 +102,9 @@ def refine_frame(model: ObjectModel, X_WO_visual, taxels: ActiveTaxels, cloud: R
         return Refinement()
     result = refine_pose(model, X_WO_visual, taxels.p_WS, taxels.n_WS, cloud.p_WR, params,
                          extra_starts=motion_starts(memory, taxels, X_WO_visual))
+    # The refined pose replaces the visual one only when it explains the touch better without
+    # leaving the visual estimate's uncertainty (otherwise PoseSelector keeps the visual pose).
+    acceptance(model, X_WO_visual, result, taxels.p_WS, taxels.n_WS, cloud.p_WR, params)
     prev_idx = memory.contact_indices if memory.has_pose else None
     prev_pts = memory.contact_points_O if memory.has_pose else None
     after = check_feasibility(model, result.X_WO, taxels.p_WS, taxels.indices, cloud.p_WR, prev_idx, prev_pts,
