@@ -40,3 +40,35 @@ def test_nothing_is_recorded_without_an_active_profile():
     with section("after"):
         pass
     assert dict(profile.totals) == {}
+
+
+def test_a_section_inside_one_of_the_same_name_is_the_same_call():
+    # The depth tracker's "render" encloses DepthNoise's "render": one image, one call.
+    profile = Profile()
+    with profile.active():
+        for _ in range(3):
+            with section("render"):
+                with section("render"):
+                    with section("depth_noise"):
+                        pass
+    assert profile.counts["render"] == 3 and profile.counts["depth_noise"] == 3
+
+
+def test_a_short_episode_renders_and_reads_every_sensor_once_per_camera_frame():
+    # The invariant behind the render and Python-system costs: one depth render per frame (plus the
+    # first frame's label image), depth noise and ground truth once per frame, and no Python system
+    # evaluated on every 1 ms plant step (the taxels and the penetration samples at most every 5).
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import load_scenario
+
+    scenario = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text="{duration_s: 0.2}")
+    profile = run_episode(scenario, progress=False, record=False)["profile"]
+    buckets, steps = profile["buckets"], profile["plant_steps"]
+    frames = buckets["backbone"]["calls"]
+    assert frames == 6 and steps == 200                # frames at t = 0, 1/30, ..., 5/30 s
+    assert buckets["render"]["calls"] == frames + 1    # a depth image a frame, the label image once
+    assert buckets["depth_noise"]["calls"] == frames
+    assert buckets["ground_truth"]["calls"] <= frames
+    assert buckets["sim_taxels"]["calls"] <= steps // 5
+    assert buckets["episode_log"]["calls"] <= frames + steps // 5

@@ -54,9 +54,15 @@ _NULL = contextlib.nullcontext()
 
 
 def section(name: str):
-    """A context manager timing ``name`` in the active profile (a no-op without one)."""
+    """A context manager timing ``name`` in the active profile (a no-op without one).
+
+    A section opened directly inside one of the same name is part of it, not another call: the
+    depth tracker's "render" (evaluating its depth input) encloses DepthNoise's "render" (evaluating
+    the camera), and the frame renders once, so ``counts["render"]`` is one per rendered image."""
     profile = _ACTIVE
-    return _NULL if profile is None else _Section(profile, name)
+    if profile is None or (profile._stack and profile._stack[-1]._name == name):
+        return _NULL
+    return _Section(profile, name)
 
 
 class Profile:

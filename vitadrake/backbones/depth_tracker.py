@@ -247,9 +247,11 @@ class DepthTracker(BackboneBase):
     def read_depth(self, context) -> np.ndarray:
         """The depth image (H, W) in metres, NaN where there is no measurement."""
         port = self.inputs["depth_image"]
-        if not port.HasValue(context):
-            raise RuntimeError("DepthTracker: input 'depth_image' is not connected; the tracker needs depth")
-        with section("render"):   # renders (or runs DepthNoise, its own section) when not cached
+        # Evaluating the port renders (or runs DepthNoise, its own section) when not cached; so does
+        # HasValue, which evaluates a connected port.
+        with section("render"):
+            if not port.HasValue(context):
+                raise RuntimeError("DepthTracker: input 'depth_image' is not connected; the tracker needs depth")
             image = port.Eval(context)
         self._check_size("depth_image", image)
         z = np.array(image.data[:, :, 0], dtype=np.float64)
