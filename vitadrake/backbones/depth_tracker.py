@@ -322,7 +322,14 @@ class DepthTracker(BackboneBase):
             ok &= np.einsum("hmi,hmi->hm", n, cam_O[:, None] - mp) > 0      # model point faces the camera
             r = np.einsum("hmi,hmi->hm", n, q - mp)
             w = ok / (1.0 + (r / p.robust_scale_m) ** 2)
-            J = np.concatenate([np.cross(q - c, n), n], axis=2)              # (h, m, 6)
+            # J = [(q - c) x n, n] (h, m, 6), the cross product written out: np.cross's own axis
+            # handling cost more than its arithmetic here (same products, same result).
+            a = q - c
+            J = np.empty((h, m, 6))
+            J[..., 0] = a[..., 1] * n[..., 2] - a[..., 2] * n[..., 1]
+            J[..., 1] = a[..., 2] * n[..., 0] - a[..., 0] * n[..., 2]
+            J[..., 2] = a[..., 0] * n[..., 1] - a[..., 1] * n[..., 0]
+            J[..., 3:] = n
             Jw = J * w[..., None]                     # (a three-operand einsum here costs ~5x the matmul)
             A = np.swapaxes(Jw, 1, 2) @ J
             b = -(np.swapaxes(Jw, 1, 2) @ r[..., None])[..., 0]

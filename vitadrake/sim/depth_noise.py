@@ -112,7 +112,8 @@ def add_depth_noise(z: np.ndarray, params: DepthNoiseParams, t: float = 0.0) -> 
     rng = np.random.default_rng([int(params.seed), frame_index(t, params.period_s)])
     valid = valid_pixels(z)
     zv = np.where(valid, z, np.float32(0.0))
-    sigma = np.float32(params.quadratic_sigma_per_m) * zv * zv
+    sigma = np.float32(params.quadratic_sigma_per_m) * zv
+    sigma *= zv                      # in place: each full-frame temporary costs as much as its arithmetic
     sigma += np.float32(params.base_sigma_m)
     noisy = rng.standard_normal(z.shape, dtype=np.float32)
     noisy *= sigma
@@ -126,8 +127,11 @@ def add_depth_noise(z: np.ndarray, params: DepthNoiseParams, t: float = 0.0) -> 
     keep &= ~edge_pixels(z, params.edge_jump_m, valid)
     if params.dropout_fraction > 0:
         keep &= rng.random(z.shape, dtype=np.float32) >= np.float32(params.dropout_fraction)
-    # Kept pixels get their noisy depth, newly lost ones 0, invalid input stays as it was.
-    return np.where(keep, noisy, np.where(valid, np.float32(0.0), z))
+    # Kept pixels get their noisy depth, newly lost ones 0, invalid input stays as it was (keep is
+    # within valid, so zeroing every pixel not kept and then restoring the invalid ones does both).
+    np.copyto(noisy, np.float32(0.0), where=~keep)
+    np.copyto(noisy, z, where=~valid)
+    return noisy
 
 
 class DepthNoise(LeafSystem):
