@@ -10,7 +10,7 @@ from vitadrake.backbones.contract import BackboneStatus
 from vitadrake.estimation.estimator import EstimatorParams, VitaZeroEstimator
 from vitadrake.estimation.feasibility import FeasibilityParams
 from vitadrake.estimation.pose_source import PoseSource
-from vitadrake.estimation.refinement import touch_determination
+from vitadrake.estimation.refinement import RefinerParams, touch_determination
 from vitadrake.eval.cases import make_grasp_case, perturb_pose, write_case_robot
 from vitadrake.geometry.pose import pose_error
 from vitadrake.geometry.robot_model import RobotModel, RobotSpec
@@ -73,9 +73,16 @@ def test_infeasible_pose_is_refined_and_reseeds(mug_model, grasp):
     assert not r.feasibility.contact_ok and r.refined and r.pose_source == "repaired_by_touch"
     assert r.feasibility_refined.contact_ok
     assert pose_error(r.X_WO_refined, case.X_WO_true)[0] < pose_error(X_off, case.X_WO_true)[0]
-    reseed = estimator.GetOutputPort("reseed_pose").Eval(ctx)
-    assert reseed.valid and np.allclose(reseed.X_WO.GetAsMatrix4(), r.X_WO_refined.GetAsMatrix4())
     assert set(r.timings_ms) >= {"tactile", "feasibility", "refinement"}
+    # A repair of 8 mm is within the visual estimate's noise (RefinerParams.reseed_min_sigma: one
+    # standard deviation, 1 cm): it is output but does not reseed the tracker, which would fold the
+    # visual noise left in the free directions into the tracker's drift.
+    assert r.refinement.visual_sigmas < 1.0 and not r.reseed
+    assert not estimator.GetOutputPort("reseed_pose").Eval(ctx).valid
+    params.refiner = RefinerParams(reseed_min_sigma=0.0)
+    estimator, ctx, results = run(mug_model, robot, case, [X_off], params)
+    reseed = estimator.GetOutputPort("reseed_pose").Eval(ctx)
+    assert reseed.valid and np.allclose(reseed.X_WO.GetAsMatrix4(), results[0].X_WO_refined.GetAsMatrix4())
 
 
 def test_jump_of_the_contact_patch_is_flagged(mug_model, grasp):

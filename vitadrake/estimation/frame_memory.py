@@ -27,7 +27,7 @@ def remember(model: ObjectModel, result: FrameResult, memory: FrameMemory) -> Fr
                       previous_p_WS=memory.p_WS)
     if not result.pose_valid:
         return new
-    new.has_pose, new.X_WO, new.refined = True, result.X_WO_refined, result.refined
+    new.has_pose, new.X_WO, new.refined = True, result.X_WO_refined, result.refined and result.reseed
     new.pose_source = result.pose_source
     if taxels.valid and len(taxels):
         new.taxel_indices, new.p_WS = taxels.indices.copy(), taxels.p_WS.copy()

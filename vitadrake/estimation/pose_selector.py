@@ -19,14 +19,15 @@ def select_pose(X_WO_visual, report: FeasibilityReport, refinement: Refinement, 
     touch when the backbone has lost the object, and the last good pose (with the problem reported)
     when the frame's inputs could not be used. ``pose_source`` says which (see ``POSE_SOURCES``);
     with ``model`` (the ObjectModel) the result also says how well touch determines the pose."""
-    result = _select(X_WO_visual, report, refinement, taxels, memory, vision_lost(visual_status, memory, params))
+    result = _select(X_WO_visual, report, refinement, taxels, memory, vision_lost(visual_status, memory, params),
+                     params)
     if model is not None and result.pose_valid and taxels.valid and len(taxels):
         result.constrained_directions, result.touch_singular_values = touch_determination(
             model, result.X_WO_refined, taxels.p_WS)
     return result
 
 
-def _select(X_WO_visual, report, refinement, taxels, memory, lost: bool) -> FrameResult:
+def _select(X_WO_visual, report, refinement, taxels, memory, lost: bool, params: RefinerParams) -> FrameResult:
     timings = {"tactile": taxels.time_ms, "feasibility": report.time_ms}
     # Copies: an evaluated RigidTransform port value is its cache entry, rewritten on the next frame,
     # and this result is latched in state.
@@ -58,6 +59,8 @@ def _select(X_WO_visual, report, refinement, taxels, memory, lost: bool) -> Fram
     if report.valid and refinement.result is not None and is_valid_pose(refinement.result.X_WO):
         _take_refinement(result, refinement, timings)
         result.pose_source = "repaired_by_touch"
+        # A repair within the visual noise is output but does not reseed the tracker (RefinerParams).
+        result.reseed = not (refinement.result.visual_sigmas < params.reseed_min_sigma)
         return result
     # Unusable frame: hold the last good pose and say why.
     result.problems = list(report.problems) + ([refinement.error] if refinement.error else [])

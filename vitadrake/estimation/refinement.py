@@ -137,6 +137,13 @@ class RefinerParams:
     # Least motion (converged solve): the refined pose is moved back towards the visual one as far as
     # the touch energy rises by at most this much (negative: off). See _least_motion.
     least_motion_slack: float = 0.5
+    # A repaired pose reseeds the backbone only when it moved the visual pose by at least this many of
+    # its standard deviations (above). A smaller repair keeps the visual estimate's per-frame noise in
+    # the directions touch leaves free; reseeding with it makes that noise the tracker's new drift,
+    # frame after frame (measured with the synthetic backbone on the pick task: the tracked pose walked
+    # 13-28 mm off while the output of each frame was better than its input). Held-by-touch poses
+    # always reseed.
+    reseed_min_sigma: float = 1.0
     seed: int = 0
     # Final solve: trust-region Gauss-Newton, each step a MathematicalProgram QP solved by this solver.
     solver: str = "clarabel"

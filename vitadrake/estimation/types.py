@@ -92,3 +92,6 @@ class FrameResult:
     pose_source: str = "none"
     constrained_directions: int = 0
     touch_singular_values: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(6))
+    # Whether a refined pose reseeds the backbone (PoseSelector: not for a repair within the visual
+    # estimate's noise, which reseeding would fold into the tracker's drift; see RefinerParams).
+    reseed: bool = True
