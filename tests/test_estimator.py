@@ -74,12 +74,14 @@ def test_infeasible_pose_is_refined_and_reseeds(mug_model, grasp):
     assert r.feasibility_refined.contact_ok
     assert pose_error(r.X_WO_refined, case.X_WO_true)[0] < pose_error(X_off, case.X_WO_true)[0]
     assert set(r.timings_ms) >= {"tactile", "feasibility", "refinement"}
-    # A repair of 8 mm is within the visual estimate's noise (RefinerParams.reseed_min_sigma: one
-    # standard deviation, 1 cm): it is output but does not reseed the tracker, which would fold the
-    # visual noise left in the free directions into the tracker's drift.
-    assert r.refinement.visual_sigmas < 1.0 and not r.reseed
-    assert not estimator.GetOutputPort("reseed_pose").Eval(ctx).valid
-    params.refiner = RefinerParams(reseed_min_sigma=0.0)
+    # By default a repair is output but does not reseed the tracker (RefinerParams.reseed_repairs); with
+    # reseeding on, a repair of 8 mm is still within the visual estimate's noise (reseed_min_sigma:
+    # one standard deviation, 1 cm), which reseeding would fold into the tracker's drift.
+    assert not r.reseed and not estimator.GetOutputPort("reseed_pose").Eval(ctx).valid
+    params.refiner = RefinerParams(reseed_repairs=True)
+    estimator, ctx, results = run(mug_model, robot, case, [X_off], params)
+    assert results[0].refinement.visual_sigmas < 1.0 and not results[0].reseed
+    params.refiner = RefinerParams(reseed_repairs=True, reseed_min_sigma=0.0)
     estimator, ctx, results = run(mug_model, robot, case, [X_off], params)
     reseed = estimator.GetOutputPort("reseed_pose").Eval(ctx)
     assert reseed.valid and np.allclose(reseed.X_WO.GetAsMatrix4(), results[0].X_WO_refined.GetAsMatrix4())

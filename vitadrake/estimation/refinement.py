@@ -137,12 +137,17 @@ class RefinerParams:
     # Least motion (converged solve): the refined pose is moved back towards the visual one as far as
     # the touch energy rises by at most this much (negative: off). See _least_motion.
     least_motion_slack: float = 0.5
-    # A repaired pose reseeds the backbone only when it moved the visual pose by at least this many of
-    # its standard deviations (above). A smaller repair keeps the visual estimate's per-frame noise in
-    # the directions touch leaves free; reseeding with it makes that noise the tracker's new drift,
-    # frame after frame (measured with the synthetic backbone on the pick task: the tracked pose walked
-    # 13-28 mm off while the output of each frame was better than its input). Held-by-touch poses
-    # always reseed.
+    # Whether a repaired pose reseeds the backbone (the paper's loop), and then only when it moved the
+    # visual pose by at least ``reseed_min_sigma`` of its standard deviations (above). Off by default:
+    # a repair keeps the visual estimate's per-frame noise in the directions touch leaves free, and
+    # where the touch model is wrong at the truth it moves the pose away from it; reseeding folds
+    # either into the tracker's drift, frame after frame. Measured with the synthetic backbone on the
+    # pick task, seed 0: reseeding on every repair, the tracked pose walked 13-28 mm off (alone 5-11
+    # mm) while each frame's output was better than its input; reseeding on repairs of 1 sigma or
+    # more, the mug's tracked pose went 17-26 mm off after seven of them, in frames whose ground truth
+    # explains the touch worse than the visual pose did (touch energy 47-105 against 16-63).
+    # Held-by-touch poses always reseed (the backbone has lost the object).
+    reseed_repairs: bool = False
     reseed_min_sigma: float = 1.0
     seed: int = 0
     # Final solve: trust-region Gauss-Newton, each step a MathematicalProgram QP solved by this solver.
