@@ -86,6 +86,27 @@ def test_touch_corrects_a_carried_pose_that_floats_off_the_taxels(box_model):
     assert abs(tick.X_WO.translation()[0] - 0.4) < 0.002
 
 
+def test_the_pose_is_repaired_at_most_once_a_camera_frame(box_model):
+    X_WO = RigidTransform([0.4, 0.1, 0.2])
+    idx, p_WS = _box_taxels(X_WO)
+    camera = FrameMemory(has_pose=True, X_WO=RigidTransform([0.404, 0.1, 0.2]), taxel_indices=idx, p_WS=p_WS,
+                         frame=1, pose_source="vision")
+    cloud, params = RobotCloud(p_WR=np.zeros((0, 3))), RefinerParams()
+    # A contact threshold no repair meets: the repaired pose stays infeasible.
+    strict = FeasibilityParams(contact_threshold_m=1e-9)
+    taxels = _taxels(idx, p_WS)
+    first = tactile_step(box_model, taxels, cloud, camera, TactileTick(), params, strict)
+    assert first.source == "refined" and first.repaired_since_camera
+    # The next step carries the repaired pose instead of running the refiner again on the same taxels.
+    second = tactile_step(box_model, taxels, cloud, camera, first, params, strict)
+    assert second.source == "carried" and second.repaired_since_camera
+    np.testing.assert_allclose(second.X_WO.GetAsMatrix4(), first.X_WO.GetAsMatrix4(), atol=1e-12)
+    # A new camera frame may be repaired again.
+    newer = FrameMemory(**{**camera.__dict__, "frame": 2})
+    third = tactile_step(box_model, taxels, cloud, newer, second, params, strict)
+    assert third.from_camera and third.source == "refined"
+
+
 @pytest.fixture(scope="module")
 def sliding_grasp(mug_model, tmp_path_factory):
     """The constructed mug grasp (eval.cases) on a hand that slides along x on a prismatic joint."""

@@ -5,7 +5,9 @@ the tactile sensor and the robot point cloud are evaluated at that instant, the 
 by the held object's motion with the hand (``carried_pose``: the active taxels' rigid motion since the
 pose was made, the motion initialization of the touch hold), checked against touch and the robot's
 geometry (contact, penetration, kinematic, as a visual pose is) and, when infeasible, repaired by touch
-alone (``hold_by_touch``, the refiner the estimator uses when the backbone is lost). When a camera
+alone (``hold_by_touch``, the refiner the estimator uses when the backbone is lost), at most once a
+camera frame (the refiner costs several tactile periods, and a step later, on nearly the same taxels,
+it would give the same answer). When a camera
 frame has been latched by FrameMemory since the last step, its pose enters instead: the step starts
 from the camera frame's output pose and that frame's taxels (a vision pose is the backbone's of the
 frame before, so it is carried from that frame's taxels, see ``carried_pose``).
@@ -29,9 +31,9 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
-from vitadrake.estimation.feasibility import FeasibilityParams
-from vitadrake.estimation.refinement import RefinerParams
-from vitadrake.estimation.tactile_refiner import Refinement, hold_by_touch
+from vitadrake.estimation.feasibility import FeasibilityParams, check_feasibility
+from vitadrake.estimation.refinement import RefinementResult, RefinerParams
+from vitadrake.estimation.tactile_refiner import Refinement, carried_pose, hold_by_touch
 from vitadrake.estimation.types import ActiveTaxels, FrameMemory, FrameResult, RobotCloud
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.robot_model import RobotModel
@@ -42,8 +44,9 @@ from vitadrake.profiling import section
 CLOUD_MARGIN_M = 0.05
 
 # Where a step's pose came from (TactileTick.source):
-#   carried  the last pose carried by the taxels' motion, feasible as it is
-#   refined  the carried pose was infeasible and touch repaired it
+#   carried  the last pose carried by the taxels' motion (feasible, or already repaired this frame)
+#   refined  the carried pose was infeasible and touch repaired it (the refiner, as when the backbone
+#            is lost; at most once a camera frame: later steps carry the repaired pose, checked)
 #   held     no taxel usable (nothing touches, bad input) or the step failed (``problems`` says why):
 #            the last pose, unchanged
 #   none     no pose yet (no camera frame has given one)
@@ -68,6 +71,22 @@ class TactileTick:
     cpu_ms: float = 0.0
     t: float = 0.0                           # the step's time in the simulation
     problems: list = dataclasses.field(default_factory=list)   # why a step held the pose, if it failed
+    repaired_since_camera: bool = False      # a step has repaired the pose since the last camera frame
+
+
+def carry_and_check(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, memory: FrameMemory,
+                    feasibility_params: FeasibilityParams) -> Refinement:
+    """``hold_by_touch`` without the repair: the pose carried by the taxels' motion and its check, as a
+    Refinement whose result is the carried pose (``chosen_start`` "held: carried", feasible or not)."""
+    if not (taxels.valid and cloud.valid) or len(taxels) == 0:
+        return Refinement()
+    X = carried_pose(memory, taxels)
+    X = memory.X_WO if X is None else X
+    report = check_feasibility(model, X, taxels.p_WS, taxels.indices, cloud.p_WR, memory.contact_indices,
+                               memory.contact_points_O, feasibility_params)
+    e = float(np.nan)
+    return Refinement(RefinementResult(X, np.zeros(6), "carried", e, e, chosen_start="held: carried", solver="none",
+                                       exact_contact_max_m=report.contact_distance_m), report)
 
 
 def start_memory(camera: FrameMemory, last: TactileTick) -> tuple[FrameMemory, bool]:
@@ -87,8 +106,14 @@ def tactile_step(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, ca
     if not base.has_pose:
         tick.memory = copy.copy(base)
         return tick
+    # One repair a camera frame: a repaired pose that is still infeasible stays so when carried a step
+    # on, and the refiner, given nearly the same taxels, would give the same answer at every step.
+    tick.repaired_since_camera = (not from_camera) and last.repaired_since_camera
     try:
-        refinement = hold_by_touch(model, taxels, cloud, base, params, feasibility_params)
+        if tick.repaired_since_camera:
+            refinement = carry_and_check(model, taxels, cloud, base, feasibility_params)
+        else:
+            refinement = hold_by_touch(model, taxels, cloud, base, params, feasibility_params)
     except Exception as e:  # noqa: BLE001 - one bad step must not stop a running Diagram: hold the pose
         refinement = Refinement(error=f"tactile-rate step failed: {type(e).__name__}: {e}")
         tick.problems.append(refinement.error)
@@ -100,6 +125,7 @@ def tactile_step(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, ca
     carried = refinement.result.chosen_start == "held: carried"
     tick.X_WO, tick.pose_valid = RigidTransform(refinement.result.X_WO), True
     tick.source = "carried" if carried else "refined"
+    tick.repaired_since_camera = tick.repaired_since_camera or not carried
     # What FrameMemory's ``remember`` keeps of a frame, with the contact patch the check has just found
     # at this pose (the same closest surface points, not computed twice).
     tick.memory = FrameMemory(has_pose=True, X_WO=tick.X_WO, refined=not carried, pose_source="held_by_touch",
