@@ -58,10 +58,28 @@ def pose_from_vector(v) -> RigidTransform:
     return RigidTransform(M) if np.all(np.isfinite(M)) else nan_pose()
 
 
+def _declare_truth_latch(system: LeafSystem, period_s: float, truth_port) -> None:
+    """Gives ``system`` discrete state 0: the ground truth (a 12-vector, NaN without truth) latched
+    every ``period_s`` at the instants the estimator latches its results, so a log row pairs each
+    result with the truth of the instant it was computed for (see EpisodeMonitor)."""
+    def latch(context, state):
+        X_true = truth_port.Eval(context) if truth_port.HasValue(context) else nan_pose()
+        state.get_mutable_vector(0).SetFromVector(_pose_vector(X_true))
+
+    system.DeclareDiscreteState(np.full(12, np.nan))
+    system.DeclarePeriodicDiscreteUpdateEvent(period_s, 0.0, latch)
+
+
 class EpisodeMonitor(LeafSystem):
     """One flat vector a frame for the episode log (``FIELDS`` names its entries), from the
     estimator's ``frame_result``, the backbone's ``status``, the ground truth and the plant's contact
-    results (the deepest penetration of any robot geometry into an object in this frame's step)."""
+    results (the deepest penetration of any robot geometry into an object in this frame's step).
+
+    Timing: Drake handles an instant's publish events (the log's sampling) before its updates, so the
+    row sampled at a frame instant t holds the estimator's result latched at the previous frame t - T
+    (computed from the inputs at t - T). The truth it is scored against is latched the same way, by this
+    system's own update every ``period_s``: otherwise a moving object's pose error would include its
+    motion over one frame (at 0.5 m/s, 17 mm at 30 Hz)."""
 
     FIELDS = (tuple(f"X_true_{i}" for i in range(12)) + tuple(f"X_visual_{i}" for i in range(12))
               + tuple(f"X_refined_{i}" for i in range(12))
@@ -72,13 +90,14 @@ class EpisodeMonitor(LeafSystem):
               # determines it (constrained directions 0..6, the smallest singular value).
               + ("pose_source", "constrained_directions", "touch_sigma_min"))
 
-    def __init__(self, plant=None, object_bodies=(), robot_bodies=()):
+    def __init__(self, period_s: float, plant=None, object_bodies=(), robot_bodies=()):
         super().__init__()
         self._objects = {int(b.index()) for b in object_bodies}
         self._robots = {int(b.index()) for b in robot_bodies}
         self.DeclareAbstractInputPort("frame_result", AbstractValue.Make(FrameResult()))
         self.DeclareAbstractInputPort("backbone_status", AbstractValue.Make(BackboneStatus()))
         self.DeclareAbstractInputPort("X_WO_true", AbstractValue.Make(RigidTransform()))
+        _declare_truth_latch(self, period_s, self.get_input_port(2))
         if plant is not None:
             self.DeclareAbstractInputPort("contact_results", plant.get_contact_results_output_port().Allocate())
         self.DeclareVectorOutputPort("row", len(self.FIELDS), self._calc)
@@ -110,8 +129,7 @@ class EpisodeMonitor(LeafSystem):
     def _calc_row(self, context, output: BasicVector):
         result: FrameResult = self.get_input_port(0).Eval(context)
         status: BackboneStatus = self.get_input_port(1).Eval(context)
-        truth = self.get_input_port(2)
-        X_true = truth.Eval(context) if truth.HasValue(context) else nan_pose()
+        X_true_vector = context.get_discrete_state(0).value()
         report = result.feasibility
         flags = [report is not None and report.valid and getattr(report, name) for name in
                  ("feasible", "contact_ok", "penetration_ok", "kinematic_ok")]
@@ -119,7 +137,7 @@ class EpisodeMonitor(LeafSystem):
         total = float(np.nansum(stages)) if result.timings_ms else np.nan
         times = stages + [total, float(status.time_ms)]
         row = np.concatenate([
-            _pose_vector(X_true), _pose_vector(result.X_WO_visual), _pose_vector(result.X_WO_refined),
+            X_true_vector, _pose_vector(result.X_WO_visual), _pose_vector(result.X_WO_refined),
             [float(result.pose_valid), float(result.refined), float(report is not None and report.valid)],
             np.asarray(flags, dtype=float), [float(len(result.active_taxels))],
             [float(BACKBONE_STATES.index(status.state)), float(status.confidence), self.max_penetration(context)],
@@ -133,18 +151,20 @@ class TactileRateMonitor(LeafSystem):
     """One flat vector a tactile step for the tactile-rate log (``FIELDS``): the ground truth, the
     estimator's ``X_WO_refined`` (published at the tactile rate), the last camera frame's output pose
     (``frame_result``, held between frames: the baseline the tactile rate must beat) and what the
-    step did (``tactile_tick``)."""
+    step did (``tactile_tick``). As in EpisodeMonitor, the truth is latched every ``period_s`` (the
+    tactile period) so that each row's poses, latched at the previous step, meet the truth of that step."""
 
     FIELDS = (tuple(f"X_true_{i}" for i in range(12)) + tuple(f"X_tactile_{i}" for i in range(12))
               + tuple(f"X_camera_{i}" for i in range(12))
               + ("tactile_valid", "camera_valid", "step_ms", "step_cpu_ms", "source", "from_camera", "active_taxels"))
 
-    def __init__(self):
+    def __init__(self, period_s: float):
         super().__init__()
         self.DeclareAbstractInputPort("X_WO_refined", AbstractValue.Make(RigidTransform()))
         self.DeclareAbstractInputPort("frame_result", AbstractValue.Make(FrameResult()))
         self.DeclareAbstractInputPort("tactile_tick", AbstractValue.Make(TactileTick()))
         self.DeclareAbstractInputPort("X_WO_true", AbstractValue.Make(RigidTransform()))
+        _declare_truth_latch(self, period_s, self.get_input_port(3))
         self.DeclareVectorOutputPort("row", len(self.FIELDS), self._calc)
 
     def _calc(self, context, output: BasicVector):
@@ -152,10 +172,8 @@ class TactileRateMonitor(LeafSystem):
             X_tactile = self.get_input_port(0).Eval(context)
             result: FrameResult = self.get_input_port(1).Eval(context)
             tick: TactileTick = self.get_input_port(2).Eval(context)
-            truth = self.get_input_port(3)
-            X_true = truth.Eval(context) if truth.HasValue(context) else nan_pose()
             output.SetFromVector(np.concatenate([
-                _pose_vector(X_true), _pose_vector(X_tactile), _pose_vector(result.X_WO_refined),
+                context.get_discrete_state(0).value(), _pose_vector(X_tactile), _pose_vector(result.X_WO_refined),
                 [float(result.pose_valid or tick.pose_valid), float(result.pose_valid), tick.time_ms, tick.cpu_ms,
                  float(TICK_SOURCES.index(tick.source)), float(tick.from_camera), float(tick.active_taxels)]]))
 
@@ -247,15 +265,15 @@ def add_estimation(builder, scenario: Scenario, ports: FrontEndPorts, object_mod
     builder.Connect(ports.robot_positions, estimator.GetInputPort("robot_positions"))
     builder.Connect(ports.taxel_values, estimator.GetInputPort("taxel_values"))
 
-    monitor = builder.AddNamedSystem("episode_monitor", EpisodeMonitor(plant, object_bodies, robot_bodies))
+    monitor = builder.AddNamedSystem("episode_monitor", EpisodeMonitor(period, plant, object_bodies, robot_bodies))
     builder.Connect(estimator.GetOutputPort("frame_result"), monitor.GetInputPort("frame_result"))
     builder.Connect(backbone.GetOutputPort("status"), monitor.GetInputPort("backbone_status"))
     if ports.X_WO_true is not None:
         builder.Connect(ports.X_WO_true, monitor.GetInputPort("X_WO_true"))
     if plant is not None:
         builder.Connect(plant.get_contact_results_output_port(), monitor.GetInputPort("contact_results"))
-    # The log samples at the frame instants; the estimator's update at an instant runs before the
-    # publish, so each row holds the frame latched at that instant.
+    # The log samples at the frame instants. Drake publishes an instant before updating at it, so the
+    # row sampled at t holds the frame latched at t - period, with the truth latched then (EpisodeMonitor).
     monitor_log = builder.AddNamedSystem("episode_log", VectorLogSink(len(EpisodeMonitor.FIELDS), period))
     builder.Connect(monitor.get_output_port(0), monitor_log.get_input_port())
     penetration_log = None
@@ -264,8 +282,9 @@ def add_estimation(builder, scenario: Scenario, ports: FrontEndPorts, object_mod
         builder.Connect(monitor.GetOutputPort("max_penetration_m"), penetration_log.get_input_port())
     tactile_log = None
     if scenario.estimator.tactile_period_s is not None:
-        # Sampled at the tactile steps, after the step's update: the pose published at that instant.
-        tactile_monitor = builder.AddNamedSystem("tactile_rate_monitor", TactileRateMonitor())
+        # Sampled at the tactile steps (before the step's update at that instant, as Drake orders them):
+        # each row holds the previous step's pose with the truth latched at that step.
+        tactile_monitor = builder.AddNamedSystem("tactile_rate_monitor", TactileRateMonitor(scenario.estimator.tactile_period_s))
         for name in ("X_WO_refined", "frame_result", "tactile_tick"):
             builder.Connect(estimator.GetOutputPort(name), tactile_monitor.GetInputPort(name))
         if ports.X_WO_true is not None:
