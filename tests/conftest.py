@@ -165,3 +165,16 @@ def coloured_share(pixels, min_saturation=0.55):
     top = pixels.max(axis=2)
     saturation = (top - pixels.min(axis=2)) / np.maximum(top, 1.0)
     return float(np.mean((saturation > min_saturation) & (top > 25.0)))
+
+
+def run_shipped_scenario(name, tmp_path_factory, text="{}", record=False):
+    """Runs the shipped ``diagrams/sim_<name>.yaml`` (with ``text`` overrides) into a fresh folder:
+    (metrics, trajectory.npz, folder)."""
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import load_scenario
+
+    out = tmp_path_factory.mktemp(name)
+    scenario = load_scenario(diagrams_dir() / f"sim_{name}.yaml", scenario_text=text)
+    metrics = run_episode(scenario, str(out), progress=False, record=record)
+    return metrics, np.load(out / "trajectory.npz"), out

@@ -1,8 +1,9 @@
 """The simulated station end to end: the shipped task scenarios, their success checks, the estimator
 against the depth tracker, and bad input rejected before anything is simulated.
 
-Each task scenario is run once per module (they take 5-25 s each here); the tests read its metrics and
-its trajectory.npz.
+The pick and static scenarios are run once per module; the tests read their metrics and trajectory.npz.
+The grasp, handover and occluded-pick episodes are in test_station_tasks.py, a file of their own so that
+the suite's two workers (pytest-xdist, one file each) share the long episodes.
 """
 
 import json
@@ -11,30 +12,21 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import assert_not_blank, coloured_share, screenshot_of
-from vitadrake.backbones.contract import BACKBONE_STATES
-from vitadrake.estimation.types import POSE_SOURCES
+from conftest import assert_not_blank, coloured_share, run_shipped_scenario, screenshot_of
 from vitadrake.eval.episode import MAX_PENETRATION_M, run_episode
 from vitadrake.paths import diagrams_dir
 from vitadrake.scenario import load_scenario, with_object
 from vitadrake.station import build_station
 
 
-def _run(name, tmp_path_factory, text="{}", record=False):
-    out = tmp_path_factory.mktemp(name)
-    scenario = load_scenario(diagrams_dir() / f"sim_{name}.yaml", scenario_text=text)
-    metrics = run_episode(scenario, str(out), progress=False, record=record)
-    return metrics, np.load(out / "trajectory.npz"), out
-
-
 @pytest.fixture(scope="module")
 def pick(tmp_path_factory):
-    return _run("pick", tmp_path_factory)
+    return run_shipped_scenario("pick", tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
 def static(tmp_path_factory):
-    return _run("static", tmp_path_factory)
+    return run_shipped_scenario("static", tmp_path_factory)
 
 
 def test_pick_lifts_and_carries_the_object_through_contact(pick):
@@ -68,33 +60,6 @@ def test_pick_refined_pose_beats_the_depth_tracker(pick):
     assert metrics["frames"] == len(trajectory["time"]) == 239
 
 
-# The occluded pick, its script shortened (the camera above loses the object from the grasp on).
-OCCLUDED = ("{duration_s: 5.8, task: {name: pick, parameters: {approach_s: 2.0, close_s: 0.8, lift_s: 1.0, "
-            "carry_s: 1.5}}}")
-
-
-def test_occluded_pick_the_pose_is_held_by_touch_while_the_tracker_is_lost(tmp_path_factory):
-    metrics, trajectory, _ = _run("pick_occluded", tmp_path_factory, OCCLUDED)
-    assert metrics["task_success"]["success"], metrics["task_success"]
-    t, state = trajectory["time"], trajectory["backbone_state"]
-    names = list(trajectory["pose_source_names"])
-    assert names == list(POSE_SOURCES)
-    source = np.array(names)[trajectory["pose_source"]]
-    carry = (t > 4.3) & (t < 5.8)                       # lift ends at 4.3 s, the carry at 5.8 s
-    # The camera sees the object at the start; behind the hand the DepthTracker says lost.
-    start = (t > 0.1) & (t < 0.8)
-    assert np.all(source[start] == "vision") and np.all(state[start] == BACKBONE_STATES.index("tracking"))
-    assert np.mean(state[carry] == BACKBONE_STATES.index("lost")) > 0.8, state[carry]
-    # Touch holds the pose through the carry, and says how well it determines it.
-    assert np.mean(source[carry] == "held_by_touch") > 0.8, source[carry]
-    assert np.all(trajectory["constrained_directions"][carry] >= 5)
-    pe_refined = np.linalg.norm(trajectory["X_refined"][carry, :3, 3] - trajectory["X_true"][carry, :3, 3], axis=1)
-    # The object rides 15 cm away while the camera cannot see it: the pose is kept within 2 cm.
-    assert np.mean(pe_refined) < 0.02, np.mean(pe_refined)
-    assert metrics["pose_sources"]["held_by_touch"] == int(np.sum(source == "held_by_touch"))
-    assert sum(metrics["pose_sources"].values()) == metrics["frames"]
-
-
 def test_static_control_refinement_changes_nothing(static):
     metrics, trajectory, _ = static
     assert metrics["task_success"]["success"] and metrics["task_success"]["checks"] == {"object_still": True}
@@ -114,25 +79,6 @@ def test_metrics_json_has_the_documented_keys(static):
         assert set(written[side]) >= {"add_s_auc", "add_auc", "pe_mean_m"}
     assert {"backbone", "frames", "task_success", "timing_ms"} <= set(written)
     assert set(written["timing_ms"]) >= {"tactile", "feasibility", "refinement"}
-
-
-def test_grasp_holds_the_object_on_the_table(tmp_path_factory):
-    metrics, trajectory, _ = _run("grasp", tmp_path_factory)
-    task = metrics["task_success"]
-    assert task["success"] and task["checks"] == {"held": True}, task
-    assert task["max_penetration_m"] < MAX_PENETRATION_M
-    assert abs(task["lift_m"]) < 0.01                   # held, not lifted
-    assert trajectory["active_taxels"][-1] >= 3
-
-
-def test_handover_passes_the_object_from_the_right_hand_to_the_left(tmp_path_factory):
-    metrics, trajectory, _ = _run("handover", tmp_path_factory)
-    task = metrics["task_success"]
-    assert task["success"], task
-    assert task["checks"] == {"held": True, "released": True, "off_table": True}
-    assert task["max_penetration_m"] < MAX_PENETRATION_M
-    # Both hands' taxels felt it: the right hand's (0-29) while it carried it, the left's (30-59) at the end.
-    assert trajectory["active_taxels"].max() >= 3
 
 
 def test_simulate_command_writes_its_files_and_the_recording_renders(tmp_path):

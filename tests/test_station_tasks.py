@@ -1,0 +1,56 @@
+"""The simulated station's other shipped tasks end to end: the grasp, the handover and the occluded pick
+(the pick and static scenarios, the command line and bad input are in test_station.py). Each episode
+is run once; its own file lets pytest-xdist run these long episodes beside test_station.py's."""
+
+import numpy as np
+
+from conftest import run_shipped_scenario
+from vitadrake.backbones.contract import BACKBONE_STATES
+from vitadrake.estimation.types import POSE_SOURCES
+from vitadrake.eval.episode import MAX_PENETRATION_M
+
+
+# The occluded pick, its script shortened (the camera above loses the object from the grasp on).
+OCCLUDED = ("{duration_s: 5.8, task: {name: pick, parameters: {approach_s: 2.0, close_s: 0.8, lift_s: 1.0, "
+            "carry_s: 1.5}}}")
+
+
+def test_occluded_pick_the_pose_is_held_by_touch_while_the_tracker_is_lost(tmp_path_factory):
+    metrics, trajectory, _ = run_shipped_scenario("pick_occluded", tmp_path_factory, OCCLUDED)
+    assert metrics["task_success"]["success"], metrics["task_success"]
+    t, state = trajectory["time"], trajectory["backbone_state"]
+    names = list(trajectory["pose_source_names"])
+    assert names == list(POSE_SOURCES)
+    source = np.array(names)[trajectory["pose_source"]]
+    carry = (t > 4.3) & (t < 5.8)                       # lift ends at 4.3 s, the carry at 5.8 s
+    # The camera sees the object at the start; behind the hand the DepthTracker says lost.
+    start = (t > 0.1) & (t < 0.8)
+    assert np.all(source[start] == "vision") and np.all(state[start] == BACKBONE_STATES.index("tracking"))
+    assert np.mean(state[carry] == BACKBONE_STATES.index("lost")) > 0.8, state[carry]
+    # Touch holds the pose through the carry, and says how well it determines it.
+    assert np.mean(source[carry] == "held_by_touch") > 0.8, source[carry]
+    assert np.all(trajectory["constrained_directions"][carry] >= 5)
+    pe_refined = np.linalg.norm(trajectory["X_refined"][carry, :3, 3] - trajectory["X_true"][carry, :3, 3], axis=1)
+    # The object rides 15 cm away while the camera cannot see it: the pose is kept within 2 cm.
+    assert np.mean(pe_refined) < 0.02, np.mean(pe_refined)
+    assert metrics["pose_sources"]["held_by_touch"] == int(np.sum(source == "held_by_touch"))
+    assert sum(metrics["pose_sources"].values()) == metrics["frames"]
+
+
+def test_grasp_holds_the_object_on_the_table(tmp_path_factory):
+    metrics, trajectory, _ = run_shipped_scenario("grasp", tmp_path_factory)
+    task = metrics["task_success"]
+    assert task["success"] and task["checks"] == {"held": True}, task
+    assert task["max_penetration_m"] < MAX_PENETRATION_M
+    assert abs(task["lift_m"]) < 0.01                   # held, not lifted
+    assert trajectory["active_taxels"][-1] >= 3
+
+
+def test_handover_passes_the_object_from_the_right_hand_to_the_left(tmp_path_factory):
+    metrics, trajectory, _ = run_shipped_scenario("handover", tmp_path_factory)
+    task = metrics["task_success"]
+    assert task["success"], task
+    assert task["checks"] == {"held": True, "released": True, "off_table": True}
+    assert task["max_penetration_m"] < MAX_PENETRATION_M
+    # Both hands' taxels felt it: the right hand's (0-29) while it carried it, the left's (30-59) at the end.
+    assert trajectory["active_taxels"].max() >= 3
