@@ -359,6 +359,7 @@ def test_missing_ground_truth_is_an_error_naming_the_port():
 def test_in_a_diagram_with_the_estimator_reseeding_it(mug_model, tmp_path_factory):
     from vitadrake.estimation.estimator import EstimatorParams, VitaZeroEstimator
     from vitadrake.estimation.feasibility import FeasibilityParams
+    from vitadrake.estimation.refinement import RefinerParams
     from vitadrake.eval.cases import make_grasp_case, perturb_pose, write_case_robot
     from vitadrake.geometry.robot_model import RobotModel, RobotSpec
 
@@ -367,8 +368,11 @@ def test_in_a_diagram_with_the_estimator_reseeding_it(mug_model, tmp_path_factor
     X_off = perturb_pose(case.X_WO_true, np.random.default_rng(3), 0.008, np.radians(3), mug_model.center_O)
 
     builder = DiagramBuilder()
+    # The paper's loop, reseeding on every repair: off by default (RefinerParams.reseed_repairs), on
+    # here, where the loop is what is tested.
     estimator = builder.AddSystem(VitaZeroEstimator(mug_model, robot, EstimatorParams(
-        period_s=PERIOD, feasibility=FeasibilityParams(contact_threshold_m=0.003))))
+        period_s=PERIOD, feasibility=FeasibilityParams(contact_threshold_m=0.003),
+        refiner=RefinerParams(reseed_repairs=True, reseed_min_sigma=0.0))))
     backbone = builder.AddSystem(SyntheticBackbone(EXACT, PERIOD))
     truth = builder.AddSystem(ConstantValueSource(AbstractValue.Make(case.X_WO_true)))
     initial = builder.AddSystem(ConstantValueSource(AbstractValue.Make(X_off)))
