@@ -66,3 +66,33 @@ def test_mismatched_shapes_are_rejected():
         add_error(CUBE, np.eye(3), RigidTransform())
     with pytest.raises(ValueError, match="errors_m"):
         auc([])
+
+
+def test_adds_of_many_frames_is_the_definition_frame_by_frame(monkeypatch):
+    """adds_errors (one KD-tree of the model in its own frame, queried in each estimate's frame) equals
+    the definition, nearest estimated-posed point to each ground-truth-posed point by brute force, on
+    random poses of an asymmetric cloud; a frame without a pose is infinite; query chunks change nothing."""
+    import vitadrake.eval.metrics as metrics
+    from pydrake.math import RollPitchYaw
+
+    rng = np.random.default_rng(4)
+    points = rng.uniform([-0.05, -0.02, 0.0], [0.06, 0.03, 0.1], (300, 3))
+    poses = [RigidTransform(RollPitchYaw(*rng.uniform(-np.pi, np.pi, 3)), rng.uniform(-0.2, 0.2, 3))
+             for _ in range(12)]
+    truths = [X @ RigidTransform(RollPitchYaw(*rng.normal(0, 0.2, 3)), rng.normal(0, 0.01, 3)) for X in poses]
+    estimates = list(poses)
+    estimates[5] = np.full((4, 4), np.nan)
+
+    def by_definition(X_est, X_gt):
+        est = points @ X_est.rotation().matrix().T + X_est.translation()
+        gt = points @ X_gt.rotation().matrix().T + X_gt.translation()
+        return np.mean(np.min(np.linalg.norm(gt[:, None, :] - est[None, :, :], axis=2), axis=1))
+
+    expected = np.array([np.inf if k == 5 else by_definition(X, T) for k, (X, T) in enumerate(zip(estimates, truths))])
+    np.testing.assert_allclose(metrics.adds_errors(points, estimates, truths), expected, rtol=1e-12, atol=1e-15)
+    monkeypatch.setattr(metrics, "_ADDS_QUERY_POINTS", 700)   # two frames a query
+    np.testing.assert_allclose(metrics.adds_errors(points, estimates, truths), expected, rtol=1e-12, atol=1e-15)
+    assert adds_error(points, estimates[3], truths[3]) == pytest.approx(expected[3], rel=1e-12)
+    assert np.all(np.isinf(metrics.adds_errors(points, [estimates[5]], [truths[5]])))
+    with pytest.raises(ValueError, match="estimates, truths"):
+        metrics.adds_errors(points, estimates, truths[:-1])

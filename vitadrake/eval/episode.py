@@ -46,7 +46,7 @@ import numpy as np
 from pydrake.systems.analysis import Simulator
 
 from vitadrake.estimation.types import POSE_SOURCES
-from vitadrake.eval.metrics import add_error, adds_error, auc, position_error
+from vitadrake.eval.metrics import add_error, adds_errors, auc, position_error
 from vitadrake.profiling import Profile
 from vitadrake.estimation.tactile_rate import TICK_SOURCES
 from vitadrake.station import EpisodeMonitor, STAGES, TactileRateMonitor, build_station, pose_from_vector
@@ -69,7 +69,7 @@ def _matrices(poses) -> np.ndarray:
 
 
 def pose_metrics(points_O: np.ndarray, estimates, truths) -> dict:
-    adds = [adds_error(points_O, X, X_gt) for X, X_gt in zip(estimates, truths)]
+    adds = adds_errors(points_O, estimates, truths)
     add = [add_error(points_O, X, X_gt) for X, X_gt in zip(estimates, truths)]
     pe = [position_error(X, X_gt) for X, X_gt in zip(estimates, truths)]
     finite = [e for e in pe if np.isfinite(e)]

@@ -50,12 +50,34 @@ def add_error(model_points, X_est, X_gt) -> float:
 
 def adds_error(model_points, X_est, X_gt) -> float:
     """ADD-S in metres (infinite when either pose is not finite)."""
+    return float(adds_errors(model_points, [X_est], [X_gt])[0])
+
+
+def adds_errors(model_points, estimates, truths) -> np.ndarray:
+    """ADD-S in metres of each (estimate, truth) pair (infinite where either pose is not finite).
+
+    Distances are unchanged by a rigid motion, so each frame's ground-truth-posed points are taken into
+    the estimate's object frame, ``R_est^T (R_gt p + t_gt - t_est)``, and every frame queries one KD-tree
+    of the model points: one tree for an episode instead of one a frame."""
     p = _points(model_points)
-    est, gt = _pose(X_est, "X_est"), _pose(X_gt, "X_gt")
-    if est is None or gt is None:
-        return float("inf")
-    distances, _ = cKDTree(p @ est[0].T + est[1]).query(p @ gt[0].T + gt[1], k=1)
-    return float(np.mean(distances))
+    if len(estimates) != len(truths):
+        raise ValueError(f"estimates, truths: expected as many of each, got {len(estimates)} and {len(truths)}")
+    errors = np.full(len(estimates), np.inf)
+    pairs = [(k, _pose(X, "X_est"), _pose(T, "X_gt")) for k, (X, T) in enumerate(zip(estimates, truths))]
+    pairs = [(k, est, gt) for k, est, gt in pairs if est is not None and gt is not None]
+    if not pairs:
+        return errors
+    tree = cKDTree(p)
+    per_query = max(1, _ADDS_QUERY_POINTS // len(p))   # frames a query: bounded memory on long episodes
+    for start in range(0, len(pairs), per_query):
+        chunk = pairs[start:start + per_query]
+        queries = np.concatenate([(p @ gt[0].T + (gt[1] - est[1])) @ est[0] for _, est, gt in chunk])
+        distances, _ = tree.query(queries, k=1)
+        errors[[k for k, _, _ in chunk]] = distances.reshape(len(chunk), len(p)).mean(axis=1)
+    return errors
+
+
+_ADDS_QUERY_POINTS = 500_000
 
 
 def position_error(X_est, X_gt) -> float:

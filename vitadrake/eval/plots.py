@@ -45,7 +45,7 @@ def _model_points(obj: str) -> np.ndarray:
 def episode_errors(npz_path, points_O: np.ndarray) -> dict:
     """Per frame: ``time`` (s), ``refined_flags``, and ADD-S / ADD / PE (m) of ``visual`` and
     ``refined`` (inf where the frame has no pose)."""
-    from vitadrake.eval.metrics import add_error, adds_error, position_error
+    from vitadrake.eval.metrics import add_error, adds_errors, position_error
 
     with np.load(npz_path) as data:
         d = {k: data[k] for k in data.files}
@@ -53,7 +53,7 @@ def episode_errors(npz_path, points_O: np.ndarray) -> dict:
     for pose in ("visual", "refined"):
         X, T = d[f"X_{pose}"], d["X_true"]
         out[pose] = {
-            "adds": np.array([adds_error(points_O, x, t) for x, t in zip(X, T)]),
+            "adds": adds_errors(points_O, X, T),
             "add": np.array([add_error(points_O, x, t) for x, t in zip(X, T)]),
             "pe": np.array([position_error(x, t) for x, t in zip(X, T)]),
         }
