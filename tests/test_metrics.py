@@ -96,3 +96,21 @@ def test_adds_of_many_frames_is_the_definition_frame_by_frame(monkeypatch):
     assert np.all(np.isinf(metrics.adds_errors(points, [estimates[5]], [truths[5]])))
     with pytest.raises(ValueError, match="estimates, truths"):
         metrics.adds_errors(points, estimates, truths[:-1])
+
+
+def test_first_registration_is_the_backbones_first_pose_against_the_truth():
+    from pydrake.math import RollPitchYaw
+
+    from vitadrake.backbones.contract import nan_pose
+    from vitadrake.eval.episode import first_registration
+
+    X_gt = RigidTransform(RollPitchYaw(0.1, 0.2, 0.3), [0.5, 0.2, 0.04])
+    X_first = X_gt @ RigidTransform(RollPitchYaw(0, 0, np.radians(12)), [0.003, -0.004, 0.0])
+    # Frame 0 has no pose yet; frame 1 is the registration; frame 2 (exact) must not be taken.
+    report = first_registration(CUBE, [nan_pose(), X_first, X_gt], [X_gt] * 3)
+    assert report["frame"] == 1
+    assert report["translation_error_m"] == pytest.approx(0.005)
+    assert report["rotation_error_deg"] == pytest.approx(12.0)
+    assert report["add_m"] == pytest.approx(add_error(CUBE, X_first, X_gt))
+    assert report["add_s_m"] == pytest.approx(adds_error(CUBE, X_first, X_gt))
+    assert first_registration(CUBE, [nan_pose()], [X_gt]) is None

@@ -394,8 +394,23 @@ def estimate_metrics(rows: np.ndarray, object_model, backbone_name: str) -> dict
         "refined_frames": int(np.sum(rows[:, FIELD["refined"]] > 0.5)),
         "pose_sources": pose_source_counts(rows),
         "touch": touch_summary(rows),
+        "first_registration": first_registration(points_O, visuals, truths) if has_truth else None,
         "timing_ms": _timing(rows),
     }
+
+
+def first_registration(points_O: np.ndarray, visuals, truths) -> Optional[dict]:
+    """The backbone's first pose of the episode (its registration from the first frame) against the
+    truth: ``frame`` (index into the episode's frames), translation error (m), rotation error (deg),
+    ADD and ADD-S (m; ADD-S is the figure for a symmetric object). None if the backbone never gave one."""
+    for k, (X, X_gt) in enumerate(zip(visuals, truths)):
+        if np.all(np.isfinite(X.GetAsMatrix4())):
+            R_error = X.rotation().inverse().multiply(X_gt.rotation())
+            angle = R_error.ToAngleAxis().angle()
+            return {"frame": k, "translation_error_m": position_error(X, X_gt),
+                    "rotation_error_deg": float(np.degrees(angle)),
+                    "add_m": add_error(points_O, X, X_gt), "add_s_m": float(adds_errors(points_O, [X], [X_gt])[0])}
+    return None
 
 
 def pose_source_counts(rows: np.ndarray) -> dict:
