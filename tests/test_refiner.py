@@ -284,3 +284,20 @@ def test_least_motion_gives_back_a_slide_touch_does_not_ask_for(box_model):
     off = dataclasses.replace(params, least_motion_slack=-1.0)
     X_rest = refine_pose(box_model, X_visual, p_WS, n_WS, p_WR, off).X_WO
     assert X_rest.translation()[0] <= 0.0021   # without it the solve, too, stops at the tolerance
+
+
+def test_a_repair_far_beyond_the_visual_uncertainty_is_taken_when_touch_shows_vision_failed(box_model):
+    """The uncertainty bound of the acceptance holds while vision may be right; a visual pose whose
+    taxels lie centimetres off the surface is not, and its repair is accepted however far it moves."""
+    from vitadrake.estimation.refinement import acceptance
+
+    p_WS, n_WS, p_WR = _edge_grasp(box_model)
+    X_true = RigidTransform()
+    fitted = dataclasses.replace(refine_pose(box_model, X_true, p_WS, n_WS, p_WR, POINT), X_WO=X_true, notes=[])
+    X_lost = RigidTransform([0.0, 0.06, 0.0])   # 6 cm along the pads: every taxel far off the surface
+    verdict = acceptance(box_model, X_lost, dataclasses.replace(fitted, notes=[]), p_WS, n_WS, p_WR)
+    assert verdict.visual_sigmas > 3.0 and verdict.visual_touch_gap_m > 0.02
+    assert verdict.accepted and "vision taken to have failed" in verdict.notes[-1]
+    # With the rule off, the same repair is rejected for leaving the visual uncertainty.
+    off = RefinerParams(vision_failed_touch_gap_m=float("inf"))
+    assert not acceptance(box_model, X_lost, dataclasses.replace(fitted, notes=[]), p_WS, n_WS, p_WR, off).accepted

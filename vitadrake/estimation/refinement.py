@@ -130,6 +130,12 @@ class RefinerParams:
     # their scales) lower by at least ``accept_min_improvement``, and stays within ``accept_max_sigma``
     # standard deviations of the visual estimate (``visual_translation_sigma_m`` for the centre,
     # ``visual_rotation_sigma_rad`` for the rotation about it). Otherwise the visual pose is kept.
+    # The uncertainty bound presumes vision is within it; where the touch itself shows it is not (the
+    # median active taxel lies more than ``vision_failed_touch_gap_m`` off the surface at the visual
+    # pose, a lower bound on that pose's error; at the ground truth of the shipped pick task it is
+    # about 4 mm), vision has failed and the bound is lifted: a drifting tracker that does not say it
+    # is lost is repaired however far it went.
+    vision_failed_touch_gap_m: float = 0.02
     accept_min_improvement: float = 1.0
     visual_translation_sigma_m: float = 0.01
     visual_rotation_sigma_rad: float = 0.05
@@ -184,7 +190,8 @@ class RefinerParams:
         if self.solver not in SOLVERS:
             raise ValueError(f"refiner solver {self.solver!r} is unknown; expected one of {SOLVERS}")
         for name in ("contact_scale_m", "penetration_scale_m", "prior_translation_scale_m",
-                     "prior_rotation_scale_rad"):
+                     "prior_rotation_scale_rad", "visual_translation_sigma_m", "visual_rotation_sigma_rad",
+                     "accept_max_sigma", "vision_failed_touch_gap_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"refiner parameter {name} must be positive, got {getattr(self, name)}")
         if self.num_starts < 1:
@@ -213,6 +220,9 @@ class RefinementResult:
     touch_energy_visual: float = float("nan")
     touch_energy_refined: float = float("nan")
     visual_sigmas: float = float("nan")   # how far from the visual estimate, in its standard deviations
+    # The median |signed distance| of the active taxels at the visual pose (acceptance): how far the
+    # touch alone shows the visual pose to be off.
+    visual_touch_gap_m: float = float("nan")
 
 
 class RefinementProblem:
@@ -524,7 +534,9 @@ def acceptance(model: ObjectModel, X_visual: RigidTransform, result: RefinementR
     optimum of the energy is a compromise of its springs; a refined pose that does not explain the
     touch better, in the refiner's own sensing model (contact patches, penetration beyond the
     tolerance), or that jumps outside what the visual estimate can be off by, is more likely a new
-    error than a repair, so the visual pose is kept."""
+    error than a repair, so the visual pose is kept -- unless the touch itself puts the visual pose
+    beyond that uncertainty (``visual_touch_gap_m`` above ``vision_failed_touch_gap_m``): then vision has failed, and a
+    repair that explains the touch better is taken however far it moved."""
     p_WS = np.asarray(p_WS, dtype=float).reshape(-1, 3)
     p_WR = np.asarray(p_WR, dtype=float).reshape(-1, 3)
     if len(p_WR):
@@ -538,8 +550,17 @@ def acceptance(model: ObjectModel, X_visual: RigidTransform, result: RefinementR
                            + np.sum((x[3:] / params.visual_translation_sigma_m) ** 2)))
     result.touch_energy_visual, result.touch_energy_refined = float(e_visual), float(e_refined)
     result.visual_sigmas = sigmas
+    gap = (float(np.median(np.abs(model.signed_distance(transform_points(X_visual.inverse(), p_WS))[0])))
+           if len(p_WS) else 0.0)
+    result.visual_touch_gap_m = gap
+    vision_failed = gap > params.vision_failed_touch_gap_m
     gain = e_visual - e_refined
-    result.accepted = bool(gain >= params.accept_min_improvement and sigmas <= params.accept_max_sigma)
+    result.accepted = bool(gain >= params.accept_min_improvement
+                           and (sigmas <= params.accept_max_sigma or vision_failed))
+    if result.accepted and vision_failed and sigmas > params.accept_max_sigma:
+        result.notes.append(f"the touch puts the visual pose at least {1e3 * gap:.0f} mm off, beyond its "
+                            f"uncertainty: vision taken to have failed, the repair accepted {sigmas:.1f} standard "
+                            "deviations from it")
     if not result.accepted:
         result.notes.append(f"refined pose rejected, the visual pose kept: touch energy {e_visual:.2f} -> "
                             f"{e_refined:.2f} (needs a gain of {params.accept_min_improvement:g}), "
