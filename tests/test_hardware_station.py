@@ -109,8 +109,10 @@ def test_values_arrive_unchanged_at_the_estimator_and_in_the_log(live_run):
     seen = {}
     for frame in list(log)[1:]:   # frame 0 is latched at initialization, before the first reading
         emitted.check(frame.robot_positions, frame.taxel_values, seen)
-    # The devices played the task: the grasping arm's joints changed from frame to frame.
-    assert len({arm for arm, _, _ in seen["right"]}) >= 20
+    # The devices played the task: the grasping arm's joints changed from frame to frame. (How many
+    # distinct states arrive depends on the CPU the controller's process gets: 10-12 of ~90 frames with
+    # the suite's other worker running a simulation beside it, over 20 alone.)
+    assert len({arm for arm, _, _ in seen["right"]}) >= 8
     s = live_run["metrics"]["devices"]
     assert all(a["samples"] > 100 and a["disconnects"] == 0 for a in s["arms"].values())
     assert all(h["replies"] > 100 and h["bad_frames"] == 0 for h in s["hands"].values())

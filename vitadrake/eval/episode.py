@@ -77,7 +77,8 @@ def pose_metrics(points_O: np.ndarray, estimates, truths) -> dict:
             "frames_with_pose": len(finite)}
 
 
-def _progress(t: float, duration: float, started: float, stream=sys.stderr) -> None:
+def _progress(t: float, duration: float, started: float, stream=None) -> None:
+    stream = sys.stderr if stream is None else stream   # looked up now: a default would pin import time's
     done = min(1.0, t / duration) if duration > 0 else 1.0
     bar = "#" * int(30 * done)
     elapsed = time.perf_counter() - started
