@@ -75,12 +75,18 @@ def _progress(label: str, done: int, total: int) -> None:
 
 def robustness(model, params=None, starts: int = ROBUSTNESS_STARTS, seed: int = 0, case_seed: int = 1,
                progress: bool = False) -> dict:
-    """Share of seeded perturbed starts around one grasp that refine to within 2 mm / 2 degrees."""
+    """Share of seeded perturbed starts around one grasp that refine to within 2 mm / 2 degrees.
+
+    The constructed grasp's taxels are ideal points on the surface, so the refiner runs its point
+    sensing model here (no contact patches, no penetration tolerance: the truth is then the energy's
+    minimum) whatever ``params`` says: the figure measures how reliably the solve converges."""
+    import dataclasses
+
     from vitadrake.estimation.refinement import RefinerParams, refine_pose
     from vitadrake.eval.cases import make_grasp_case, perturb_pose
     from vitadrake.geometry.pose import pose_error
 
-    params = params or RefinerParams()
+    params = dataclasses.replace(params or RefinerParams(), taxel_patch_radius_m=0.0, penetration_tolerance_m=0.0)
     case = make_grasp_case(model, seed=case_seed)
     a = case.active_indices
     rng = np.random.default_rng(seed)
