@@ -301,3 +301,21 @@ def test_a_repair_far_beyond_the_visual_uncertainty_is_taken_when_touch_shows_vi
     # With the rule off, the same repair is rejected for leaving the visual uncertainty.
     off = RefinerParams(vision_failed_touch_gap_m=float("inf"))
     assert not acceptance(box_model, X_lost, dataclasses.replace(fitted, notes=[]), p_WS, n_WS, p_WR, off).accepted
+
+
+def test_a_repair_reseeds_the_tracker_only_when_touch_shows_vision_failed(box_model):
+    """By default a repair does not reseed the backbone (RefinerParams.reseed_repairs), except where the
+    touch put the visual pose beyond its uncertainty: a drifted tracker is then started from the repair."""
+    from vitadrake.estimation.feasibility import FeasibilityReport
+    from vitadrake.estimation.pose_selector import select_pose
+    from vitadrake.estimation.tactile_refiner import Refinement
+    from vitadrake.estimation.types import ActiveTaxels, FrameMemory
+
+    X_visual = RigidTransform([0.3, 0.0, 0.1])
+    repaired = refine_pose(box_model, X_visual, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
+    repaired.X_WO, repaired.accepted, repaired.visual_sigmas = RigidTransform([0.3, 0.005, 0.1]), True, 2.0
+    report = FeasibilityReport(feasible=False, contact_ok=False)
+    for gap, reseed in ((0.004, False), (0.05, True)):
+        repaired.visual_touch_gap_m = gap
+        result = select_pose(X_visual, report, Refinement(repaired), ActiveTaxels(), FrameMemory())
+        assert result.pose_source == "repaired_by_touch" and result.reseed == reseed, gap

@@ -59,8 +59,12 @@ def _select(X_WO_visual, report, refinement, taxels, memory, lost: bool, params:
     if report.valid and refinement.result is not None and is_valid_pose(refinement.result.X_WO):
         _take_refinement(result, refinement, timings)
         result.pose_source = "repaired_by_touch"
-        # A repair is output but, by default, does not reseed the tracker (RefinerParams.reseed_repairs).
-        result.reseed = params.reseed_repairs and not (refinement.result.visual_sigmas < params.reseed_min_sigma)
+        # A repair is output but, by default, does not reseed the tracker (RefinerParams.reseed_repairs),
+        # unless the touch showed that vision failed (refinement.acceptance): a tracker that drifted off
+        # without saying so would otherwise never come back.
+        vision_failed = refinement.result.visual_touch_gap_m > params.vision_failed_touch_gap_m
+        result.reseed = vision_failed or (params.reseed_repairs
+                                          and not (refinement.result.visual_sigmas < params.reseed_min_sigma))
         return result
     # Unusable frame: hold the last good pose and say why.
     result.problems = list(report.problems) + ([refinement.error] if refinement.error else [])
