@@ -144,11 +144,17 @@ def screenshot_of(html_path, tmp_path, size=(640, 480)):
     from PIL import Image
 
     png = tmp_path / "screenshot.png"
-    subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                    f"--user-data-dir={tmp_path / 'profile'}", f"--window-size={size[0]},{size[1]}",
-                    "--virtual-time-budget=8000", f"--screenshot={png}", f"file://{html_path}"],
-                   check=True, timeout=120, capture_output=True)
+    command = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+               "--disable-background-networking", "--disable-component-update", "--disable-sync",
+               f"--user-data-dir={tmp_path / 'profile'}", f"--window-size={size[0]},{size[1]}",
+               "--virtual-time-budget=8000", f"--screenshot={png}", f"file://{html_path}"]
+    # Headless Chromium's --virtual-time-budget never runs out while a Meshcat server of this process
+    # listens on localhost:7000 (measured: 8 s without one, a 60 s timeout with one), and the Meshcat a
+    # `vitadrake simulate` call started lives on until the garbage collector breaks the Diagram's cycles.
+    import gc
+
+    gc.collect()
+    subprocess.run(command, check=True, timeout=120, capture_output=True)
     return np.asarray(Image.open(png).convert("RGB"), dtype=float)
 
 
