@@ -152,8 +152,13 @@ def screenshot_of(html_path, tmp_path, size=(640, 480)):
     # listens on localhost:7000 (measured: 8 s without one, a 60 s timeout with one), and the Meshcat a
     # `vitadrake simulate` call started lives on until the garbage collector breaks the Diagram's cycles.
     import gc
+    import socket
 
     gc.collect()
+    with socket.socket() as probe:   # a Meshcat server on localhost:7000 stalls headless Chromium's page
+        if probe.connect_ex(("127.0.0.1", 7000)) == 0:
+            pytest.skip("a Meshcat server listens on localhost:7000, which keeps headless Chromium from "
+                        "finishing the page (test_viz renders a recording without one)")
     subprocess.run(command, check=True, timeout=120, capture_output=True)
     return np.asarray(Image.open(png).convert("RGB"), dtype=float)
 
