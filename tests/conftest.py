@@ -147,18 +147,11 @@ def screenshot_of(html_path, tmp_path, size=(640, 480)):
     command = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                "--disable-background-networking", "--disable-component-update", "--disable-sync",
                f"--user-data-dir={tmp_path / 'profile'}", f"--window-size={size[0]},{size[1]}",
-               "--virtual-time-budget=8000", f"--screenshot={png}", f"file://{html_path}"]
-    # Headless Chromium's --virtual-time-budget never runs out while a Meshcat server of this process
-    # listens on localhost:7000 (measured: 8 s without one, a 60 s timeout with one), and the Meshcat a
-    # `vitadrake simulate` call started lives on until the garbage collector breaks the Diagram's cycles.
-    import gc
-    import socket
-
-    gc.collect()
-    with socket.socket() as probe:   # a Meshcat server on localhost:7000 stalls headless Chromium's page
-        if probe.connect_ex(("127.0.0.1", 7000)) == 0:
-            pytest.skip("a Meshcat server listens on localhost:7000, which keeps headless Chromium from "
-                        "finishing the page (test_viz renders a recording without one)")
+               "--virtual-time-budget=8000", "--run-all-compositor-stages-before-draw",
+               f"--screenshot={png}", f"file://{html_path}"]
+    # Without --run-all-compositor-stages-before-draw the virtual-time budget of a Meshcat recording
+    # sometimes never runs out (measured on a 3 MB recording: 3 of 7 runs hung past 40 s, with or
+    # without a server on any port); with it, 12 of 12 finished in 6-31 s with identical pictures.
     subprocess.run(command, check=True, timeout=120, capture_output=True)
     return np.asarray(Image.open(png).convert("RGB"), dtype=float)
 
@@ -170,9 +163,9 @@ def assert_not_blank(pixels):
 
 
 def coloured_share(pixels, min_saturation=0.55):
-    """The share of an image's pixels that are strongly coloured: the estimate's red and green object
-    (and their blend), not the grey background, the grey robot or the light-brown table (saturation
-    about 0.45)."""
+    """The share of an image's pixels that are strongly coloured: the object and the estimate's red and
+    green copies of it, the pose-source marker and the arm's blue links, not the grey background, the
+    grey robot or the light-brown table (saturation about 0.45)."""
     top = pixels.max(axis=2)
     saturation = (top - pixels.min(axis=2)) / np.maximum(top, 1.0)
     return float(np.mean((saturation > min_saturation) & (top > 25.0)))

@@ -97,8 +97,8 @@ def test_simulate_command_writes_its_files_and_the_recording_renders(tmp_path):
     assert trajectory["X_true"].shape == (29, 4, 4) and trajectory["feasible"].dtype == bool
     html = (out / "recording.html").read_text()
     assert "meshcat" in html.lower() and len(html) > 10_000
-    # The recording opens framed on the workspace: at 800 x 600 the estimate's object (red over green)
-    # covers a visible share of the picture, not a few pixels of a whole floor.
+    # The recording opens framed on the workspace: at 800 x 600 the object (its orange body, the estimate
+    # drawn over it, the pose-source marker beside it) covers a visible share, not a few pixels of a floor.
     pixels = screenshot_of(out / "recording.html", tmp_path, size=(800, 600))
     assert_not_blank(pixels)
     assert coloured_share(pixels) > 0.03, coloured_share(pixels)
