@@ -243,8 +243,45 @@ def test_the_steps_robot_cloud_is_the_part_of_the_robot_near_the_object():
     center = robot.taxels_W(q)[0].mean(axis=0)          # among the fingers
     near = robot.robot_points_near_W(q, center, 0.1)
     inside = np.linalg.norm(full - center, axis=1) <= 0.1
-    # Every point within the sphere, and far fewer points: the arm's links are not posed.
-    assert len(near) < 0.5 * len(full)
-    np.testing.assert_array_equal(np.sort(near[np.linalg.norm(near - center, axis=1) <= 0.1], axis=0),
-                                  np.sort(full[inside], axis=0))
-    assert inside.sum() > 100
+    # Exactly the points within the sphere, in the full cloud's order.
+    assert 100 < inside.sum() < 0.5 * len(full)
+    np.testing.assert_array_equal(near, full[inside])
+    assert robot.robot_points_near_W(q, center + 5.0, 0.1).shape == (0, 3)
+
+
+class _DenseRobot:
+    """A stand-in robot whose cloud fills a 40 cm cube 4 mm apart: every region a cull could reach has
+    points (a real hand's would leave gaps where a too-small reach goes unnoticed)."""
+
+    def __init__(self, center):
+        axis = np.arange(-0.2, 0.2, 0.004)
+        self.p_WR = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3) + center
+
+    def robot_points_near_W(self, q, center_W, radius, poses=None):
+        offset = self.p_WR - center_W
+        return self.p_WR[np.einsum("ij,ij->i", offset, offset) <= radius * radius]
+
+
+def test_the_steps_cloud_holds_every_robot_point_the_refiner_and_the_check_can_use(mug_model):
+    from vitadrake.estimation.refinement import cull_robot_points
+    from vitadrake.estimation.tactile_rate import step_cloud_W
+
+    X_WO = RigidTransform(RollPitchYaw(0.3, -0.2, 1.0), [0.4, 0.1, 0.2])
+    robot = _DenseRobot(X_WO.translation())
+    cloud = step_cloud_W(robot, mug_model, None, X_WO)
+    assert 0 < len(cloud) < 0.5 * len(robot.p_WR)
+    # The mug moved by 3 cm each way (more than a camera frame's carry, at 0.8 m/s) from the pose the
+    # step's cloud was taken about: the refiner's cull and the penetration check see the same points.
+    # Among the shifts, the one towards the mug's farthest point (its handle), which reaches furthest.
+    cull = RefinerParams().cull_distance_m
+    far_O = mug_model.mesh.vertices[np.argmax(np.linalg.norm(mug_model.mesh.vertices - mug_model.center_O, axis=1))]
+    toward = X_WO.rotation() @ (far_O - mug_model.center_O)
+    shifts = np.vstack([np.zeros(3), 0.03 * np.eye(3), -0.03 * np.eye(3), 0.03 * toward / np.linalg.norm(toward)])
+    for shift in shifts:
+        X = RigidTransform(X_WO.rotation(), X_WO.translation() + shift)
+        wanted = cull_robot_points(mug_model, X, robot.p_WR, cull)
+        assert len(wanted) > 1000
+        np.testing.assert_array_equal(cull_robot_points(mug_model, X, cloud, cull), wanted)
+        voxels = mug_model.occupied_voxels(transform_points(X.inverse(), robot.p_WR))
+        assert len(voxels) > 100
+        np.testing.assert_array_equal(mug_model.occupied_voxels(transform_points(X.inverse(), cloud)), voxels)

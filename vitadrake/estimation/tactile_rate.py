@@ -39,8 +39,10 @@ from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.robot_model import RobotModel
 from vitadrake.profiling import section
 
-# The step's robot cloud covers the object's bounding sphere (about the pose it starts from) grown by
-# this much, m: more than the object moves in a camera frame plus what a repair may move it.
+# The step's robot cloud: the points within this much of the object's bounding sphere (about the pose
+# it starts from), m: more than the refiner's cull distance (2 cm) plus what the object moves in a
+# camera frame, so neither the check nor a repair sees a difference. The hand's near bodies hold tens
+# of thousands of points (36771 in the fast carry), nearly all too far to touch or penetrate it.
 CLOUD_MARGIN_M = 0.05
 
 # Where a step's pose came from (TactileTick.source):
@@ -72,6 +74,14 @@ class TactileTick:
     t: float = 0.0                           # the step's time in the simulation
     problems: list = dataclasses.field(default_factory=list)   # why a step held the pose, if it failed
     repaired_since_camera: bool = False      # a step has repaired the pose since the last camera frame
+
+
+def step_cloud_W(robot: RobotModel, model: ObjectModel, q, X_WO: RigidTransform, poses=None) -> np.ndarray:
+    """A step's robot cloud at joint angles ``q``: the points of ``robot`` within ``CLOUD_MARGIN_M`` of
+    the object's bounding sphere about ``center_O`` at ``X_WO`` (the sphere the refiner culls by)."""
+    center_O = model.center_O
+    reach = model.radius + float(np.linalg.norm(center_O)) + CLOUD_MARGIN_M
+    return robot.robot_points_near_W(q, X_WO @ center_O, reach, poses=poses)
 
 
 def carry_and_check(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, memory: FrameMemory,
@@ -140,9 +150,9 @@ class TactileRateStep(LeafSystem):
     """Inputs ``active_taxels`` (TactileSensor), ``memory`` and ``frame_result`` (FrameMemory's,
     latched at the camera rate), and the raw ``taxel_values`` and ``robot_positions`` (evaluated first,
     so that the step's time excludes the front end's work of producing them). The robot cloud is the
-    step's own: ``RobotModel.robot_points_near_W`` around the pose it carries (the bodies within
-    ``CLOUD_MARGIN_M`` of the object's bounding sphere; an arm's links far from the held object are not
-    posed, which the penetration check would not count anyway). A periodic unrestricted update every
+    step's own: ``RobotModel.robot_points_near_W`` around the pose it carries (the points within
+    ``CLOUD_MARGIN_M`` of the object's bounding sphere; the rest, an arm's links and most of the hand,
+    could neither touch nor penetrate it). A periodic unrestricted update every
     ``tactile_period_s`` (:func:`tactile_step`); outputs ``X_WO_refined`` (RigidTransform, see the
     module docstring) and ``tactile_tick`` (:class:`TactileTick`)."""
 
@@ -176,8 +186,7 @@ class TactileRateStep(LeafSystem):
         if not base.has_pose:
             return RobotCloud(p_WR=np.zeros((0, 3)))
         try:
-            return RobotCloud(p_WR=self._robot.robot_points_near_W(q, base.X_WO.translation(),
-                                                                   self._model.radius + CLOUD_MARGIN_M))
+            return RobotCloud(p_WR=step_cloud_W(self._robot, self._model, q, base.X_WO))
         except ValueError as e:   # wrong-sized or non-finite positions: the step holds the pose
             return RobotCloud(p_WR=np.zeros((0, 3)), valid=False, problems=[str(e)])
 
@@ -206,4 +215,5 @@ class TactileRateStep(LeafSystem):
         state.get_mutable_abstract_state(self._tick_index).set_value(tick)
 
 
-__all__ = ["CLOUD_MARGIN_M", "TICK_SOURCES", "TactileRateStep", "TactileTick", "start_memory", "tactile_step"]
+__all__ = ["CLOUD_MARGIN_M", "TICK_SOURCES", "TactileRateStep", "TactileTick", "start_memory", "step_cloud_W",
+           "tactile_step"]

@@ -194,7 +194,7 @@ def time_tactile_rate_step(model, cases, period_s: float = 1.0 / 30.0,
     (``(GraspCase, X_WO_perturbed)`` pairs): per case, the camera frame's pose at the true pose, then
     the steps until the next camera frame, the hand carrying the object at 0.6 m/s and 0.5 rad/s. Each
     step timed: the tactile sensor (thresholds and forward kinematics of the taxels) and the robot
-    cloud at the step's joint angles, the carry, the check and, when the check fails, the repair.
+    cloud at the step's joint angles (the step's own: the points near the object), the carry, the check and, when the check fails, the repair.
     Returns ``{"wall_ms": [...], "cpu_ms": [...], "refined": count}`` (cpu: this thread's CPU time)."""
     import tempfile
 
@@ -203,7 +203,7 @@ def time_tactile_rate_step(model, cases, period_s: float = 1.0 / 30.0,
     from vitadrake.estimation.feasibility import FeasibilityParams
     from vitadrake.estimation.frame_memory import remember
     from vitadrake.estimation.refinement import RefinerParams
-    from vitadrake.estimation.tactile_rate import TactileTick, tactile_step
+    from vitadrake.estimation.tactile_rate import TactileTick, step_cloud_W, tactile_step
     from vitadrake.estimation.tactile_sensor import active_taxels
     from vitadrake.estimation.types import ActiveTaxels, FrameMemory, FrameResult, RobotCloud
     from vitadrake.eval.cases import write_case_robot
@@ -232,7 +232,9 @@ def time_tactile_rate_step(model, cases, period_s: float = 1.0 / 30.0,
                 motion = RigidTransform(RollPitchYaw(*(w * t)), v * t)   # the hand since the camera frame
                 start, start_cpu = time.perf_counter(), time.thread_time()
                 taxels = active_taxels(robot, case.taxel_values, q)
-                p_WR = robot.robot_points_W(q)
+                # The step's own cloud (about the object, which the hand carries: in the hand's
+                # unmoved frame it stays at the true pose), then moved with the hand.
+                p_WR = step_cloud_W(robot, model, q, case.X_WO_true)
                 moved = ActiveTaxels(indices=taxels.indices, p_WS=transform_points(motion, taxels.p_WS),
                                      n_WS=taxels.n_WS @ motion.rotation().matrix().T)
                 tick = tactile_step(model, moved, RobotCloud(p_WR=transform_points(motion, p_WR)), camera, tick,

@@ -100,7 +100,7 @@ class ObjectModel:
 
     @property
     def num_voxels(self) -> int:
-        return int(self.voxel_occupancy.sum())
+        return self._num_voxels
 
     def voxel_centers_O(self) -> np.ndarray:
         idx = np.argwhere(self.voxel_occupancy)
@@ -128,6 +128,8 @@ class ObjectModel:
         self.radius = float(np.max(np.linalg.norm(self.mesh.vertices, axis=1)))
         self.center_O = self.mesh.bounds.mean(axis=0)
         self.center_O.setflags(write=False)
+        self.voxel_occupancy.setflags(write=False)   # card(V_O) below is computed once from it
+        self._num_voxels = int(self.voxel_occupancy.sum())   # read on every penetration check
 
     @property
     def diameter(self) -> float:

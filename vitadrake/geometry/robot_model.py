@@ -156,7 +156,11 @@ class RobotModel:
     # --- kinematics ------------------------------------------------------------------------------
     def body_poses(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Rotations (B, 3, 3) and translations (B, 3) of every robot body in W at q."""
-        self.plant.SetPositions(self._context, self.check_positions(q))
+        q = self.check_positions(q)
+        # Setting the same positions again would discard the plant's cached kinematics: the tactile
+        # sensor and the robot cloud of one step both ask for the same q.
+        if not np.array_equal(q, self.plant.GetPositions(self._context)):
+            self.plant.SetPositions(self._context, q)
         R = np.empty((len(self.bodies), 3, 3))
         p = np.empty((len(self.bodies), 3))
         for i, body in enumerate(self.bodies):
@@ -175,16 +179,24 @@ class RobotModel:
         return out
 
     def robot_points_near_W(self, q, center_W, radius: float, poses=None) -> np.ndarray:
-        """The points of P_R (``robot_points_W``) on the bodies that can reach within ``radius`` of
-        ``center_W``: every point inside that sphere is among them, and the bodies that cannot reach it
-        (an arm's links, far from a held object) are not posed. Body order, as in robot_points_W."""
+        """The points of P_R (``robot_points_W``) within ``radius`` of ``center_W``, in W: only the
+        bodies whose bounding sphere reaches that sphere are posed (an arm's links far from a held
+        object are not), and of their points only those inside it are returned (a hand's near bodies
+        hold tens of thousands, nearly all too far to touch the object). Body order, then point
+        order, as in robot_points_W."""
         R, p = poses if poses is not None else self.body_poses(q)
+        center_W = np.asarray(center_W, dtype=float)
         centers_B, radii = self._body_spheres
-        near = np.linalg.norm(np.einsum("bij,bj->bi", R, centers_B) + p - np.asarray(center_W, dtype=float),
-                              axis=1) <= radius + radii
+        near = np.linalg.norm(np.einsum("bij,bj->bi", R, centers_B) + p - center_W, axis=1) <= radius + radii
+        # One matrix product per near body beats both a batched gather and a test in each body's frame
+        # (measured: 0.96 ms against 4.4 and 1.5 ms for 12 bodies, 20814 points).
         chunks = [self._points_B[start:stop] @ R[i].T + p[i] for i, (start, stop) in enumerate(self._point_body)
                   if near[i] and stop > start]
-        return np.concatenate(chunks) if chunks else np.zeros((0, 3))
+        if not chunks:
+            return np.zeros((0, 3))
+        p_W = np.concatenate(chunks)
+        offset = p_W - center_W
+        return p_W[np.einsum("ij,ij->i", offset, offset) <= radius * radius]
 
     def _bounding_spheres(self) -> tuple[np.ndarray, np.ndarray]:
         centers, radii = np.zeros((len(self._point_body), 3)), np.full(len(self._point_body), -np.inf)
