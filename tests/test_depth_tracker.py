@@ -312,3 +312,39 @@ def test_re_registers_from_the_mask_after_losing_track(box_stand_in):
     s = step(tracker, ctx, depth_new, object_mask=label_image(label_new))
     assert s.status.state == "tracking" and s.source == "mask"
     assert add_s(s.X_WO, X_new, box_stand_in.points_O[::4]) < 0.003
+
+
+@pytest.fixture(scope="module")
+def mug_with_a_handle():
+    """A cup (a closed cylinder) with a box handle on one side, above the middle: the handle is all that
+    tells the cup's rotation about its axis."""
+    handle = trimesh.creation.box(extents=(0.012, 0.014, 0.05))
+    handle.apply_translation((0.036, 0.0, 0.012))
+    mesh = trimesh.boolean.union([trimesh.creation.cylinder(radius=0.03, height=0.08, sections=48), handle],
+                                 engine="manifold")
+    points, faces = trimesh.sample.sample_surface_even(mesh, 2048, seed=0)
+    return mesh, types.SimpleNamespace(points_O=np.asarray(points), normals_O=mesh.face_normals[faces])
+
+
+def test_mask_recall_is_the_share_of_the_mask_the_silhouette_covers(mug_with_a_handle):
+    mesh, model = mug_with_a_handle
+    tracker, _ = make(model)
+    X_true = RigidTransform(RollPitchYaw(0.15, -0.1, np.deg2rad(20.0)), [0.005, -0.005, 0.0])
+    _, label = render([(X_true, mesh)])
+    X_CO = X_WC.inverse() @ X_true
+    R, t = X_CO.rotation().matrix()[None], X_CO.translation()[None]
+    mask = label == 1
+    at_truth = tracker.mask_recall(R, t, mask)[0]
+    assert at_truth > 0.99
+    # The cup turned half a turn about its axis: the handle's pixels (about 3% of this small mask)
+    # are left uncovered.
+    turned = X_WC.inverse() @ X_true @ RigidTransform(RollPitchYaw(0.0, 0.0, np.pi), [0.0, 0.0, 0.0])
+    recall = tracker.mask_recall(turned.rotation().matrix()[None], turned.translation()[None], mask)[0]
+    assert recall < at_truth - 0.02
+    # Both at once (poses are batched), the same figures.
+    both = tracker.mask_recall(np.concatenate([R, turned.rotation().matrix()[None]]),
+                               np.concatenate([t, turned.translation()[None]]), mask)
+    np.testing.assert_array_equal(both, [at_truth, recall])
+    # Away from the mask: nothing covered; an empty mask constrains nothing.
+    assert tracker.mask_recall(R, t + [0.3, 0.0, 0.0], mask)[0] == 0.0
+    assert tracker.mask_recall(R, t, np.zeros_like(mask))[0] == 1.0

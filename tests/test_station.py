@@ -330,3 +330,28 @@ def test_pick_metrics_say_where_the_wall_time_went(pick):
     table = io.StringIO()
     print_profile(metrics, table)
     assert all(name in table.getvalue() for name in PROFILE_BUCKETS if name in buckets)
+
+
+# --- the first registration finds the object -------------------------------------------------------
+
+# Rotationally symmetric objects (the box up to its half turns, the eye-drop bottle about its axis) are
+# judged by ADD-S; the others by their rotation.
+_SYMMETRIC = {"box", "eyedrop"}
+
+
+@pytest.mark.parametrize("name,seed", [("mug", 1), ("mug", 3), ("camera", 1), ("spray_nozzle", 1), ("box", 1),
+                                       ("eyedrop", 1)])
+def test_the_depth_trackers_first_registration_finds_each_shipped_object(name, seed, tmp_path):
+    # The mug at seeds 1 and 3 was registered 68 and 128 degrees off, its handle turned behind the cup
+    # (ADD-S 3.5 mm, coverage and fitness both a little higher than at the truth) before mask_recall.
+    from vitadrake.paths import model_path
+
+    base = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text=f"{{random_seed: {seed}, duration_s: 0.1}}")
+    scenario = with_object(base, model_path(f"objects/{name}/{name}.obj"))
+    report = run_episode(scenario, str(tmp_path), progress=False, record=False)["first_registration"]
+    assert report is not None and report["frame"] <= 1
+    assert report["translation_error_m"] < 0.01
+    if name in _SYMMETRIC:
+        assert report["add_s_m"] < 0.01
+    else:
+        assert report["rotation_error_deg"] < 10.0, report

@@ -43,9 +43,13 @@ search of ``registration_directions`` (Fibonacci sphere) x ``registration_inplan
 placed so that its camera-facing surface centroid is the mask's 3-D centroid, refined all at once by
 ``registration_iterations`` vectorized ICP steps on ``registration_points`` mask points, ranked by
 a coarse fitness times the *coverage* (share of mask points within ``inlier_distance_m`` of the
-model; fitness alone cannot tell a small face laid inside a larger observed one); the best
-``registration_refine`` are refined by the full tracking ICP on the mask points and ranked again by
-full fitness x coverage. The best candidate wins if its fitness reaches
+model; fitness alone cannot tell a small face laid inside a larger observed one) times the *mask
+recall* (share of the mask's pixels the model's projected silhouette covers: coverage cannot tell a
+part turned out of sight, such as a mug's handle turned behind the cup, whose surface still passes
+within millimetres of the handle's depth points); the best ``registration_refine`` are refined by the
+full tracking ICP on the mask points and ranked again by full fitness x coverage x mask recall. An
+occluder only removes pixels from the mask, so the recall costs no pose under occlusion. The best
+candidate wins if its fitness reaches
 ``lost_fitness``. Otherwise: a lost tracker stays lost (frozen); before the first pose the output is
 the initial pose (status "lost", it is a pose the depth does not confirm) when one was given, else
 NaN with status "not_initialized".
@@ -59,7 +63,8 @@ the counts behind it and where the pose came from (``source``). Everything is a 
 of the inputs and the state (no randomness), so clones of a Context replay exactly.
 
 Cost: one tracking step at 320x240 with a 2048-point model is a few ms to ~20 ms (see the issue's
-report); a mask registration is ~0.2-1 s, run only on the first frame and while lost with a mask.
+report); a mask registration is ~1.1-1.4 s on a 2-core 2 GHz Xeon (the mask recall is ~0.25 s of
+it), run only on the first frame and while lost with a mask.
 """
 
 from __future__ import annotations
@@ -229,6 +234,8 @@ class DepthTracker(BackboneBase):
         self._n_O = n_O / np.maximum(np.linalg.norm(n_O, axis=1, keepdims=True), 1e-12)
         self._center_O = 0.5 * (p_O.min(axis=0) + p_O.max(axis=0))
         self._tree_O = cKDTree(p_O)
+        # How far apart the model's points lie (the silhouette's grain, mask_recall).
+        self._point_spacing_O = float(np.median(self._tree_O.query(p_O, k=2)[0][:, 1]))
         coarse = _even_subsample(len(p_O), params.registration_model_points)
         self._p_O_coarse, self._n_O_coarse = p_O[coarse], self._n_O[coarse]
         self._K = np.array(camera_info.intrinsic_matrix(), dtype=float)
@@ -406,10 +413,40 @@ class DepthTracker(BackboneBase):
                                   workers=-1 if len(R) > 1 else 1)
         return np.isfinite(d).reshape(len(R), len(P)).mean(axis=1)
 
+    def mask_recall(self, R: np.ndarray, t: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Share of the mask's pixels that the model's silhouette covers at each pose R (h, 3, 3), t (h, 3)
+        (h,): the model's points projected, each grown to a disk as wide as the points lie apart in the
+        image. Coverage is measured in 3-D within ``inlier_distance_m`` and cannot see a part of the
+        mask left unexplained when a pose's surface passes near it: a mug turned so that its handle
+        hides behind the cup still lies within millimetres of most of the handle's pixels, but leaves
+        its outline uncovered. An occluder only removes pixels from the mask, so it costs no pose."""
+        vv, uu = np.nonzero(mask)
+        if len(vv) == 0:
+            return np.ones(len(R))
+        K = self._K
+        pc = np.einsum("hij,nj->hni", R, self._p_O) + t[:, None]
+        zc = np.maximum(pc[..., 2], self.params.min_depth_m)
+        # The disk: the points' spacing on the object (twice its median nearest-neighbour distance),
+        # in pixels at the mask's depth.
+        radius = int(np.ceil(2.0 * self._point_spacing_O * K[0, 0] / max(float(np.median(zc)), 1e-6)))
+        v0, u0 = vv.min() - radius, uu.min() - radius
+        shape = (vv.max() + radius - v0 + 1, uu.max() + radius - u0 + 1)
+        u = np.rint(K[0, 0] * pc[..., 0] / zc + K[0, 2]).astype(np.intp) - u0
+        v = np.rint(K[1, 1] * pc[..., 1] / zc + K[1, 2]).astype(np.intp) - v0
+        inside = (u >= 0) & (u < shape[1]) & (v >= 0) & (v < shape[0])
+        hit = np.zeros((len(R),) + shape, dtype=bool)
+        hit[np.nonzero(inside)[0], v[inside], u[inside]] = True
+        grown = np.zeros_like(hit)
+        for dv, du in np.argwhere(_disk(radius)) - radius:
+            grown[:, max(dv, 0):shape[0] + min(dv, 0), max(du, 0):shape[1] + min(du, 0)] |= \
+                hit[:, max(-dv, 0):shape[0] - max(dv, 0), max(-du, 0):shape[1] - max(du, 0)]
+        return grown[:, vv - v0, uu - u0].mean(axis=1)
+
     def register_from_mask(self, z: np.ndarray, mask: np.ndarray) -> Optional[_Fit]:
         """Global registration from a mask: rotation hypotheses around the mask's 3-D centroid, ranked by
         fitness x coverage (the share of mask points the model explains: fitness alone cannot tell a
-        small face laid inside a larger observed one)."""
+        small face laid inside a larger observed one) x mask recall (the share of the mask's pixels
+        the model's silhouette covers: coverage cannot tell a part of the object turned out of sight)."""
         p = self.params
         P = self.mask_points(z, mask)
         if len(P) < p.min_mask_pixels:
@@ -426,10 +463,11 @@ class DepthTracker(BackboneBase):
         R, t = self.icp(R, t, sub, self._gates(p.registration_gate_start_m, p.registration_iterations))
         tree = cKDTree(P)
         fit, _, _ = self.fitness(R, t, z, tree, coarse=True)
-        score = fit * self.coverage(R, t, sub)
+        score = fit * self.coverage(R, t, sub) * self.mask_recall(R, t, mask)
         best = np.argsort(-score, kind="stable")[:p.registration_refine]
         fits = [self._refine_and_score(z, R[i:i + 1], t[i:i + 1], P, "mask") for i in best]
-        scores = [f.fitness * self.coverage(f.R[None], f.t[None], P)[0] for f in fits]
+        scores = [f.fitness * self.coverage(f.R[None], f.t[None], P)[0] * self.mask_recall(f.R[None], f.t[None], mask)[0]
+                  for f in fits]
         return fits[int(np.argmax(scores))]
 
     # --- the frame update ---------------------------------------------------------------------------
