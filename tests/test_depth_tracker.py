@@ -348,3 +348,21 @@ def test_mask_recall_is_the_share_of_the_mask_the_silhouette_covers(mug_with_a_h
     # Away from the mask: nothing covered; an empty mask constrains nothing.
     assert tracker.mask_recall(R, t + [0.3, 0.0, 0.0], mask)[0] == 0.0
     assert tracker.mask_recall(R, t, np.zeros_like(mask))[0] == 1.0
+
+
+def test_mask_recall_works_in_cells_when_the_points_lie_pixels_apart(mug_with_a_handle):
+    # A narrow 320 x 240 view (the model's points ~4 pixels apart at this range): the recall runs on
+    # cells of several pixels and still tells the truth from the cup turned half a turn.
+    mesh, model = mug_with_a_handle
+    info = CameraInfo(320, 240, np.pi / 10)
+    tracker = DepthTracker(model, info, 1 / 30, DepthTrackerParams())
+    X_true = RigidTransform(RollPitchYaw(0.15, -0.1, np.deg2rad(20.0)), [0.005, -0.005, 0.0])
+    _, label = render([(X_true, mesh)], info=info)
+    mask = label == 1
+    X_CO = X_WC.inverse() @ X_true
+    turned = X_CO @ RigidTransform(RollPitchYaw(0.0, 0.0, np.pi), [0.0, 0.0, 0.0])
+    spacing_px = tracker._point_spacing_O * info.focal_x() / X_CO.translation()[2]
+    assert spacing_px > 3.0                     # cells of 2 x 2 pixels
+    recall = tracker.mask_recall(np.stack([X_CO.rotation().matrix(), turned.rotation().matrix()]),
+                                 np.stack([X_CO.translation(), turned.translation()]), mask)
+    assert recall[0] > 0.99 and recall[1] < recall[0] - 0.02, recall

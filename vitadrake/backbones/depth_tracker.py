@@ -426,13 +426,18 @@ class DepthTracker(BackboneBase):
         K = self._K
         pc = np.einsum("hij,nj->hni", R, self._p_O) + t[:, None]
         zc = np.maximum(pc[..., 2], self.params.min_depth_m)
-        # The disk: the points' spacing on the object (twice its median nearest-neighbour distance),
-        # in pixels at the mask's depth.
-        radius = int(np.ceil(2.0 * self._point_spacing_O * K[0, 0] / max(float(np.median(zc)), 1e-6)))
-        v0, u0 = vv.min() - radius, uu.min() - radius
-        shape = (vv.max() + radius - v0 + 1, uu.max() + radius - u0 + 1)
-        u = np.rint(K[0, 0] * pc[..., 0] / zc + K[0, 2]).astype(np.intp) - u0
-        v = np.rint(K[1, 1] * pc[..., 1] / zc + K[1, 2]).astype(np.intp) - v0
+        # The points' spacing on the object (their median nearest-neighbour distance), in pixels at the
+        # mask's depth. Where it spans several pixels (a close object, a fine camera) the test runs on
+        # cells of about that size, so its cost does not grow with the image; the disk is twice the
+        # spacing.
+        spacing_px = self._point_spacing_O * K[0, 0] / max(float(np.median(zc)), 1e-6)
+        cell = max(1, int(spacing_px // 1.5))
+        radius = int(np.ceil(2.0 * spacing_px / cell))
+        cv, cu = vv // cell, uu // cell
+        v0, u0 = cv.min() - radius, cu.min() - radius
+        shape = (cv.max() + radius - v0 + 1, cu.max() + radius - u0 + 1)
+        u = np.floor((K[0, 0] * pc[..., 0] / zc + K[0, 2] + 0.5) / cell).astype(np.intp) - u0
+        v = np.floor((K[1, 1] * pc[..., 1] / zc + K[1, 2] + 0.5) / cell).astype(np.intp) - v0
         inside = (u >= 0) & (u < shape[1]) & (v >= 0) & (v < shape[0])
         hit = np.zeros((len(R),) + shape, dtype=bool)
         hit[np.nonzero(inside)[0], v[inside], u[inside]] = True
@@ -440,7 +445,7 @@ class DepthTracker(BackboneBase):
         for dv, du in np.argwhere(_disk(radius)) - radius:
             grown[:, max(dv, 0):shape[0] + min(dv, 0), max(du, 0):shape[1] + min(du, 0)] |= \
                 hit[:, max(-dv, 0):shape[0] - max(dv, 0), max(-du, 0):shape[1] - max(du, 0)]
-        return grown[:, vv - v0, uu - u0].mean(axis=1)
+        return grown[:, cv - v0, cu - u0].mean(axis=1)
 
     def register_from_mask(self, z: np.ndarray, mask: np.ndarray) -> Optional[_Fit]:
         """Global registration from a mask: rotation hypotheses around the mask's 3-D centroid, ranked by

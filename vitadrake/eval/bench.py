@@ -194,7 +194,8 @@ def time_tactile_rate_step(model, cases, period_s: float = 1.0 / 30.0,
     (``(GraspCase, X_WO_perturbed)`` pairs): per case, the camera frame's pose at the true pose, then
     the steps until the next camera frame, the hand carrying the object at 0.6 m/s and 0.5 rad/s. Each
     step timed: the tactile sensor (thresholds and forward kinematics of the taxels) and the robot
-    cloud at the step's joint angles (the step's own: the points near the object), the carry, the check and, when the check fails, the repair.
+    cloud at the step's joint angles (the step's own: the points near the object), the carry, the
+    check and, when the check fails, the repair.
     Returns ``{"wall_ms": [...], "cpu_ms": [...], "refined": count}`` (cpu: this thread's CPU time)."""
     import tempfile
 
