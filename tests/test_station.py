@@ -339,19 +339,45 @@ def test_pick_metrics_say_where_the_wall_time_went(pick):
 _SYMMETRIC = {"box", "eyedrop"}
 
 
-@pytest.mark.parametrize("name,seed", [("mug", 1), ("mug", 3), ("camera", 1), ("spray_nozzle", 1), ("box", 1),
-                                       ("eyedrop", 1)])
-def test_the_depth_trackers_first_registration_finds_each_shipped_object(name, seed, tmp_path):
-    # The mug at seeds 1 and 3 was registered 68 and 128 degrees off, its handle turned behind the cup
-    # (ADD-S 3.5 mm, coverage and fitness both a little higher than at the truth) before mask_recall.
+@pytest.mark.parametrize("seed", [1, 3])
+def test_the_mask_recall_turns_the_mugs_handle_back_into_view(seed, tmp_path):
+    # `simulate --object` stands a mesh at the scenario's nominal place, unturned, whatever the seed
+    # (scenario.with_object): the seeds here change only the depth noise. There the mug was registered
+    # 68 and 128 degrees off, its handle turned behind the cup (ADD-S 3.5 mm, coverage and fitness both
+    # a little higher than at the truth) before mask_recall.
     from vitadrake.paths import model_path
 
     base = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text=f"{{random_seed: {seed}, duration_s: 0.1}}")
-    scenario = with_object(base, model_path(f"objects/{name}/{name}.obj"))
+    scenario = with_object(base, model_path("objects/mug/mug.obj"))
     report = run_episode(scenario, str(tmp_path), progress=False, record=False)["first_registration"]
     assert report is not None and report["frame"] <= 1
     assert report["translation_error_m"] < 0.01
-    if name in _SYMMETRIC:
+    assert report["rotation_error_deg"] < 10.0, report
+
+
+# Where the shipped mug stands at seeds 1 and 3 of sim_static, its handle is all but missing from the
+# depth image (at the truth 0 of 18 and 5 of 28 camera-facing, unoccluded handle points have a depth
+# point within the inlier distance; at seeds 0 and 4, 32 of 43 and 27 of 41): the registration turns
+# it 53 and 58 degrees, a pose that explains the depth and the mask as well as the truth does (fitness
+# x coverage x mask recall 0.877 and 0.876 against 0.838 and 0.843 refined from the truth). Only the
+# ADD-S goal holds there.
+_HANDLE_UNSEEN = {("mug", 1), ("mug", 3)}
+
+
+@pytest.mark.parametrize("name,seed", [("mug", 0), ("mug", 1), ("mug", 2), ("mug", 3), ("mug", 4), ("camera", 3),
+                                       ("spray_nozzle", 3), ("box", 3), ("eyedrop", 3)])
+def test_the_depth_trackers_first_registration_finds_each_shipped_object(name, seed, tmp_path):
+    # Each object where `vitadrake evaluate` puts it: the seed draws its place and turn on the table.
+    from vitadrake.eval.evaluate import with_shipped_object
+
+    base = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text=f"{{random_seed: {seed}, duration_s: 0.1}}")
+    report = run_episode(with_shipped_object(base, name), str(tmp_path), progress=False, record=False)
+    report = report["first_registration"]
+    assert report is not None and report["frame"] <= 1
+    assert report["translation_error_m"] < 0.01
+    if name in _SYMMETRIC or (name, seed) in _HANDLE_UNSEEN:
         assert report["add_s_m"] < 0.01
-    else:
+    if (name, seed) in _HANDLE_UNSEEN and report["rotation_error_deg"] >= 10.0:
+        pytest.xfail(f"the mug's handle is missing from the depth image: {report['rotation_error_deg']:.0f} degrees")
+    if name not in _SYMMETRIC:
         assert report["rotation_error_deg"] < 10.0, report
