@@ -440,7 +440,7 @@ def cull_robot_points(model: ObjectModel, X_WO: RigidTransform, p_WR: np.ndarray
     c_W = X_WO @ model.center_O
     # A bounding-sphere test first: most of an arm and hand is nowhere near the object.
     offset = p_WR - c_W
-    reach = model.radius + np.linalg.norm(model.center_O) + distance
+    reach = model.center_radius + distance
     p_WR = p_WR[np.einsum("ij,ij->i", offset, offset) < reach**2]
     if spacing > 0:
         p_WR = _voxel_subsample(p_WR, spacing)

@@ -79,9 +79,7 @@ class TactileTick:
 def step_cloud_W(robot: RobotModel, model: ObjectModel, q, X_WO: RigidTransform, poses=None) -> np.ndarray:
     """A step's robot cloud at joint angles ``q``: the points of ``robot`` within ``CLOUD_MARGIN_M`` of
     the object's bounding sphere about ``center_O`` at ``X_WO`` (the sphere the refiner culls by)."""
-    center_O = model.center_O
-    reach = model.radius + float(np.linalg.norm(center_O)) + CLOUD_MARGIN_M
-    return robot.robot_points_near_W(q, X_WO @ center_O, reach, poses=poses)
+    return robot.robot_points_near_W(q, X_WO @ model.center_O, model.center_radius + CLOUD_MARGIN_M, poses=poses)
 
 
 def carry_and_check(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, memory: FrameMemory,

@@ -34,10 +34,12 @@ class ObjectModel:
     voxel_origin: np.ndarray       # (3,) corner of voxel index (0, 0, 0)
     voxel_occupancy: np.ndarray    # bool (nx, ny, nz): True where the voxel belongs to V_O
     sdf: SignedDistanceGrid
-    # Derived in __post_init__: radius of the smallest origin-centred sphere around the mesh, and the
-    # centre of the mesh's bounding box in O.
+    # Derived in __post_init__: radius of the smallest origin-centred sphere around the mesh, the
+    # centre of the mesh's bounding box in O, and the radius of a sphere about that centre holding the
+    # mesh (radius + |center_O|: the sphere the refiner's cull and the tactile step's cloud test by).
     radius: float = dataclasses.field(init=False)
     center_O: np.ndarray = dataclasses.field(init=False)
+    center_radius: float = dataclasses.field(init=False)
 
     @classmethod
     def from_mesh(cls, path: str | Path, *, name: str | None = None, scale: float = 1.0,
@@ -128,6 +130,7 @@ class ObjectModel:
         self.radius = float(np.max(np.linalg.norm(self.mesh.vertices, axis=1)))
         self.center_O = self.mesh.bounds.mean(axis=0)
         self.center_O.setflags(write=False)
+        self.center_radius = self.radius + float(np.linalg.norm(self.center_O))
         self.voxel_occupancy.setflags(write=False)   # card(V_O) below is computed once from it
         self._num_voxels = int(self.voxel_occupancy.sum())   # read on every penetration check
 
