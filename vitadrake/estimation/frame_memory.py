@@ -24,19 +24,19 @@ from vitadrake.profiling import section
 def remember(model: ObjectModel, result: FrameResult, memory: FrameMemory) -> FrameMemory:
     taxels = result.active_taxels
     new = FrameMemory(frame=memory.frame + 1, previous_taxel_indices=memory.taxel_indices,
-                      previous_p_WS=memory.p_WS)
+                      previous_p_WS=memory.p_WS, previous_X_WH=memory.X_WH)
     if not result.pose_valid:
         return new
     new.has_pose, new.X_WO, new.refined = True, result.X_WO_refined, result.refined and result.reseed
     new.pose_source = result.pose_source
     if taxels.valid and len(taxels):
-        new.taxel_indices, new.p_WS = taxels.indices.copy(), taxels.p_WS.copy()
+        new.taxel_indices, new.p_WS, new.X_WH = taxels.indices.copy(), taxels.p_WS.copy(), taxels.X_WH.copy()
         new.contact_indices = taxels.indices.copy()
         new.contact_points_O = model.closest_surface_points(transform_points(result.X_WO_refined.inverse(), taxels.p_WS))
     elif not (result.feasibility is not None and result.feasibility.valid):
         # An unusable frame keeps the previous contact patch rather than forgetting it.
         new.contact_indices, new.contact_points_O = memory.contact_indices, memory.contact_points_O
-        new.taxel_indices, new.p_WS = memory.taxel_indices, memory.p_WS
+        new.taxel_indices, new.p_WS, new.X_WH = memory.taxel_indices, memory.p_WS, memory.X_WH
     return new
 
 

@@ -78,6 +78,7 @@ from vitadrake.geometry.pose import (check_points, check_pose, delta_between, ri
 
 METHODS = ("converged", "paper", "icp")
 SOLVERS = ("clarabel", "osqp")
+CARRY_BY = ("palm", "taxels")
 # touch_determination: a direction is constrained when a centimetre of motion along it moves the
 # taxels a millimetre off the surface (root sum of squares), the contact springs' scale.
 TOUCH_SINGULAR_VALUE_THRESHOLD = 0.1
@@ -94,6 +95,10 @@ class RefinerParams:
     # While the backbone says it has lost the object, hold the pose by touch (tactile_refiner.py);
     # off, the backbone's frozen pose is checked like any other (the backbone-alone baseline).
     hold_when_lost: bool = True
+    # What carries a held pose from frame to frame (tactile_refiner.carried_pose): ``palm``, the base
+    # of the hand whose taxels touch it (a held object moves with the palm; closing fingers slide and
+    # roll over it), or ``taxels``, the active taxels' own motion (the paper's motion initialization).
+    carry_by: str = "palm"
     # Scales of the converged solve (see the module docstring).
     contact_scale_m: float = 0.001
     penetration_scale_m: float = 0.0005
@@ -140,6 +145,13 @@ class RefinerParams:
     visual_translation_sigma_m: float = 0.01
     visual_rotation_sigma_rad: float = 0.05
     accept_max_sigma: float = 3.0
+    # A pose held by touch (and a repair where vision has failed) is bounded by the last output pose
+    # carried with the hand instead: within this many of the same standard deviations of it (20: a
+    # radian, or 20 cm). A held object can slip or be pushed centimetres while the fingers close, but
+    # not turn a radian in the hand between two frames; a touch that fits the object two ways (turned
+    # over, say) leaves that bound, and the pose is kept. Measured: the repairs that caught up with a
+    # fast carry moved 3-15 deviations; those that turned the spray nozzle over moved 52-60.
+    hold_max_sigma: float = 20.0
     # Least motion (converged solve): the refined pose is moved back towards the visual one as far as
     # the touch energy rises by at most this much (negative: off). See _least_motion.
     least_motion_slack: float = 0.5
@@ -191,11 +203,13 @@ class RefinerParams:
             raise ValueError(f"refiner solver {self.solver!r} is unknown; expected one of {SOLVERS}")
         for name in ("contact_scale_m", "penetration_scale_m", "prior_translation_scale_m",
                      "prior_rotation_scale_rad", "visual_translation_sigma_m", "visual_rotation_sigma_rad",
-                     "accept_max_sigma", "vision_failed_touch_gap_m"):
+                     "accept_max_sigma", "vision_failed_touch_gap_m", "hold_max_sigma"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"refiner parameter {name} must be positive, got {getattr(self, name)}")
         if self.num_starts < 1:
             raise ValueError(f"refiner num_starts must be at least 1, got {self.num_starts}")
+        if self.carry_by not in CARRY_BY:
+            raise ValueError(f"refiner carry_by {self.carry_by!r} is unknown; expected one of {CARRY_BY}")
 
 
 @dataclasses.dataclass
@@ -223,6 +237,8 @@ class RefinementResult:
     # The median |signed distance| of the active taxels at the visual pose (acceptance): how far the
     # touch alone shows the visual pose to be off.
     visual_touch_gap_m: float = float("nan")
+    # How far from acceptance's X_prior (the last pose carried with the hand), in the same deviations.
+    prior_sigmas: float = float("nan")
 
 
 class RefinementProblem:
@@ -523,8 +539,20 @@ def touch_determination(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarr
     return int(np.sum(sigma >= threshold)), sigma
 
 
+def uncertainty_sigmas(model: ObjectModel, X_from: RigidTransform, X_to: RigidTransform,
+                       params: RefinerParams = RefinerParams()) -> float:
+    """How far ``X_to`` is from ``X_from`` in the visual estimate's standard deviations: the rotation
+    (``visual_rotation_sigma_rad``) and the motion of the object's centre (``visual_translation_sigma_m``)."""
+    R_from, R_to = X_from.rotation().matrix(), X_to.rotation().matrix()
+    w = rotation_log(R_to @ R_from.T)
+    t = X_to.translation() + R_to @ model.center_O - X_from.translation() - R_from @ model.center_O
+    return float(np.sqrt(np.sum((w / params.visual_rotation_sigma_rad) ** 2)
+                         + np.sum((t / params.visual_translation_sigma_m) ** 2)))
+
+
 def acceptance(model: ObjectModel, X_visual: RigidTransform, result: RefinementResult, p_WS: np.ndarray,
-               n_WS: np.ndarray, p_WR: np.ndarray, params: RefinerParams = RefinerParams()) -> RefinementResult:
+               n_WS: np.ndarray, p_WR: np.ndarray, params: RefinerParams = RefinerParams(),
+               X_prior: Optional[RigidTransform] = None, held: bool = False) -> RefinementResult:
     """Decide whether ``result`` (refined from ``X_visual``) replaces the visual pose; sets its
     ``accepted``, ``touch_energy_visual``, ``touch_energy_refined`` and ``visual_sigmas`` (and a note
     when rejected) and returns it.
@@ -536,7 +564,14 @@ def acceptance(model: ObjectModel, X_visual: RigidTransform, result: RefinementR
     tolerance), or that jumps outside what the visual estimate can be off by, is more likely a new
     error than a repair, so the visual pose is kept -- unless the touch itself puts the visual pose
     beyond that uncertainty (``visual_touch_gap_m`` above ``vision_failed_touch_gap_m``): then vision has failed, and a
-    repair that explains the touch better is taken however far it moved."""
+    repair that explains the touch better is taken however far it moved from the visual pose, as long
+    as it lies within ``hold_max_sigma`` of ``X_prior`` (the last output pose carried with the hand,
+    when there is one): where vision has failed, what the object can have done in the hand since the
+    last frame bounds the repair instead. Unbounded, a touch that fits the object two ways took the other one
+    (measured: the spray nozzle's grasp, where the tracker had turned the pose 70 degrees about the
+    nozzle's axis, was repaired to a pose turned 150 degrees and 105 mm off, then held there).
+    ``held``: ``X_visual`` is the pose carried with the hand while the backbone has lost the object;
+    the repair is taken within ``hold_max_sigma`` of it, whatever the touch gap."""
     p_WS = np.asarray(p_WS, dtype=float).reshape(-1, 3)
     p_WR = np.asarray(p_WR, dtype=float).reshape(-1, 3)
     if len(p_WR):
@@ -555,16 +590,29 @@ def acceptance(model: ObjectModel, X_visual: RigidTransform, result: RefinementR
     result.visual_touch_gap_m = gap
     vision_failed = gap > params.vision_failed_touch_gap_m
     gain = e_visual - e_refined
-    result.accepted = bool(gain >= params.accept_min_improvement
-                           and (sigmas <= params.accept_max_sigma or vision_failed))
-    if result.accepted and vision_failed and sigmas > params.accept_max_sigma:
+    prior_sigmas = uncertainty_sigmas(model, X_prior, result.X_WO, params) if X_prior is not None else 0.0
+    result.prior_sigmas = prior_sigmas if X_prior is not None else float("nan")
+    near_prior = prior_sigmas <= params.hold_max_sigma
+    if held:   # X_visual is the pose carried with the hand (hold_by_touch): its own bound
+        result.accepted = bool(gain >= params.accept_min_improvement and sigmas <= params.hold_max_sigma)
+    else:
+        result.accepted = bool(gain >= params.accept_min_improvement
+                               and (sigmas <= params.accept_max_sigma or (vision_failed and near_prior)))
+    if result.accepted and sigmas > params.accept_max_sigma and not held:
         result.notes.append(f"the touch puts the visual pose at least {1e3 * gap:.0f} mm off, beyond its "
                             f"uncertainty: vision taken to have failed, the repair accepted {sigmas:.1f} standard "
-                            "deviations from it")
-    if not result.accepted:
+                            "deviations from it" + (f" ({prior_sigmas:.1f} from the last pose carried with the hand)"
+                                                    if X_prior is not None else ""))
+    if not result.accepted and held:
+        result.notes.append(f"held pose's repair rejected, the carried pose kept: touch energy {e_visual:.2f} -> "
+                            f"{e_refined:.2f} (needs a gain of {params.accept_min_improvement:g}), {sigmas:.1f} "
+                            f"standard deviations from it (at most {params.hold_max_sigma:g})")
+    elif not result.accepted:
+        far = (f"{prior_sigmas:.1f} from the last pose carried with the hand (at most {params.hold_max_sigma:g}), "
+               if vision_failed and X_prior is not None else "")
         result.notes.append(f"refined pose rejected, the visual pose kept: touch energy {e_visual:.2f} -> "
                             f"{e_refined:.2f} (needs a gain of {params.accept_min_improvement:g}), "
-                            f"{sigmas:.1f} standard deviations from the visual estimate "
+                            f"{sigmas:.1f} standard deviations from the visual estimate, {far}"
                             f"(at most {params.accept_max_sigma:g})")
     return result
 

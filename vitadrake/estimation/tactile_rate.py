@@ -2,8 +2,7 @@
 
 With ``EstimatorParams.tactile_period_s`` set, the estimator runs this step every tactile period:
 the tactile sensor and the robot point cloud are evaluated at that instant, the last pose is carried
-by the held object's motion with the hand (``carried_pose``: the active taxels' rigid motion since the
-pose was made, the motion initialization of the touch hold), checked against touch and the robot's
+with the hand that holds the object (``carried_pose``: its palm's motion since the pose was made), checked against touch and the robot's
 geometry (contact, penetration, kinematic, as a visual pose is) and, when infeasible, repaired by touch
 alone (``hold_by_touch``, the refiner the estimator uses when the backbone is lost), at most once a
 camera frame (the refiner costs several tactile periods, and a step later, on nearly the same taxels,
@@ -83,12 +82,12 @@ def step_cloud_W(robot: RobotModel, model: ObjectModel, q, X_WO: RigidTransform,
 
 
 def carry_and_check(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, memory: FrameMemory,
-                    feasibility_params: FeasibilityParams) -> Refinement:
+                    params: RefinerParams, feasibility_params: FeasibilityParams) -> Refinement:
     """``hold_by_touch`` without the repair: the pose carried by the taxels' motion and its check, as a
     Refinement whose result is the carried pose (``chosen_start`` "held: carried", feasible or not)."""
     if not (taxels.valid and cloud.valid) or len(taxels) == 0:
         return Refinement()
-    X = carried_pose(memory, taxels)
+    X = carried_pose(memory, taxels, params.carry_by)
     X = memory.X_WO if X is None else X
     report = check_feasibility(model, X, taxels.p_WS, taxels.indices, cloud.p_WR, memory.contact_indices,
                                memory.contact_points_O, feasibility_params)
@@ -119,7 +118,7 @@ def tactile_step(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, ca
     tick.repaired_since_camera = (not from_camera) and last.repaired_since_camera
     try:
         if tick.repaired_since_camera:
-            refinement = carry_and_check(model, taxels, cloud, base, feasibility_params)
+            refinement = carry_and_check(model, taxels, cloud, base, params, feasibility_params)
         else:
             refinement = hold_by_touch(model, taxels, cloud, base, params, feasibility_params)
     except Exception as e:  # noqa: BLE001 - one bad step must not stop a running Diagram: hold the pose
@@ -140,7 +139,8 @@ def tactile_step(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, ca
                               frame=base.frame, taxel_indices=taxels.indices.copy(), p_WS=taxels.p_WS.copy(),
                               contact_indices=taxels.indices.copy(),
                               contact_points_O=np.asarray(refinement.feasibility.contact_points_O).copy(),
-                              previous_taxel_indices=base.taxel_indices, previous_p_WS=base.p_WS)
+                              previous_taxel_indices=base.taxel_indices, previous_p_WS=base.p_WS,
+                              X_WH=taxels.X_WH.copy(), previous_X_WH=base.X_WH)
     return tick
 
 

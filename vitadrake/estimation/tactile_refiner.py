@@ -48,19 +48,26 @@ def vision_lost(status: BackboneStatus | None, memory: FrameMemory, params: Refi
     return params.hold_when_lost and status is not None and status.state == "lost" and memory.has_pose
 
 
-def carried_pose(memory: FrameMemory, taxels: ActiveTaxels) -> RigidTransform | None:
-    """The last output pose carried along by the motion of the taxels (the object moves with the hand
-    that holds it): their rigid motion when they are spread out, else their mean motion. A vision
-    pose is the backbone's pose of the frame before it (one frame of latency), so it is carried from
-    the taxels of that frame when they are remembered. None when no taxel is active in both."""
+def carried_pose(memory: FrameMemory, taxels: ActiveTaxels, carry_by: str = "palm") -> RigidTransform | None:
+    """The last output pose carried along with the hand that holds the object. ``carry_by="palm"``:
+    by the motion of the base of the hand whose taxels touch it in both frames (most of them, when two
+    hands do), since a held object moves with the palm while closing fingers slide and roll over it (a
+    grasp's closing carried by the fingertips' motion walks the pose off a still object); when the hand
+    poses are not known, or ``carry_by="taxels"``: by the taxels' rigid motion when they are spread
+    out, else their mean motion. A vision pose is the backbone's pose of the frame before it (one frame
+    of latency), so it is carried from that frame when it is remembered. None when no taxel is active
+    in both frames (nothing shows the object is held)."""
     if not memory.has_pose or len(taxels) == 0:
         return None
-    indices, p_WS = memory.taxel_indices, memory.p_WS
+    indices, p_WS, X_WH = memory.taxel_indices, memory.p_WS, memory.X_WH
     if memory.pose_source == "vision" and len(np.intersect1d(taxels.indices, memory.previous_taxel_indices)):
-        indices, p_WS = memory.previous_taxel_indices, memory.previous_p_WS
+        indices, p_WS, X_WH = memory.previous_taxel_indices, memory.previous_p_WS, memory.previous_X_WH
     common, now, prev = np.intersect1d(taxels.indices, indices, return_indices=True)
     if len(common) == 0:
         return None
+    if carry_by == "palm" and len(taxels.X_WH) and X_WH.shape == taxels.X_WH.shape and len(taxels.hands):
+        hand = int(np.bincount(taxels.hands[now]).argmax())
+        return RigidTransform(taxels.X_WH[hand] @ np.linalg.inv(X_WH[hand])) @ memory.X_WO
     p_now, p_prev = taxels.p_WS[now], p_WS[prev]
     spread = np.linalg.svd(p_prev - p_prev.mean(axis=0), compute_uv=False) if len(common) >= 3 else np.zeros(3)
     if spread[1] / np.sqrt(len(common)) < RIGID_FIT_MIN_SPREAD_M:
@@ -71,11 +78,11 @@ def carried_pose(memory: FrameMemory, taxels: ActiveTaxels) -> RigidTransform | 
 def hold_by_touch(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, memory: FrameMemory,
                   params: RefinerParams, feasibility_params: FeasibilityParams) -> Refinement:
     """The backbone has lost the object: its frozen pose says nothing, so the last output pose is
-    carried by the contacts' motion (the object moves with the hand that holds it), checked against
+    carried with the hand that holds it (``carried_pose``), checked against
     touch and the robot's geometry like a visual pose, and repaired by touch alone when infeasible."""
     if not (taxels.valid and cloud.valid) or len(taxels) == 0:
         return Refinement()
-    X_start = carried_pose(memory, taxels)
+    X_start = carried_pose(memory, taxels, params.carry_by)
     if X_start is None:
         X_start = memory.X_WO
 
@@ -84,11 +91,22 @@ def hold_by_touch(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, m
                                  memory.contact_points_O, feasibility_params)
 
     carried = check(X_start)
+    e = float(np.nan)
     if carried.feasible:
-        e = float(np.nan)
         return Refinement(RefinementResult(X_start, np.zeros(6), "carried", e, e, chosen_start="held: carried",
                                            solver="none", exact_contact_max_m=carried.contact_distance_m), carried)
     result = refine_pose(model, X_start, taxels.p_WS, taxels.n_WS, cloud.p_WR, params)
+    # The carried pose is the prior here, as the visual pose is for a repair: a held object moves with
+    # its palm, so a touch-only optimum far from where the palm carried it (a fingertip pressing in
+    # while the hand closes made one turned over and 10 cm away explain the taxels best) is a new
+    # error, not a repair. Beyond ``hold_max_sigma`` of it the carried pose is kept, for the next frame.
+    acceptance(model, X_start, result, taxels.p_WS, taxels.n_WS, cloud.p_WR, params, held=True)
+    if not result.accepted:
+        kept = RefinementResult(X_start, np.zeros(6), "carried", e, e, chosen_start="held: carried", solver="none",
+                                exact_contact_max_m=carried.contact_distance_m, notes=list(result.notes))
+        kept.accepted = False
+        kept.visual_sigmas = result.visual_sigmas
+        return Refinement(kept, carried)
     result.chosen_start = f"held: {result.chosen_start}"
     return Refinement(result, check(result.X_WO))
 
@@ -100,11 +118,15 @@ def refine_frame(model: ObjectModel, X_WO_visual, taxels: ActiveTaxels, cloud: R
         return hold_by_touch(model, taxels, cloud, memory, params, feasibility_params)
     if not report.valid or report.feasible:
         return Refinement()
+    # The last output pose carried with the hand: where vision has failed, it bounds the repair.
+    X_carried = carried_pose(memory, taxels, params.carry_by) if memory.has_pose else None
+    if X_carried is None and memory.has_pose:
+        X_carried = memory.X_WO
     result = refine_pose(model, X_WO_visual, taxels.p_WS, taxels.n_WS, cloud.p_WR, params,
                          extra_starts=motion_starts(memory, taxels, X_WO_visual))
     # The refined pose replaces the visual one only when it explains the touch better without
     # leaving the visual estimate's uncertainty (otherwise PoseSelector keeps the visual pose).
-    acceptance(model, X_WO_visual, result, taxels.p_WS, taxels.n_WS, cloud.p_WR, params)
+    acceptance(model, X_WO_visual, result, taxels.p_WS, taxels.n_WS, cloud.p_WR, params, X_prior=X_carried)
     prev_idx = memory.contact_indices if memory.has_pose else None
     prev_pts = memory.contact_points_O if memory.has_pose else None
     after = check_feasibility(model, result.X_WO, taxels.p_WS, taxels.indices, cloud.p_WR, prev_idx, prev_pts,

@@ -27,8 +27,10 @@ def active_taxels(robot: RobotModel, taxel_values: np.ndarray, q: np.ndarray) ->
     if problems:
         return ActiveTaxels(valid=False, problems=problems)
     idx = np.flatnonzero(values > robot.taxels.thresholds)
-    p_WS, n_WS = robot.taxels_W(q)
-    return ActiveTaxels(indices=idx, p_WS=p_WS[idx], n_WS=n_WS[idx])
+    poses = robot.body_poses(q)
+    p_WS, n_WS = robot.taxels_W(q, poses)
+    return ActiveTaxels(indices=idx, p_WS=p_WS[idx], n_WS=n_WS[idx], hands=robot.taxels.hand[idx],
+                        X_WH=robot.palm_poses_W(q, poses))
 
 
 class TactileSensor(LeafSystem):

@@ -17,6 +17,10 @@ class ActiveTaxels:
     valid: bool = True
     problems: List[str] = dataclasses.field(default_factory=list)
     time_ms: float = 0.0                                                                      # stage time
+    # Which hand each active taxel is on, and every hand's palm (RobotModel.palm_poses_W) in W at q,
+    # (H, 4, 4): a held object moves with its hand's palm, not with fingers that close on it.
+    hands: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))
+    X_WH: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4, 4)))
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -49,6 +53,9 @@ class FrameMemory:
     pose_source: str = "none"
     previous_taxel_indices: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))
     previous_p_WS: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    # The hands' palms in W (ActiveTaxels.X_WH) at the last frame and the one before, for the carry.
+    X_WH: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4, 4)))
+    previous_X_WH: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4, 4)))
 
 
 @dataclasses.dataclass

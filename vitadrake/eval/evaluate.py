@@ -33,7 +33,9 @@ Estimator variants (``VARIANTS``) are scenario overrides:
 - ``no_attraction`` / ``no_repulsion`` / ``no_regularization``: one energy term off (Table II);
 - ``icp``: point-to-point ICP of the object surface onto the contact points (Table III);
 - ``paper_adam``: the paper's literal optimizer (Adam, lr 1e-3, 10 iterations; Table III, extra row);
-- ``no_init``: no initialization from the taxels' mean motion (Table IV).
+- ``no_init``: no initialization from the taxels' mean motion (Table IV);
+- ``carry_by_taxels``: a held pose carried by the active taxels' motion rather than the palm's
+  (``RefinerParams.carry_by``), the estimator before the palm carry, for side-by-side comparison.
 
 Timing: the estimator's stages and the backbone's time per frame ("pose tracking", Table V) come from
 the episode's metrics (the station logs each frame's ``BackboneStatus.time_ms``).
@@ -83,6 +85,8 @@ VARIANTS: Dict[str, dict] = {
     "icp": {"estimator": {"refiner": {"method": "icp"}}},
     "paper_adam": {"estimator": {"refiner": {"method": "paper"}}},
     "no_init": {"estimator": {"refiner": {"motion_initialization": False}}},
+    # A held pose carried by the taxels' own motion instead of the palm's (RefinerParams.carry_by).
+    "carry_by_taxels": {"estimator": {"refiner": {"carry_by": "taxels"}}},
 }
 
 
@@ -123,6 +127,7 @@ VARIANT_LABELS = {
     "icp": "ICP refinement",
     "paper_adam": "paper optimizer (Adam, 10 iterations)",
     "no_init": "without initialization",
+    "carry_by_taxels": "held pose carried by the taxels' motion",
 }
 
 # Shipped scenario of each task, and the shortest duration that keeps the task's success meaning

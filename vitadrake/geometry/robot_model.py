@@ -57,6 +57,7 @@ class _Taxels:
     n_B: np.ndarray          # (N, 3) normals in their bodies
     thresholds: np.ndarray   # (N,)
     names: list
+    hand: np.ndarray         # (N,) which hand (index into RobotModel.specs) each taxel is on
 
 
 class RobotModel:
@@ -91,6 +92,7 @@ class RobotModel:
         self.bodies = [self.plant.get_body(BodyIndex(i)) for i in range(1, self.plant.num_bodies())]
         self._body_pos = {b.index(): i for i, b in enumerate(self.bodies)}
         self.taxels = self._resolve_taxels()
+        self._palms = self._resolve_palms()
         self._couplings = self._resolve_couplings()
         self.point_spacing = point_spacing
         self._points_B, self._point_body = self._sample_points(point_spacing, seed)
@@ -207,6 +209,46 @@ class RobotModel:
                 radii[i] = np.max(np.linalg.norm(points - centers[i], axis=1))
         return centers, radii
 
+    def palm_poses_W(self, q, poses=None) -> np.ndarray:
+        """Each hand's palm in W at q, (H, 4, 4) homogeneous matrices, in spec order: the pose of the
+        body every one of the hand's taxels hangs from (``palm_bodies``), which moves a held object
+        while the fingers close and roll over it."""
+        R, p = poses if poses is not None else self.body_poses(q)
+        out = np.tile(np.eye(4), (len(self._palms), 1, 1))
+        out[:, :3, :3], out[:, :3, 3] = R[self._palms], p[self._palms]
+        return out
+
+    def palm_bodies(self) -> list:
+        """Each hand's palm: the nearest body that all its taxels' bodies descend from (the Ability
+        Hand's base; a rigid sensor's one link), in spec order."""
+        return [self.bodies[i] for i in self._palms]
+
+    def _resolve_palms(self) -> np.ndarray:
+        parent = {}
+        for j in self.plant.GetJointIndices():
+            joint = self.plant.get_joint(j)
+            parent[joint.child_body().index()] = joint.parent_body().index()
+
+        def chain(body_index):   # the body and its ancestors, nearest first
+            out = [body_index]
+            while out[-1] in parent:
+                out.append(parent[out[-1]])
+            return out
+
+        palms = []
+        for h, spec in enumerate(self.specs):
+            bodies = {self.bodies[b].index() for b in self.taxels.body_index[self.taxels.hand == h]}
+            if not bodies:   # a hand without taxels: its base frame's body
+                instance = self.hand_instances[h]
+                bodies = {self.plant.GetFrameByName(spec.hand.base_frame, instance).body().index()}
+            chains = [chain(b) for b in sorted(bodies)]
+            common = set(chains[0]).intersection(*chains[1:])
+            palm = next(b for b in chains[0] if b in common)
+            if palm not in self._body_pos:   # the world itself: the hand's base body instead
+                palm = self.plant.GetFrameByName(spec.hand.base_frame, self.hand_instances[h]).body().index()
+            palms.append(self._body_pos[palm])
+        return np.array(palms, dtype=int)
+
     def taxels_W(self, q, poses=None) -> tuple[np.ndarray, np.ndarray]:
         """Positions p_WS and unit normals n_WS of every taxel at q, each (N, 3), in layout order."""
         R, p = poses if poses is not None else self.body_poses(q)
@@ -217,8 +259,8 @@ class RobotModel:
 
     # --- construction helpers --------------------------------------------------------------------
     def _resolve_taxels(self) -> _Taxels:
-        body_index, p_BT, n_B, thresholds, names = [], [], [], [], []
-        for spec, instance, layout in zip(self.specs, self.hand_instances, self.layouts):
+        body_index, p_BT, n_B, thresholds, names, hand = [], [], [], [], [], []
+        for h, (spec, instance, layout) in enumerate(zip(self.specs, self.hand_instances, self.layouts)):
             for t in layout.taxels:
                 if not self.plant.HasFrameNamed(t.frame, instance):
                     raise ValueError(f"taxel {t.name!r} of hand {spec.hand.name!r}: frame {t.frame!r} is not in the "
@@ -230,7 +272,9 @@ class RobotModel:
                 n_B.append(X_BF.rotation() @ np.asarray(t.normal, dtype=float))
                 thresholds.append(t.threshold)
                 names.append(f"{spec.name or spec.hand.name}/{t.name}")
-        return _Taxels(np.array(body_index, dtype=int), np.array(p_BT), np.array(n_B), np.array(thresholds), names)
+                hand.append(h)
+        return _Taxels(np.array(body_index, dtype=int), np.array(p_BT), np.array(n_B), np.array(thresholds), names,
+                       np.array(hand, dtype=int))
 
     def _sample_points(self, spacing: float, seed: int):
         inspector = self.scene_graph.model_inspector()
