@@ -210,3 +210,63 @@ def test_touch_carries_a_vision_pose_over_its_frame_of_latency():
     turn = RigidTransform(RollPitchYaw(0, 0, 0.1), [0, 0, 0])
     turned = ActiveTaxels(indices=idx, p_WS=(turn @ (p0 + step).T).T, n_WS=np.zeros((4, 3)))
     np.testing.assert_allclose(carried_pose(memory, turned).GetAsMatrix4(), (turn @ X).GetAsMatrix4(), atol=1e-9)
+
+
+def _palm(translation, yaw=0.0):
+    return RigidTransform(RollPitchYaw(0, 0, yaw), translation).GetAsMatrix4()
+
+
+def test_a_held_pose_moves_with_the_palm_not_with_the_closing_fingers():
+    """A grasp closing on an object that stands still: the fingertips' taxels move 3 mm towards it,
+    the palm does not, so the held pose stays; carried by the taxels' own motion it would walk off
+    with them. When the palm moves and turns, the pose goes round with it."""
+    from vitadrake.estimation.tactile_refiner import carried_pose
+    from vitadrake.estimation.types import ActiveTaxels, FrameMemory
+
+    p0 = np.array([[0.03, 0.0, 0.0], [-0.03, 0.0, 0.0], [0.0, 0.03, 0.01], [0.0, -0.03, 0.02]])
+    closed = p0 * 0.9 + [0.0, 0.0, 0.003]   # every fingertip closer to the centre, and sliding up 3 mm
+    idx, hands = np.arange(4), np.zeros(4, dtype=int)
+    X = RigidTransform([0.3, 0.0, 0.1])
+    palm = np.stack([_palm([0.2, 0.0, 0.2])])
+    memory = FrameMemory(has_pose=True, X_WO=X, taxel_indices=idx, p_WS=p0, X_WH=palm, pose_source="held_by_touch")
+    now = ActiveTaxels(indices=idx, p_WS=closed, n_WS=np.zeros((4, 3)), hands=hands, X_WH=palm)
+    np.testing.assert_allclose(carried_pose(memory, now).GetAsMatrix4(), X.GetAsMatrix4(), atol=1e-12)
+    # Carried by the taxels' own motion (carry_by="taxels", the paper's), it walks off with them.
+    assert np.linalg.norm(carried_pose(memory, now, "taxels").translation() - X.translation()) > 0.002
+    # The palm lifts 2 cm and turns 0.2 rad: the pose is carried by exactly that motion.
+    lifted = np.stack([_palm([0.2, 0.0, 0.22], yaw=0.2)])
+    motion = RigidTransform(lifted[0] @ np.linalg.inv(palm[0]))
+    now = ActiveTaxels(indices=idx, p_WS=closed, n_WS=np.zeros((4, 3)), hands=hands, X_WH=lifted)
+    np.testing.assert_allclose(carried_pose(memory, now).GetAsMatrix4(), (motion @ X).GetAsMatrix4(), atol=1e-12)
+    # Nothing touching in both frames: nothing shows the object is held.
+    alone = ActiveTaxels(indices=np.array([7]), p_WS=p0[:1], n_WS=np.zeros((1, 3)), hands=hands[:1], X_WH=lifted)
+    assert carried_pose(memory, alone) is None
+
+
+def test_a_pose_held_by_two_hands_moves_with_the_hand_most_of_its_taxels_are_on():
+    from vitadrake.estimation.tactile_refiner import carried_pose
+    from vitadrake.estimation.types import ActiveTaxels, FrameMemory
+
+    p = np.array([[0.03, 0.0, 0.0], [-0.03, 0.0, 0.0], [0.0, 0.03, 0.0], [0.0, -0.03, 0.0]])
+    idx, hands = np.array([0, 1, 2, 40]), np.array([0, 0, 0, 1])   # three on the taker, one on the giver
+    X = RigidTransform([0.3, 0.0, 0.1])
+    before = np.stack([_palm([0.2, 0.0, 0.2]), _palm([0.4, 0.0, 0.2])])
+    after = np.stack([_palm([0.2, 0.05, 0.2]), _palm([0.45, 0.0, 0.2])])   # the taker moves 5 cm in y
+    memory = FrameMemory(has_pose=True, X_WO=X, taxel_indices=idx, p_WS=p, X_WH=before, pose_source="held_by_touch")
+    now = ActiveTaxels(indices=idx, p_WS=p, n_WS=np.zeros((4, 3)), hands=hands, X_WH=after)
+    np.testing.assert_allclose(carried_pose(memory, now).translation(), X.translation() + [0.0, 0.05, 0.0],
+                               atol=1e-12)
+
+
+def test_frame_memory_remembers_the_palms_of_this_frame_and_the_last(box_model):
+    from vitadrake.estimation.frame_memory import remember
+    from vitadrake.estimation.types import ActiveTaxels, FrameMemory, FrameResult
+
+    palms = [np.stack([_palm([0.0, 0.0, 0.01 * k])]) for k in range(3)]
+    memory = FrameMemory()
+    for X_WH in palms:
+        taxels = ActiveTaxels(indices=np.array([0]), p_WS=np.array([[0.03, 0.0, 0.0]]), n_WS=np.zeros((1, 3)),
+                              hands=np.array([0]), X_WH=X_WH)
+        memory = remember(box_model, FrameResult(pose_valid=True, active_taxels=taxels), memory)
+    np.testing.assert_array_equal(memory.X_WH, palms[2])
+    np.testing.assert_array_equal(memory.previous_X_WH, palms[1])

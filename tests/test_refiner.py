@@ -319,3 +319,80 @@ def test_a_repair_reseeds_the_tracker_only_when_touch_shows_vision_failed(box_mo
         repaired.visual_touch_gap_m = gap
         result = select_pose(X_visual, report, Refinement(repaired), ActiveTaxels(), FrameMemory())
         assert result.pose_source == "repaired_by_touch" and result.reseed == reseed, gap
+
+
+def _turned_over(X: RigidTransform) -> RigidTransform:
+    """``X`` turned half a turn about the box's z axis, which maps the box (and its touch) onto itself."""
+    from pydrake.math import RotationMatrix
+
+    return RigidTransform(X.rotation() @ RotationMatrix.MakeZRotation(np.pi), X.translation())
+
+
+def test_a_held_poses_repair_is_taken_only_near_the_pose_carried_with_the_hand(box_model):
+    """hold_by_touch's acceptance (held=True): the carried pose is the prior. A repair that fits the
+    touch is taken within hold_max_sigma of it; the same fit turned half over (as well explained,
+    63 deviations away) is a new error, not a repair, and is rejected."""
+    from vitadrake.estimation.refinement import acceptance
+
+    p_WS, n_WS, p_WR = _edge_grasp(box_model)
+    X_carried = RigidTransform([0.004, 0.0, 0.0])   # carried 4 mm into the +x pad
+    repaired = refine_pose(box_model, X_carried, p_WS, n_WS, p_WR)
+    taken = acceptance(box_model, X_carried, dataclasses.replace(repaired, notes=[]), p_WS, n_WS, p_WR, held=True)
+    assert taken.accepted and taken.visual_sigmas < 3.0
+    over = dataclasses.replace(repaired, X_WO=_turned_over(repaired.X_WO), notes=[])
+    verdict = acceptance(box_model, X_carried, over, p_WS, n_WS, p_WR, held=True)
+    assert verdict.touch_energy_refined == pytest.approx(taken.touch_energy_refined, abs=0.5)
+    assert not verdict.accepted and verdict.visual_sigmas > 20 and "carried pose kept" in verdict.notes[-1]
+    # The bound is what rejects it.
+    loose = RefinerParams(hold_max_sigma=100.0)
+    over = dataclasses.replace(over, notes=[])
+    assert acceptance(box_model, X_carried, over, p_WS, n_WS, p_WR, loose, held=True).accepted
+
+
+def test_a_repair_where_vision_failed_is_bounded_by_the_pose_carried_with_the_hand(box_model):
+    """Where the touch shows vision has failed, the repair is not taken however far it went: it must
+    lie within hold_max_sigma of the last pose carried with the hand (X_prior). Measured without the
+    bound: the spray nozzle's grasp was repaired to a pose turned over and 105 mm off."""
+    from vitadrake.estimation.refinement import acceptance
+
+    p_WS, n_WS, p_WR = _edge_grasp(box_model)
+    X_true = RigidTransform()
+    fitted = dataclasses.replace(refine_pose(box_model, X_true, p_WS, n_WS, p_WR, POINT), X_WO=X_true, notes=[])
+    X_lost = RigidTransform([0.0, 0.06, 0.0])
+    near = acceptance(box_model, X_lost, dataclasses.replace(fitted, notes=[]), p_WS, n_WS, p_WR,
+                      X_prior=RigidTransform([0.002, 0.0, 0.0]))
+    assert near.accepted and near.prior_sigmas < 1.0 and "last pose carried with the hand" in near.notes[-1]
+    far = acceptance(box_model, X_lost, dataclasses.replace(fitted, notes=[]), p_WS, n_WS, p_WR,
+                     X_prior=_turned_over(X_true))
+    assert not far.accepted and far.prior_sigmas > 20 and "from the last pose carried" in far.notes[-1]
+
+
+def test_hold_by_touch_keeps_the_carried_pose_when_the_repair_turns_it_over(box_model, monkeypatch):
+    """End to end through hold_by_touch: the backbone is lost, the carried pose is 4 mm into a pad.
+    Its own repair is taken; a solve that returns the fit turned over is refused and the carried pose
+    held (the source stays 'held: carried', the rejection in its notes)."""
+    from vitadrake.estimation import tactile_refiner
+    from vitadrake.estimation.types import ActiveTaxels, FrameMemory, RobotCloud
+
+    p_WS, n_WS, p_WR = _edge_grasp(box_model)
+    X_carried = RigidTransform([0.004, 0.0, 0.0])
+    idx = np.arange(len(p_WS))
+    taxels = ActiveTaxels(indices=idx, p_WS=p_WS, n_WS=n_WS)
+    memory = FrameMemory(has_pose=True, X_WO=X_carried, taxel_indices=idx, p_WS=p_WS, pose_source="held_by_touch")
+    # The paper's thresholds pass a pose this near; any voxel in a pad makes it infeasible here.
+    params, fp = RefinerParams(), FeasibilityParams(penetration_threshold=1e-9)
+    assert not check_feasibility(box_model, X_carried, p_WS, idx, p_WR, None, None, fp).feasible
+    held = tactile_refiner.hold_by_touch(box_model, taxels, RobotCloud(p_WR=p_WR), memory, params, fp)
+    assert held.result.chosen_start.startswith("held: ") and held.result.chosen_start != "held: carried"
+    assert pose_error(held.result.X_WO, RigidTransform())[0] < 0.002
+    real = tactile_refiner.refine_pose
+
+    def turned_over(*args, **kwargs):
+        result = real(*args, **kwargs)
+        return dataclasses.replace(result, X_WO=_turned_over(result.X_WO))
+
+    monkeypatch.setattr(tactile_refiner, "refine_pose", turned_over)
+    kept = tactile_refiner.hold_by_touch(box_model, taxels, RobotCloud(p_WR=p_WR), memory, params, fp)
+    assert kept.result.chosen_start == "held: carried" and not kept.result.accepted
+    np.testing.assert_allclose(kept.result.X_WO.GetAsMatrix4(), X_carried.GetAsMatrix4(), atol=1e-12)
+    assert "carried pose kept" in kept.result.notes[-1]

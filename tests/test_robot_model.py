@@ -238,3 +238,21 @@ def test_couplings_fill_in_the_distal_joints(model, hand):
     missing = dataclasses.replace(hand, coupled_joints=[CoupledJoint("index_q3", "index_q1", "linear:1")])
     with pytest.raises(ValueError, match=r"coupled joint 'index_q3' is not in its model"):
         RobotModel([RobotSpec(hand=missing)])
+
+
+def test_each_hands_palm_is_the_body_its_taxels_hang_from(hand, model):
+    """The palm (what carries a held pose, RobotModel.palm_poses_W) of the Ability Hand is its base:
+    the nearest body every fingertip's taxels descend from. It stays put while the fingers close,
+    and each of two hands has its own."""
+    assert [b.name() for b in model.palm_bodies()] == [hand.base_frame]
+    open_, closed = model.palm_poses_W(np.zeros(10)), model.palm_poses_W(Q_BENT)
+    np.testing.assert_allclose(open_, closed, atol=1e-12)
+    np.testing.assert_allclose(open_[0], X_WB.GetAsMatrix4(), atol=1e-12)
+    # The fingertips' taxels do move as the fingers close.
+    assert np.linalg.norm(model.taxels_W(Q_BENT)[0] - model.taxels_W(np.zeros(10))[0], axis=1).max() > 0.02
+    X_WB2 = RigidTransform(RollPitchYaw(0.0, 0.5, -2.0), [-0.4, 0.3, 0.2])
+    both = RobotModel([RobotSpec(hand=hand, X_WB=X_WB, name="first"),
+                       RobotSpec(hand=hand, X_WB=X_WB2, name="second")], point_spacing=0.004)
+    palms = both.palm_poses_W(np.zeros(20))
+    np.testing.assert_allclose(palms[1], X_WB2.GetAsMatrix4(), atol=1e-12)
+    assert list(both.taxels.hand) == [0] * 30 + [1] * 30

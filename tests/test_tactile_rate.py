@@ -285,3 +285,12 @@ def test_the_steps_cloud_holds_every_robot_point_the_refiner_and_the_check_can_u
         voxels = mug_model.occupied_voxels(transform_points(X.inverse(), robot.p_WR))
         assert len(voxels) > 100
         np.testing.assert_array_equal(mug_model.occupied_voxels(transform_points(X.inverse(), cloud)), voxels)
+
+
+def test_the_sliding_hands_palm_is_the_body_that_slides(sliding_grasp):
+    """Its base frame is the rail, welded to the world; the palm that carries a held pose is the
+    body all its taxels are on, which slides."""
+    _, robot = sliding_grasp
+    assert [b.name() for b in robot.palm_bodies()] == ["base"]
+    moved = robot.palm_poses_W(np.array([0.02]))[0] @ np.linalg.inv(robot.palm_poses_W(np.array([0.0]))[0])
+    np.testing.assert_allclose(moved[:3, 3], [0.02, 0.0, 0.0], atol=1e-12)

@@ -45,7 +45,7 @@ from vitadrake.profiling import section
 CLOUD_MARGIN_M = 0.05
 
 # Where a step's pose came from (TactileTick.source):
-#   carried  the last pose carried by the taxels' motion (feasible, or already repaired this frame)
+#   carried  the last pose carried with the hand (feasible, or already repaired this frame)
 #   refined  the carried pose was infeasible and touch repaired it (the refiner, as when the backbone
 #            is lost; at most once a camera frame: later steps carry the repaired pose, checked)
 #   held     no taxel usable (nothing touches, bad input) or the step failed (``problems`` says why):
@@ -83,7 +83,7 @@ def step_cloud_W(robot: RobotModel, model: ObjectModel, q, X_WO: RigidTransform,
 
 def carry_and_check(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, memory: FrameMemory,
                     params: RefinerParams, feasibility_params: FeasibilityParams) -> Refinement:
-    """``hold_by_touch`` without the repair: the pose carried by the taxels' motion and its check, as a
+    """``hold_by_touch`` without the repair: the pose carried with the hand and its check, as a
     Refinement whose result is the carried pose (``chosen_start`` "held: carried", feasible or not)."""
     if not (taxels.valid and cloud.valid) or len(taxels) == 0:
         return Refinement()

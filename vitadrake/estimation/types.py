@@ -69,8 +69,8 @@ class Reseed:
 # Where a frame's output pose comes from (FrameResult.pose_source):
 #   vision             the visual pose, feasible against touch and the robot's geometry
 #   repaired_by_touch  the visual pose was infeasible and the refiner repaired it
-#   held_by_touch      the backbone has lost the object: the last output pose carried by the contacts'
-#                      motion and corrected by touch alone
+#   held_by_touch      the backbone has lost the object: the last output pose carried with the palm of
+#                      the hand that touches it and corrected by touch alone
 #   last_good_pose     the frame could not be used: the last good pose, held
 #   none               no pose yet (pose_valid False)
 POSE_SOURCES = ("vision", "repaired_by_touch", "held_by_touch", "last_good_pose", "none")
