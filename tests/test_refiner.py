@@ -365,6 +365,11 @@ def test_a_repair_where_vision_failed_is_bounded_by_the_pose_carried_with_the_ha
     far = acceptance(box_model, X_lost, dataclasses.replace(fitted, notes=[]), p_WS, n_WS, p_WR,
                      X_prior=_turned_over(X_true))
     assert not far.accepted and far.prior_sigmas > 20 and "from the last pose carried" in far.notes[-1]
+    # A carried pose the touch shows to have failed as well (a tracker that drifted off without saying
+    # so left its poses in the output: the eye-drop bottle's handover, 38 cm off) bounds nothing.
+    adrift = acceptance(box_model, X_lost, dataclasses.replace(fitted, notes=[]), p_WS, n_WS, p_WR,
+                        X_prior=RigidTransform([0.0, 0.3, 0.0]))
+    assert adrift.accepted and np.isnan(adrift.prior_sigmas)
 
 
 def test_hold_by_touch_keeps_the_carried_pose_when_the_repair_turns_it_over(box_model, monkeypatch):

@@ -566,8 +566,9 @@ def acceptance(model: ObjectModel, X_visual: RigidTransform, result: RefinementR
     beyond that uncertainty (``visual_touch_gap_m`` above ``vision_failed_touch_gap_m``): then vision has failed, and a
     repair that explains the touch better is taken however far it moved from the visual pose, as long
     as it lies within ``hold_max_sigma`` of ``X_prior`` (the last output pose carried with the hand,
-    when there is one): where vision has failed, what the object can have done in the hand since the
-    last frame bounds the repair instead. Unbounded, a touch that fits the object two ways took the other one
+    when there is one and the touch does not put it, too, beyond ``vision_failed_touch_gap_m``):
+    where vision has failed, what the object can have done in the hand since the last frame bounds
+    the repair instead. Unbounded, a touch that fits the object two ways took the other one
     (measured: the spray nozzle's grasp, where the tracker had turned the pose 70 degrees about the
     nozzle's axis, was repaired to a pose turned 150 degrees and 105 mm off, then held there).
     ``held``: ``X_visual`` is the pose carried with the hand while the backbone has lost the object;
@@ -590,6 +591,12 @@ def acceptance(model: ObjectModel, X_visual: RigidTransform, result: RefinementR
     result.visual_touch_gap_m = gap
     vision_failed = gap > params.vision_failed_touch_gap_m
     gain = e_visual - e_refined
+    # The carried pose bounds the repair only while the touch does not show that it, too, has failed
+    # (a tracker that drifted off without saying so for many frames left its poses in the output).
+    if X_prior is not None and len(p_WS):
+        prior_gap = float(np.median(np.abs(model.signed_distance(transform_points(X_prior.inverse(), p_WS))[0])))
+        if prior_gap > params.vision_failed_touch_gap_m:
+            X_prior = None
     prior_sigmas = uncertainty_sigmas(model, X_prior, result.X_WO, params) if X_prior is not None else 0.0
     result.prior_sigmas = prior_sigmas if X_prior is not None else float("nan")
     near_prior = prior_sigmas <= params.hold_max_sigma
