@@ -95,9 +95,9 @@ class RefinerParams:
     # While the backbone says it has lost the object, hold the pose by touch (tactile_refiner.py);
     # off, the backbone's frozen pose is checked like any other (the backbone-alone baseline).
     hold_when_lost: bool = True
-    # What carries a held pose from frame to frame (tactile_refiner.carried_pose): ``palm``, the base
-    # of the hand whose taxels touch it (a held object moves with the palm; closing fingers slide and
-    # roll over it), or ``taxels``, the active taxels' own motion (the paper's motion initialization).
+    # What carries a held pose from frame to frame (tactile_refiner.carried_pose): ``palm``, the palm
+    # of the hand whose taxels touch it (RobotModel.palm_poses_W: a held object moves with the palm;
+    # closing fingers slide and roll over it), or ``taxels``, the active taxels' own motion.
     carry_by: str = "palm"
     # Scales of the converged solve (see the module docstring).
     contact_scale_m: float = 0.001

@@ -2,12 +2,12 @@
 
 With ``EstimatorParams.tactile_period_s`` set, the estimator runs this step every tactile period:
 the tactile sensor and the robot point cloud are evaluated at that instant, the last pose is carried
-with the hand that holds the object (``carried_pose``: its palm's motion since the pose was made), checked against touch and the robot's
-geometry (contact, penetration, kinematic, as a visual pose is) and, when infeasible, repaired by touch
-alone (``hold_by_touch``, the refiner the estimator uses when the backbone is lost), at most once a
-camera frame (the refiner costs several tactile periods, and a step later, on nearly the same taxels,
-it would give the same answer). When a camera
-frame has been latched by FrameMemory since the last step, its pose enters instead: the step starts
+with the hand that holds the object (``carried_pose``: its palm's motion since the pose was made),
+checked against touch and the robot's geometry (contact, penetration, kinematic, as a visual pose is)
+and, when infeasible, repaired by touch alone (``hold_by_touch``, the refiner the estimator uses when
+the backbone is lost), at most once a camera frame (the refiner costs several tactile periods, and a
+step later, on nearly the same taxels, it would give the same answer). When a camera frame has been
+latched by FrameMemory since the last step, its pose enters instead: the step starts
 from the camera frame's output pose and that frame's taxels (a vision pose is the backbone's of the
 frame before, so it is carried from that frame's taxels, see ``carried_pose``).
 

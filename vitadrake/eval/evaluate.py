@@ -35,7 +35,7 @@ Estimator variants (``VARIANTS``) are scenario overrides:
 - ``paper_adam``: the paper's literal optimizer (Adam, lr 1e-3, 10 iterations; Table III, extra row);
 - ``no_init``: no initialization from the taxels' mean motion (Table IV);
 - ``carry_by_taxels``: a held pose carried by the active taxels' motion rather than the palm's
-  (``RefinerParams.carry_by``), the estimator before the palm carry, for side-by-side comparison.
+  (``RefinerParams.carry_by``; the bounds on the hold's repairs stay), for side-by-side comparison.
 
 Timing: the estimator's stages and the backbone's time per frame ("pose tracking", Table V) come from
 the episode's metrics (the station logs each frame's ``BackboneStatus.time_ms``).
