@@ -539,6 +539,14 @@ def touch_determination(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarr
     return int(np.sum(sigma >= threshold)), sigma
 
 
+def touch_gap(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray) -> float:
+    """The median |signed distance| of the taxels ``p_WS`` (N, 3, in W) to the object at ``X_WO``: a
+    lower bound on how far that pose is off, by the touch alone (0 with no taxel)."""
+    if not len(p_WS):
+        return 0.0
+    return float(np.median(np.abs(model.signed_distance(transform_points(X_WO.inverse(), p_WS))[0])))
+
+
 def uncertainty_sigmas(model: ObjectModel, X_from: RigidTransform, X_to: RigidTransform,
                        params: RefinerParams = RefinerParams()) -> float:
     """How far ``X_to`` is from ``X_from`` in the visual estimate's standard deviations: the rotation
@@ -581,25 +589,20 @@ def acceptance(model: ObjectModel, X_visual: RigidTransform, result: RefinementR
     problem = RefinementProblem(model, X_visual, p_WS, n_WS, p_WR, data, presorted=True)
     R, p = problem.pivot_poses([X_visual, result.X_WO])
     e_visual, e_refined = problem.evaluate(R, p, np.zeros((2, 6)), jacobian=False)
-    x = problem.delta(result.X_WO)
-    sigmas = float(np.sqrt(np.sum((x[:3] / params.visual_rotation_sigma_rad) ** 2)
-                           + np.sum((x[3:] / params.visual_translation_sigma_m) ** 2)))
+    sigmas = uncertainty_sigmas(model, X_visual, result.X_WO, params)
     result.touch_energy_visual, result.touch_energy_refined = float(e_visual), float(e_refined)
     result.visual_sigmas = sigmas
-    gap = (float(np.median(np.abs(model.signed_distance(transform_points(X_visual.inverse(), p_WS))[0])))
-           if len(p_WS) else 0.0)
+    gap = touch_gap(model, X_visual, p_WS)
     result.visual_touch_gap_m = gap
     vision_failed = gap > params.vision_failed_touch_gap_m
     gain = e_visual - e_refined
     # The carried pose bounds the repair only while the touch does not show that it, too, has failed
     # (a tracker that drifted off without saying so for many frames left its poses in the output).
-    if X_prior is not None and len(p_WS):
-        prior_gap = float(np.median(np.abs(model.signed_distance(transform_points(X_prior.inverse(), p_WS))[0])))
-        if prior_gap > params.vision_failed_touch_gap_m:
-            X_prior = None
-    prior_sigmas = uncertainty_sigmas(model, X_prior, result.X_WO, params) if X_prior is not None else 0.0
-    result.prior_sigmas = prior_sigmas if X_prior is not None else float("nan")
-    near_prior = prior_sigmas <= params.hold_max_sigma
+    if X_prior is not None and touch_gap(model, X_prior, p_WS) > params.vision_failed_touch_gap_m:
+        X_prior = None
+    prior_sigmas = uncertainty_sigmas(model, X_prior, result.X_WO, params) if X_prior is not None else float("nan")
+    result.prior_sigmas = prior_sigmas
+    near_prior = X_prior is None or prior_sigmas <= params.hold_max_sigma
     if held:   # X_visual is the pose carried with the hand (hold_by_touch): its own bound
         result.accepted = bool(gain >= params.accept_min_improvement and sigmas <= params.hold_max_sigma)
     else:

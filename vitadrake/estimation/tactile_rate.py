@@ -31,8 +31,8 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from vitadrake.estimation.feasibility import FeasibilityParams, check_feasibility
-from vitadrake.estimation.refinement import RefinementResult, RefinerParams
-from vitadrake.estimation.tactile_refiner import Refinement, carried_pose, hold_by_touch
+from vitadrake.estimation.refinement import RefinerParams
+from vitadrake.estimation.tactile_refiner import Refinement, carried_pose, carried_result, hold_by_touch
 from vitadrake.estimation.types import ActiveTaxels, FrameMemory, FrameResult, RobotCloud
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.robot_model import RobotModel
@@ -91,9 +91,7 @@ def carry_and_check(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud,
     X = memory.X_WO if X is None else X
     report = check_feasibility(model, X, taxels.p_WS, taxels.indices, cloud.p_WR, memory.contact_indices,
                                memory.contact_points_O, feasibility_params)
-    e = float(np.nan)
-    return Refinement(RefinementResult(X, np.zeros(6), "carried", e, e, chosen_start="held: carried", solver="none",
-                                       exact_contact_max_m=report.contact_distance_m), report)
+    return Refinement(carried_result(X, report), report)
 
 
 def start_memory(camera: FrameMemory, last: TactileTick) -> tuple[FrameMemory, bool]:

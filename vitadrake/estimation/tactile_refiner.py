@@ -75,6 +75,14 @@ def carried_pose(memory: FrameMemory, taxels: ActiveTaxels, carry_by: str = "pal
     return rigid_fit(p_prev, p_now) @ memory.X_WO
 
 
+def carried_result(X_WO: RigidTransform, report: FeasibilityReport, **fields) -> RefinementResult:
+    """The RefinementResult of a pose carried with the hand and not refined (``chosen_start``
+    "held: carried"), checked by ``report``; ``fields`` set more of it (the notes of a refused repair)."""
+    e = float(np.nan)
+    return RefinementResult(X_WO, np.zeros(6), "carried", e, e, chosen_start="held: carried", solver="none",
+                            exact_contact_max_m=report.contact_distance_m, **fields)
+
+
 def hold_by_touch(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, memory: FrameMemory,
                   params: RefinerParams, feasibility_params: FeasibilityParams) -> Refinement:
     """The backbone has lost the object: its frozen pose says nothing, so the last output pose is
@@ -91,10 +99,8 @@ def hold_by_touch(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, m
                                  memory.contact_points_O, feasibility_params)
 
     carried = check(X_start)
-    e = float(np.nan)
     if carried.feasible:
-        return Refinement(RefinementResult(X_start, np.zeros(6), "carried", e, e, chosen_start="held: carried",
-                                           solver="none", exact_contact_max_m=carried.contact_distance_m), carried)
+        return Refinement(carried_result(X_start, carried), carried)
     result = refine_pose(model, X_start, taxels.p_WS, taxels.n_WS, cloud.p_WR, params)
     # The carried pose is the prior here, as the visual pose is for a repair: a held object moves with
     # its palm, so a touch-only optimum far from where the palm carried it (a fingertip pressing in
@@ -102,11 +108,8 @@ def hold_by_touch(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, m
     # error, not a repair. Beyond ``hold_max_sigma`` of it the carried pose is kept, for the next frame.
     acceptance(model, X_start, result, taxels.p_WS, taxels.n_WS, cloud.p_WR, params, held=True)
     if not result.accepted:
-        kept = RefinementResult(X_start, np.zeros(6), "carried", e, e, chosen_start="held: carried", solver="none",
-                                exact_contact_max_m=carried.contact_distance_m, notes=list(result.notes))
-        kept.accepted = False
-        kept.visual_sigmas = result.visual_sigmas
-        return Refinement(kept, carried)
+        return Refinement(carried_result(X_start, carried, notes=list(result.notes), accepted=False,
+                                         visual_sigmas=result.visual_sigmas), carried)
     result.chosen_start = f"held: {result.chosen_start}"
     return Refinement(result, check(result.X_WO))
 

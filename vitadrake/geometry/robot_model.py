@@ -236,17 +236,14 @@ class RobotModel:
             return out
 
         palms = []
-        for h, spec in enumerate(self.specs):
-            bodies = {self.bodies[b].index() for b in self.taxels.body_index[self.taxels.hand == h]}
-            if not bodies:   # a hand without taxels: its base frame's body
-                instance = self.hand_instances[h]
-                bodies = {self.plant.GetFrameByName(spec.hand.base_frame, instance).body().index()}
+        for h, (spec, instance) in enumerate(zip(self.specs, self.hand_instances)):
+            base = self.plant.GetFrameByName(spec.hand.base_frame, instance).body().index()
+            # A hand without taxels: its base frame's body.
+            bodies = {self.bodies[b].index() for b in self.taxels.body_index[self.taxels.hand == h]} or {base}
             chains = [chain(b) for b in sorted(bodies)]
             common = set(chains[0]).intersection(*chains[1:])
             palm = next(b for b in chains[0] if b in common)
-            if palm not in self._body_pos:   # the world itself: the hand's base body instead
-                palm = self.plant.GetFrameByName(spec.hand.base_frame, self.hand_instances[h]).body().index()
-            palms.append(self._body_pos[palm])
+            palms.append(self._body_pos.get(palm, self._body_pos[base]))   # the world itself: the base instead
         return np.array(palms, dtype=int)
 
     def taxels_W(self, q, poses=None) -> tuple[np.ndarray, np.ndarray]:
