@@ -121,10 +121,13 @@ class TaskConfig:
         it is put).
     parameters: task-specific numbers by name (e.g. ``lift_height_m``); each task documents its own
         names and units and rejects names it does not know.
+    grasp: the grasp family the first hand uses (vitadrake.sim.grasps.GRASP_FAMILIES: "top_pinch",
+        "tilted_pinch"), or "auto": the best feasible grasp of any family, chosen from the mesh.
     """
 
     name: str = "grasp"
     parameters: Dict[str, float] = dataclasses.field(default_factory=dict)
+    grasp: str = "auto"
 
 
 @dataclasses.dataclass
@@ -505,6 +508,10 @@ def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
     if s.task.name not in KNOWN_TASKS:
         raise ValueError(f"scenario field 'task.name': {s.task.name!r} is unknown; known tasks: "
                          f"{', '.join(KNOWN_TASKS)}")
+    if s.task.grasp != "auto":
+        from vitadrake.sim.grasps import check_families  # noqa: PLC0415 (pulls in the IK's plant code)
+
+        check_families([s.task.grasp])
     from vitadrake.backbones.registry import backbone_names  # noqa: PLC0415 (registrations made after import count)
 
     if s.backbone.name not in backbone_names():

@@ -133,8 +133,6 @@ class RobotModel:
         return q
 
     def _resolve_couplings(self):
-        from vitadrake.geometry import four_bar
-
         couplings = []
         for spec, instance in zip(self.specs, self.hand_instances):
             for c in spec.hand.coupled_joints:
@@ -143,16 +141,7 @@ class RobotModel:
                         raise ValueError(f"hand {spec.hand.name!r}: coupled joint {name!r} is not in its model")
                 joint = self.plant.GetJointByName(c.joint, instance).position_start()
                 driver = self.plant.GetJointByName(c.driver, instance).position_start()
-                if c.coupling == "ability_four_bar":
-                    fn = four_bar.distal_angle
-                elif c.coupling.startswith("linear:"):
-                    parts = [float(v) for v in c.coupling.split(":")[1:]]
-                    multiplier, offset = parts[0], (parts[1] if len(parts) > 1 else 0.0)
-                    fn = lambda x, m=multiplier, o=offset: m * x + o  # noqa: E731
-                else:
-                    raise ValueError(f"hand {spec.hand.name!r}: coupling {c.coupling!r} of joint {c.joint!r} is "
-                                     "unknown; expected 'ability_four_bar' or 'linear:<multiplier>[:<offset>]'")
-                couplings.append((joint, driver, fn))
+                couplings.append((joint, driver, coupling_function(spec.hand, c)))
         return couplings
 
     # --- kinematics ------------------------------------------------------------------------------
@@ -301,6 +290,22 @@ class RobotModel:
     @property
     def num_points(self) -> int:
         return len(self._points_B)
+
+
+def coupling_function(hand: HandDescription, coupled):
+    """The function giving a coupled joint's angle from its driver's (``coupled``: one of
+    ``hand.coupled_joints``): ``ability_four_bar`` (vitadrake.geometry.four_bar) or
+    ``linear:<multiplier>[:<offset>]`` (a URDF mimic)."""
+    from vitadrake.geometry import four_bar
+
+    if coupled.coupling == "ability_four_bar":
+        return four_bar.distal_angle
+    if coupled.coupling.startswith("linear:"):
+        parts = [float(v) for v in coupled.coupling.split(":")[1:]]
+        multiplier, offset = parts[0], (parts[1] if len(parts) > 1 else 0.0)
+        return lambda x, m=multiplier, o=offset: m * x + o  # noqa: E731
+    raise ValueError(f"hand {hand.name!r}: coupling {coupled.coupling!r} of joint {coupled.joint!r} is "
+                     "unknown; expected 'ability_four_bar' or 'linear:<multiplier>[:<offset>]'")
 
 
 def add_robot(parser: Parser, hand: HandDescription, arm: "ArmDescription | None", X_WB: RigidTransform,

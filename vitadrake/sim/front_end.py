@@ -59,6 +59,7 @@ from vitadrake.sim.render_scene import add_render_scene
 from vitadrake.sim.scene import SimScene, build_scene
 from vitadrake.sim.contact_force_taxels import ContactForceTaxelParams, ContactForceTaxels
 from vitadrake.sim.simulated_taxels import SimulatedTaxelParams, SimulatedTaxels
+from vitadrake.sim.grasps import GraspChecker
 from vitadrake.sim.tasks import RobotTaskInput, TaskPlan, is_mirrored_hand, plan_task
 
 
@@ -207,9 +208,10 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model) -> SimFrontEnd:
     # The task plan: arm and hand trajectories into the PD controllers.
     first = scene.objects[0]
     vertices_O = np.asarray(object_models[0].mesh.vertices)      # the same OBJ the scene loaded
+    checker = GraspChecker(iks[0][1], first.collision_pieces, scene.table_top_z) if scenario.task.name != "static" else None
     plan = plan_task(scenario.task, scenario.duration_s,
                      [RobotTaskInput(name, ik, X_WB.translation(), is_mirrored_hand(ik)) for name, _, _, ik, X_WB in iks],
-                     first.X_WO_initial, vertices_O)
+                     first.X_WO_initial, vertices_O, checker=checker)
     arm_joint_names = {}
     for (name, hand, arm, _, _), robot in zip(iks, scene.robots):
         arm_joint_names[name] = list(arm.joints)

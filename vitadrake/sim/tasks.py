@@ -57,42 +57,11 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.trajectories import PiecewisePolynomial
 
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
+from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspCandidate, GraspChecker, GraspParams, check_families,
+                                  grasp_pose, object_box_O, object_extents_G, offset, plan_grasps, propose_grasps)
 
 # UR5e home: elbow up, wrist pointing the tool down and forward (joint order of ur_rtde).
 UR5E_HOME = np.array([np.pi, -1.75, 1.85, -1.7, -1.5708, 0.0])
-
-
-@dataclasses.dataclass
-class GraspParams:
-    """How the hand holds an object from above, in the hand base frame H of the shipped Ability Hands.
-
-    H: fingers along +z, palm normal +y (the side the fingers close towards), finger joint axes ~x,
-    thumb at -x. The top grasp puts the palm on the object's top (H's y down), the fingers pointing
-    away from the robot over the object's far side and the thumb on its near side.
-
-    palm_front_y_m: the palm's front face along H's y.
-    near_side_z_m: where the object's near side sits along the fingers (H's z). The thumb, rotated fully
-        under the palm (rotator -1.6 rad, flexor 0), reaches z = 0.073 m with its pad facing +z, 7-10 cm
-        in front of the palm, so the near side is put 6 mm beyond it; the object is then pinched along
-        z between the thumb's pad and the curling fingertips.
-    center_x_m: the object's centre across the hand (H's x).
-    clearance_m: gap between the palm and the object's top when the hand arrives.
-    pregrasp_up_m: the approach starts this far above the grasp and comes straight down.
-    open_posture, closed_posture: the actuated joints (index, middle, ring, pinky, thumb flexor, thumb
-        rotator: the hand's command order) before and after closing, rad. The closed targets lie beyond
-        contact: the fingers stop on the object and the PD error squeezes it.
-    """
-
-    palm_front_y_m: float = 0.024
-    near_side_z_m: float = 0.079
-    center_x_m: float = -0.015
-    clearance_m: float = 0.0
-    pregrasp_up_m: float = 0.10
-    open_posture: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, -1.6)
-    closed_posture: tuple = (1.2, 1.2, 1.2, 1.2, 0.5, -1.6)
-    # H's axes x, y, z in the grasp frame G (z up, y the approach direction, x = y cross z): fingers
-    # along the approach, palm down.
-    hand_axes_G: tuple = ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0))
 
 
 @dataclasses.dataclass
@@ -116,71 +85,10 @@ class TaskPlan:
     # home posture for the whole duration (``arm_q``, ``hand_q``) and the object is left where it stands;
     # ``waypoints`` keep what was asked for.
     failure: Optional[str] = None
-
-
-def object_box_O(mesh_vertices: np.ndarray) -> tuple:
-    """(centre, half-extents) of an object's axis-aligned bounding box in its frame O."""
-    lo, hi = mesh_vertices.min(axis=0), mesh_vertices.max(axis=0)
-    return 0.5 * (lo + hi), 0.5 * (hi - lo)
-
-
-def approach_direction(X_WO: RigidTransform, vertices_O: np.ndarray, from_p_W: np.ndarray) -> np.ndarray:
-    """The horizontal unit direction the hand approaches along: of the object's horizontal box axes
-    (x_O, y_O, -x_O, -y_O projected on the table) pointing away from ``from_p_W`` (the robot's base),
-    the one across which the object is narrowest (a mug is grasped across its body, not along its
-    handle), ties (within 5 mm) going to the one best aligned with the base-to-object direction."""
-    c_W = X_WO.translation()
-    away = c_W - np.asarray(from_p_W, dtype=float)
-    away[2] = 0.0
-    away = away / np.linalg.norm(away) if np.linalg.norm(away) > 1e-6 else np.array([1.0, 0.0, 0.0])
-    p_W = X_WO.multiply(vertices_O.T)
-    candidates = []
-    for axis in (0, 1):
-        d = X_WO.rotation().matrix()[:, axis].copy()
-        d[2] = 0.0
-        if np.linalg.norm(d) < 0.3:      # the object lies on its side along this axis
-            continue
-        d /= np.linalg.norm(d)
-        width = float(np.ptp(d @ p_W))
-        for sign in (1.0, -1.0):
-            if sign * d @ away > -0.2:
-                candidates.append((width, -float(sign * d @ away), sign * d))
-    if not candidates:
-        return away
-    best_width = min(c[0] for c in candidates)
-    return min((c for c in candidates if c[0] <= best_width + 0.005), key=lambda c: c[1])[2]
-
-
-def grasp_frame(X_WO: RigidTransform, box_center_O: np.ndarray, approach_W: np.ndarray) -> RigidTransform:
-    """G: origin at the object's box centre in W, z up, y the (horizontal) approach direction."""
-    c_W = X_WO.multiply(box_center_O)
-    y = np.asarray(approach_W, dtype=float)
-    z = np.array([0.0, 0.0, 1.0])
-    x = np.cross(y, z)
-    return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), c_W)
-
-
-def object_extents_G(X_WO: RigidTransform, vertices_O: np.ndarray, X_WG: RigidTransform) -> dict:
-    """How far the object reaches from G's origin: ``near`` (against G's y, towards the approaching
-    robot), ``far`` (along G's y), ``top`` (up), ``bottom`` (down), ``side`` (half-width along G's x)."""
-    p_G = X_WG.inverse().multiply(X_WO.multiply(vertices_O.T))
-    return {"near": float(-p_G[1].min()), "far": float(p_G[1].max()), "top": float(p_G[2].max()),
-            "bottom": float(-p_G[2].min()), "side": float(0.5 * (p_G[0].max() - p_G[0].min()))}
-
-
-def grasp_pose(X_WG: RigidTransform, extents: dict, params: GraspParams) -> RigidTransform:
-    """The hand base pose X_WH of the top grasp (see ``GraspParams``) of an object whose box centre is
-    G's origin and whose extents are ``extents`` (from ``object_extents_G``)."""
-    R_GH = RotationMatrix(np.array(params.hand_axes_G, dtype=float).T)   # columns: H's axes in G
-    # Along the fingers the object's near side is just beyond the opposed thumb's pad.
-    p_HC = np.array([params.center_x_m, params.palm_front_y_m + extents["top"] + params.clearance_m,
-                     params.near_side_z_m + extents["near"]])
-    X_GH = RigidTransform(R_GH, -R_GH.multiply(p_HC))
-    return X_WG @ X_GH
-
-
-def offset(X_WH: RigidTransform, dp_W) -> RigidTransform:
-    return RigidTransform(X_WH.rotation(), X_WH.translation() + np.asarray(dp_W, dtype=float))
+    # The giver's grasp (vitadrake.sim.grasps; None for ``static``) and why the grasps ranked before it,
+    # or left out, were not taken.
+    grasp: Optional[GraspCandidate] = None
+    grasp_rejections: List[str] = dataclasses.field(default_factory=list)
 
 
 def _same(X_a: RigidTransform, X_b: RigidTransform) -> bool:
@@ -320,17 +228,82 @@ def _palm_normal_W(X_WH: RigidTransform) -> np.ndarray:
 
 
 def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: RigidTransform,
-              vertices_O: np.ndarray, grasp: Optional[GraspParams] = None) -> TaskPlan:
+              vertices_O: np.ndarray, grasp: Optional[GraspParams] = None,
+              checker: Optional[GraspChecker] = None) -> TaskPlan:
     """The plan of ``task`` (a ``TaskConfig``) for the object whose initial pose is ``X_WO`` and whose
     mesh vertices (in O) are ``vertices_O``: the first robot grasps it (and, for a handover, gives it to
-    the second); every other robot stays home. Raises ValueError for unknown parameters, a duration too
-    short for the script, a handover with fewer than two robots, or a hand pose farther from a robot
-    than its arm can reach (``_check_reach``). When the arm motion cannot be solved otherwise (IkError:
-    a pose against a joint limit or the table, a wrist that cannot turn so), the plan holds every robot
-    at home and says why in ``TaskPlan.failure``: a failed task, not an error."""
+    the second); every other robot stays home. The grasp is the best of ``plan_grasps`` (families:
+    ``task.grasp``; collisions on the approach checked with ``checker`` when given) whose whole arm motion
+    IK solves, trying at most ``MAX_GRASP_TRIES`` in rank order. Raises ValueError for unknown parameters
+    or grasp families, a duration too short for the script, a handover with fewer than two robots, or a
+    hand pose farther from a robot than its arm can reach (``_check_reach``). When no grasp is feasible
+    or the arm motion cannot be solved otherwise (IkError: a pose against a joint limit or the table, a
+    wrist that cannot turn so), the plan holds every robot at home and says why in ``TaskPlan.failure``:
+    a failed task, not an error."""
     params = task_parameters(task)
+    families = grasp_families(task)
     if grasp is None:
         grasp = grasp_params_of(params) if "finger_close_rad" in params else GraspParams()
+    if task.name == "handover" and len(robots) < 2:
+        raise ValueError("scenario field 'robots': the handover task needs two robots (the first gives, the second "
+                         f"takes); the scenario has {len(robots)}")
+    if task.name == "static":
+        return _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, None)
+    giver = robots[0]
+    grasp_giver = _mirrored(grasp, giver.mirrored)
+    candidates = propose_grasps(X_WO, vertices_O, giver.base_p_W, grasp_giver, families)
+    ranked = plan_grasps(candidates, X_WO, grasp_giver, giver.ik, UR5E_HOME.copy(), checker)
+    feasible = [c for c in ranked if c.rejected is None]
+    rejections = [f"{c.describe()}: {c.rejected}" for c in ranked if c.rejected is not None]
+    if not feasible:
+        # Planned anyway on the first proposal, so that an object out of reach is still refused up front
+        # (ValueError) and anything else fails with the rejections as the reason.
+        fallback = candidates[0] if candidates else _default_candidate(X_WO, vertices_O, giver, grasp_giver)
+        plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, fallback)
+        plan.failure = "no feasible grasp: " + "; ".join(rejections or ["no candidate"])
+        plan.arm_q, plan.hand_q = _hold_home({r.name: UR5E_HOME.copy() for r in robots}, duration_s)
+        plan.phases, plan.grasp_rejections = [("hold", 0.0, duration_s)], rejections
+        return plan
+    plan = None
+    for candidate in feasible[:MAX_GRASP_TRIES]:
+        plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidate)
+        if plan.failure is None:
+            break
+        rejections.append(f"{candidate.describe()}: the arm's motion cannot be solved: {plan.failure}")
+    if plan.failure is not None:
+        plan.failure = "no feasible grasp's arm motion could be solved: " + "; ".join(rejections)
+    plan.grasp_rejections = rejections
+    return plan
+
+
+# How many feasible grasps plan_task tries, best first, before it reports a failed plan.
+MAX_GRASP_TRIES = 3
+
+
+def grasp_families(task) -> tuple:
+    """The grasp families ``task.grasp`` allows: all of ``GRASP_FAMILIES`` for "auto", else the one named
+    (ValueError naming the field for an unknown name)."""
+    name = getattr(task, "grasp", "auto")
+    if name == "auto":
+        return GRASP_FAMILIES
+    return check_families([name])
+
+
+def _default_candidate(X_WO, vertices_O, robot: RobotTaskInput, params: GraspParams) -> GraspCandidate:
+    """The top pinch along the base-to-object direction: the plan of last resort."""
+    from vitadrake.sim.grasps import _away_W, grasp_frame
+
+    approach = _away_W(X_WO, robot.base_p_W)
+    X_WG = grasp_frame(X_WO, object_box_O(vertices_O)[0], approach)
+    extents = object_extents_G(X_WO, vertices_O, X_WG)
+    X_WH = grasp_pose(X_WG, extents, params)
+    return GraspCandidate("top_pinch", approach, 0.0, X_WH, offset(X_WH, [0.0, 0.0, params.pregrasp_up_m]),
+                          extents["near"] + extents["far"], 1.0)
+
+
+def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_WO: RigidTransform,
+               vertices_O: np.ndarray, grasp: GraspParams, candidate: Optional[GraspCandidate]) -> TaskPlan:
+    """The plan of ``task`` on the giver's grasp ``candidate`` (None for ``static``); see ``plan_task``."""
     homes = {r.name: UR5E_HOME.copy() for r in robots}
     X_home = {r.name: r.ik.hand_pose(homes[r.name]) for r in robots}
     rest = np.zeros(6)
@@ -342,19 +315,13 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
     timeline: Dict[str, list] = {r.name: [(0.0, X_home[r.name], rest, True)] for r in robots}
     phases = []
     expectation = {"task": task.name, "robot": giver.name}
-    if task.name == "handover" and len(robots) < 2:
-        raise ValueError("scenario field 'robots': the handover task needs two robots (the first gives, the second "
-                         f"takes); the scenario has {len(robots)}")
     end = 0.0
     if task.name == "static":
         phases.append(("rest", 0.0, duration_s))
         expectation["max_motion_m"] = STATIC_TOLERANCE_M
     else:
-        box_center_O, _ = object_box_O(vertices_O)
-        approach = approach_direction(X_WO, vertices_O, giver.base_p_W)
-        X_WG = grasp_frame(X_WO, box_center_O, approach)
-        X_grasp = grasp_pose(X_WG, object_extents_G(X_WO, vertices_O, X_WG), grasp_giver)
-        X_above = offset(X_grasp, [0.0, 0.0, grasp.pregrasp_up_m])
+        approach = candidate.approach_W
+        X_grasp, X_above = candidate.X_WH, candidate.X_WH_pregrasp
         t_above, t_at = 0.6 * params["approach_s"], params["approach_s"]
         t_closed = t_at + params["close_s"]
         t_settled = t_closed + 0.5
@@ -363,6 +330,7 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
         phases += [("approach", 0.0, t_at), ("close", t_at, t_closed), ("settle", t_closed, t_settled)]
         end = t_settled
         expectation["held"] = True
+        expectation["grasp"] = candidate.describe()
         if task.name == "pick":
             X_lifted = offset(X_grasp, [0.0, 0.0, params["lift_height_m"]])
             side = np.cross([0.0, 0.0, 1.0], approach)          # sideways: across the approach
@@ -391,8 +359,8 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
         arm_q, hand_q = trajectories(waypoints, {r.name: r.ik for r in robots}, homes)
     except IkError as error:
         return TaskPlan(task.name, duration_s, *_hold_home(homes, duration_s), [("hold", 0.0, duration_s)],
-                        expectation, waypoints, failure=str(error))
-    return TaskPlan(task.name, duration_s, arm_q, hand_q, phases, expectation, waypoints)
+                        expectation, waypoints, failure=str(error), grasp=candidate)
+    return TaskPlan(task.name, duration_s, arm_q, hand_q, phases, expectation, waypoints, grasp=candidate)
 
 
 def _hold_home(homes: Dict[str, np.ndarray], duration_s: float) -> tuple:

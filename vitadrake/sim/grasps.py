@@ -1,0 +1,340 @@
+"""Grasps chosen from the object's mesh: candidates proposed by family, rejected by the hand's opening
+range, the arm's reach and IK, and collisions on the approach, and ranked.
+
+Geometry only (no Systems): the task scripts (vitadrake.sim.tasks) ask ``plan_grasps`` for a ranked list
+of feasible grasps and build their timeline on the best one, falling back to the next when the arm's
+whole motion cannot be solved.
+
+A grasp is described in a grasp frame G (origin at the object's bounding-box centre, z up, y the
+horizontal approach direction, x = y cross z) by ``GraspParams``: the hand base frame H's axes in G and
+where the object sits in H. ``grasp_pose`` puts the hand so the object's extents in G (its near side,
+top, ...: ``object_extents_G``) land where the params say.
+
+Families (``GRASP_FAMILIES``; a scenario names one with ``task.grasp``, "auto" tries them all):
+
+- ``top_pinch``: the hand comes straight down with its palm on the object's top, fingers pointing away
+  from the robot along the approach, the thumb rotated under the palm on the object's near side; closing
+  pinches the object between the thumb's pad and the curling fingertips, along the approach. Proposed
+  from each horizontal face direction of the object's box (x_O, y_O, -x_O, -y_O projected on the table)
+  that does not point back at the robot. Its opening (``GraspParams.min_width_m``..``max_width_m``)
+  bounds the object's extent along the approach.
+- ``tilted_pinch``: the same pinch with the fingers pitched ``TILT_RAD`` down from the horizontal: the
+  wrist rides higher, so a low object (whose top pinch would fold the wrist into the table) can still be
+  reached; the object's extents are then measured along the tilted axes.
+
+Rejections, in order (``GraspCandidate.rejected`` says which and why): the extent across the pinch out of
+the opening range; the hand pose out of the arm's reach (``ArmIk.reach``); no IK solution at the grasp
+or the pregrasp pose; the open hand penetrating the object or the table by more than
+``GraspChecker.tolerance_m`` anywhere on its straight approach (Drake's SceneGraph penetration query on
+the object's convex pieces, the ones the simulator collides with). The rest are ranked (``rank_key``):
+the family's order in ``GRASP_FAMILIES``, then the narrowest extent across the pinch (widths within
+``WIDTH_TIE_M`` tie), then the approach best aligned with the direction from the robot's base to the
+object. On the shipped objects this ranks first the grasp the scripted top pinch always used.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import List, Optional, Sequence
+
+import numpy as np
+from pydrake.geometry import Box, CollisionFilterDeclaration, Convex, GeometrySet, ProximityProperties
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
+from pydrake.multibody.tree import SpatialInertia
+from pydrake.systems.framework import DiagramBuilder
+
+from vitadrake.geometry.descriptions import HandDescription
+from vitadrake.geometry.robot_model import add_robot, coupling_function
+from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
+
+GRASP_FAMILIES = ("top_pinch", "tilted_pinch")
+# How far the tilted pinch points its fingers down from the horizontal.
+TILT_RAD = np.deg2rad(35.0)
+# Extents across the pinch within this of the narrowest tie (the mug's body vs its handle side: no tie).
+WIDTH_TIE_M = 0.005
+
+
+@dataclasses.dataclass
+class GraspParams:
+    """How the hand holds an object, in the hand base frame H of the shipped Ability Hands.
+
+    H: fingers along +z, palm normal +y (the side the fingers close towards), finger joint axes ~x,
+    thumb at -x. The top grasp puts the palm on the object's top (H's y down), the fingers pointing
+    away from the robot over the object's far side and the thumb on its near side.
+
+    palm_front_y_m: the palm's front face along H's y.
+    near_side_z_m: where the object's near side sits along the fingers (H's z). The thumb, rotated fully
+        under the palm (rotator -1.6 rad, flexor 0), reaches z = 0.073 m with its pad facing +z, 7-10 cm
+        in front of the palm, so the near side is put 6 mm beyond it; the object is then pinched along
+        z between the thumb's pad and the curling fingertips.
+    center_x_m: the object's centre across the hand (H's x).
+    clearance_m: gap between the palm and the object's top when the hand arrives.
+    pregrasp_up_m: the approach starts this far above the grasp and comes straight down (along W's z).
+    open_posture, closed_posture: the actuated joints (index, middle, ring, pinky, thumb flexor, thumb
+        rotator: the hand's command order) before and after closing, rad. The closed targets lie beyond
+        contact: the fingers stop on the object and the PD error squeezes it.
+    min_width_m, max_width_m: the object's extent along the pinch (H's z) that the thumb and the
+        fingertips can hold: the curled fingertips reach back to z = 0.09 m, the open ones 0.16 m, from
+        a thumb pad at 0.073-0.083 m.
+    """
+
+    palm_front_y_m: float = 0.024
+    near_side_z_m: float = 0.079
+    center_x_m: float = -0.015
+    clearance_m: float = 0.0
+    pregrasp_up_m: float = 0.10
+    open_posture: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, -1.6)
+    closed_posture: tuple = (1.2, 1.2, 1.2, 1.2, 0.5, -1.6)
+    # H's axes x, y, z in the grasp frame G (z up, y the approach direction, x = y cross z): fingers
+    # along the approach, palm down.
+    hand_axes_G: tuple = ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0))
+    min_width_m: float = 0.015
+    max_width_m: float = 0.075
+
+
+def object_box_O(mesh_vertices: np.ndarray) -> tuple:
+    """(centre, half-extents) of an object's axis-aligned bounding box in its frame O."""
+    lo, hi = mesh_vertices.min(axis=0), mesh_vertices.max(axis=0)
+    return 0.5 * (lo + hi), 0.5 * (hi - lo)
+
+
+def _away_W(X_WO: RigidTransform, from_p_W) -> np.ndarray:
+    away = X_WO.translation() - np.asarray(from_p_W, dtype=float)
+    away[2] = 0.0
+    return away / np.linalg.norm(away) if np.linalg.norm(away) > 1e-6 else np.array([1.0, 0.0, 0.0])
+
+
+def approach_candidates(X_WO: RigidTransform, vertices_O: np.ndarray, from_p_W: np.ndarray) -> list:
+    """(width, alignment, direction) of each horizontal approach the top pinch can come from: the object's
+    box axes x_O, y_O, -x_O, -y_O projected on the table (an axis standing upright gives none), those
+    pointing back at ``from_p_W`` (the robot's base; alignment <= -0.2) left out. ``width``: the object's
+    extent along the direction; ``alignment``: its cosine with the base-to-object direction."""
+    away = _away_W(X_WO, from_p_W)
+    p_W = X_WO.multiply(vertices_O.T)
+    candidates = []
+    for axis in (0, 1):
+        d = X_WO.rotation().matrix()[:, axis].copy()
+        d[2] = 0.0
+        if np.linalg.norm(d) < 0.3:      # the object lies on its side along this axis
+            continue
+        d /= np.linalg.norm(d)
+        width = float(np.ptp(d @ p_W))
+        for sign in (1.0, -1.0):
+            if sign * d @ away > -0.2:
+                candidates.append((width, float(sign * d @ away), sign * d))
+    return candidates
+
+
+def approach_direction(X_WO: RigidTransform, vertices_O: np.ndarray, from_p_W: np.ndarray) -> np.ndarray:
+    """The horizontal unit direction the top pinch approaches along when nothing rules it out: of
+    ``approach_candidates``, the one across which the object is narrowest (a mug is grasped across its
+    body, not along its handle), ties (within ``WIDTH_TIE_M``) going to the one best aligned with the
+    base-to-object direction; with no candidate, the base-to-object direction itself."""
+    candidates = approach_candidates(X_WO, vertices_O, from_p_W)
+    if not candidates:
+        return _away_W(X_WO, from_p_W)
+    best_width = min(c[0] for c in candidates)
+    return max((c for c in candidates if c[0] <= best_width + WIDTH_TIE_M), key=lambda c: c[1])[2]
+
+
+def grasp_frame(X_WO: RigidTransform, box_center_O: np.ndarray, approach_W: np.ndarray,
+                pitch_rad: float = 0.0) -> RigidTransform:
+    """G: origin at the object's box centre in W, y the approach direction pitched ``pitch_rad`` down from
+    the horizontal (``approach_W``), z perpendicular to it, upwards, x = y cross z (horizontal)."""
+    c_W = X_WO.multiply(box_center_O)
+    y = np.asarray(approach_W, dtype=float)
+    z = np.array([0.0, 0.0, 1.0])
+    x = np.cross(y, z)
+    R = RotationMatrix(np.column_stack([x, y, z])) @ RotationMatrix.MakeXRotation(-pitch_rad)
+    return RigidTransform(R, c_W)
+
+
+def object_extents_G(X_WO: RigidTransform, vertices_O: np.ndarray, X_WG: RigidTransform) -> dict:
+    """How far the object reaches from G's origin: ``near`` (against G's y, towards the approaching
+    robot), ``far`` (along G's y), ``top`` (up), ``bottom`` (down), ``side`` (half-width along G's x)."""
+    p_G = X_WG.inverse().multiply(X_WO.multiply(vertices_O.T))
+    return {"near": float(-p_G[1].min()), "far": float(p_G[1].max()), "top": float(p_G[2].max()),
+            "bottom": float(-p_G[2].min()), "side": float(0.5 * (p_G[0].max() - p_G[0].min()))}
+
+
+def grasp_pose(X_WG: RigidTransform, extents: dict, params: GraspParams) -> RigidTransform:
+    """The hand base pose X_WH of the pinch (see ``GraspParams``) of an object whose box centre is G's
+    origin and whose extents are ``extents`` (from ``object_extents_G``)."""
+    R_GH = RotationMatrix(np.array(params.hand_axes_G, dtype=float).T)   # columns: H's axes in G
+    # Along the fingers the object's near side is just beyond the opposed thumb's pad.
+    p_HC = np.array([params.center_x_m, params.palm_front_y_m + extents["top"] + params.clearance_m,
+                     params.near_side_z_m + extents["near"]])
+    X_GH = RigidTransform(R_GH, -R_GH.multiply(p_HC))
+    return X_WG @ X_GH
+
+
+def offset(X_WH: RigidTransform, dp_W) -> RigidTransform:
+    return RigidTransform(X_WH.rotation(), X_WH.translation() + np.asarray(dp_W, dtype=float))
+
+
+@dataclasses.dataclass
+class GraspCandidate:
+    """One proposed grasp. ``width_m``: the object's extent along the pinch; ``alignment``: the
+    approach's cosine with the base-to-object direction; ``rejected``: why it was ruled out (None: it
+    was not); ``q_grasp``: the arm's joint angles at the grasp, once IK found them."""
+
+    family: str
+    approach_W: np.ndarray
+    pitch_rad: float
+    X_WH: RigidTransform
+    X_WH_pregrasp: RigidTransform
+    width_m: float
+    alignment: float
+    rejected: Optional[str] = None
+    q_grasp: Optional[np.ndarray] = None
+
+    def describe(self) -> str:
+        d = np.round(self.approach_W[:2], 2).tolist()
+        return f"{self.family} from {d} (extent across the pinch {1000 * self.width_m:.0f} mm)"
+
+
+def check_families(families: Sequence[str], field: str = "task.grasp") -> tuple:
+    """``families`` as a tuple, each one of ``GRASP_FAMILIES`` (ValueError naming ``field`` otherwise)."""
+    families = tuple(families)
+    for name in families:
+        if name not in GRASP_FAMILIES:
+            raise ValueError(f"scenario field '{field}': {name!r} is not a grasp family; known: "
+                             f"auto, {', '.join(GRASP_FAMILIES)}")
+    return families
+
+
+def propose_grasps(X_WO: RigidTransform, vertices_O: np.ndarray, base_p_W: np.ndarray, params: GraspParams,
+                   families: Sequence[str] = GRASP_FAMILIES) -> List[GraspCandidate]:
+    """Every candidate of ``families`` for the object at ``X_WO``, unranked and unchecked (see the module
+    docstring). ``params`` is the hand's grasp (already mirrored for a left hand)."""
+    box_center_O, _ = object_box_O(vertices_O)
+    out = []
+    for family in check_families(families):
+        pitch = TILT_RAD if family == "tilted_pinch" else 0.0
+        for _, alignment, approach in approach_candidates(X_WO, vertices_O, base_p_W):
+            X_WG = grasp_frame(X_WO, box_center_O, approach, pitch)
+            extents = object_extents_G(X_WO, vertices_O, X_WG)
+            X_WH = grasp_pose(X_WG, extents, params)
+            out.append(GraspCandidate(family, approach, pitch, X_WH, offset(X_WH, [0.0, 0.0, params.pregrasp_up_m]),
+                                      extents["near"] + extents["far"], alignment))
+    return out
+
+
+def rank_key(candidate: GraspCandidate, narrowest: dict) -> tuple:
+    """Sort key of a feasible candidate (smaller first): its family's order, its extent across the pinch
+    (within ``WIDTH_TIE_M`` of the family's narrowest: a tie), then the approach's alignment with the
+    base-to-object direction (best first). ``narrowest``: per family, the narrowest feasible width."""
+    width = candidate.width_m
+    tied = width <= narrowest[candidate.family] + WIDTH_TIE_M
+    return (GRASP_FAMILIES.index(candidate.family), 0.0 if tied else width, -candidate.alignment)
+
+
+class GraspChecker:
+    """The open hand against the object and the table: a plant holding the hand (base welded at W's
+    origin), the object's convex pieces and the table's box on free bodies, posed relative to the hand
+    for each query. ``tolerance_m``: the penetration a candidate may show (the palm lands on the top
+    with no clearance, so it touches)."""
+
+    def __init__(self, hand: HandDescription, object_pieces: Sequence[Path], table_top_z: float = 0.0,
+                 table_size_m: tuple = (2.0, 2.0, 0.1), tolerance_m: float = 0.003):
+        self.tolerance_m = float(tolerance_m)
+        builder = DiagramBuilder()
+        self.plant, self.scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
+        parser = Parser(self.plant)
+        parser.SetAutoRenaming(True)
+        self.hand = hand
+        self.hand_instance, _ = add_robot(parser, hand, None, RigidTransform(), RigidTransform(), "grasp")
+        inertia = SpatialInertia.SolidSphereWithMass(0.1, 0.05)
+        self.object_body = self.plant.AddRigidBody("grasp_object", self.plant.AddModelInstance("grasp_object"), inertia)
+        self.table_body = self.plant.AddRigidBody("grasp_table", self.plant.AddModelInstance("grasp_table"), inertia)
+        props = ProximityProperties()
+        object_ids = [self.plant.RegisterCollisionGeometry(self.object_body, RigidTransform(), Convex(str(p)),
+                                                           f"object_{k}", props) for k, p in enumerate(object_pieces)]
+        self.table_top_z = float(table_top_z)
+        self._X_TtopT = RigidTransform([0.0, 0.0, -table_size_m[2] / 2])   # the box's centre below its top face
+        table_id = self.plant.RegisterCollisionGeometry(self.table_body, RigidTransform(), Box(*table_size_m),
+                                                        "table", props)
+        self.plant.Finalize()
+        # Only the hand's pairs with the object or the table matter (the object rests on the table).
+        self.scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeWithin(
+            GeometrySet(object_ids + [table_id])))
+        self._diagram = builder.Build()
+        self._context = self._diagram.CreateDefaultContext()
+        self._plant_context = self.plant.GetMyMutableContextFromRoot(self._context)
+        self._names = {gid: "object" for gid in object_ids}
+        self._names[table_id] = "table"
+        self._actuated = [self.plant.GetJointByName(n, self.hand_instance) for n in hand.actuated_joints]
+        self._coupled = [(self.plant.GetJointByName(c.joint, self.hand_instance),
+                          self.plant.GetJointByName(c.driver, self.hand_instance), coupling_function(hand, c))
+                         for c in hand.coupled_joints]
+
+    def penetration(self, X_WH: RigidTransform, X_WO: RigidTransform, posture) -> tuple:
+        """(depth, what): the deepest penetration of the hand at ``X_WH`` with its actuated joints at
+        ``posture`` (command order) into the object at ``X_WO`` or the table, m, and which of the two
+        ("" when nothing touches)."""
+        ctx = self._plant_context
+        for joint, value in zip(self._actuated, posture):
+            joint.set_angle(ctx, float(value))
+        for joint, driver, fn in self._coupled:
+            joint.set_angle(ctx, float(fn(driver.get_angle(ctx))))
+        X_HW = X_WH.inverse()
+        self.plant.SetFreeBodyPose(ctx, self.object_body, X_HW @ X_WO)
+        self.plant.SetFreeBodyPose(ctx, self.table_body, X_HW @ RigidTransform([0.0, 0.0, self.table_top_z])
+                                   @ self._X_TtopT)
+        query = self.scene_graph.get_query_output_port().Eval(self.scene_graph.GetMyContextFromRoot(self._context))
+        deepest, what = 0.0, ""
+        for pair in query.ComputePointPairPenetration():
+            for gid in (pair.id_A, pair.id_B):
+                if gid in self._names and pair.depth > deepest:
+                    deepest, what = float(pair.depth), self._names[gid]
+        return deepest, what
+
+    def approach_penetration(self, candidate: GraspCandidate, X_WO: RigidTransform, posture,
+                             samples: int = 6) -> tuple:
+        """The deepest ``penetration`` along the straight approach from the pregrasp to the grasp."""
+        worst = (0.0, "")
+        for s in np.linspace(0.0, 1.0, samples):
+            X = interpolate_pose(candidate.X_WH_pregrasp, candidate.X_WH, float(s))
+            depth, what = self.penetration(X, X_WO, posture)
+            if depth > worst[0]:
+                worst = (depth, what)
+        return worst
+
+
+def plan_grasps(candidates: List[GraspCandidate], X_WO: RigidTransform, params: GraspParams, ik: ArmIk,
+                q_home: np.ndarray, checker: Optional[GraspChecker] = None) -> List[GraspCandidate]:
+    """``candidates`` checked in order (opening range, reach, IK, approach collisions; ``rejected`` set on
+    those ruled out), feasible ones first in rank order (``rank_key``), then the rejected ones. Without a
+    ``checker`` collisions are not checked."""
+    for c in candidates:
+        c.rejected = _rejection(c, X_WO, params, ik, q_home, checker)
+    feasible = [c for c in candidates if c.rejected is None]
+    narrowest = {}
+    for c in feasible:
+        narrowest[c.family] = min(narrowest.get(c.family, np.inf), c.width_m)
+    feasible.sort(key=lambda c: rank_key(c, narrowest))
+    return feasible + [c for c in candidates if c.rejected is not None]
+
+
+def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik: ArmIk, q_home,
+               checker: Optional[GraspChecker]) -> Optional[str]:
+    if not params.min_width_m <= c.width_m <= params.max_width_m:
+        return (f"the object's extent across the pinch, {1000 * c.width_m:.0f} mm, is outside the hand's opening "
+                f"({1000 * params.min_width_m:.0f}-{1000 * params.max_width_m:.0f} mm)")
+    for X, what in ((c.X_WH, "grasp"), (c.X_WH_pregrasp, "pregrasp")):
+        distance, reach = ik.reach(X.translation())
+        if distance > reach + 1e-6:
+            return f"the {what} pose is out of the arm's reach ({distance:.2f} m from its shoulder, reach {reach:.2f} m)"
+    try:
+        c.q_grasp = ik.solve(c.X_WH, q_home)
+        ik.solve(c.X_WH_pregrasp, c.q_grasp)
+    except IkError as error:
+        return f"no arm configuration reaches it: {error}"
+    if checker is not None:
+        depth, what = checker.approach_penetration(c, X_WO, params.open_posture)
+        if depth > checker.tolerance_m:
+            return f"the open hand would go {1000 * depth:.1f} mm into the {what} on its approach"
+    return None
