@@ -243,30 +243,6 @@ def test_an_unplannable_object_is_a_failed_task_with_every_file_written(tmp_path
     assert "meshcat" in (out / "recording.html").read_text().lower()
 
 
-@pytest.mark.parametrize("extents", [(0.04, 0.04, 0.04), (0.06, 0.06, 0.03), (0.08, 0.06, 0.01)])
-def test_low_objects_get_a_plan_that_holds_the_robots_home_and_says_why(extents):
-    """Objects under 6 cm tall (a cube, a puck-sized box, a thin plate): the plan's IK fails, and the plan
-    keeps the arm at home (no motion) with the reason, instead of raising."""
-    from pydrake.math import RigidTransform
-
-    from vitadrake.geometry.descriptions import load_arm_description, load_hand_description
-    from vitadrake.paths import models_dir
-    from vitadrake.scenario import TaskConfig
-    from vitadrake.sim.arm_ik import ArmIk
-    from vitadrake.sim.tasks import UR5E_HOME, RobotTaskInput, plan_task
-
-    ik = ArmIk(load_hand_description(models_dir() / "hands" / "ability_hand_right.yaml"),
-               load_arm_description(models_dir() / "arms" / "ur5e.yaml"), RigidTransform(), RigidTransform())
-    vertices = trimesh.creation.box(extents=extents).vertices
-    X_WO = RigidTransform([0.5, 0.2, extents[2] / 2])
-    plan = plan_task(TaskConfig(name="grasp"), 4.0, [RobotTaskInput("right", ik, np.zeros(3))], X_WO, vertices)
-    assert plan.failure is not None and "no arm configuration reaches the hand pose" in plan.failure
-    assert "robot 'right'" in plan.failure
-    for t in (0.0, 2.0, 4.0):
-        np.testing.assert_allclose(plan.arm_q["right"].value(t).ravel(), UR5E_HOME)
-    assert len(plan.waypoints) > 2 and plan.expectation["held"]          # what was asked for is kept
-
-
 def failing_backbone(scenario, object_model, camera_info, object_label):
     """The synthetic backbone, raising from its frame update after 0.25 s of simulated time."""
     from vitadrake.backbones.synthetic import SyntheticBackbone

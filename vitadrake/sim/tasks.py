@@ -10,14 +10,11 @@ hand's, which the station feeds to the plant's PD controllers as ``[q_d; v_d]``.
 object but contact: it is a free body, and the hands close on it under PD control with a bounded grip
 torque (vitadrake.sim.scene).
 
-The grasp (``GraspParams``, ``grasp_pose``) is a top pinch that adapts to the object's size: the hand
-comes straight down with its palm on the object's top, fingers pointing away from the robot along the
-horizontal axis across which the object is narrowest (``approach_direction``), the thumb rotated under
-the palm on the object's near side; closing pinches the object between the thumb's pad and the curling
-fingertips. The object's bounding box at its initial pose, in the grasp frame G (``object_extents_G``),
-places the palm on its top and its near side just beyond the thumb. It suits objects about 3-7 cm across
-and at least 6 cm tall (the shipped camera, spray nozzle); the grasp's numbers are task parameters
-(``GRASP_PARAMETERS``). A left hand (thumb at +x: ``is_mirrored_hand``) uses the mirror image.
+The first robot's grasp is chosen from the object's mesh by vitadrake.sim.grasps (``plan_grasps``: a
+top or tilted pinch from one side of the object's box, checked against the hand's opening, the arm's
+reach and IK, and collisions on the approach, ranked); ``task.grasp`` may name a family. The grasp's
+numbers are task parameters (``GRASP_PARAMETERS``). A left hand (thumb at +x: ``is_mirrored_hand``)
+uses the mirror image.
 
 Tasks (``TaskConfig.name``) and their parameters (``TaskConfig.parameters``, SI units; unknown names
 are errors; defaults in ``TASK_PARAMETERS``):
@@ -36,10 +33,11 @@ are errors; defaults in ``TASK_PARAMETERS``):
   which refinement must change nothing).
 
 A hand pose farther from its robot than the arm reaches at all is refused before planning (ValueError
-naming ``objects[0].X_WO_initial`` or ``task.parameters``). A plan whose arm motion IK cannot solve
-otherwise (a low or flat object whose grasp folds the wrist into the table, a pose against a joint
-limit) is not an error: the plan keeps every robot at home for the whole duration, the object stays
-where it stands, and ``TaskPlan.failure`` says why; the episode reports a failed task with that reason.
+naming ``objects[0].X_WO_initial`` or ``task.parameters``). An object with no feasible grasp (wider than
+the hand opens on every side, every grasp colliding or out of IK's reach), or a plan whose arm motion IK
+cannot solve for any of the best grasps (a pose against a joint limit), is not an error: the plan keeps
+every robot at home for the whole duration, the object stays where it stands, and ``TaskPlan.failure``
+says why; the episode reports a failed task with that reason.
 
 Success (``TaskPlan.expectation``, judged by vitadrake.eval.episode at the end of the run): ``static``:
 the object moved less than 5 mm; ``grasp``: it touches the grasping hand; ``pick``: it is held and rose

@@ -1,0 +1,173 @@
+"""Grasps chosen from the mesh (vitadrake.sim.grasps) and the task plans built on them."""
+
+import numpy as np
+import pytest
+import trimesh
+from pydrake.math import RigidTransform, RotationMatrix
+
+from vitadrake.geometry.descriptions import load_arm_description, load_hand_description
+from vitadrake.geometry.mesh_io import write_obj_with_normals
+from vitadrake.paths import models_dir
+from vitadrake.scenario import TaskConfig, load_scenario
+from vitadrake.sim import tasks
+from vitadrake.sim.arm_ik import ArmIk, IkError
+from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspChecker, GraspParams, approach_direction, plan_grasps,
+                                  propose_grasps)
+from vitadrake.sim.scene import convex_decomposition
+from vitadrake.sim.tasks import UR5E_HOME, RobotTaskInput, plan_task
+
+HAND = models_dir() / "hands" / "ability_hand_right.yaml"
+
+
+@pytest.fixture(scope="module")
+def ik():
+    return ArmIk(load_hand_description(HAND), load_arm_description(models_dir() / "arms" / "ur5e.yaml"),
+                 RigidTransform(), RigidTransform())
+
+
+def checker_for(mesh):
+    return GraspChecker(load_hand_description(HAND), convex_decomposition(mesh))
+
+
+def standing(mesh, xy=(0.5, 0.2), yaw_deg=10.0):
+    """The pose standing ``mesh`` (centred) on the table at ``xy``, turned ``yaw_deg`` about z."""
+    return RigidTransform(RotationMatrix.MakeZRotation(np.deg2rad(yaw_deg)), [xy[0], xy[1], -mesh.bounds[0, 2]])
+
+
+def plan_of(ik, mesh, task="pick", grasp="auto", duration=8.0):
+    X_WO = standing(mesh)
+    return plan_task(TaskConfig(name=task, grasp=grasp), duration, [RobotTaskInput("right", ik, np.zeros(3))], X_WO,
+                     np.asarray(mesh.vertices), checker=checker_for(mesh))
+
+
+def test_a_camera_sized_box_gets_the_top_pinch_across_its_narrowest_side(ik):
+    mesh = trimesh.creation.box(extents=(0.11, 0.068, 0.076))       # the shipped camera's box
+    plan = plan_of(ik, mesh)
+    assert plan.failure is None
+    assert plan.grasp.family == "top_pinch" and plan.grasp.width_m == pytest.approx(0.068, abs=1e-6)
+    expected = approach_direction(standing(mesh), np.asarray(mesh.vertices), np.zeros(3))
+    np.testing.assert_allclose(plan.grasp.approach_W, expected)
+    # Along its 11 cm the hand cannot open wide enough: that side was proposed and rejected, saying so.
+    assert any("110 mm" in r and "outside the hand's opening" in r for r in plan.grasp_rejections), plan.grasp_rejections
+    assert plan.expectation["grasp"] == plan.grasp.describe()
+
+
+def test_an_object_wider_than_the_hand_opens_is_refused_with_the_reason(ik):
+    mesh = trimesh.creation.box(extents=(0.12, 0.09, 0.07))
+    plan = plan_of(ik, mesh)
+    assert plan.failure.startswith("no feasible grasp: ")
+    assert plan.failure.count("outside the hand's opening") == len(plan.grasp_rejections) >= 4
+    for t in (0.0, 4.0, 8.0):                     # nothing moves
+        np.testing.assert_allclose(plan.arm_q["right"].value(t).ravel(), UR5E_HOME)
+    assert plan.phases == [("hold", 0.0, 8.0)]
+
+
+def test_a_low_object_is_pinched_with_the_fingers_tilted_down(ik):
+    """A 4 cm puck: the top pinch's wrist would go below the arm's 7 cm clearance over the table (or its
+    thumb into the table), so every top pinch is rejected and the tilted pinch is taken."""
+    mesh = trimesh.creation.cylinder(radius=0.02, height=0.04, sections=48)
+    plan = plan_of(ik, mesh)
+    assert plan.failure is None and plan.grasp.family == "tilted_pinch", plan.grasp_rejections
+    top = [r for r in plan.grasp_rejections if r.startswith("top_pinch")]
+    assert len(top) >= 2 and all("no arm configuration" in r or "into the table" in r for r in top), top
+    # The fingers point down by the tilt: the hand base's z axis (the fingers) has a downward component.
+    fingers_W = plan.grasp.X_WH.rotation().matrix()[:, 2]
+    assert fingers_W[2] == pytest.approx(-np.sin(np.deg2rad(35.0)), abs=1e-9)
+    # Named, the top pinch alone: no feasible grasp, each rejection said.
+    only_top = plan_of(ik, mesh, grasp="top_pinch")
+    assert only_top.failure.startswith("no feasible grasp: top_pinch")
+    assert "tilted_pinch" not in only_top.failure
+
+
+def test_the_next_grasp_is_tried_when_the_arm_motion_of_the_best_cannot_be_solved(ik, monkeypatch):
+    mesh = trimesh.creation.box(extents=(0.05, 0.04, 0.08))
+    best = plan_of(ik, mesh)
+    calls = []
+    real = tasks.trajectories
+
+    def first_fails(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise IkError("a joint limit on the way")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(tasks, "trajectories", first_fails)
+    second = plan_of(ik, mesh)
+    assert len(calls) == 2 and second.failure is None
+    assert second.grasp.describe() != best.grasp.describe()
+    assert any("the arm's motion cannot be solved: a joint limit on the way" in r for r in second.grasp_rejections)
+
+    monkeypatch.setattr(tasks, "trajectories", lambda *a, **k: (_ for _ in ()).throw(IkError("never")))
+    none = plan_of(ik, mesh)
+    assert none.failure.startswith("no feasible grasp's arm motion could be solved")
+    # Every feasible grasp was tried, up to MAX_GRASP_TRIES, each failure said.
+    tried = none.failure.count("cannot be solved: never")
+    assert 2 <= tried <= tasks.MAX_GRASP_TRIES
+
+
+def test_the_checker_finds_the_open_hand_in_the_table_or_the_object():
+    mesh = trimesh.creation.box(extents=(0.05, 0.04, 0.08))
+    checker = checker_for(mesh)
+    X_WO = standing(mesh, yaw_deg=0.0)
+    open_hand = GraspParams().open_posture
+    far = RigidTransform([0.0, 0.0, 0.5])
+    assert checker.penetration(far, X_WO, open_hand) == (0.0, "")
+    # The hand flat on the table, fingers along x, palm down (H's y = -z_W), its base 1 cm high: the palm
+    # (and the thumb under it) are in the table.
+    R = RotationMatrix(np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]).T)
+    depth, what = checker.penetration(RigidTransform(R, [0.0, 0.0, 0.01]), X_WO, open_hand)
+    assert what == "table" and depth > 0.01
+    # The top pinch's own pose touches nothing: the thumb stops short of the object's near side and
+    # 2.6 cm above the table.
+    pinch = propose_grasps(X_WO, np.asarray(mesh.vertices), np.zeros(3), GraspParams(), ("top_pinch",))[0]
+
+    def moved(dp_W):
+        return checker.penetration(RigidTransform(pinch.X_WH.rotation(), pinch.X_WH.translation() + dp_W), X_WO,
+                                   open_hand)
+
+    assert moved(np.zeros(3)) == (0.0, "")
+    # 2 cm further along the approach the thumb is in the object's near side.
+    depth, what = moved(0.02 * pinch.approach_W)
+    assert what == "object" and depth > 0.01
+    # Lowered 2 and 3 cm, the thumb is in the table, a centimetre deeper for each.
+    (d2, w2), (d3, w3) = moved([0.0, 0.0, -0.02]), moved([0.0, 0.0, -0.03])
+    assert w2 == w3 == "table" and d3 - d2 == pytest.approx(0.01, abs=1e-6)
+
+
+def test_every_family_is_proposed_from_each_side_that_does_not_face_the_robot():
+    mesh = trimesh.creation.box(extents=(0.05, 0.04, 0.08))
+    candidates = propose_grasps(standing(mesh, yaw_deg=0.0), np.asarray(mesh.vertices), np.zeros(3), GraspParams())
+    assert {c.family for c in candidates} == set(GRASP_FAMILIES)
+    for family in GRASP_FAMILIES:
+        sides = [c for c in candidates if c.family == family]
+        # From the base at the origin the object at (0.5, 0.2) is approached along +x and +y; -x and -y
+        # (cosines -0.93 and -0.37 with the base-to-object direction) would reach back towards the robot.
+        np.testing.assert_allclose(sorted(c.alignment for c in sides), [0.371391, 0.928477], atol=1e-6)
+        np.testing.assert_allclose(sorted(tuple(np.round(c.approach_W, 9)) for c in sides), [(0, 1, 0), (1, 0, 0)],
+                                   atol=1e-9)
+
+
+def test_an_unknown_grasp_family_is_refused_naming_the_field():
+    from vitadrake.scenario import validate_scenario
+
+    scenario = load_scenario(None, scenario_text="{task: {name: pick, grasp: power_wrap}}")
+    with pytest.raises(ValueError, match=r"'task.grasp': 'power_wrap' is not a grasp family; known: auto, top_pinch"):
+        validate_scenario(scenario)
+    assert validate_scenario(load_scenario(None, scenario_text="{task: {name: pick, grasp: tilted_pinch}}"))
+
+
+def test_a_low_puck_is_picked_with_the_tilted_pinch(tmp_path):
+    """End to end in the simulator: the 4 cm puck the top pinch could not reach is lifted and carried."""
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.scenario import with_object
+
+    path = tmp_path / "puck.obj"
+    write_obj_with_normals(trimesh.creation.cylinder(radius=0.02, height=0.04, sections=48), path)
+    from vitadrake.paths import diagrams_dir
+
+    scenario = with_object(load_scenario(diagrams_dir() / "sim_pick.yaml",
+                                         scenario_text="{cameras: [], backbone: {name: synthetic}}"), path)
+    metrics = run_episode(scenario, str(tmp_path / "out"), progress=False)
+    task = metrics["task_success"]
+    assert task["success"], task
+    assert task["grasp"].startswith("tilted_pinch") and task["lift_m"] > 0.15
