@@ -222,8 +222,9 @@ def _write_obj(mesh, path):
 
 
 def test_an_unplannable_object_is_a_failed_task_with_every_file_written(tmp_path, capsys):
-    """The wide washer's top grasp folds the wrist into the table: IK has no answer. ``simulate`` still
-    runs (robots home, the object standing), exits 0 and writes every file; task_success says why."""
+    """The wide washer (11 cm across, 1.5 cm tall) is wider than any pinch opens: no grasp is feasible.
+    ``simulate`` still runs (robots home, the object standing), exits 0 and writes every file;
+    task_success says why."""
     from vitadrake.cli import main
 
     washer = _write_obj(washer_mesh(), tmp_path / "washer.obj")
@@ -236,7 +237,8 @@ def test_an_unplannable_object_is_a_failed_task_with_every_file_written(tmp_path
     metrics = json.loads((out / "metrics.json").read_text())
     task = metrics["task_success"]
     assert task["success"] is False and task["checks"]["planned"] is False
-    assert task["reason"].startswith("no arm motion could be planned for the grasp task") and "p_WH" in task["reason"]
+    assert task["reason"].startswith("no arm motion could be planned for the grasp task")
+    assert "no feasible grasp: " in task["reason"] and "outside the hand's opening (15-75 mm)" in task["reason"]
     assert abs(task["lift_m"]) < 0.002 and task["motion_m"] < 0.002         # left standing
     trajectory = np.load(out / "trajectory.npz")
     assert len(trajectory["time"]) == metrics["frames"] == 36
