@@ -11,7 +11,7 @@ from vitadrake.paths import models_dir
 from vitadrake.scenario import TaskConfig, load_scenario
 from vitadrake.sim import tasks
 from vitadrake.sim.arm_ik import ArmIk, IkError
-from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspChecker, GraspParams, approach_direction, plan_grasps,
+from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspChecker, GraspParams, approach_direction,
                                   propose_grasps)
 from vitadrake.sim.scene import convex_decomposition
 from vitadrake.sim.tasks import UR5E_HOME, RobotTaskInput, plan_task

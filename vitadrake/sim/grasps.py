@@ -101,7 +101,9 @@ def object_box_O(mesh_vertices: np.ndarray) -> tuple:
     return 0.5 * (lo + hi), 0.5 * (hi - lo)
 
 
-def _away_W(X_WO: RigidTransform, from_p_W) -> np.ndarray:
+def away_direction(X_WO: RigidTransform, from_p_W) -> np.ndarray:
+    """The horizontal unit direction from ``from_p_W`` to the object's origin (x when they are above one
+    another)."""
     away = X_WO.translation() - np.asarray(from_p_W, dtype=float)
     away[2] = 0.0
     return away / np.linalg.norm(away) if np.linalg.norm(away) > 1e-6 else np.array([1.0, 0.0, 0.0])
@@ -112,7 +114,7 @@ def approach_candidates(X_WO: RigidTransform, vertices_O: np.ndarray, from_p_W: 
     box axes x_O, y_O, -x_O, -y_O projected on the table (an axis standing upright gives none), those
     pointing back at ``from_p_W`` (the robot's base; alignment <= -0.2) left out. ``width``: the object's
     extent along the direction; ``alignment``: its cosine with the base-to-object direction."""
-    away = _away_W(X_WO, from_p_W)
+    away = away_direction(X_WO, from_p_W)
     p_W = X_WO.multiply(vertices_O.T)
     candidates = []
     for axis in (0, 1):
@@ -135,7 +137,7 @@ def approach_direction(X_WO: RigidTransform, vertices_O: np.ndarray, from_p_W: n
     base-to-object direction; with no candidate, the base-to-object direction itself."""
     candidates = approach_candidates(X_WO, vertices_O, from_p_W)
     if not candidates:
-        return _away_W(X_WO, from_p_W)
+        return away_direction(X_WO, from_p_W)
     best_width = min(c[0] for c in candidates)
     return max((c for c in candidates if c[0] <= best_width + WIDTH_TIE_M), key=lambda c: c[1])[2]
 

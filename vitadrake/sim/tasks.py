@@ -55,8 +55,9 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.trajectories import PiecewisePolynomial
 
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
-from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspCandidate, GraspChecker, GraspParams, check_families,
-                                  grasp_pose, object_box_O, object_extents_G, offset, plan_grasps, propose_grasps)
+from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspCandidate, GraspChecker, GraspParams, away_direction,
+                                  check_families, grasp_frame, grasp_pose, object_box_O, object_extents_G, offset,
+                                  plan_grasps, propose_grasps)
 
 # UR5e home: elbow up, wrist pointing the tool down and forward (joint order of ur_rtde).
 UR5E_HOME = np.array([np.pi, -1.75, 1.85, -1.7, -1.5708, 0.0])
@@ -289,9 +290,7 @@ def grasp_families(task) -> tuple:
 
 def _default_candidate(X_WO, vertices_O, robot: RobotTaskInput, params: GraspParams) -> GraspCandidate:
     """The top pinch along the base-to-object direction: the plan of last resort."""
-    from vitadrake.sim.grasps import _away_W, grasp_frame
-
-    approach = _away_W(X_WO, robot.base_p_W)
+    approach = away_direction(X_WO, robot.base_p_W)
     X_WG = grasp_frame(X_WO, object_box_O(vertices_O)[0], approach)
     extents = object_extents_G(X_WO, vertices_O, X_WG)
     X_WH = grasp_pose(X_WG, extents, params)
