@@ -48,18 +48,30 @@ def test_a_camera_sized_box_gets_the_top_pinch_across_its_narrowest_side(ik):
     expected = approach_direction(standing(mesh), np.asarray(mesh.vertices), np.zeros(3))
     np.testing.assert_allclose(plan.grasp.approach_W, expected)
     # Along its 11 cm the hand cannot open wide enough: that side was proposed and rejected, saying so.
-    assert any("110 mm" in r and "outside the hand's opening" in r for r in plan.grasp_rejections), plan.grasp_rejections
+    assert any(r.startswith("top_pinch") and "width across the pinch, 110 mm, is outside the top_pinch's opening (15-75 mm)"
+               in r for r in plan.grasp_rejections), plan.grasp_rejections
     assert plan.expectation["grasp"] == plan.grasp.describe()
 
 
 def test_an_object_wider_than_the_hand_opens_is_refused_with_the_reason(ik):
-    mesh = trimesh.creation.box(extents=(0.12, 0.09, 0.07))
+    mesh = trimesh.creation.box(extents=(0.13, 0.10, 0.07))
     plan = plan_of(ik, mesh)
     assert plan.failure.startswith("no feasible grasp: ")
-    assert plan.failure.count("outside the hand's opening") == len(plan.grasp_rejections) >= 4
+    assert plan.failure.count("opening (15-75 mm)") == plan.failure.count("opening (15-90 mm)") >= 2
+    assert plan.failure.count("is outside the") == len(plan.grasp_rejections)
     for t in (0.0, 4.0, 8.0):                     # nothing moves
         np.testing.assert_allclose(plan.arm_q["right"].value(t).ravel(), UR5E_HOME)
     assert plan.phases == [("hold", 0.0, 8.0)]
+
+
+def test_a_box_too_wide_for_the_top_pinch_gets_the_tilted_one(ik):
+    """8 cm across (the shipped box's narrow side): the top pinch opens to 75 mm, the tilted one to 90."""
+    mesh = trimesh.creation.box(extents=(0.12, 0.08, 0.07))
+    plan = plan_of(ik, mesh)
+    assert plan.failure is None and plan.grasp.family == "tilted_pinch"
+    assert plan.grasp.width_m == pytest.approx(0.08, abs=1e-6)
+    assert any(r.startswith("top_pinch") and "80 mm, is outside the top_pinch's opening" in r
+               for r in plan.grasp_rejections), plan.grasp_rejections
 
 
 def test_a_low_object_is_pinched_with_the_fingers_tilted_down(ik):

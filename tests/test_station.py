@@ -115,7 +115,7 @@ def _box_stl(path, extents):
 def test_any_mesh_replaces_the_object_and_the_grasp_adapts_to_its_size(tmp_path):
     base = load_scenario(diagrams_dir() / "sim_grasp.yaml")
     heights = {}
-    for name, extents in (("short", (0.05, 0.05, 0.06)), ("tall", (0.05, 0.05, 0.09))):
+    for name, extents in (("short", (0.05, 0.05, 0.075)), ("tall", (0.05, 0.05, 0.105))):
         scenario = with_object(base, _box_stl(tmp_path / f"{name}.stl", extents))
         obj = scenario.objects[0]
         assert obj.name == name and obj.mesh.endswith(f"{name}.stl")
@@ -124,6 +124,7 @@ def test_any_mesh_replaces_the_object_and_the_grasp_adapts_to_its_size(tmp_path)
         station = build_station(scenario)
         grasp = station.plan.waypoints[2]                                # the hand at the grasp
         heights[name] = grasp.X_WH["right"].translation()[2]
+        assert station.plan.grasp.family == "top_pinch"
     # The palm comes down onto the object's top: 3 cm taller, 3 cm higher.
     assert heights["tall"] - heights["short"] == pytest.approx(0.03, abs=1e-4)
 
@@ -238,7 +239,7 @@ def test_an_unplannable_object_is_a_failed_task_with_every_file_written(tmp_path
     task = metrics["task_success"]
     assert task["success"] is False and task["checks"]["planned"] is False
     assert task["reason"].startswith("no arm motion could be planned for the grasp task")
-    assert "no feasible grasp: " in task["reason"] and "outside the hand's opening (15-75 mm)" in task["reason"]
+    assert "no feasible grasp: " in task["reason"] and "outside the tilted_pinch's opening (15-90 mm)" in task["reason"]
     assert abs(task["lift_m"]) < 0.002 and task["motion_m"] < 0.002         # left standing
     trajectory = np.load(out / "trajectory.npz")
     assert len(trajectory["time"]) == metrics["frames"] == 36

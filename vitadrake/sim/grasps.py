@@ -16,18 +16,22 @@ Families (``GRASP_FAMILIES``; a scenario names one with ``task.grasp``, "auto" t
   from the robot along the approach, the thumb rotated under the palm on the object's near side; closing
   pinches the object between the thumb's pad and the curling fingertips, along the approach. Proposed
   from each horizontal face direction of the object's box (x_O, y_O, -x_O, -y_O projected on the table)
-  that does not point back at the robot. Its opening (``GraspParams.min_width_m``..``max_width_m``)
-  bounds the object's extent along the approach.
+  that does not point back at the robot.
 - ``tilted_pinch``: the same pinch with the fingers pitched ``TILT_RAD`` down from the horizontal: the
   wrist rides higher, so a low object (whose top pinch would fold the wrist into the table) can still be
-  reached; the object's extents are then measured along the tilted axes.
+  reached; the object's extents are then measured along the tilted axes. Pitched, the fingertips
+  reach further down the far side, so it holds wider objects.
 
-Rejections, in order (``GraspCandidate.rejected`` says which and why): the extent across the pinch out of
-the opening range; the hand pose out of the arm's reach (``ArmIk.reach``); no IK solution at the grasp
+The opening of each family (``OPENING_M``) bounds the object's width along the approach, horizontally:
+measured on the shipped right Ability Hand in the simulator, on boxes made for it (13 cm long, 5 and
+9 cm tall): the top pinch holds 68 mm and drops 80, the tilted pinch holds 90 mm and drops 100.
+
+Rejections, in order (``GraspCandidate.rejected`` says which and why): the width across the pinch out of
+the family's opening; the hand pose out of the arm's reach (``ArmIk.reach``); no IK solution at the grasp
 or the pregrasp pose; the open hand penetrating the object or the table by more than
 ``GraspChecker.tolerance_m`` anywhere on its straight approach (Drake's SceneGraph penetration query on
 the object's convex pieces, the ones the simulator collides with). The rest are ranked (``rank_key``):
-the family's order in ``GRASP_FAMILIES``, then the narrowest extent across the pinch (widths within
+the family's order in ``GRASP_FAMILIES``, then the narrowest width across the pinch (widths within
 ``WIDTH_TIE_M`` tie), then the approach best aligned with the direction from the robot's base to the
 object. On the shipped objects this ranks first the grasp the scripted top pinch always used.
 """
@@ -51,6 +55,8 @@ from vitadrake.geometry.robot_model import add_robot, coupling_function
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
 
 GRASP_FAMILIES = ("top_pinch", "tilted_pinch")
+# The object's width along the approach (horizontal) each family holds, m (see the module docstring).
+OPENING_M = {"top_pinch": (0.015, 0.075), "tilted_pinch": (0.015, 0.090)}
 # How far the tilted pinch points its fingers down from the horizontal.
 TILT_RAD = np.deg2rad(35.0)
 # Extents across the pinch within this of the narrowest tie (the mug's body vs its handle side: no tie).
@@ -76,9 +82,6 @@ class GraspParams:
     open_posture, closed_posture: the actuated joints (index, middle, ring, pinky, thumb flexor, thumb
         rotator: the hand's command order) before and after closing, rad. The closed targets lie beyond
         contact: the fingers stop on the object and the PD error squeezes it.
-    min_width_m, max_width_m: the object's extent along the pinch (H's z) that the thumb and the
-        fingertips can hold: the curled fingertips reach back to z = 0.09 m, the open ones 0.16 m, from
-        a thumb pad at 0.073-0.083 m.
     """
 
     palm_front_y_m: float = 0.024
@@ -91,8 +94,6 @@ class GraspParams:
     # H's axes x, y, z in the grasp frame G (z up, y the approach direction, x = y cross z): fingers
     # along the approach, palm down.
     hand_axes_G: tuple = ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0))
-    min_width_m: float = 0.015
-    max_width_m: float = 0.075
 
 
 def object_box_O(mesh_vertices: np.ndarray) -> tuple:
@@ -179,7 +180,7 @@ def offset(X_WH: RigidTransform, dp_W) -> RigidTransform:
 
 @dataclasses.dataclass
 class GraspCandidate:
-    """One proposed grasp. ``width_m``: the object's extent along the pinch; ``alignment``: the
+    """One proposed grasp. ``width_m``: the object's width along the approach (horizontal); ``alignment``: the
     approach's cosine with the base-to-object direction; ``rejected``: why it was ruled out (None: it
     was not); ``q_grasp``: the arm's joint angles at the grasp, once IK found them."""
 
@@ -195,7 +196,7 @@ class GraspCandidate:
 
     def describe(self) -> str:
         d = np.round(self.approach_W[:2], 2).tolist()
-        return f"{self.family} from {d} (extent across the pinch {1000 * self.width_m:.0f} mm)"
+        return f"{self.family} from {d} (width {1000 * self.width_m:.0f} mm)"
 
 
 def check_families(families: Sequence[str], field: str = "task.grasp") -> tuple:
@@ -216,17 +217,16 @@ def propose_grasps(X_WO: RigidTransform, vertices_O: np.ndarray, base_p_W: np.nd
     out = []
     for family in check_families(families):
         pitch = TILT_RAD if family == "tilted_pinch" else 0.0
-        for _, alignment, approach in approach_candidates(X_WO, vertices_O, base_p_W):
+        for width, alignment, approach in approach_candidates(X_WO, vertices_O, base_p_W):
             X_WG = grasp_frame(X_WO, box_center_O, approach, pitch)
-            extents = object_extents_G(X_WO, vertices_O, X_WG)
-            X_WH = grasp_pose(X_WG, extents, params)
+            X_WH = grasp_pose(X_WG, object_extents_G(X_WO, vertices_O, X_WG), params)
             out.append(GraspCandidate(family, approach, pitch, X_WH, offset(X_WH, [0.0, 0.0, params.pregrasp_up_m]),
-                                      extents["near"] + extents["far"], alignment))
+                                      width, alignment))
     return out
 
 
 def rank_key(candidate: GraspCandidate, narrowest: dict) -> tuple:
-    """Sort key of a feasible candidate (smaller first): its family's order, its extent across the pinch
+    """Sort key of a feasible candidate (smaller first): its family's order, its width across the pinch
     (within ``WIDTH_TIE_M`` of the family's narrowest: a tie), then the approach's alignment with the
     base-to-object direction (best first). ``narrowest``: per family, the narrowest feasible width."""
     width = candidate.width_m
@@ -323,9 +323,10 @@ def plan_grasps(candidates: List[GraspCandidate], X_WO: RigidTransform, params: 
 
 def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik: ArmIk, q_home,
                checker: Optional[GraspChecker]) -> Optional[str]:
-    if not params.min_width_m <= c.width_m <= params.max_width_m:
-        return (f"the object's extent across the pinch, {1000 * c.width_m:.0f} mm, is outside the hand's opening "
-                f"({1000 * params.min_width_m:.0f}-{1000 * params.max_width_m:.0f} mm)")
+    low, high = OPENING_M[c.family]
+    if not low <= c.width_m <= high:
+        return (f"the object's width across the pinch, {1000 * c.width_m:.0f} mm, is outside the {c.family}'s opening "
+                f"({1000 * low:.0f}-{1000 * high:.0f} mm)")
     for X, what in ((c.X_WH, "grasp"), (c.X_WH_pregrasp, "pregrasp")):
         distance, reach = ik.reach(X.translation())
         if distance > reach + 1e-6:
