@@ -10,7 +10,7 @@ What it writes (see models/README.md for the frames and where every number comes
   manufacturer's link and joint names, joint origins, axes and limits; ``..._taxels.yaml``: its 30 FSR
   taxels; ``ability_hand_{right,left}.yaml``: HandDescription.
 - ``arms/ur5e.urdf`` + ``ur5e.yaml``: Universal Robots UR5e from its DH parameters.
-- ``objects/<name>/<name>.obj`` + ``<name>.yaml``: five everyday rigid objects (OBJ with normals).
+- ``objects/<name>/<name>.obj`` + ``<name>.yaml``: ten everyday rigid objects (OBJ with normals).
 
 Dimensions taken from the manufacturer's files (joint origins, limits, masses, fsrN frame poses) are
 written out below as constants; this script does not read those files, so it runs anywhere.
@@ -833,6 +833,50 @@ def make_spray_nozzle() -> "m3.Manifold":
     return collar + neck + head + nozzle + tip + trigger
 
 
+def make_tape_roll() -> "m3.Manifold":
+    """Roll of tape: 64 mm across, 26 mm tall, a 38 mm hole through its core. Origin: base centre."""
+    prof = [(0.019, 0.0), (0.032, 0.0), (0.032, 0.026), (0.019, 0.026)]
+    return _revolve(prof, 96)
+
+
+def make_tin() -> "m3.Manifold":
+    """Round tin, wide and low: 84 mm across, 38 mm tall, its lid 1 mm proud of the body with a rounded
+    edge. Origin: base centre."""
+    body = [(0.0, 0.0)] + _fillet((0.039, 0.002), 0.002, -math.pi / 2, 0.0, 6) + [(0.041, 0.026), (0.0, 0.026)]
+    lid = [(0.0, 0.025)] + [(0.042, 0.025)] + _fillet((0.040, 0.036), 0.002, 0.0, math.pi / 2, 6) + [(0.0, 0.038)]
+    return _revolve(body, 96) + _revolve(lid, 96)
+
+
+def make_bottle() -> "m3.Manifold":
+    """Tall, narrow bottle: 36 mm across, 140 mm tall, a shoulder, a 22 mm neck and a cap. Origin:
+    base centre."""
+    R = 0.018
+    prof = [(0.0, 0.0)] + _fillet((R - 0.003, 0.003), 0.003, -math.pi / 2, 0.0, 6)
+    prof += [(R, 0.095)] + _fillet((R - 0.008, 0.095), 0.008, 0.0, math.pi / 2 * 0.7, 8)
+    prof += [(0.011, 0.112), (0.011, 0.124), (0.0125, 0.124), (0.0125, 0.140), (0.0, 0.140)]
+    return _revolve(prof, 72)
+
+
+def make_stapler() -> "m3.Manifold":
+    """Stapler, asymmetric: a 130 x 32 mm base plate, an arm rising from its hinge end (x = -65 mm) to
+    42 mm and sloping down to 30 mm at the striking end. Origin: the centre of its bounding box."""
+    base = _rounded_box((0.130, 0.032, 0.008), 0.002, 12).translate([0.0, 0.0, 0.004])
+    arm = M3.batch_hull([
+        _rounded_box((0.020, 0.028, 0.034), 0.004, 12).translate([-0.055, 0.0, 0.025]),
+        _rounded_box((0.020, 0.028, 0.022), 0.004, 12).translate([0.052, 0.0, 0.019]),
+    ])
+    return base + arm
+
+
+def make_can() -> "m3.Manifold":
+    """Drink can, rotationally symmetric: 66 mm across, 115 mm tall, narrowing to a 54 mm top with a
+    rim. Origin: base centre."""
+    R = 0.033
+    prof = [(0.0, 0.0), (0.025, 0.0)] + _fillet((R - 0.006, 0.008), 0.006, -math.pi / 2, 0.0, 8)
+    prof += [(R, 0.100), (0.027, 0.111), (0.027, 0.115), (0.0, 0.115)]
+    return _revolve(prof, 96)
+
+
 @dataclasses.dataclass
 class ObjectSpec:
     name: str
@@ -848,6 +892,11 @@ OBJECTS = [
     ObjectSpec("mug", make_mug, 0.30, "axis_mid_height", "mug with a handle, 4 mm wall, open top"),
     ObjectSpec("box", make_box, 0.15, "bbox_centre", "rounded box"),
     ObjectSpec("spray_nozzle", make_spray_nozzle, 0.045, "base_centre", "trigger spray head"),
+    ObjectSpec("tape_roll", make_tape_roll, 0.06, "base_centre", "roll of tape, a hole through its core"),
+    ObjectSpec("tin", make_tin, 0.12, "base_centre", "round tin, wide and low"),
+    ObjectSpec("bottle", make_bottle, 0.12, "base_centre", "tall, narrow bottle with a cap"),
+    ObjectSpec("stapler", make_stapler, 0.20, "bbox_centre", "stapler: a base plate and a sloping arm"),
+    ObjectSpec("can", make_can, 0.10, "base_centre", "drink can"),
 ]
 
 

@@ -38,7 +38,7 @@ MODELS = models_dir()
 SIDES = ("right", "left")
 FINGERS = ("index", "middle", "ring", "pinky")
 COMMAND_ORDER = ["index_q1", "middle_q1", "ring_q1", "pinky_q1", "thumb_q2", "thumb_q1"]
-OBJECTS = ("camera", "eyedrop", "mug", "box", "spray_nozzle")
+OBJECTS = ("camera", "eyedrop", "mug", "box", "spray_nozzle", "tape_roll", "tin", "bottle", "stapler", "can")
 UR5E_JOINTS = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
                "wrist_3_joint"]
 MX = np.diag([-1.0, 1.0, 1.0])
@@ -486,7 +486,7 @@ def test_object_mesh_is_a_watertight_everyday_size_solid(name, meshes):
 
 
 def test_objects_that_should_be_non_convex_are(meshes):
-    for name in ("camera", "mug", "spray_nozzle"):
+    for name in ("camera", "mug", "spray_nozzle", "tape_roll"):
         m = meshes[name]
         assert m.volume < 0.9 * m.convex_hull.volume, name
 

@@ -324,7 +324,7 @@ def plan_grasps(candidates: List[GraspCandidate], X_WO: RigidTransform, params: 
 def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik: ArmIk, q_home,
                checker: Optional[GraspChecker]) -> Optional[str]:
     low, high = OPENING_M[c.family]
-    if not low <= c.width_m <= high:
+    if not low - 1e-6 <= c.width_m <= high + 1e-6:      # a micrometre for the mesh's rounding
         return (f"the object's width across the pinch, {1000 * c.width_m:.0f} mm, is outside the {c.family}'s opening "
                 f"({1000 * low:.0f}-{1000 * high:.0f} mm)")
     for X, what in ((c.X_WH, "grasp"), (c.X_WH_pregrasp, "pregrasp")):
