@@ -834,14 +834,14 @@ def make_spray_nozzle() -> "m3.Manifold":
 
 
 def make_tape_roll() -> "m3.Manifold":
-    """Roll of tape: 64 mm across, 26 mm tall, a 38 mm hole through its core. Origin: base centre."""
+    """Roll of tape: 64 mm across, 26 mm tall, a 38 mm hole through its core."""
     prof = [(0.019, 0.0), (0.032, 0.0), (0.032, 0.026), (0.019, 0.026)]
     return _revolve(prof, 96)
 
 
 def make_tin() -> "m3.Manifold":
     """Round tin, wide and low: 84 mm across, 38 mm tall, its lid 1 mm proud of the body with a rounded
-    edge. Origin: base centre."""
+    edge."""
     body = [(0.0, 0.0)] + _fillet((0.039, 0.002), 0.002, -math.pi / 2, 0.0, 6) + [(0.041, 0.026), (0.0, 0.026)]
     lid = [(0.0, 0.025)] + [(0.042, 0.025)] + _fillet((0.040, 0.036), 0.002, 0.0, math.pi / 2, 6) + [(0.0, 0.038)]
     return _revolve(body, 96) + _revolve(lid, 96)
@@ -892,8 +892,10 @@ OBJECTS = [
     ObjectSpec("mug", make_mug, 0.30, "axis_mid_height", "mug with a handle, 4 mm wall, open top"),
     ObjectSpec("box", make_box, 0.15, "bbox_centre", "rounded box"),
     ObjectSpec("spray_nozzle", make_spray_nozzle, 0.045, "base_centre", "trigger spray head"),
-    ObjectSpec("tape_roll", make_tape_roll, 0.06, "base_centre", "roll of tape, a hole through its core"),
-    ObjectSpec("tin", make_tin, 0.12, "base_centre", "round tin, wide and low"),
+    # Near mirror images of themselves top to bottom: a pose turned over by the tracker is then off by
+    # little more than the lid's 1 mm when their origin is their middle, not by their height.
+    ObjectSpec("tape_roll", make_tape_roll, 0.06, "bbox_centre", "roll of tape, a hole through its core"),
+    ObjectSpec("tin", make_tin, 0.12, "bbox_centre", "round tin, wide and low"),
     ObjectSpec("bottle", make_bottle, 0.12, "base_centre", "tall, narrow bottle with a cap"),
     ObjectSpec("stapler", make_stapler, 0.20, "bbox_centre", "stapler: a base plate and a sloping arm"),
     ObjectSpec("can", make_can, 0.10, "base_centre", "drink can"),
