@@ -5,6 +5,7 @@ import pytest
 import trimesh
 from pydrake.math import RigidTransform, RotationMatrix
 
+from vitadrake.eval.evaluate import OBJECTS
 from vitadrake.geometry.descriptions import load_arm_description, load_hand_description
 from vitadrake.geometry.mesh_io import write_obj_with_normals
 from vitadrake.paths import models_dir
@@ -183,3 +184,22 @@ def test_a_low_puck_is_picked_with_the_tilted_pinch(tmp_path):
     task = metrics["task_success"]
     assert task["success"], task
     assert task["grasp"].startswith("tilted_pinch") and task["lift_m"] > 0.15
+
+
+@pytest.mark.parametrize("name", OBJECTS)
+def test_every_shipped_object_gets_a_feasible_grasp_in_the_shipped_pick(name):
+    """Where the shipped pick stands each object (seed 0): a grasp is found and the arm's motion solved;
+    the pinch families split as measured (the wide and the low ones tilted)."""
+    from pydrake.systems.framework import DiagramBuilder
+
+    from vitadrake.eval.evaluate import with_shipped_object
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.sim.front_end import add_sim_front_end
+    from vitadrake.station import robot_model_of
+
+    scenario = with_shipped_object(load_scenario(diagrams_dir() / "sim_pick.yaml", scenario_text="{random_seed: 0}"),
+                                   name)
+    plan = add_sim_front_end(DiagramBuilder(), scenario, robot_model_of(scenario)).plan
+    assert plan.failure is None, plan.failure
+    tilted = {"mug", "box", "tape_roll", "tin", "stapler"}
+    assert plan.grasp.family == ("tilted_pinch" if name in tilted else "top_pinch"), plan.grasp.describe()
