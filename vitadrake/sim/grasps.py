@@ -19,8 +19,8 @@ Families (``GRASP_FAMILIES``; a scenario names one with ``task.grasp``, "auto" t
   that does not point back at the robot.
 - ``tilted_pinch``: the same pinch with the fingers pitched ``TILT_RAD`` down from the horizontal: the
   wrist rides higher, so a low object (whose top pinch would fold the wrist into the table) can still be
-  reached; the object's extents are then measured along the tilted axes. Pitched, the fingertips
-  reach further down the far side, so it holds wider objects.
+  reached (the hand is placed by the object's extents along the tilted axes). Pitched, the fingertips
+  reach further down the far side, so it holds wider objects too. 35 degrees was chosen once, not tuned.
 
 The opening of each family (``OPENING_M``) bounds the object's width along the approach, horizontally:
 measured on the shipped right Ability Hand in the simulator, on boxes made for it (13 cm long, 5 and
@@ -33,7 +33,9 @@ or the pregrasp pose; the open hand penetrating the object or the table by more 
 the object's convex pieces, the ones the simulator collides with). The rest are ranked (``rank_key``):
 the family's order in ``GRASP_FAMILIES``, then the narrowest width across the pinch (widths within
 ``WIDTH_TIE_M`` tie), then the approach best aligned with the direction from the robot's base to the
-object. On the shipped objects this ranks first the grasp the scripted top pinch always used.
+object. For the shipped camera, spray nozzle and eye-drop bottle this is the top pinch the scripted grasp
+always used (the same arm plans at seeds 0-4 of every task); the box and the mug, 80 mm across, get the
+tilted pinch.
 """
 
 from __future__ import annotations
@@ -111,7 +113,7 @@ def away_direction(X_WO: RigidTransform, from_p_W) -> np.ndarray:
 
 
 def approach_candidates(X_WO: RigidTransform, vertices_O: np.ndarray, from_p_W: np.ndarray) -> list:
-    """(width, alignment, direction) of each horizontal approach the top pinch can come from: the object's
+    """(width, alignment, direction) of each horizontal approach a pinch can come from: the object's
     box axes x_O, y_O, -x_O, -y_O projected on the table (an axis standing upright gives none), those
     pointing back at ``from_p_W`` (the robot's base; alignment <= -0.2) left out. ``width``: the object's
     extent along the direction; ``alignment``: its cosine with the base-to-object direction."""
