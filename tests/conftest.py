@@ -182,3 +182,12 @@ def run_shipped_scenario(name, tmp_path_factory, text="{}", record=False):
     scenario = load_scenario(diagrams_dir() / f"sim_{name}.yaml", scenario_text=text)
     metrics = run_episode(scenario, str(out), progress=False, record=record)
     return metrics, np.load(out / "trajectory.npz"), out
+
+
+def sigint_default():
+    """``preexec_fn`` of a subprocess a test stops with Ctrl-C (SIGINT): the signal's default action in it,
+    so Python raises KeyboardInterrupt there even when the suite itself runs with SIGINT ignored (started
+    as a background job, as ``cmd &`` in a script does)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

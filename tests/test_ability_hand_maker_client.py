@@ -24,6 +24,7 @@ import time
 import numpy as np
 import pytest
 
+from conftest import sigint_default
 from vitadrake.hardware import ability_hand_protocol as ahp
 from vitadrake.hardware.virtual.ability_hand import default_fsr
 
@@ -50,7 +51,7 @@ def virtual_hand_command(*args, timeout_s: float = 30.0):
     """``vitadrake virtual-hand ARGS`` in a subprocess; yields (pty path, process). On exit it is
     interrupted (Ctrl-C) and its stderr summary is in ``process.summary``."""
     proc = subprocess.Popen([sys.executable, "-m", "vitadrake.cli", "virtual-hand", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=sigint_default)
     try:
         ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
         assert ready, f"vitadrake virtual-hand printed no port within {timeout_s} s"

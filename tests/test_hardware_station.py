@@ -25,6 +25,7 @@ import time
 import numpy as np
 import pytest
 
+from conftest import sigint_default
 from vitadrake.hardware import ability_hand_protocol as ahp
 from vitadrake.hardware.ability_hand_driver import joint_positions_from_actuated
 from vitadrake.hardware.config import validate_hardware
@@ -238,7 +239,7 @@ def test_interrupted_run_keeps_its_log(tmp_path):
     text = "{hardware: {arms: [{robot: right, host: 127.0.0.41}, {robot: left, host: 127.0.0.42}]}}"
     proc = subprocess.Popen([sys.executable, "-m", "vitadrake.cli", "run", "--scenario", str(SCENARIO),
                              "--scenario-text", text, "--duration", "60", "--output", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=sigint_default)
     lines = []
     try:
         for line in proc.stdout:
