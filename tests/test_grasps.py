@@ -187,19 +187,16 @@ def test_a_low_puck_is_picked_with_the_tilted_pinch(tmp_path):
 
 
 @pytest.mark.parametrize("name", OBJECTS)
-def test_every_shipped_object_gets_a_feasible_grasp_in_the_shipped_pick(name):
-    """Where the shipped pick stands each object (seed 0): a grasp is found and the arm's motion solved;
-    the pinch families split as measured (the wide and the low ones tilted)."""
-    from pydrake.systems.framework import DiagramBuilder
+def test_every_shipped_object_gets_a_feasible_grasp_where_the_pick_stands_it(name, ik):
+    """Each shipped object at the shipped pick's nominal place (0.5, 0.2) on the table: a grasp is found
+    and the arm's motion solved, of the family measured (the wide and the low ones tilted)."""
+    from vitadrake.geometry.descriptions import load_object_description
+    from vitadrake.geometry.mesh_io import load_mesh
 
-    from vitadrake.eval.evaluate import with_shipped_object
-    from vitadrake.paths import diagrams_dir
-    from vitadrake.sim.front_end import add_sim_front_end
-    from vitadrake.station import robot_model_of
-
-    scenario = with_shipped_object(load_scenario(diagrams_dir() / "sim_pick.yaml", scenario_text="{random_seed: 0}"),
-                                   name)
-    plan = add_sim_front_end(DiagramBuilder(), scenario, robot_model_of(scenario)).plan
+    desc = load_object_description(models_dir() / "objects" / name / f"{name}.yaml")
+    mesh = load_mesh(desc.mesh_path(), scale=desc.scale)       # as the simulator loads it
+    plan = plan_task(TaskConfig(name="pick"), 8.0, [RobotTaskInput("right", ik, np.zeros(3))],
+                     standing(mesh, yaw_deg=0.0), np.asarray(mesh.vertices), checker=checker_for(mesh))
     assert plan.failure is None, plan.failure
     tilted = {"mug", "box", "tape_roll", "tin", "stapler"}
     assert plan.grasp.family == ("tilted_pinch" if name in tilted else "top_pinch"), plan.grasp.describe()
