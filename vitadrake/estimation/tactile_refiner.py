@@ -51,10 +51,10 @@ def vision_lost(status: BackboneStatus | None, memory: FrameMemory, params: Refi
 def carried_pose(memory: FrameMemory, taxels: ActiveTaxels, carry_by: str = "palm") -> RigidTransform | None:
     """The last output pose carried along with the hand that holds the object. ``carry_by="palm"``:
     by the motion of the palm (RobotModel.palm_poses_W) of the hand whose taxels touch it in both
-    frames (most of them, when two hands do), since a held object moves with the palm while closing fingers slide and roll over it (a
-    grasp's closing carried by the fingertips' motion walks the pose off a still object); when the hand
-    poses are not known, or ``carry_by="taxels"``: by the taxels' rigid motion when they are spread
-    out, else their mean motion. A vision pose is the backbone's pose of the frame before it (one frame
+    frames (most of them, when two hands do), since a held object moves with the palm while closing
+    fingers slide and roll over it (a grasp's closing carried by the fingertips' motion walks the pose
+    off a still object); when the hand poses are not known, or ``carry_by="taxels"``: by the taxels'
+    rigid motion when they are spread out, else their mean motion. A vision pose is the backbone's pose of the frame before it (one frame
     of latency), so it is carried from that frame when it is remembered. None when no taxel is active
     in both frames (nothing shows the object is held)."""
     if not memory.has_pose or len(taxels) == 0:

@@ -137,7 +137,7 @@ def task_outcome(station, context, rows: np.ndarray, penetration_rows: np.ndarra
         checks["off_table"] = lift >= expectation["min_height_m"]
     success = bool(all(checks.values()))
     return {"task": expectation["task"], "robot": expectation["robot"], "success": success,
-            # The giver's grasp (vitadrake.sim.grasps): family, approach, extent across the pinch.
+            # The giver's grasp (vitadrake.sim.grasps): family, approach, width across the pinch.
             "grasp": expectation.get("grasp"),
             "reason": None if success else _failure_reason(station, checks, expectation, stopped, lift, motion,
                                                            distance),

@@ -208,7 +208,9 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model) -> SimFrontEnd:
     # The task plan: arm and hand trajectories into the PD controllers.
     first = scene.objects[0]
     vertices_O = np.asarray(object_models[0].mesh.vertices)      # the same OBJ the scene loaded
-    checker = GraspChecker(iks[0][1], first.collision_pieces, scene.table_top_z) if scenario.task.name != "static" else None
+    # The giver's open hand against the object and the table, for the grasp planner (no grasp when static).
+    checker = None if scenario.task.name == "static" else GraspChecker(iks[0][1], first.collision_pieces,
+                                                                      scene.table_top_z)
     plan = plan_task(scenario.task, scenario.duration_s,
                      [RobotTaskInput(name, ik, X_WB.translation(), is_mirrored_hand(ik)) for name, _, _, ik, X_WB in iks],
                      first.X_WO_initial, vertices_O, checker=checker)

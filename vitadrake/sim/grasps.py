@@ -55,6 +55,7 @@ from pydrake.systems.framework import DiagramBuilder
 from vitadrake.geometry.descriptions import HandDescription
 from vitadrake.geometry.robot_model import add_robot, coupling_function
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
+from vitadrake.sim.scene import TABLE_SIZE_M
 
 GRASP_FAMILIES = ("top_pinch", "tilted_pinch")
 # The object's width along the approach (horizontal) each family holds, m (see the module docstring).
@@ -243,7 +244,7 @@ class GraspChecker:
     with no clearance, so it touches)."""
 
     def __init__(self, hand: HandDescription, object_pieces: Sequence[Path], table_top_z: float = 0.0,
-                 table_size_m: tuple = (2.0, 2.0, 0.1), tolerance_m: float = 0.003):
+                 table_size_m: tuple = TABLE_SIZE_M, tolerance_m: float = 0.003):
         self.tolerance_m = float(tolerance_m)
         builder = DiagramBuilder()
         self.plant, self.scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
@@ -332,7 +333,8 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
     for X, what in ((c.X_WH, "grasp"), (c.X_WH_pregrasp, "pregrasp")):
         distance, reach = ik.reach(X.translation())
         if distance > reach + 1e-6:
-            return f"the {what} pose is out of the arm's reach ({distance:.2f} m from its shoulder, reach {reach:.2f} m)"
+            return (f"the {what} pose is out of the arm's reach ({distance:.2f} m from its shoulder, "
+                    f"reach {reach:.2f} m)")
     try:
         c.q_grasp = ik.solve(c.X_WH, q_home)
         ik.solve(c.X_WH_pregrasp, c.q_grasp)

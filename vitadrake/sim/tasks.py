@@ -55,9 +55,8 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.trajectories import PiecewisePolynomial
 
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
-from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspCandidate, GraspChecker, GraspParams, away_direction,
-                                  check_families, grasp_frame, grasp_pose, object_box_O, object_extents_G, offset,
-                                  plan_grasps, propose_grasps)
+from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspCandidate, GraspChecker, GraspParams, check_families,
+                                  grasp_pose, object_box_O, object_extents_G, offset, plan_grasps, propose_grasps)
 
 # UR5e home: elbow up, wrist pointing the tool down and forward (joint order of ur_rtde).
 UR5E_HOME = np.array([np.pi, -1.75, 1.85, -1.7, -1.5708, 0.0])
@@ -255,15 +254,13 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
     feasible = [c for c in ranked if c.rejected is None]
     rejections = [f"{c.describe()}: {c.rejected}" for c in ranked if c.rejected is not None]
     if not feasible:
-        # Planned anyway on the first proposal, so that an object out of reach is still refused up front
-        # (ValueError) and anything else fails with the rejections as the reason.
-        fallback = candidates[0] if candidates else _default_candidate(X_WO, vertices_O, giver, grasp_giver)
-        plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, fallback)
-        plan.failure = "no feasible grasp: " + "; ".join(rejections or ["no candidate"])
-        plan.arm_q, plan.hand_q = _hold_home({r.name: UR5E_HOME.copy() for r in robots}, duration_s)
-        plan.phases, plan.grasp_rejections = [("hold", 0.0, duration_s)], rejections
+        # Timed on the first proposal (every family proposes at least one: one of an object's box axes
+        # is always horizontal), so that an object out of reach is still refused up front (ValueError);
+        # anything else fails with the rejections as the reason.
+        plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidates[0],
+                          failure="no feasible grasp: " + "; ".join(rejections))
+        plan.grasp_rejections = rejections
         return plan
-    plan = None
     for candidate in feasible[:MAX_GRASP_TRIES]:
         plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidate)
         if plan.failure is None:
@@ -282,25 +279,15 @@ MAX_GRASP_TRIES = 3
 def grasp_families(task) -> tuple:
     """The grasp families ``task.grasp`` allows: all of ``GRASP_FAMILIES`` for "auto", else the one named
     (ValueError naming the field for an unknown name)."""
-    name = getattr(task, "grasp", "auto")
-    if name == "auto":
-        return GRASP_FAMILIES
-    return check_families([name])
-
-
-def _default_candidate(X_WO, vertices_O, robot: RobotTaskInput, params: GraspParams) -> GraspCandidate:
-    """The top pinch along the base-to-object direction: the plan of last resort."""
-    approach = away_direction(X_WO, robot.base_p_W)
-    X_WG = grasp_frame(X_WO, object_box_O(vertices_O)[0], approach)
-    extents = object_extents_G(X_WO, vertices_O, X_WG)
-    X_WH = grasp_pose(X_WG, extents, params)
-    return GraspCandidate("top_pinch", approach, 0.0, X_WH, offset(X_WH, [0.0, 0.0, params.pregrasp_up_m]),
-                          extents["near"] + extents["far"], 1.0)
+    return GRASP_FAMILIES if task.grasp == "auto" else check_families([task.grasp])
 
 
 def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_WO: RigidTransform,
-               vertices_O: np.ndarray, grasp: GraspParams, candidate: Optional[GraspCandidate]) -> TaskPlan:
-    """The plan of ``task`` on the giver's grasp ``candidate`` (None for ``static``); see ``plan_task``."""
+               vertices_O: np.ndarray, grasp: GraspParams, candidate: Optional[GraspCandidate],
+               failure: Optional[str] = None) -> TaskPlan:
+    """The plan of ``task`` on the giver's grasp ``candidate`` (None for ``static``); see ``plan_task``.
+    With a ``failure`` already known, the timeline is checked but no arm motion is solved: the plan
+    holds every robot at home and says why."""
     homes = {r.name: UR5E_HOME.copy() for r in robots}
     X_home = {r.name: r.ik.hand_pose(homes[r.name]) for r in robots}
     rest = np.zeros(6)
@@ -352,11 +339,14 @@ def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_
     waypoints = _merge_timelines(timeline, robots, duration_s)
     if duration_s > end + 1e-6 and end > 0:
         phases.append(("hold", end, duration_s))
-    try:
-        arm_q, hand_q = trajectories(waypoints, {r.name: r.ik for r in robots}, homes)
-    except IkError as error:
+    if failure is None:
+        try:
+            arm_q, hand_q = trajectories(waypoints, {r.name: r.ik for r in robots}, homes)
+        except IkError as error:
+            failure = str(error)
+    if failure is not None:
         return TaskPlan(task.name, duration_s, *_hold_home(homes, duration_s), [("hold", 0.0, duration_s)],
-                        expectation, waypoints, failure=str(error), grasp=candidate)
+                        expectation, waypoints, failure=failure, grasp=candidate)
     return TaskPlan(task.name, duration_s, arm_q, hand_q, phases, expectation, waypoints, grasp=candidate)
 
 
