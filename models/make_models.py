@@ -10,7 +10,7 @@ What it writes (see models/README.md for the frames and where every number comes
   manufacturer's link and joint names, joint origins, axes and limits; ``..._taxels.yaml``: its 30 FSR
   taxels; ``ability_hand_{right,left}.yaml``: HandDescription.
 - ``arms/ur5e.urdf`` + ``ur5e.yaml``: Universal Robots UR5e from its DH parameters.
-- ``objects/<name>/<name>.obj`` + ``<name>.yaml``: ten everyday rigid objects (OBJ with normals).
+- ``objects/<name>/<name>.obj`` + ``<name>.yaml``: twelve everyday rigid objects (OBJ with normals).
 
 Dimensions taken from the manufacturer's files (joint origins, limits, masses, fsrN frame poses) are
 written out below as constants; this script does not read those files, so it runs anywhere.
@@ -877,6 +877,20 @@ def make_can() -> "m3.Manifold":
     return _revolve(prof, 96)
 
 
+def make_soap_bar() -> "m3.Manifold":
+    """Bar of soap, thin and flat: 92 x 58 x 26 mm with 6 mm rounded edges. Origin: the centre of its
+    bounding box."""
+    return _rounded_box((0.092, 0.058, 0.026), 0.006, 24)
+
+
+def make_block() -> "m3.Manifold":
+    """Toy block, small: 36 x 32 x 34 mm with 3 mm rounded edges and one stud (10 mm across, 4 mm proud)
+    off-centre on its top, so that no turn but the identity maps it onto itself. Origin: the centre of
+    its bounding box."""
+    body = _rounded_box((0.036, 0.032, 0.034), 0.003, 12)
+    return body + _cylinder_between((0.008, 0.006, 0.016), (0.008, 0.006, 0.021), 0.005, 36)
+
+
 @dataclasses.dataclass
 class ObjectSpec:
     name: str
@@ -899,6 +913,8 @@ OBJECTS = [
     ObjectSpec("bottle", make_bottle, 0.12, "base_centre", "tall, narrow bottle with a cap"),
     ObjectSpec("stapler", make_stapler, 0.20, "bbox_centre", "stapler: a base plate and a sloping arm"),
     ObjectSpec("can", make_can, 0.10, "base_centre", "drink can"),
+    ObjectSpec("soap_bar", make_soap_bar, 0.11, "bbox_centre", "bar of soap, thin and flat"),
+    ObjectSpec("block", make_block, 0.03, "bbox_centre", "small toy block with one stud"),
 ]
 
 

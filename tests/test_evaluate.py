@@ -216,7 +216,7 @@ def test_shipped_suites_expand_to_distinct_deterministic_episodes():
     assert loss == {(t, b, v) for t in tb.VISION_LOSS_TASKS for b in ("depth_tracker", "synthetic")
                     for v in ("ours", "visual_only")}
     paper = ev.expand_suite(ev.SUITES["paper"])
-    assert len(paper) == len({s.id for s in paper}) == 2900
+    assert len(paper) == len({s.id for s in paper}) == 3480
     assert {s.task for s in paper} >= set(tb.VISION_LOSS_TASKS)
     # Every episode's overrides load into a valid scenario.
     from vitadrake.scenario import validate_scenario

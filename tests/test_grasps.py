@@ -198,5 +198,5 @@ def test_every_shipped_object_gets_a_feasible_grasp_where_the_pick_stands_it(nam
     plan = plan_task(TaskConfig(name="pick"), 8.0, [RobotTaskInput("right", ik, np.zeros(3))],
                      standing(mesh, yaw_deg=0.0), np.asarray(mesh.vertices), checker=checker_for(mesh))
     assert plan.failure is None, plan.failure
-    tilted = {"mug", "box", "tape_roll", "tin", "stapler"}
+    tilted = {"mug", "box", "tape_roll", "tin", "stapler", "soap_bar", "block"}
     assert plan.grasp.family == ("tilted_pinch" if name in tilted else "top_pinch"), plan.grasp.describe()

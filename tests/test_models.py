@@ -38,7 +38,7 @@ MODELS = models_dir()
 SIDES = ("right", "left")
 FINGERS = ("index", "middle", "ring", "pinky")
 COMMAND_ORDER = ["index_q1", "middle_q1", "ring_q1", "pinky_q1", "thumb_q2", "thumb_q1"]
-OBJECTS = ("camera", "eyedrop", "mug", "box", "spray_nozzle", "tape_roll", "tin", "bottle", "stapler", "can")
+OBJECTS = ("camera", "eyedrop", "mug", "box", "spray_nozzle", "tape_roll", "tin", "bottle", "stapler", "can", "soap_bar", "block")
 UR5E_JOINTS = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
                "wrist_3_joint"]
 MX = np.diag([-1.0, 1.0, 1.0])
@@ -472,7 +472,7 @@ def test_object_mesh_is_a_watertight_everyday_size_solid(name, meshes):
     mesh = meshes[name]
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
     assert len(mesh.split(only_watertight=False)) == 1  # a single connected surface
-    assert 0.04 <= mesh.extents.max() <= 0.15, mesh.extents
+    assert 0.02 <= mesh.extents.max() <= 0.15, mesh.extents     # 2 to 15 cm (the small block: 38 mm)
     assert mesh.extents.min() >= 0.02, mesh.extents
     # the origin is inside the bounding box: the centre of the bounding box or the base centre
     lo, hi = mesh.bounds

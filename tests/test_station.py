@@ -313,10 +313,10 @@ def test_pick_metrics_say_where_the_wall_time_went(pick):
 
 # --- the first registration finds the object -------------------------------------------------------
 
-# Symmetric objects (the box up to its half turns; the eye-drop bottle, the bottle, the can about their
+# Symmetric objects (the box and the bar of soap up to their half turns; the eye-drop bottle, the bottle, the can about their
 # axes; the tin and the tape roll also turned over, but for their lid's millimetre) are judged by ADD-S;
 # the others by their rotation.
-_SYMMETRIC = {"box", "eyedrop", "bottle", "can", "tin", "tape_roll"}
+_SYMMETRIC = {"box", "eyedrop", "bottle", "can", "tin", "tape_roll", "soap_bar"}
 
 
 @pytest.mark.parametrize("seed", [1, 3])
@@ -346,7 +346,8 @@ _HANDLE_UNSEEN = {("mug", 1), ("mug", 3)}
 
 @pytest.mark.parametrize("name,seed", [("mug", 0), ("mug", 1), ("mug", 2), ("mug", 3), ("mug", 4), ("camera", 3),
                                        ("spray_nozzle", 3), ("box", 3), ("eyedrop", 3), ("stapler", 3), ("tin", 3),
-                                       ("tape_roll", 3), ("bottle", 3), ("can", 3)])
+                                       ("tape_roll", 3), ("bottle", 3), ("can", 3), ("soap_bar", 3),
+                                       ("block", 3)])
 def test_the_depth_trackers_first_registration_finds_each_shipped_object(name, seed, tmp_path):
     # Each object where `vitadrake evaluate` puts it: the seed draws its place and turn on the table.
     from vitadrake.eval.evaluate import with_shipped_object

@@ -142,7 +142,8 @@ TASKS: Dict[str, dict] = {
     "pick_out_of_view": {"scenario": "sim_pick_out_of_view.yaml", "duration_s": None},  # out of the image and back
 }
 
-OBJECTS = ("camera", "spray_nozzle", "mug", "box", "eyedrop", "tape_roll", "tin", "bottle", "stapler", "can")
+OBJECTS = ("camera", "spray_nozzle", "mug", "box", "eyedrop", "tape_roll", "tin", "bottle", "stapler", "can",
+           "soap_bar", "block")
 BACKBONES = ("depth_tracker", "synthetic", "onnx")
 TABLE_VARIANTS = ("ours", "visual_only", "no_attraction", "no_repulsion", "no_regularization", "icp", "no_init")
 
@@ -217,9 +218,9 @@ SUITES: Dict[str, Suite] = {
                   ("ours", "visual_only")),
         ),
         timeout_s=1800.0,
-        description="the full grid: the 10 shipped objects x (pick, grasp, handover) x (DepthTracker, synthetic) x 5 "
+        description="the full grid: the 12 shipped objects x (pick, grasp, handover) x (DepthTracker, synthetic) x 5 "
                     "seeds x 8 variants, plus the static control of every object, backbone and seed, and the "
-                    "vision-loss picks (occluded, out of view) alone vs + vitadrake (2900 episodes)",
+                    "vision-loss picks (occluded, out of view) alone vs + vitadrake (3480 episodes)",
     ),
 }
 
