@@ -112,7 +112,7 @@ def test_the_next_grasp_is_tried_when_the_arm_motion_of_the_best_cannot_be_solve
 
     monkeypatch.setattr(tasks, "trajectories", lambda *a, **k: (_ for _ in ()).throw(IkError("never")))
     none = plan_of(ik, mesh)
-    assert none.failure.startswith("no feasible grasp's arm motion could be solved")
+    assert none.failure.startswith("no feasible grasp could be planned: ")
     # Every feasible grasp was tried, up to MAX_GRASP_TRIES, each failure said.
     tried = none.failure.count("cannot be solved: never")
     assert 2 <= tried <= tasks.MAX_GRASP_TRIES
@@ -145,6 +145,78 @@ def test_the_checker_finds_the_open_hand_in_the_table_or_the_object():
     # Lowered 2 and 3 cm, the thumb is in the table, a centimetre deeper for each.
     (d2, w2), (d3, w3) = moved([0.0, 0.0, -0.02]), moved([0.0, 0.0, -0.03])
     assert w2 == w3 == "table" and d3 - d2 == pytest.approx(0.01, abs=1e-6)
+
+
+@pytest.fixture(scope="module")
+def left_ik():
+    """The shipped handover's taker: a UR5e with the left Ability Hand, 0.9 m along y from the giver."""
+    return ArmIk(load_hand_description(LEFT_HAND), load_arm_description(models_dir() / "arms" / "ur5e.yaml"),
+                 RigidTransform([0.0, 0.9, 0.0]), RigidTransform())
+
+
+LEFT_HAND = models_dir() / "hands" / "ability_hand_left.yaml"
+
+
+def handover_of(ik, left_ik, mesh, tolerance_m=None):
+    """The handover plan of ``mesh`` between the right robot at the origin and the left at (0, 0.9), the
+    taker's way in checked against the giver's hand (at ``tolerance_m``, when given)."""
+    take_checker = GraspChecker(load_hand_description(LEFT_HAND), convex_decomposition(mesh),
+                                other_hand=load_hand_description(HAND))
+    if tolerance_m is not None:
+        take_checker.tolerance_m = tolerance_m
+    robots = [RobotTaskInput("right", ik, np.zeros(3)),
+              RobotTaskInput("left", left_ik, np.array([0.0, 0.9, 0.0]), tasks.is_mirrored_hand(left_ik))]
+    return plan_task(TaskConfig(name="handover"), 15.0, robots, standing(mesh), np.asarray(mesh.vertices),
+                     checker=checker_for(mesh), take_checker=take_checker), take_checker
+
+
+def test_the_checker_finds_the_other_hand_but_lets_it_hold_the_object():
+    mesh = trimesh.creation.box(extents=(0.05, 0.05, 0.05))
+    checker = GraspChecker(load_hand_description(LEFT_HAND), convex_decomposition(mesh),
+                           other_hand=load_hand_description(HAND))
+    X_WO, open_hand = RigidTransform([0.0, 0.0, 0.3]), np.zeros(6)
+    X_WH = RigidTransform([0.0, 0.0, 0.6])                       # clear of the table and the object
+    assert checker.penetration(X_WH, X_WO, open_hand) == (0.0, "")   # the other hand out of the way
+    depth, what = checker.penetration(X_WH, X_WO, open_hand, other=(X_WH, open_hand))
+    assert what == "other hand" and depth > 0.02
+    assert checker.penetration(X_WH, X_WO, open_hand, other=(RigidTransform([0.0, 0.0, 1.0]), open_hand)) == (0.0, "")
+    # The other hand in the object (it holds it) counts for nothing.
+    assert checker.penetration(X_WH, X_WO, open_hand, other=(RigidTransform([0.0, 0.0, 0.28]), open_hand)) == (0.0, "")
+
+
+def test_the_handovers_take_is_free_of_the_givers_hand(ik, left_ik):
+    """The 8 cm box: the giver pinches it across its 80 mm (tilted); of the taker's grasps under it, the
+    one across the giver's (its 120 mm side) comes in clear of the giver's hand, the one along the
+    giver's fingers would go through them and is rejected, saying so."""
+    mesh = trimesh.creation.box(extents=(0.12, 0.08, 0.05))
+    plan, take_checker = handover_of(ik, left_ik, mesh)
+    assert plan.failure is None, plan.failure
+    assert plan.take.family == "under_pinch" and plan.take.width_m == pytest.approx(0.12, abs=1e-6)
+    giver_fingers = plan.grasp.X_WH.rotation().matrix()[:, 2]
+    assert abs(plan.take.approach_W @ giver_fingers) < 1e-9           # across the giver's fingers
+    assert any("under_pinch" in r and "into the giver's hand on its way in" in r for r in plan.take_rejections), \
+        plan.take_rejections
+    assert plan.expectation["take"] == plan.take.describe()
+    # The taker's way in, replayed against the giver's hand where it holds the object at the meeting
+    # point, stays within the tolerance.
+    t_take = next(t for name, _, t in plan.phases if name == "take") - 1.0
+    X_give = plan.waypoints[[w.t for w in plan.waypoints].index(t_take)].X_WH["right"]
+    X_WO_meet = X_give @ plan.grasp.X_WH.inverse() @ standing(mesh)
+    holding = checker_for(mesh).contact_posture(plan.grasp.X_WH, standing(mesh), GraspParams().open_posture,
+                                                GraspParams().closed_posture)
+    depth, _ = take_checker.path_penetration([plan.take.X_WH_stage, plan.take.X_WH_pregrasp, plan.take.X_WH],
+                                             X_WO_meet, np.zeros(6) + np.array(GraspParams().open_posture),
+                                             other=(X_give, holding))
+    assert depth <= take_checker.tolerance_m
+
+
+def test_a_handover_with_no_take_clear_of_the_giver_is_a_failed_plan(ik, left_ik):
+    mesh = trimesh.creation.box(extents=(0.12, 0.08, 0.05))
+    plan, _ = handover_of(ik, left_ik, mesh, tolerance_m=-1.0)    # every way in "collides"
+    assert "no feasible grasp for the taker: the taker's under_pinch" in plan.failure, plan.failure
+    for t in (0.0, 7.0, 15.0):                     # nothing moves
+        np.testing.assert_allclose(plan.arm_q["left"].value(t).ravel(), UR5E_HOME)
+        np.testing.assert_allclose(plan.arm_q["right"].value(t).ravel(), UR5E_HOME)
 
 
 def test_every_family_is_proposed_from_each_side_that_does_not_face_the_robot():

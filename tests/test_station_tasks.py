@@ -52,5 +52,7 @@ def test_handover_passes_the_object_from_the_right_hand_to_the_left(tmp_path_fac
     assert task["success"], task
     assert task["checks"] == {"held": True, "released": True, "off_table": True}
     assert task["max_penetration_m"] < MAX_PENETRATION_M
+    # The taker's grasp, planned clear of the giver's hand: under the camera, across the giver's pinch.
+    assert task["take"].startswith("under_pinch") and "(width 110 mm)" in task["take"], task["take"]
     # Both hands' taxels felt it: the right hand's (0-29) while it carried it, the left's (30-59) at the end.
     assert trajectory["active_taxels"].max() >= 3

@@ -139,6 +139,8 @@ def task_outcome(station, context, rows: np.ndarray, penetration_rows: np.ndarra
     return {"task": expectation["task"], "robot": expectation["robot"], "success": success,
             # The giver's grasp (vitadrake.sim.grasps): family, approach, width across the pinch.
             "grasp": expectation.get("grasp"),
+            # A handover's take: the taker's grasp under the object (None for other tasks).
+            "take": expectation.get("take"),
             "reason": None if success else _failure_reason(station, checks, expectation, stopped, lift, motion,
                                                            distance),
             "checks": checks,

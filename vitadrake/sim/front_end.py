@@ -211,9 +211,12 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model) -> SimFrontEnd:
     # The giver's open hand against the object and the table, for the grasp planner (no grasp when static).
     checker = None if scenario.task.name == "static" else GraspChecker(iks[0][1], first.collision_pieces,
                                                                       scene.table_top_z)
+    # A handover's taker: its open hand on its way in against the object and the giver's holding hand.
+    take_checker = (GraspChecker(iks[1][1], first.collision_pieces, scene.table_top_z, other_hand=iks[0][1])
+                    if scenario.task.name == "handover" and len(iks) > 1 else None)
     plan = plan_task(scenario.task, scenario.duration_s,
                      [RobotTaskInput(name, ik, X_WB.translation(), is_mirrored_hand(ik)) for name, _, _, ik, X_WB in iks],
-                     first.X_WO_initial, vertices_O, checker=checker)
+                     first.X_WO_initial, vertices_O, checker=checker, take_checker=take_checker)
     arm_joint_names = {}
     for (name, hand, arm, _, _), robot in zip(iks, scene.robots):
         arm_joint_names[name] = list(arm.joints)

@@ -36,6 +36,13 @@ the family's order in ``GRASP_FAMILIES``, then the narrowest width across the pi
 object. For the shipped camera, spray nozzle and eye-drop bottle this is the top pinch the scripted grasp
 always used (the same arm plans at seeds 0-4 of every task); the box and the mug, 80 mm across, get the
 tilted pinch.
+
+A handover's second grasp, the taker's (``propose_takes``, ``plan_takes``): the top pinch turned palm up
+under the object held by the giver, its fingers across the giver's (the faces the giver leaves free),
+else along them; rejected when out of the taker's reach or IK, or when its open hand, on its way in,
+goes into the giver's hand (``GraspChecker`` with ``other_hand``; the giver's posture that of its first
+touch, ``GraspChecker.contact_posture``) or the object. No opening range: the taker holds the object on
+its palm (the shipped camera's 110 mm and stapler's 130 mm are taken so).
 """
 
 from __future__ import annotations
@@ -196,6 +203,8 @@ class GraspCandidate:
     alignment: float
     rejected: Optional[str] = None
     q_grasp: Optional[np.ndarray] = None
+    # A take (``propose_takes``): where the hand is staged before it slides in under the object.
+    X_WH_stage: Optional[RigidTransform] = None
 
     def describe(self) -> str:
         d = np.round(self.approach_W[:2], 2).tolist()
@@ -241,10 +250,15 @@ class GraspChecker:
     """The open hand against the object and the table: a plant holding the hand (base welded at W's
     origin), the object's convex pieces and the table's box on free bodies, posed relative to the hand
     for each query. ``tolerance_m``: the penetration a candidate may show (the palm lands on the top
-    with no clearance, so it touches)."""
+    with no clearance, so it touches).
+
+    With ``other_hand`` (the hand already holding the object, in a handover) that hand is an obstacle
+    too, on a free base, posed and postured per query (``penetration``'s ``other``); it may touch the
+    object and the table (it holds the one, and is never near the other)."""
 
     def __init__(self, hand: HandDescription, object_pieces: Sequence[Path], table_top_z: float = 0.0,
-                 table_size_m: tuple = TABLE_SIZE_M, tolerance_m: float = 0.003):
+                 table_size_m: tuple = TABLE_SIZE_M, tolerance_m: float = 0.003,
+                 other_hand: Optional[HandDescription] = None):
         self.tolerance_m = float(tolerance_m)
         builder = DiagramBuilder()
         self.plant, self.scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
@@ -262,33 +276,44 @@ class GraspChecker:
         self._X_TtopT = RigidTransform([0.0, 0.0, -table_size_m[2] / 2])   # the box's centre below its top face
         table_id = self.plant.RegisterCollisionGeometry(self.table_body, RigidTransform(), Box(*table_size_m),
                                                         "table", props)
+        self._other = None
+        if other_hand is not None:
+            other_instance = parser.AddModels(str(other_hand.model_path()))[0]   # not welded: a free base
+            self._other = _HandJoints(self.plant, other_instance, other_hand)
         self.plant.Finalize()
-        # Only the hand's pairs with the object or the table matter (the object rests on the table).
-        self.scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeWithin(
-            GeometrySet(object_ids + [table_id])))
+        # Only the hand's pairs with the object, the table or the other hand matter (the object rests on
+        # the table, and the other hand holds it).
+        obstacles = GeometrySet(object_ids + [table_id])
+        other_ids = []
+        if self._other is not None:
+            other_ids = [gid for b in self.plant.GetBodyIndices(self._other.instance)
+                         for gid in self.plant.GetCollisionGeometriesForBody(self.plant.get_body(b))]
+            obstacles.Add(other_ids)
+        self.scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeWithin(obstacles))
         self._diagram = builder.Build()
         self._context = self._diagram.CreateDefaultContext()
         self._plant_context = self.plant.GetMyMutableContextFromRoot(self._context)
         self._names = {gid: "object" for gid in object_ids}
         self._names[table_id] = "table"
-        self._actuated = [self.plant.GetJointByName(n, self.hand_instance) for n in hand.actuated_joints]
-        self._coupled = [(self.plant.GetJointByName(c.joint, self.hand_instance),
-                          self.plant.GetJointByName(c.driver, self.hand_instance), coupling_function(hand, c))
-                         for c in hand.coupled_joints]
+        self._names.update({gid: "other hand" for gid in other_ids})
+        self._hand = _HandJoints(self.plant, self.hand_instance, hand)
 
-    def penetration(self, X_WH: RigidTransform, X_WO: RigidTransform, posture) -> tuple:
+    def penetration(self, X_WH: RigidTransform, X_WO: RigidTransform, posture, other: Optional[tuple] = None) -> tuple:
         """(depth, what): the deepest penetration of the hand at ``X_WH`` with its actuated joints at
-        ``posture`` (command order) into the object at ``X_WO`` or the table, m, and which of the two
-        ("" when nothing touches)."""
+        ``posture`` (command order) into the object at ``X_WO``, the table or the other hand, m, and which
+        ("object", "table", "other hand"; "" when nothing touches). ``other``: (X_WH, posture) of the other
+        hand (only with ``other_hand``; without it, that hand is put out of the way)."""
         ctx = self._plant_context
-        for joint, value in zip(self._actuated, posture):
-            joint.set_angle(ctx, float(value))
-        for joint, driver, fn in self._coupled:
-            joint.set_angle(ctx, float(fn(driver.get_angle(ctx))))
+        self._hand.set_posture(ctx, posture)
         X_HW = X_WH.inverse()
         self.plant.SetFreeBodyPose(ctx, self.object_body, X_HW @ X_WO)
         self.plant.SetFreeBodyPose(ctx, self.table_body, X_HW @ RigidTransform([0.0, 0.0, self.table_top_z])
                                    @ self._X_TtopT)
+        if self._other is not None:
+            X_WH_other, posture_other = other if other is not None else (RigidTransform([0.0, 0.0, 1e3]) @ X_WH,
+                                                                         np.zeros(6))
+            self._other.set_posture(ctx, posture_other)
+            self._other.set_base_pose(ctx, X_HW @ X_WH_other)
         query = self.scene_graph.get_query_output_port().Eval(self.scene_graph.GetMyContextFromRoot(self._context))
         deepest, what = 0.0, ""
         for pair in query.ComputePointPairPenetration():
@@ -298,15 +323,59 @@ class GraspChecker:
         return deepest, what
 
     def approach_penetration(self, candidate: GraspCandidate, X_WO: RigidTransform, posture,
-                             samples: int = 6) -> tuple:
+                             samples: int = 6, other: Optional[tuple] = None) -> tuple:
         """The deepest ``penetration`` along the straight approach from the pregrasp to the grasp."""
+        return self.path_penetration([candidate.X_WH_pregrasp, candidate.X_WH], X_WO, posture, samples, other)
+
+    def path_penetration(self, poses: Sequence[RigidTransform], X_WO: RigidTransform, posture, samples: int = 6,
+                         other: Optional[tuple] = None) -> tuple:
+        """The deepest ``penetration`` along straight segments through ``poses`` (``samples`` per segment)."""
         worst = (0.0, "")
-        for s in np.linspace(0.0, 1.0, samples):
-            X = interpolate_pose(candidate.X_WH_pregrasp, candidate.X_WH, float(s))
-            depth, what = self.penetration(X, X_WO, posture)
-            if depth > worst[0]:
-                worst = (depth, what)
+        for X_a, X_b in zip(poses[:-1], poses[1:]):
+            for s in np.linspace(0.0, 1.0, samples):
+                depth, what = self.penetration(interpolate_pose(X_a, X_b, float(s)), X_WO, posture, other)
+                if depth > worst[0]:
+                    worst = (depth, what)
         return worst
+
+    def contact_posture(self, X_WH: RigidTransform, X_WO: RigidTransform, open_posture, closed_posture,
+                        steps: int = 12) -> np.ndarray:
+        """Where the hand at ``X_WH`` closing from ``open_posture`` towards ``closed_posture`` (the targets
+        lie beyond contact) first goes more than ``tolerance_m`` into the object: the posture a step
+        before that (``closed_posture`` when it never does). The hand in the simulator stops there, not
+        at its targets; the fingers that have not touched yet close on, so this errs open."""
+        open_posture, closed_posture = np.asarray(open_posture, float), np.asarray(closed_posture, float)
+        previous = open_posture
+        for share in np.linspace(0.0, 1.0, steps + 1)[1:]:
+            posture = (1.0 - share) * open_posture + share * closed_posture
+            depth, what = self.penetration(X_WH, X_WO, posture)
+            if what == "object" and depth > self.tolerance_m:
+                return previous
+            previous = posture
+        return closed_posture
+
+
+class _HandJoints:
+    """One hand's joints in a plant: its actuated joints (command order) with the coupled ones following,
+    and its base body (free, for the other hand)."""
+
+    def __init__(self, plant, instance, hand: HandDescription):
+        self.plant, self.instance = plant, instance
+        self.actuated = [plant.GetJointByName(n, instance) for n in hand.actuated_joints]
+        self.coupled = [(plant.GetJointByName(c.joint, instance), plant.GetJointByName(c.driver, instance),
+                         coupling_function(hand, c)) for c in hand.coupled_joints]
+        base = plant.GetFrameByName(hand.base_frame, instance)
+        self.base_body = base.body()
+        self.X_HB = base.GetFixedPoseInBodyFrame().inverse()    # the base body in the hand base frame
+
+    def set_posture(self, context, posture) -> None:
+        for joint, value in zip(self.actuated, posture):
+            joint.set_angle(context, float(value))
+        for joint, driver, fn in self.coupled:
+            joint.set_angle(context, float(fn(driver.get_angle(context))))
+
+    def set_base_pose(self, context, X_WH: RigidTransform) -> None:
+        self.plant.SetFreeBodyPose(context, self.base_body, X_WH @ self.X_HB)
 
 
 def plan_grasps(candidates: List[GraspCandidate], X_WO: RigidTransform, params: GraspParams, ik: ArmIk,
@@ -344,4 +413,77 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
         depth, what = checker.approach_penetration(c, X_WO, params.open_posture)
         if depth > checker.tolerance_m:
             return f"the open hand would go {1000 * depth:.1f} mm into the {what} on its approach"
+    return None
+
+
+# The taker's grasp in a handover (vitadrake.sim.tasks): the top pinch turned palm up under the object.
+TAKE_FAMILY = "under_pinch"
+
+
+def propose_takes(X_WO: RigidTransform, vertices_O: np.ndarray, X_WH_giver: RigidTransform, base_p_W: np.ndarray,
+                  params: GraspParams, below_m: float, stage_back_m: float) -> List[GraspCandidate]:
+    """The taker's grasps of an object held at ``X_WO`` by the giver's hand at ``X_WH_giver``, in order of
+    preference: palm up under the object (the grasp frame's z down, so the pinch's "top" is the object's
+    bottom), its fingers across the giver's (the faces the giver's pinch leaves free), pointing away from
+    the taker's base (``base_p_W``); then along the giver's fingers, both ways. Directions pointing back at
+    the base (alignment <= -0.2) are left out. Each comes up ``below_m`` from below the grasp, after
+    sliding in along its fingers from ``stage_back_m`` further back (so the joint-space move from home
+    never sweeps the arm through the object). ``width_m``: the object's horizontal extent across the
+    pinch (the taker holds it on its palm: no opening range is checked)."""
+    box_center_O, _ = object_box_O(vertices_O)
+    c_W = X_WO.multiply(box_center_O)
+    giver_fingers = X_WH_giver.rotation().matrix()[:, 2].copy()
+    giver_fingers[2] = 0.0
+    giver_fingers /= np.linalg.norm(giver_fingers)
+    away = away_direction(RigidTransform(c_W), base_p_W)
+    across = np.cross([0.0, 0.0, 1.0], giver_fingers)
+    if np.dot(across, c_W - base_p_W) < 0:
+        across = -across
+    p_W = X_WO.multiply(vertices_O.T)
+    z = np.array([0.0, 0.0, -1.0])
+    out = []
+    for y in (across, giver_fingers, -giver_fingers):
+        if y is not across and y @ away <= -0.2:
+            continue
+        X_WG = RigidTransform(RotationMatrix(np.column_stack([np.cross(y, z), y, z])), c_W)
+        X_take = grasp_pose(X_WG, object_extents_G(X_WO, vertices_O, X_WG), params)
+        R = X_take.rotation().matrix()
+        X_below = RigidTransform(X_take.rotation(), X_take.translation() - below_m * R[:, 1])   # palm normal: up
+        X_stage = RigidTransform(X_take.rotation(), X_below.translation() - stage_back_m * R[:, 2])
+        out.append(GraspCandidate(TAKE_FAMILY, y, 0.0, X_take, X_below, float(np.ptp(y @ p_W)), float(y @ away),
+                                  X_WH_stage=X_stage))
+    return out
+
+
+def plan_takes(takes: List[GraspCandidate], X_WO: RigidTransform, open_posture, ik: ArmIk, q_home: np.ndarray,
+               checker: Optional[GraspChecker] = None, giver: Optional[tuple] = None) -> List[GraspCandidate]:
+    """``takes`` checked in order (reach and IK at the take, below and stage poses; the open hand's way in,
+    stage to below to take, against the object and the giver's hand, ``giver`` = (X_WH, posture), with
+    ``checker``, built with the giver's hand as its ``other_hand``); the feasible ones first, in the
+    proposal's order, then the rejected ones (``rejected`` says why)."""
+    for t in takes:
+        t.rejected = _take_rejection(t, X_WO, open_posture, ik, q_home, checker, giver)
+    return [t for t in takes if t.rejected is None] + [t for t in takes if t.rejected is not None]
+
+
+def _take_rejection(t: GraspCandidate, X_WO, open_posture, ik: ArmIk, q_home, checker, giver) -> Optional[str]:
+    poses = ((t.X_WH, "take"), (t.X_WH_pregrasp, "below"), (t.X_WH_stage, "stage"))
+    for X, what in poses:
+        distance, reach = ik.reach(X.translation())
+        if distance > reach + 1e-6:
+            return f"the {what} pose is out of the arm's reach ({distance:.2f} m from its shoulder, reach {reach:.2f} m)"
+    try:
+        # As the task's chain is solved (vitadrake.sim.tasks._solve_chain): from its lowest pose, the stage.
+        q = ik.solve(t.X_WH_stage, q_home)
+        for X in (t.X_WH_pregrasp, t.X_WH):
+            q = ik.solve(X, q)
+        t.q_grasp = q
+    except IkError as error:
+        return f"no arm configuration reaches it: {error}"
+    if checker is not None:
+        depth, what = checker.path_penetration([t.X_WH_stage, t.X_WH_pregrasp, t.X_WH], X_WO, open_posture,
+                                               other=giver)
+        if depth > checker.tolerance_m:
+            what = "giver's hand" if what == "other hand" else what
+            return f"the open hand would go {1000 * depth:.1f} mm into the {what} on its way in"
     return None

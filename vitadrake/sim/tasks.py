@@ -26,7 +26,9 @@ are errors; defaults in ``TASK_PARAMETERS``):
 - ``handover``: the first robot grasps the object and lifts it to the meeting point (between the two
   bases, ``meet_forward_m`` ahead of them, ``meet_height_m`` high); the second comes up under it palm up
   (staged ``stage_back_m`` back along its fingers so its arm never sweeps through the object), stops
-  ``taker_clearance_m`` short of its bottom and pinches it across the faces the first hand leaves free;
+  ``taker_clearance_m`` short of its bottom and pinches it across the faces the first hand leaves free
+  (the first of vitadrake.sim.grasps' ``plan_takes``: across the giver's fingers, else along them, its
+  way in clear of the giver's hand);
   the first hand opens (thumb swung out) in ``release_s`` and withdraws ``withdraw_m`` up; the second
   holds. Needs two robots.
 - ``static``: the robots stay at home; the object rests on the table, unoccluded (the control scene on
@@ -51,12 +53,12 @@ import dataclasses
 from typing import Dict, List, Optional
 
 import numpy as np
-from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.math import RigidTransform
 from pydrake.trajectories import PiecewisePolynomial
 
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
 from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspCandidate, GraspChecker, GraspParams, check_families,
-                                  grasp_pose, object_box_O, object_extents_G, offset, plan_grasps, propose_grasps)
+                                  object_box_O, offset, plan_grasps, plan_takes, propose_grasps, propose_takes)
 
 # UR5e home: elbow up, wrist pointing the tool down and forward (joint order of ur_rtde).
 UR5E_HOME = np.array([np.pi, -1.75, 1.85, -1.7, -1.5708, 0.0])
@@ -87,6 +89,10 @@ class TaskPlan:
     # or left out, were not taken.
     grasp: Optional[GraspCandidate] = None
     grasp_rejections: List[str] = dataclasses.field(default_factory=list)
+    # A handover's take (the taker's grasp, vitadrake.sim.grasps.propose_takes) and why the takes before
+    # it were not taken.
+    take: Optional[GraspCandidate] = None
+    take_rejections: List[str] = dataclasses.field(default_factory=list)
 
 
 def _same(X_a: RigidTransform, X_b: RigidTransform) -> bool:
@@ -221,18 +227,16 @@ def _mirrored(grasp: GraspParams, mirrored: bool) -> GraspParams:
     return dataclasses.replace(grasp, center_x_m=-grasp.center_x_m) if mirrored else grasp
 
 
-def _palm_normal_W(X_WH: RigidTransform) -> np.ndarray:
-    return X_WH.rotation().matrix()[:, 1]
-
-
 def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: RigidTransform,
               vertices_O: np.ndarray, grasp: Optional[GraspParams] = None,
-              checker: Optional[GraspChecker] = None) -> TaskPlan:
+              checker: Optional[GraspChecker] = None, take_checker: Optional[GraspChecker] = None) -> TaskPlan:
     """The plan of ``task`` (a ``TaskConfig``) for the object whose initial pose is ``X_WO`` and whose
     mesh vertices (in O) are ``vertices_O``: the first robot grasps it (and, for a handover, gives it to
     the second); every other robot stays home. The grasp is the best of ``plan_grasps`` (families:
     ``task.grasp``; collisions on the approach checked with ``checker`` when given) whose whole arm motion
-    IK solves, trying at most ``MAX_GRASP_TRIES`` in rank order. Raises ValueError for unknown parameters
+    IK solves, trying at most ``MAX_GRASP_TRIES`` in rank order; a handover's take is the first of
+    ``plan_takes`` (its way in checked against the giver's hand with ``take_checker``, a checker of the
+    taker's hand with the giver's as its other hand, when given). Raises ValueError for unknown parameters
     or grasp families, a duration too short for the script, a handover with fewer than two robots, or a
     hand pose farther from a robot than its arm can reach (``_check_reach``). When no grasp is feasible
     or the arm motion cannot be solved otherwise (IkError: a pose against a joint limit or the table, a
@@ -257,17 +261,18 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
         # Timed on the first proposal (every family proposes at least one: one of an object's box axes
         # is always horizontal), so that an object out of reach is still refused up front (ValueError);
         # anything else fails with the rejections as the reason.
-        plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidates[0],
+        plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidates[0], take_checker,
                           failure="no feasible grasp: " + "; ".join(rejections))
         plan.grasp_rejections = rejections
         return plan
     for candidate in feasible[:MAX_GRASP_TRIES]:
-        plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidate)
+        plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidate, take_checker,
+                          checker=checker)
         if plan.failure is None:
             break
-        rejections.append(f"{candidate.describe()}: the arm's motion cannot be solved: {plan.failure}")
+        rejections.append(f"{candidate.describe()}: {plan.failure}")
     if plan.failure is not None:
-        plan.failure = "no feasible grasp's arm motion could be solved: " + "; ".join(rejections)
+        plan.failure = "no feasible grasp could be planned: " + "; ".join(rejections)
     plan.grasp_rejections = rejections
     return plan
 
@@ -284,7 +289,8 @@ def grasp_families(task) -> tuple:
 
 def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_WO: RigidTransform,
                vertices_O: np.ndarray, grasp: GraspParams, candidate: Optional[GraspCandidate],
-               failure: Optional[str] = None) -> TaskPlan:
+               take_checker: Optional[GraspChecker] = None, failure: Optional[str] = None,
+               checker: Optional[GraspChecker] = None) -> TaskPlan:
     """The plan of ``task`` on the giver's grasp ``candidate`` (None for ``static``); see ``plan_task``.
     With a ``failure`` already known, the timeline is checked but no arm motion is solved: the plan
     holds every robot at home and says why."""
@@ -300,6 +306,7 @@ def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_
     phases = []
     expectation = {"task": task.name, "robot": giver.name}
     end = 0.0
+    take, take_rejections = None, []
     if task.name == "static":
         phases.append(("rest", 0.0, duration_s))
         expectation["max_motion_m"] = STATIC_TOLERANCE_M
@@ -330,8 +337,10 @@ def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_
                 phases.append(("return", t_carried, t_carried + params["return_s"]))
                 end = t_carried + params["return_s"]
         if task.name == "handover":
-            end = _plan_handover(params, grasp, timeline, phases, expectation, robots, X_WO, vertices_O, X_grasp,
-                                 closed_hand, open_hand, t_settled)
+            end, take, take_failure, take_rejections = _plan_handover(
+                params, grasp, timeline, phases, expectation, robots, X_WO, vertices_O, X_grasp, closed_hand,
+                open_hand, t_settled, checker, take_checker, check=failure is None)
+            failure = failure or take_failure
     if duration_s < end - 1e-9:
         raise ValueError(f"scenario field 'duration_s': the {task.name} script needs at least {end:.2f} s, got "
                          f"{duration_s}")
@@ -343,11 +352,13 @@ def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_
         try:
             arm_q, hand_q = trajectories(waypoints, {r.name: r.ik for r in robots}, homes)
         except IkError as error:
-            failure = str(error)
+            failure = f"the arm's motion cannot be solved: {error}"
     if failure is not None:
         return TaskPlan(task.name, duration_s, *_hold_home(homes, duration_s), [("hold", 0.0, duration_s)],
-                        expectation, waypoints, failure=failure, grasp=candidate)
-    return TaskPlan(task.name, duration_s, arm_q, hand_q, phases, expectation, waypoints, grasp=candidate)
+                        expectation, waypoints, failure=failure, grasp=candidate, take=take,
+                        take_rejections=take_rejections)
+    return TaskPlan(task.name, duration_s, arm_q, hand_q, phases, expectation, waypoints, grasp=candidate, take=take,
+                    take_rejections=take_rejections)
 
 
 def _hold_home(homes: Dict[str, np.ndarray], duration_s: float) -> tuple:
@@ -377,11 +388,15 @@ def _check_reach(timeline: Dict[str, list], robots, phases) -> None:
 
 
 def _plan_handover(params, grasp, timeline, phases, expectation, robots, X_WO, vertices_O, X_grasp, closed_hand,
-                   open_hand, t_settled) -> float:
+                   open_hand, t_settled, checker: Optional[GraspChecker] = None,
+                   take_checker: Optional[GraspChecker] = None, check: bool = True) -> tuple:
     """The handover after the giver's grasp: the giver lifts the object to the meeting point, the taker
-    comes up under it (palm up, pinching it across the giver's grasp), closes, the giver opens and
-    withdraws upwards, the taker holds. Returns the script's end time."""
+    comes up under it (palm up: the best of ``plan_takes``, checked against the giver's hand with
+    ``take_checker`` when given; with ``check`` False, as when the giver's grasp already failed, the
+    first proposal unchecked), closes, the giver opens and withdraws upwards, the taker holds.
+    Returns (the script's end time, the take, why no take is feasible or None, the takes rejected)."""
     giver, taker = robots[0], robots[1]
+    failure = None
     meet = 0.5 * (giver.base_p_W + taker.base_p_W)
     meet = np.array([meet[0] + params["meet_forward_m"], meet[1], params["meet_height_m"]])
     # The object rides with the giver's hand: its pose at the meeting point follows from the grasp.
@@ -392,25 +407,24 @@ def _plan_handover(params, grasp, timeline, phases, expectation, robots, X_WO, v
     X_WO_meet = X_give @ X_HO
     t_lifted = t_settled + params["lift_s"]
     timeline[giver.name].append((t_lifted, X_give, closed_hand, True))
-    # The taker's frame: z down (its "top" is the object's bottom), y across the giver's approach, pointing
-    # away from the taker's base, so its thumb and fingers pinch the faces the giver's hand leaves free.
-    giver_y = X_grasp.rotation().matrix()[:, 2]       # the giver's fingers point along its approach
-    y = np.cross([0.0, 0.0, 1.0], giver_y)
-    y[2] = 0.0
-    y /= np.linalg.norm(y)
-    if np.dot(y, meet - taker.base_p_W) < 0:
-        y = -y
-    z = np.array([0.0, 0.0, -1.0])
-    X_WGt = RigidTransform(RotationMatrix(np.column_stack([np.cross(y, z), y, z])), X_WO_meet.multiply(box_center_O))
     grasp_taker = _mirrored(dataclasses.replace(grasp, clearance_m=params["taker_clearance_m"]), taker.mirrored)
-    X_take = grasp_pose(X_WGt, object_extents_G(X_WO_meet, vertices_O, X_WGt), grasp_taker)
-    X_below = RigidTransform(X_take.rotation(), X_take.translation() - grasp.pregrasp_up_m * _palm_normal_W(X_take))
-    # Staged back along its fingers first, so that the joint-space move from home never sweeps the arm
-    # through the object; from there it slides in under it, then comes up.
-    fingers_W = X_take.rotation().matrix()[:, 2]
-    X_stage = RigidTransform(X_take.rotation(), X_below.translation() - params["stage_back_m"] * fingers_W)
     taker_open = np.array(grasp_taker.open_posture, dtype=float)
     taker_closed = np.array(grasp_taker.closed_posture, dtype=float)
+    takes = propose_takes(X_WO_meet, vertices_O, X_grasp, taker.base_p_W, grasp_taker, grasp.pregrasp_up_m,
+                          params["stage_back_m"])
+    rejections = []
+    if check:
+        # The giver's hand as it holds the object: closed until it touches (its targets lie beyond contact).
+        giver_holding = (closed_hand if checker is None else
+                         checker.contact_posture(X_grasp, X_WO, open_hand, closed_hand))
+        takes = plan_takes(takes, X_WO_meet, taker_open, taker.ik, UR5E_HOME.copy(), take_checker,
+                           (X_give, giver_holding))
+        rejections = [f"the taker's {t.describe()}: {t.rejected}" for t in takes if t.rejected is not None]
+        if takes[0].rejected is not None:
+            failure = "no feasible grasp for the taker: " + "; ".join(rejections)
+    take = takes[0]
+    expectation["take"] = take.describe()
+    X_take, X_below, X_stage = take.X_WH, take.X_WH_pregrasp, take.X_WH_stage
     t_stage = t_lifted + params["approach_s"] * 0.5
     t_below = t_lifted + params["approach_s"] * 0.8
     t_take = t_lifted + params["approach_s"]
@@ -430,7 +444,7 @@ def _plan_handover(params, grasp, timeline, phases, expectation, robots, X_WO, v
                ("withdraw", t_released, t_withdrawn)]
     expectation.update({"held": True, "robot": taker.name, "released_by": giver.name,
                         "min_height_m": params["min_height_m"]})
-    return t_withdrawn
+    return t_withdrawn, take, failure, rejections
 
 
 def _merge_timelines(timeline: Dict[str, list], robots, duration_s: float) -> List[Waypoint]:
