@@ -261,13 +261,13 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
         # Timed on the first proposal (every family proposes at least one: one of an object's box axes
         # is always horizontal), so that an object out of reach is still refused up front (ValueError);
         # anything else fails with the rejections as the reason.
-        plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidates[0], take_checker,
+        plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidates[0],
                           failure="no feasible grasp: " + "; ".join(rejections))
         plan.grasp_rejections = rejections
         return plan
     for candidate in feasible[:MAX_GRASP_TRIES]:
-        plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidate, take_checker,
-                          checker=checker)
+        plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidate, checker=checker,
+                          take_checker=take_checker)
         if plan.failure is None:
             break
         rejections.append(f"{candidate.describe()}: {plan.failure}")
@@ -289,11 +289,12 @@ def grasp_families(task) -> tuple:
 
 def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_WO: RigidTransform,
                vertices_O: np.ndarray, grasp: GraspParams, candidate: Optional[GraspCandidate],
-               take_checker: Optional[GraspChecker] = None, failure: Optional[str] = None,
-               checker: Optional[GraspChecker] = None) -> TaskPlan:
+               failure: Optional[str] = None, checker: Optional[GraspChecker] = None,
+               take_checker: Optional[GraspChecker] = None) -> TaskPlan:
     """The plan of ``task`` on the giver's grasp ``candidate`` (None for ``static``); see ``plan_task``.
-    With a ``failure`` already known, the timeline is checked but no arm motion is solved: the plan
-    holds every robot at home and says why."""
+    With a ``failure`` already known, the timeline is checked but no arm motion is solved (nor a take
+    checked): the plan holds every robot at home and says why. ``checker``, ``take_checker``: see
+    ``plan_task``."""
     homes = {r.name: UR5E_HOME.copy() for r in robots}
     X_home = {r.name: r.ik.hand_pose(homes[r.name]) for r in robots}
     rest = np.zeros(6)
