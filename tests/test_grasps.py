@@ -199,13 +199,13 @@ def test_the_handovers_take_is_free_of_the_givers_hand(ik, left_ik):
     assert plan.expectation["take"] == plan.take.describe()
     # The taker's way in, replayed against the giver's hand where it holds the object at the meeting
     # point, stays within the tolerance.
-    t_take = next(t for name, _, t in plan.phases if name == "take") - 1.0
-    X_give = plan.waypoints[[w.t for w in plan.waypoints].index(t_take)].X_WH["right"]
+    t_met = next(t0 for name, t0, _ in plan.phases if name == "take")     # the giver at the meeting point
+    X_give = next(w for w in plan.waypoints if abs(w.t - t_met) < 1e-9).X_WH["right"]
     X_WO_meet = X_give @ plan.grasp.X_WH.inverse() @ standing(mesh)
     holding = checker_for(mesh).contact_posture(plan.grasp.X_WH, standing(mesh), GraspParams().open_posture,
                                                 GraspParams().closed_posture)
     depth, _ = take_checker.path_penetration([plan.take.X_WH_stage, plan.take.X_WH_pregrasp, plan.take.X_WH],
-                                             X_WO_meet, np.zeros(6) + np.array(GraspParams().open_posture),
+                                             X_WO_meet, GraspParams().open_posture,
                                              other=(X_give, holding))
     assert depth <= take_checker.tolerance_m
 
