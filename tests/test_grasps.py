@@ -147,14 +147,14 @@ def test_the_checker_finds_the_open_hand_in_the_table_or_the_object():
     assert w2 == w3 == "table" and d3 - d2 == pytest.approx(0.01, abs=1e-6)
 
 
+LEFT_HAND = models_dir() / "hands" / "ability_hand_left.yaml"
+
+
 @pytest.fixture(scope="module")
 def left_ik():
     """The shipped handover's taker: a UR5e with the left Ability Hand, 0.9 m along y from the giver."""
     return ArmIk(load_hand_description(LEFT_HAND), load_arm_description(models_dir() / "arms" / "ur5e.yaml"),
                  RigidTransform([0.0, 0.9, 0.0]), RigidTransform())
-
-
-LEFT_HAND = models_dir() / "hands" / "ability_hand_left.yaml"
 
 
 def handover_of(ik, left_ik, mesh, tolerance_m=None):
