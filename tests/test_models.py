@@ -38,7 +38,8 @@ MODELS = models_dir()
 SIDES = ("right", "left")
 FINGERS = ("index", "middle", "ring", "pinky")
 COMMAND_ORDER = ["index_q1", "middle_q1", "ring_q1", "pinky_q1", "thumb_q2", "thumb_q1"]
-OBJECTS = ("camera", "eyedrop", "mug", "box", "spray_nozzle", "tape_roll", "tin", "bottle", "stapler", "can", "soap_bar", "block")
+OBJECTS = ("camera", "eyedrop", "mug", "box", "spray_nozzle", "tape_roll", "tin", "bottle", "stapler", "can",
+           "soap_bar", "block")
 UR5E_JOINTS = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
                "wrist_3_joint"]
 MX = np.diag([-1.0, 1.0, 1.0])

@@ -313,9 +313,9 @@ def test_pick_metrics_say_where_the_wall_time_went(pick):
 
 # --- the first registration finds the object -------------------------------------------------------
 
-# Symmetric objects (the box and the bar of soap up to their half turns; the eye-drop bottle, the bottle, the can about their
-# axes; the tin and the tape roll also turned over, but for their lid's millimetre) are judged by ADD-S;
-# the others by their rotation.
+# Symmetric objects (the box and the bar of soap up to their half turns; the eye-drop bottle, the bottle,
+# the can about their axes; the tin and the tape roll also turned over, but for their lid's millimetre)
+# are judged by ADD-S; the others by their rotation.
 _SYMMETRIC = {"box", "eyedrop", "bottle", "can", "tin", "tape_roll", "soap_bar"}
 
 

@@ -471,7 +471,8 @@ def _take_rejection(t: GraspCandidate, X_WO, open_posture, ik: ArmIk, q_home, ch
     for X, what in poses:
         distance, reach = ik.reach(X.translation())
         if distance > reach + 1e-6:
-            return f"the {what} pose is out of the arm's reach ({distance:.2f} m from its shoulder, reach {reach:.2f} m)"
+            return (f"the {what} pose is out of the arm's reach ({distance:.2f} m from its shoulder, "
+                    f"reach {reach:.2f} m)")
     try:
         # As the task's chain is solved (vitadrake.sim.tasks._solve_chain): from its lowest pose, the stage.
         q = ik.solve(t.X_WH_stage, q_home)
