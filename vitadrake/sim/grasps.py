@@ -399,11 +399,9 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
     if not low - 1e-6 <= c.width_m <= high + 1e-6:      # a micrometre for the mesh's rounding
         return (f"the object's width across the pinch, {1000 * c.width_m:.0f} mm, is outside the {c.family}'s opening "
                 f"({1000 * low:.0f}-{1000 * high:.0f} mm)")
-    for X, what in ((c.X_WH, "grasp"), (c.X_WH_pregrasp, "pregrasp")):
-        distance, reach = ik.reach(X.translation())
-        if distance > reach + 1e-6:
-            return (f"the {what} pose is out of the arm's reach ({distance:.2f} m from its shoulder, "
-                    f"reach {reach:.2f} m)")
+    out_of_reach = _reach_rejection(ik, ((c.X_WH, "grasp"), (c.X_WH_pregrasp, "pregrasp")))
+    if out_of_reach:
+        return out_of_reach
     try:
         c.q_grasp = ik.solve(c.X_WH, q_home)
         ik.solve(c.X_WH_pregrasp, c.q_grasp)
@@ -413,6 +411,17 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
         depth, what = checker.approach_penetration(c, X_WO, params.open_posture)
         if depth > checker.tolerance_m:
             return f"the open hand would go {1000 * depth:.1f} mm into the {what} on its approach"
+    return None
+
+
+def _reach_rejection(ik: ArmIk, poses) -> Optional[str]:
+    """Why the first of ``poses`` ((X_WH, name) pairs) that lies out of the arm's reach (``ArmIk.reach``)
+    is rejected, or None when all are within it."""
+    for X, what in poses:
+        distance, reach = ik.reach(X.translation())
+        if distance > reach + 1e-6:
+            return (f"the {what} pose is out of the arm's reach ({distance:.2f} m from its shoulder, "
+                    f"reach {reach:.2f} m)")
     return None
 
 
@@ -467,12 +476,9 @@ def plan_takes(takes: List[GraspCandidate], X_WO: RigidTransform, open_posture, 
 
 
 def _take_rejection(t: GraspCandidate, X_WO, open_posture, ik: ArmIk, q_home, checker, giver) -> Optional[str]:
-    poses = ((t.X_WH, "take"), (t.X_WH_pregrasp, "below"), (t.X_WH_stage, "stage"))
-    for X, what in poses:
-        distance, reach = ik.reach(X.translation())
-        if distance > reach + 1e-6:
-            return (f"the {what} pose is out of the arm's reach ({distance:.2f} m from its shoulder, "
-                    f"reach {reach:.2f} m)")
+    out_of_reach = _reach_rejection(ik, ((t.X_WH, "take"), (t.X_WH_pregrasp, "below"), (t.X_WH_stage, "stage")))
+    if out_of_reach:
+        return out_of_reach
     try:
         # As the task's chain is solved (vitadrake.sim.tasks._solve_chain): from its lowest pose, the stage.
         q = ik.solve(t.X_WH_stage, q_home)
