@@ -12,7 +12,7 @@ from vitadrake.paths import models_dir
 from vitadrake.scenario import TaskConfig, load_scenario
 from vitadrake.sim import tasks
 from vitadrake.sim.arm_ik import ArmIk, IkError
-from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspChecker, GraspParams, approach_direction,
+from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspChecker, GraspParams, approach_direction, plan_grasps,
                                   propose_grasps)
 from vitadrake.sim.scene import convex_decomposition
 from vitadrake.sim.tasks import UR5E_HOME, RobotTaskInput, plan_task
@@ -58,7 +58,8 @@ def test_an_object_wider_than_the_hand_opens_is_refused_with_the_reason(ik):
     mesh = trimesh.creation.box(extents=(0.13, 0.10, 0.07))
     plan = plan_of(ik, mesh)
     assert plan.failure.startswith("no feasible grasp: ")
-    assert plan.failure.count("opening (15-75 mm)") == plan.failure.count("opening (15-90 mm)") >= 2
+    assert (plan.failure.count("top_pinch's opening (15-75 mm)") == plan.failure.count("tilted_pinch's opening (15-90 mm)")
+            == plan.failure.count("edge_pinch's opening (15-90 mm)") >= 2)
     assert plan.failure.count("is outside the") == len(plan.grasp_rejections)
     for t in (0.0, 4.0, 8.0):                     # nothing moves
         np.testing.assert_allclose(plan.arm_q["right"].value(t).ravel(), UR5E_HOME)
@@ -90,6 +91,66 @@ def test_a_low_object_is_pinched_with_the_fingers_tilted_down(ik):
     only_top = plan_of(ik, mesh, grasp="top_pinch")
     assert only_top.failure.startswith("no feasible grasp: top_pinch")
     assert "tilted_pinch" not in only_top.failure
+
+
+def tilted_pose(mesh, shift_m=0.0):
+    """The tilted pinch's hand pose (approach along +y) of ``mesh`` standing at (0.5, 0.2), moved
+    ``shift_m`` back along its fingers."""
+    from vitadrake.sim import grasps
+
+    X_WO, vertices = standing(mesh, yaw_deg=0.0), np.asarray(mesh.vertices)
+    X_WG = grasps.grasp_frame(X_WO, grasps.object_box_O(vertices)[0], np.array([0.0, 1.0, 0.0]), grasps.TILT_RAD)
+    X_WH = grasps.grasp_pose(X_WG, grasps.object_extents_G(X_WO, vertices, X_WG), GraspParams())
+    return X_WO, RigidTransform(X_WH.rotation(), X_WH.translation() - shift_m * X_WH.rotation().matrix()[:, 2])
+
+
+def test_the_closing_hand_says_where_each_digit_comes_to_rest():
+    """The tilted pinch of a 26 mm slab 50 mm across: every digit stops on the table before it reaches
+    the slab (a scoop). Of a 42 mm box as wide, the fingers land on the box. Moved 24 mm back along its
+    fingers, the slab's far top edge is under the fingertips."""
+    p = GraspParams()
+    slab, box = trimesh.creation.box(extents=(0.10, 0.05, 0.026)), trimesh.creation.box(extents=(0.10, 0.05, 0.042))
+    X_WO, X_WH = tilted_pose(slab)
+    rest = checker_for(slab).closing_contacts(X_WH, X_WO, p.open_posture, p.closed_posture)
+    assert rest == ["table"] * 5 + ["fixed"]           # index .. pinky, thumb flexor; the rotator does not move
+    X_WO, X_WH = tilted_pose(box)
+    rest = checker_for(box).closing_contacts(X_WH, X_WO, p.open_posture, p.closed_posture)
+    assert rest[:4] == ["object"] * 4 and rest[5] == "fixed", rest
+    X_WO, X_WH = tilted_pose(slab, 0.024)
+    rest = checker_for(slab).closing_contacts(X_WH, X_WO, p.open_posture, p.closed_posture)
+    assert rest[:4] == ["object"] * 4, rest
+
+
+def test_the_grasp_task_refuses_a_scoop_and_takes_the_edge_pinch(ik):
+    """The slab's tilted pinch only catches it as the hand lifts: the pick keeps it (the lift catches the
+    slab), the grasp task, which holds the hand where it closed, rejects it and moves the pinch back along
+    its fingers until they land on the slab's far edge."""
+    slab = trimesh.creation.box(extents=(0.10, 0.05, 0.026))
+    pick = plan_of(ik, slab)
+    assert pick.failure is None and pick.grasp.family == "tilted_pinch", pick.grasp_rejections
+    grasp = plan_of(ik, slab, task="grasp")
+    assert grasp.failure is None and grasp.grasp.family == "edge_pinch", grasp.grasp_rejections
+    assert grasp.grasp.shift_m == pytest.approx(0.024) and "24 mm back" in grasp.grasp.describe()
+    assert any(r.startswith("tilted_pinch") and "stop on the table before any touches the object (a scoop" in r
+               for r in grasp.grasp_rejections), grasp.grasp_rejections
+    # The chosen pose is the tilted one from the same side moved back along the fingers, and its
+    # fingers land on the slab.
+    p, X_WO = GraspParams(), standing(slab)
+    tilted = next(c for c in propose_grasps(X_WO, np.asarray(slab.vertices), np.zeros(3), p, ("tilted_pinch",))
+                  if np.allclose(c.approach_W, grasp.grasp.approach_W))
+    R = tilted.X_WH.rotation().matrix()
+    np.testing.assert_allclose(grasp.grasp.X_WH.rotation().matrix(), R, atol=1e-12)
+    np.testing.assert_allclose(grasp.grasp.X_WH.translation(), tilted.X_WH.translation() - 0.024 * R[:, 2], atol=1e-12)
+    assert checker_for(slab).closing_contacts(grasp.grasp.X_WH, X_WO, p.open_posture,
+                                              p.closed_posture).count("object") >= 2
+    # Named alone with the tilted pinch, the grasp task has no feasible grasp and says why.
+    only_tilted = plan_of(ik, slab, task="grasp", grasp="tilted_pinch")
+    assert only_tilted.failure.startswith("no feasible grasp: ") and "a scoop" in only_tilted.failure
+    # Without the collision checker nothing can place an edge pinch: refused, saying so.
+    candidates = propose_grasps(X_WO, np.asarray(slab.vertices), np.zeros(3), p, ("edge_pinch",))
+    ranked = plan_grasps(candidates, X_WO, p, ik, UR5E_HOME.copy(), checker=None)
+    across = [c for c in ranked if c.width_m < 0.06]     # not its 10 cm, beyond the opening
+    assert across and all("needs the collision checker" in c.rejected for c in across)
 
 
 def test_the_next_grasp_is_tried_when_the_arm_motion_of_the_best_cannot_be_solved(ik, monkeypatch):
@@ -256,6 +317,24 @@ def test_a_low_puck_is_picked_with_the_tilted_pinch(tmp_path):
     task = metrics["task_success"]
     assert task["success"], task
     assert task["grasp"].startswith("tilted_pinch") and task["lift_m"] > 0.15
+
+
+def test_a_low_slab_is_held_where_it_stands_by_the_edge_pinch(tmp_path):
+    """End to end in the simulator, the grasp task: the tilted pinch's fingers would stop on the table
+    beside the 26 mm slab and never touch it; the edge pinch's land on it and hold it."""
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import with_object
+
+    path = tmp_path / "slab.obj"
+    write_obj_with_normals(trimesh.creation.box(extents=(0.10, 0.05, 0.026)), path)
+    scenario = with_object(load_scenario(diagrams_dir() / "sim_grasp.yaml",
+                                         scenario_text="{cameras: [], backbone: {name: synthetic}}"), path)
+    metrics = run_episode(scenario, str(tmp_path / "out"), progress=False)
+    task = metrics["task_success"]
+    assert task["success"], task
+    assert task["grasp"].startswith("edge_pinch") and "24 mm back" in task["grasp"]
+    assert metrics["touch"]["frames_with_contact"] > 0       # the taxels felt it on the table
 
 
 @pytest.mark.parametrize("name", OBJECTS)

@@ -21,19 +21,26 @@ Families (``GRASP_FAMILIES``; a scenario names one with ``task.grasp``, "auto" t
   wrist rides higher, so a low object (whose top pinch would fold the wrist into the table) can still be
   reached (the hand is placed by the object's extents along the tilted axes). Pitched, the fingertips
   reach further down the far side, so it holds wider objects too. 35 degrees was chosen once, not tuned.
+- ``edge_pinch``: the tilted pinch moved back along its fingers by the first of ``EDGE_SHIFTS_M`` at
+  which at least ``EDGE_MIN_DIGITS`` closing digits come to rest on the object, not the table
+  (``place_edge_pinch``, by ``GraspChecker.closing_contacts``): the fingertips land on the far top edge
+  of a low, flat object and draw it to the thumb. On such an object the tilted pinch is a scoop, its
+  fingers stopping on the table beside it (caught only as the hand lifts).
 
 The opening of each family (``OPENING_M``) bounds the object's width along the approach, horizontally:
 measured on the shipped right Ability Hand in the simulator, on boxes made for it (13 cm long, 5 and
 9 cm tall): the top pinch holds 68 mm and drops 80, the tilted pinch holds 90 mm and drops 100.
 
 Rejections, in order (``GraspCandidate.rejected`` says which and why): the width across the pinch out of
-the family's opening; the hand pose out of the arm's reach (``ArmIk.reach``); no IK solution at the grasp
-or the pregrasp pose; the open hand penetrating the object or the table by more than
-``GraspChecker.tolerance_m`` anywhere on its straight approach (Drake's SceneGraph penetration query on
-the object's convex pieces, the ones the simulator collides with). The rest are ranked (``rank_key``):
-the family's order in ``GRASP_FAMILIES``, then the narrowest width across the pinch (widths within
-``WIDTH_TIE_M`` tie), then the approach best aligned with the direction from the robot's base to the
-object. For the shipped camera, spray nozzle and eye-drop bottle this is the top pinch the scripted grasp
+the family's opening; an edge pinch that no shift places; the hand pose out of the arm's reach
+(``ArmIk.reach``); no IK solution at the grasp or the pregrasp pose; the open hand penetrating the
+object or the table by more than ``GraspChecker.tolerance_m`` anywhere on its straight approach
+(Drake's SceneGraph penetration query on the object's convex pieces, the ones the simulator collides
+with); with ``hold_standing`` (the grasp task, which holds the hand where it closed), a scoop: no
+closing digit touches the object before the table. The rest are ranked (``rank_key``): the family's
+order in ``GRASP_FAMILIES``, then the narrowest width across the pinch (widths within ``WIDTH_TIE_M``
+tie), an edge pinch's shift (least first), then the approach best aligned with the direction from the
+robot's base to the object. For the shipped camera, spray nozzle and eye-drop bottle this is the top pinch the scripted grasp
 always used (the same arm plans at seeds 0-4 of every task); the box and the mug, 80 mm across, get the
 tilted pinch.
 
@@ -64,11 +71,19 @@ from vitadrake.geometry.robot_model import add_robot, coupling_function
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
 from vitadrake.sim.scene import TABLE_SIZE_M
 
-GRASP_FAMILIES = ("top_pinch", "tilted_pinch")
-# The object's width along the approach (horizontal) each family holds, m (see the module docstring).
-OPENING_M = {"top_pinch": (0.015, 0.075), "tilted_pinch": (0.015, 0.090)}
-# How far the tilted pinch points its fingers down from the horizontal.
+GRASP_FAMILIES = ("top_pinch", "tilted_pinch", "edge_pinch")
+# The object's width along the approach (horizontal) each family holds, m (see the module docstring);
+# the edge pinch's width plus its shift back.
+OPENING_M = {"top_pinch": (0.015, 0.075), "tilted_pinch": (0.015, 0.090), "edge_pinch": (0.015, 0.090)}
+# How far the tilted and edge pinches point their fingers down from the horizontal.
 TILT_RAD = np.deg2rad(35.0)
+# The edge pinch: the tilted pinch moved back along its fingers by the first of these shifts at which
+# at least EDGE_MIN_DIGITS of the closing digits come to rest on the object, not the table, m.
+EDGE_SHIFTS_M = (0.008, 0.016, 0.024, 0.032, 0.040)
+EDGE_MIN_DIGITS = 2
+# A digit touches when one of its links goes this far into the object (or this much deeper into the
+# table than at the open posture) while it closes (GraspChecker.closing_contacts), m.
+DIGIT_CONTACT_M = 0.001
 # Extents across the pinch within this of the narrowest tie (the mug's body vs its handle side: no tie).
 WIDTH_TIE_M = 0.005
 
@@ -205,10 +220,13 @@ class GraspCandidate:
     q_grasp: Optional[np.ndarray] = None
     # A take (``propose_takes``): where the hand is staged before it slides in under the object.
     X_WH_stage: Optional[RigidTransform] = None
+    # An edge pinch: how far the hand was moved back along its fingers (``place_edge_pinch``), m.
+    shift_m: float = 0.0
 
     def describe(self) -> str:
         d = np.round(self.approach_W[:2], 2).tolist()
-        return f"{self.family} from {d} (width {1000 * self.width_m:.0f} mm)"
+        back = f", {1000 * self.shift_m:.0f} mm back" if self.shift_m else ""
+        return f"{self.family} from {d} (width {1000 * self.width_m:.0f} mm{back})"
 
 
 def check_families(families: Sequence[str], field: str = "task.grasp") -> tuple:
@@ -228,7 +246,8 @@ def propose_grasps(X_WO: RigidTransform, vertices_O: np.ndarray, base_p_W: np.nd
     box_center_O, _ = object_box_O(vertices_O)
     out = []
     for family in check_families(families):
-        pitch = TILT_RAD if family == "tilted_pinch" else 0.0
+        # The edge pinch starts as the tilted pinch; plan_grasps moves it back (place_edge_pinch).
+        pitch = TILT_RAD if family in ("tilted_pinch", "edge_pinch") else 0.0
         for width, alignment, approach in approach_candidates(X_WO, vertices_O, base_p_W):
             X_WG = grasp_frame(X_WO, box_center_O, approach, pitch)
             X_WH = grasp_pose(X_WG, object_extents_G(X_WO, vertices_O, X_WG), params)
@@ -239,11 +258,12 @@ def propose_grasps(X_WO: RigidTransform, vertices_O: np.ndarray, base_p_W: np.nd
 
 def rank_key(candidate: GraspCandidate, narrowest: dict) -> tuple:
     """Sort key of a feasible candidate (smaller first): its family's order, its width across the pinch
-    (within ``WIDTH_TIE_M`` of the family's narrowest: a tie), then the approach's alignment with the
-    base-to-object direction (best first). ``narrowest``: per family, the narrowest feasible width."""
+    (within ``WIDTH_TIE_M`` of the family's narrowest: a tie), an edge pinch's shift back (least first:
+    the thumb nearest the object), then the approach's alignment with the base-to-object direction (best
+    first). ``narrowest``: per family, the narrowest feasible width."""
     width = candidate.width_m
     tied = width <= narrowest[candidate.family] + WIDTH_TIE_M
-    return (GRASP_FAMILIES.index(candidate.family), 0.0 if tied else width, -candidate.alignment)
+    return (GRASP_FAMILIES.index(candidate.family), 0.0 if tied else width, candidate.shift_m, -candidate.alignment)
 
 
 class GraspChecker:
@@ -303,6 +323,15 @@ class GraspChecker:
         ``posture`` (command order) into the object at ``X_WO``, the table or the other hand, m, and which
         ("object", "table", "other hand"; "" when nothing touches). ``other``: (X_WH, posture) of the other
         hand (only with ``other_hand``; without it, that hand is put out of the way)."""
+        deepest, what = 0.0, ""
+        for _, obstacle, depth in self._touches(X_WH, X_WO, posture, other):
+            if depth > deepest:
+                deepest, what = depth, obstacle
+        return deepest, what
+
+    def _touches(self, X_WH: RigidTransform, X_WO: RigidTransform, posture, other: Optional[tuple] = None) -> list:
+        """(hand body index, obstacle name, depth) of every penetration of the hand (posed as in
+        ``penetration``) into the object, the table or the other hand."""
         ctx = self._plant_context
         self._hand.set_posture(ctx, posture)
         X_HW = X_WH.inverse()
@@ -315,12 +344,15 @@ class GraspChecker:
             self._other.set_posture(ctx, posture_other)
             self._other.set_base_pose(ctx, X_HW @ X_WH_other)
         query = self.scene_graph.get_query_output_port().Eval(self.scene_graph.GetMyContextFromRoot(self._context))
-        deepest, what = 0.0, ""
+        inspector = query.inspector()
+        out = []
+        # The filter leaves only pairs of the hand with an obstacle.
         for pair in query.ComputePointPairPenetration():
-            for gid in (pair.id_A, pair.id_B):
-                if gid in self._names and pair.depth > deepest:
-                    deepest, what = float(pair.depth), self._names[gid]
-        return deepest, what
+            mine, theirs = (pair.id_B, pair.id_A) if pair.id_A in self._names else (pair.id_A, pair.id_B)
+            if theirs in self._names:
+                body = self.plant.GetBodyFromFrameId(inspector.GetFrameId(mine)).index()
+                out.append((body, self._names[theirs], float(pair.depth)))
+        return out
 
     def approach_penetration(self, candidate: GraspCandidate, X_WO: RigidTransform, posture,
                              samples: int = 6, other: Optional[tuple] = None) -> tuple:
@@ -354,6 +386,43 @@ class GraspChecker:
             previous = posture
         return closed_posture
 
+    def closing_contacts(self, X_WH: RigidTransform, X_WO: RigidTransform, open_posture, closed_posture,
+                         steps: int = 20) -> List[str]:
+        """What each actuated joint's digit comes to rest on when the hand at ``X_WH`` closes from
+        ``open_posture`` towards ``closed_posture``, each digit stopping at its own first contact as in
+        the simulator (a finger that meets the table stays there): "object", "table", "none" (it closes
+        fully touching neither) or "fixed" (a joint that does not move, the pinches' thumb rotator). A
+        digit touches when one of its links goes ``DIGIT_CONTACT_M`` into the object, or that much
+        deeper into the table than at the open posture (the open hand may rest on it)."""
+        o, c = np.asarray(open_posture, float), np.asarray(closed_posture, float)
+        outcome = ["fixed" if abs(c[k] - o[k]) < 1e-9 else "" for k in range(len(o))]
+        share = np.zeros(len(o))
+
+        def depths(shares):
+            d = {}
+            for body, what, depth in self._touches(X_WH, X_WO, o + shares * (c - o)):
+                k = self._hand.digit_of.get(body)
+                if k is not None:
+                    d[k, what] = max(d.get((k, what), 0.0), depth)
+            return d
+
+        resting = depths(share)
+        for step in range(1, steps + 1):
+            moving = [k for k in range(len(o)) if outcome[k] == ""]
+            if not moving:
+                break
+            trial = share.copy()
+            trial[moving] = step / steps
+            d = depths(trial)
+            for k in moving:
+                if d.get((k, "object"), 0.0) > DIGIT_CONTACT_M:
+                    outcome[k], share[k] = "object", trial[k]
+                elif d.get((k, "table"), 0.0) > resting.get((k, "table"), 0.0) + DIGIT_CONTACT_M:
+                    outcome[k] = "table"          # stopped a step short of it
+                else:
+                    share[k] = trial[k]
+        return [x or "none" for x in outcome]
+
 
 class _HandJoints:
     """One hand's joints in a plant: its actuated joints (command order) with the coupled ones following,
@@ -364,6 +433,12 @@ class _HandJoints:
         self.actuated = [plant.GetJointByName(n, instance) for n in hand.actuated_joints]
         self.coupled = [(plant.GetJointByName(c.joint, instance), plant.GetJointByName(c.driver, instance),
                          coupling_function(hand, c)) for c in hand.coupled_joints]
+        # Which actuated joint (command order) moves each link: its own, or its coupled joint's driver.
+        self.digit_of = {joint.child_body().index(): k for k, joint in enumerate(self.actuated)}
+        driver_index = {joint.index(): k for k, joint in enumerate(self.actuated)}
+        for joint, driver, _ in self.coupled:
+            if driver.index() in driver_index:
+                self.digit_of[joint.child_body().index()] = driver_index[driver.index()]
         base = plant.GetFrameByName(hand.base_frame, instance)
         self.base_body = base.body()
         self.X_HB = base.GetFixedPoseInBodyFrame().inverse()    # the base body in the hand base frame
@@ -379,12 +454,15 @@ class _HandJoints:
 
 
 def plan_grasps(candidates: List[GraspCandidate], X_WO: RigidTransform, params: GraspParams, ik: ArmIk,
-                q_home: np.ndarray, checker: Optional[GraspChecker] = None) -> List[GraspCandidate]:
-    """``candidates`` checked in order (opening range, reach, IK, approach collisions; ``rejected`` set on
-    those ruled out), feasible ones first in rank order (``rank_key``), then the rejected ones. Without a
-    ``checker`` collisions are not checked."""
+                q_home: np.ndarray, checker: Optional[GraspChecker] = None,
+                hold_standing: bool = False) -> List[GraspCandidate]:
+    """``candidates`` checked in order (an edge pinch placed first, ``place_edge_pinch``; opening range,
+    reach, IK, approach collisions; with ``hold_standing``, a closing hand that touches the object where
+    it stands; ``rejected`` set on those ruled out), feasible ones first in rank order (``rank_key``),
+    then the rejected ones. Without a ``checker`` collisions are not checked, and an edge pinch, placed
+    by them, is rejected."""
     for c in candidates:
-        c.rejected = _rejection(c, X_WO, params, ik, q_home, checker)
+        c.rejected = _rejection(c, X_WO, params, ik, q_home, checker, hold_standing)
     feasible = [c for c in candidates if c.rejected is None]
     narrowest = {}
     for c in feasible:
@@ -394,11 +472,15 @@ def plan_grasps(candidates: List[GraspCandidate], X_WO: RigidTransform, params: 
 
 
 def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik: ArmIk, q_home,
-               checker: Optional[GraspChecker]) -> Optional[str]:
+               checker: Optional[GraspChecker], hold_standing: bool = False) -> Optional[str]:
     low, high = OPENING_M[c.family]
     if not low - 1e-6 <= c.width_m <= high + 1e-6:      # a micrometre for the mesh's rounding
         return (f"the object's width across the pinch, {1000 * c.width_m:.0f} mm, is outside the {c.family}'s opening "
                 f"({1000 * low:.0f}-{1000 * high:.0f} mm)")
+    if c.family == "edge_pinch":
+        unplaced = place_edge_pinch(c, X_WO, params, checker)
+        if unplaced:
+            return unplaced
     out_of_reach = _reach_rejection(ik, ((c.X_WH, "grasp"), (c.X_WH_pregrasp, "pregrasp")))
     if out_of_reach:
         return out_of_reach
@@ -411,7 +493,37 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
         depth, what = checker.approach_penetration(c, X_WO, params.open_posture)
         if depth > checker.tolerance_m:
             return f"the open hand would go {1000 * depth:.1f} mm into the {what} on its approach"
+        if hold_standing and c.family != "edge_pinch":   # an edge pinch is placed so that it does
+            rest = checker.closing_contacts(c.X_WH, X_WO, params.open_posture, params.closed_posture)
+            if "object" not in rest:
+                return ("the closing fingers would stop on the table before any touches the object (a scoop: "
+                        "caught only when the hand lifts)")
     return None
+
+
+def place_edge_pinch(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams,
+                     checker: Optional[GraspChecker]) -> Optional[str]:
+    """Move the edge pinch ``c`` (proposed at the tilted pinch's pose) back along its fingers by the first
+    of ``EDGE_SHIFTS_M`` at which at least ``EDGE_MIN_DIGITS`` of its closing digits come to rest on the
+    object rather than the table (``GraspChecker.closing_contacts``): the fingertips catch the object's far
+    top edge and draw it to the thumb. Shifts that put the object's far side beyond the family's opening
+    are not tried. Returns why it could not be placed, or None (``c`` moved, ``shift_m`` set)."""
+    if checker is None:
+        return "the edge pinch is placed by where its closing fingers land, which needs the collision checker"
+    fingers_W = c.X_WH.rotation().matrix()[:, 2]
+    high = OPENING_M[c.family][1]
+    tried = [shift for shift in EDGE_SHIFTS_M if c.width_m + shift <= high + 1e-6]
+    for shift in tried:
+        X_WH = RigidTransform(c.X_WH.rotation(), c.X_WH.translation() - shift * fingers_W)
+        rest = checker.closing_contacts(X_WH, X_WO, params.open_posture, params.closed_posture)
+        if rest.count("object") >= EDGE_MIN_DIGITS:
+            c.X_WH, c.X_WH_pregrasp, c.shift_m = X_WH, offset(X_WH, [0.0, 0.0, params.pregrasp_up_m]), shift
+            return None
+    if not tried:
+        return (f"no shift back fits the opening: the object is {1000 * c.width_m:.0f} mm across the pinch "
+                f"(opening {1000 * high:.0f} mm)")
+    return (f"moved back along the fingers by up to {1000 * tried[-1]:.0f} mm, fewer than {EDGE_MIN_DIGITS} of the "
+            "closing fingers come to rest on the object before the table")
 
 
 def _reach_rejection(ik: ArmIk, poses) -> Optional[str]:

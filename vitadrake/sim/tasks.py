@@ -11,8 +11,9 @@ object but contact: it is a free body, and the hands close on it under PD contro
 torque (vitadrake.sim.scene).
 
 The first robot's grasp is chosen from the object's mesh by vitadrake.sim.grasps (``plan_grasps``: a
-top or tilted pinch from one side of the object's box, checked against the hand's opening, the arm's
-reach and IK, and collisions on the approach, ranked); ``task.grasp`` may name a family. The grasp's
+top, tilted or edge pinch from one side of the object's box, checked against the hand's opening, the
+arm's reach and IK, and collisions on the approach, and for the grasp task against a scoop, ranked);
+``task.grasp`` may name a family. The grasp's
 numbers are task parameters (``GRASP_PARAMETERS``). A left hand (thumb at +x: ``is_mirrored_hand``)
 uses the mirror image.
 
@@ -254,7 +255,10 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
     giver = robots[0]
     grasp_giver = _mirrored(grasp, giver.mirrored)
     candidates = propose_grasps(X_WO, vertices_O, giver.base_p_W, grasp_giver, families)
-    ranked = plan_grasps(candidates, X_WO, grasp_giver, giver.ik, UR5E_HOME.copy(), checker)
+    # The grasp task holds the hand where it closed: a scoop (fingers stopped on the table, the object
+    # caught only by a lift) never holds it there.
+    ranked = plan_grasps(candidates, X_WO, grasp_giver, giver.ik, UR5E_HOME.copy(), checker,
+                         hold_standing=task.name == "grasp")
     feasible = [c for c in ranked if c.rejected is None]
     rejections = [f"{c.describe()}: {c.rejected}" for c in ranked if c.rejected is not None]
     if not feasible:
