@@ -337,17 +337,21 @@ def test_a_low_slab_is_held_where_it_stands_by_the_edge_pinch(tmp_path):
     assert metrics["touch"]["frames_with_contact"] > 0       # the taxels felt it on the table
 
 
+@pytest.mark.parametrize("task", ["pick", "grasp"])
 @pytest.mark.parametrize("name", OBJECTS)
-def test_every_shipped_object_gets_a_feasible_grasp_where_the_pick_stands_it(name, ik):
+def test_every_shipped_object_gets_a_feasible_grasp_where_the_pick_stands_it(name, task, ik):
     """Each shipped object at the shipped pick's nominal place (0.5, 0.2) on the table: a grasp is found
-    and the arm's motion solved, of the family measured (the wide and the low ones tilted)."""
+    and the arm's motion solved, of the family measured (the wide and the low ones tilted; in the grasp
+    task, whose hand holds where it closed, the low and narrow ones' tilted pinch is a scoop: edge)."""
     from vitadrake.geometry.descriptions import load_object_description
     from vitadrake.geometry.mesh_io import load_mesh
 
     desc = load_object_description(models_dir() / "objects" / name / f"{name}.yaml")
     mesh = load_mesh(desc.mesh_path(), scale=desc.scale)       # as the simulator loads it
-    plan = plan_task(TaskConfig(name="pick"), 8.0, [RobotTaskInput("right", ik, np.zeros(3))],
+    plan = plan_task(TaskConfig(name=task), 8.0, [RobotTaskInput("right", ik, np.zeros(3))],
                      standing(mesh, yaw_deg=0.0), np.asarray(mesh.vertices), checker=checker_for(mesh))
     assert plan.failure is None, plan.failure
     tilted = {"mug", "box", "tape_roll", "tin", "stapler", "soap_bar", "block"}
-    assert plan.grasp.family == ("tilted_pinch" if name in tilted else "top_pinch"), plan.grasp.describe()
+    edge = {"stapler", "soap_bar", "block"} if task == "grasp" else set()
+    expected = "edge_pinch" if name in edge else "tilted_pinch" if name in tilted else "top_pinch"
+    assert plan.grasp.family == expected, plan.grasp.describe()
