@@ -319,6 +319,17 @@ def test_a_low_puck_is_picked_with_the_tilted_pinch(tmp_path):
     assert task["grasp"].startswith("tilted_pinch") and task["lift_m"] > 0.15
 
 
+def test_a_slab_too_thin_for_the_tilted_pinch_is_picked_with_the_edge_pinch(ik):
+    """15 mm: the tilted pinch's thumb or fingertips would go into the table; moved back along its fingers
+    the pinch fits. 12 mm: no shift within the opening lands two fingers on it, and the plan says so."""
+    plan = plan_of(ik, trimesh.creation.box(extents=(0.10, 0.06, 0.015)))
+    assert plan.failure is None and plan.grasp.family == "edge_pinch", plan.grasp_rejections
+    assert any(r.startswith("tilted_pinch") and "into the table" in r for r in plan.grasp_rejections)
+    thinner = plan_of(ik, trimesh.creation.box(extents=(0.10, 0.06, 0.012)))
+    assert thinner.failure.startswith("no feasible grasp: ")
+    assert "fewer than 2 of the closing fingers come to rest on the object before the table" in thinner.failure
+
+
 def test_a_low_slab_is_held_where_it_stands_by_the_edge_pinch(tmp_path):
     """End to end in the simulator, the grasp task: the tilted pinch's fingers would stop on the table
     beside the 26 mm slab and never touch it; the edge pinch's land on it and hold it."""

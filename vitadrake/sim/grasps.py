@@ -40,9 +40,10 @@ with); with ``hold_standing`` (the grasp task, which holds the hand where it clo
 closing digit touches the object before the table. The rest are ranked (``rank_key``): the family's
 order in ``GRASP_FAMILIES``, then the narrowest width across the pinch (widths within ``WIDTH_TIE_M``
 tie), an edge pinch's shift (least first), then the approach best aligned with the direction from the
-robot's base to the object. For the shipped camera, spray nozzle and eye-drop bottle this is the top pinch the scripted grasp
-always used (the same arm plans at seeds 0-4 of every task); the box and the mug, 80 mm across, get the
-tilted pinch.
+robot's base to the object. For the shipped camera, spray nozzle and eye-drop bottle this is the top
+pinch the scripted grasp always used (the same arm plans at seeds 0-4 of every task); the box and the
+mug, 80 mm across, get the tilted pinch; in the grasp task the soap bar, the block and the stapler get
+the edge pinch (their tilted pinch is a scoop).
 
 A handover's second grasp, the taker's (``propose_takes``, ``plan_takes``): the top pinch turned palm up
 under the object held by the giver, its fingers across the giver's (the faces the giver leaves free),
