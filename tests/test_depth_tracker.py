@@ -366,3 +366,59 @@ def test_mask_recall_works_in_cells_when_the_points_lie_pixels_apart(mug_with_a_
     recall = tracker.mask_recall(np.stack([X_CO.rotation().matrix(), turned.rotation().matrix()]),
                                  np.stack([X_CO.translation(), turned.translation()]), mask)
     assert recall[0] > 0.99 and recall[1] < recall[0] - 0.02, recall
+
+
+def test_the_support_plane_is_the_plane_most_points_lie_on():
+    from vitadrake.backbones.depth_tracker import support_plane
+
+    rng = np.random.default_rng(1)
+    table = np.column_stack([rng.uniform(-0.2, 0.2, (600, 2)), np.full(600, 0.3)])   # z = 0.3, in C
+    clutter = rng.uniform([-0.1, -0.1, 0.2], [0.1, 0.1, 0.29], (300, 3))
+    points = np.vstack([table, clutter])
+    n, p0 = support_plane(points)
+    assert abs(n[2]) == pytest.approx(1.0, abs=1e-6) and p0[2] == pytest.approx(0.3, abs=1e-9)
+    again = support_plane(points)
+    np.testing.assert_array_equal(again[0], n)                       # a fixed seed: the same plane
+    # No plane holds half of a ball's surface points, and too few points give none.
+    ball = rng.normal(size=(800, 3))
+    assert support_plane(0.05 * ball / np.linalg.norm(ball, axis=1, keepdims=True)) is None
+    assert support_plane(table[:40]) is None
+
+
+def test_the_segmentation_drops_the_table_under_a_thin_slab():
+    """A 12 mm slab on a table: the segmentation's depth window (3 cm) takes in the table around it; with
+    the supporting plane dropped, only the slab's own points are left."""
+    slab = trimesh.creation.box(extents=(0.10, 0.06, 0.012))
+    table = trimesh.creation.box(extents=(0.6, 0.6, 0.02))
+    X_WS = RigidTransform(RotationMatrix.MakeZRotation(0.3), [0.0, 0.0, 0.006])
+    depth, _ = render([(X_WS, slab), (RigidTransform([0.0, 0.0, -0.01]), table)])
+    points, faces = trimesh.sample.sample_surface_even(slab, 2048, seed=0)
+    model = types.SimpleNamespace(points_O=np.asarray(points), normals_O=slab.face_normals[faces])
+    X_CS = X_WC.inverse() @ X_WS
+    R, t = X_CS.rotation().matrix(), X_CS.translation()
+    heights = {}
+    for ring in (0, 20):
+        tracker, _ = make(model, support_plane_ring_px=ring)
+        p_C = tracker.segment(depth.astype(float), R, t)
+        heights[ring] = (p_C @ X_WC.rotation().matrix().T + X_WC.translation())[:, 2]
+    assert np.sum(heights[0] < 0.002) > 100                          # the table, taken for the slab
+    assert np.all(heights[20] > 0.005) and np.sum(heights[20] > 0.011) > 100   # the slab's top stays
+    with pytest.raises(ValueError, match="support_plane_ring_px"):
+        DepthTrackerParams(support_plane_ring_px=-1).validate()
+
+
+def test_a_15mm_slab_on_the_table_is_tracked_with_the_support_plane_dropped(tmp_path):
+    """End to end on sim_static: without the supporting plane dropped (the default, ring 0) the tracker
+    loses the slab and takes it up again 22 cm away, sunk into the table (ADD-S AUC 52, this test fails);
+    with it, it stays on the slab."""
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.geometry.mesh_io import write_obj_with_normals
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import load_scenario, with_object
+
+    path = tmp_path / "slab.obj"
+    write_obj_with_normals(trimesh.creation.box(extents=(0.10, 0.06, 0.015)), path)
+    text = "{backbone: {name: depth_tracker, parameters: {support_plane_ring_px: 20}}}"
+    scenario = with_object(load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text=text), path)
+    metrics = run_episode(scenario, str(tmp_path / "out"), progress=False)
+    assert metrics["visual"]["add_s_auc"] > 90.0, metrics["visual"]

@@ -15,7 +15,12 @@ identity when unconnected; intrinsics from the ``CameraInfo`` given at construct
    splatted into a mask, dilated by a disk of ``mask_margin_px`` pixels (it also fills the gaps between
    projected samples); depth pixels in the mask whose depth lies within the model's depth range at
    that pose +- ``depth_margin_m`` are back-projected to points (no label image is used unless
-   ``use_label_image``). At most ``icp_points`` of them (a deterministic even subsample) enter ICP.
+   ``use_label_image``). With ``support_plane_ring_px`` > 0 (off by default), the points within
+   ``support_plane_tolerance_m`` of the supporting plane are dropped: the plane holding most of the depth
+   points in a ring that many pixels wide around the dilated silhouette (``support_plane``, RANSAC with
+   a fixed seed). A slab thinner than the depth window otherwise takes the table around it into the
+   segmentation, and ICP slides the model along the table's plane. At most ``icp_points`` of them (a
+   deterministic even subsample) enter ICP.
 2. *Point-to-plane ICP* from the previous pose, ``icp_iterations`` Gauss-Newton steps on six
    parameters (rotation about the model's centre and translation, applied in O): correspondences are
    the nearest model surface points (a KD-tree over ``points_O``, built once), kept when closer than a
@@ -116,16 +121,23 @@ class DepthTrackerParams:
     registration_gate_start_m: float = 0.04
     registration_refine: int = 5
     registration_model_points: int = 512  # model points used for the coarse hypothesis scores
+    # The supporting plane, dropped from the segmentation (0: off): found in a ring this wide around the
+    # silhouette; points within the tolerance of it dropped. See the module docstring.
+    support_plane_ring_px: int = 0
+    support_plane_tolerance_m: float = 0.005
 
     def validate(self) -> None:
         for name in ("mask_margin_px", "icp_iterations", "icp_points", "min_icp_points", "min_mask_pixels",
                      "registration_directions", "registration_inplane", "registration_iterations",
-                     "registration_points", "registration_refine", "registration_model_points"):
+                     "registration_points", "registration_refine", "registration_model_points",
+                     "support_plane_ring_px"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, np.integer)) and v >= (0 if name == "mask_margin_px" else 1)):
+            if not (isinstance(v, (int, np.integer))
+                    and v >= (0 if name in ("mask_margin_px", "support_plane_ring_px") else 1)):
                 raise ValueError(f"DepthTrackerParams.{name} must be a positive integer, got {v!r}")
         for name in ("depth_margin_m", "gate_start_m", "gate_end_m", "robust_scale_m", "inlier_distance_m",
-                     "occlusion_tolerance_m", "min_depth_m", "max_depth_m", "registration_gate_start_m"):
+                     "occlusion_tolerance_m", "min_depth_m", "max_depth_m", "registration_gate_start_m",
+                     "support_plane_tolerance_m"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"DepthTrackerParams.{name} must be positive and finite, got {v}")
@@ -205,6 +217,36 @@ def backproject(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> n
 
 def _even_subsample(n: int, k: int) -> np.ndarray:
     return np.arange(n) if n <= k else np.linspace(0, n - 1, k).round().astype(np.intp)
+
+
+# support_plane: RANSAC trials, the inlier distance, the share of the points the plane must hold, and
+# the fewest points it is looked for in.
+SUPPORT_PLANE_TRIALS = 60
+SUPPORT_PLANE_INLIER_M = 0.003
+SUPPORT_PLANE_MIN_SHARE = 0.5
+SUPPORT_PLANE_MIN_POINTS = 50
+
+
+def support_plane(points: np.ndarray, max_points: int = 2000) -> Optional[tuple]:
+    """(unit normal, a point on it) of the plane within ``SUPPORT_PLANE_INLIER_M`` of the most of ``points``
+    (n, 3), when it holds at least ``SUPPORT_PLANE_MIN_SHARE`` of them, else None (also for fewer than
+    ``SUPPORT_PLANE_MIN_POINTS`` points). RANSAC over
+    ``SUPPORT_PLANE_TRIALS`` triples drawn with a fixed seed from an even subsample of at most
+    ``max_points``: the same points give the same plane."""
+    points = points[_even_subsample(len(points), max_points)]
+    if len(points) < SUPPORT_PLANE_MIN_POINTS:
+        return None
+    triples = points[np.random.default_rng(0).integers(0, len(points), size=(SUPPORT_PLANE_TRIALS, 3))]
+    n = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-12
+    if not ok.any():
+        return None
+    n, p0 = n[ok] / norm[ok, None], triples[ok, 0]
+    inliers = np.sum(np.abs(np.einsum("tj,nj->tn", n, points) - np.sum(n * p0, axis=1)[:, None])
+                     < SUPPORT_PLANE_INLIER_M, axis=1)
+    best = int(np.argmax(inliers))
+    return (n[best], p0[best]) if inliers[best] >= SUPPORT_PLANE_MIN_SHARE * len(points) else None
 
 
 def _disk(radius: int) -> np.ndarray:
@@ -305,7 +347,23 @@ class DepthTracker(BackboneBase):
         with np.errstate(invalid="ignore"):
             keep = roi & (zr > pc[:, 2].min() - p.depth_margin_m) & (zr < pc[:, 2].max() + p.depth_margin_m)
         vv, uu = np.nonzero(keep)
-        return backproject(uu + u0, vv + v0, zr[vv, uu], K)
+        P = backproject(uu + u0, vv + v0, zr[vv, uu], K)
+        g = p.support_plane_ring_px
+        if g > 0 and len(P):
+            # The ring around the dilated silhouette, in a window g pixels larger each way.
+            a0, a1, b0, b1 = max(u0 - g, 0), min(u1 + g, W), max(v0 - g, 0), min(v1 + g, H)
+            inner = np.zeros((b1 - b0, a1 - a0), dtype=bool)
+            inner[v0 - b0:v1 - b0, u0 - a0:u1 - a0] = roi
+            zb = z[b0:b1, a0:a1]
+            with np.errstate(invalid="ignore"):
+                ring = (binary_dilation(inner, structure=_disk(g)) & ~inner & np.isfinite(zb)
+                        & (zb > p.min_depth_m) & (zb < p.max_depth_m))
+            rv, ru = np.nonzero(ring)
+            plane = support_plane(backproject(ru + a0, rv + b0, zb[rv, ru], K))
+            if plane is not None:
+                n, p0 = plane
+                P = P[np.abs((P - p0) @ n) > p.support_plane_tolerance_m]
+        return P
 
     def mask_points(self, z: np.ndarray, mask: np.ndarray) -> np.ndarray:
         vv, uu = np.nonzero(mask & np.isfinite(z))
