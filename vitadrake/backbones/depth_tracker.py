@@ -230,9 +230,8 @@ SUPPORT_PLANE_MIN_POINTS = 50
 def support_plane(points: np.ndarray, max_points: int = 2000) -> Optional[tuple]:
     """(unit normal, a point on it) of the plane within ``SUPPORT_PLANE_INLIER_M`` of the most of ``points``
     (n, 3), when it holds at least ``SUPPORT_PLANE_MIN_SHARE`` of them, else None (also for fewer than
-    ``SUPPORT_PLANE_MIN_POINTS`` points). RANSAC over
-    ``SUPPORT_PLANE_TRIALS`` triples drawn with a fixed seed from an even subsample of at most
-    ``max_points``: the same points give the same plane."""
+    ``SUPPORT_PLANE_MIN_POINTS`` points). RANSAC over ``SUPPORT_PLANE_TRIALS`` triples drawn with a fixed
+    seed from an even subsample of at most ``max_points``: the same points give the same plane."""
     points = points[_even_subsample(len(points), max_points)]
     if len(points) < SUPPORT_PLANE_MIN_POINTS:
         return None
