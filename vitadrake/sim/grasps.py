@@ -204,6 +204,11 @@ def offset(X_WH: RigidTransform, dp_W) -> RigidTransform:
     return RigidTransform(X_WH.rotation(), X_WH.translation() + np.asarray(dp_W, dtype=float))
 
 
+def pregrasp_pose(X_WH: RigidTransform, params: "GraspParams") -> RigidTransform:
+    """Where a grasp's straight approach starts: ``params.pregrasp_up_m`` above the grasp ``X_WH``."""
+    return offset(X_WH, [0.0, 0.0, params.pregrasp_up_m])
+
+
 @dataclasses.dataclass
 class GraspCandidate:
     """One proposed grasp. ``width_m``: the object's width along the approach (horizontal); ``alignment``: the
@@ -252,8 +257,7 @@ def propose_grasps(X_WO: RigidTransform, vertices_O: np.ndarray, base_p_W: np.nd
         for width, alignment, approach in approach_candidates(X_WO, vertices_O, base_p_W):
             X_WG = grasp_frame(X_WO, box_center_O, approach, pitch)
             X_WH = grasp_pose(X_WG, object_extents_G(X_WO, vertices_O, X_WG), params)
-            out.append(GraspCandidate(family, approach, pitch, X_WH, offset(X_WH, [0.0, 0.0, params.pregrasp_up_m]),
-                                      width, alignment))
+            out.append(GraspCandidate(family, approach, pitch, X_WH, pregrasp_pose(X_WH, params), width, alignment))
     return out
 
 
@@ -518,7 +522,7 @@ def place_edge_pinch(c: GraspCandidate, X_WO: RigidTransform, params: GraspParam
         X_WH = RigidTransform(c.X_WH.rotation(), c.X_WH.translation() - shift * fingers_W)
         rest = checker.closing_contacts(X_WH, X_WO, params.open_posture, params.closed_posture)
         if rest.count("object") >= EDGE_MIN_DIGITS:
-            c.X_WH, c.X_WH_pregrasp, c.shift_m = X_WH, offset(X_WH, [0.0, 0.0, params.pregrasp_up_m]), shift
+            c.X_WH, c.X_WH_pregrasp, c.shift_m = X_WH, pregrasp_pose(X_WH, params), shift
             return None
     if not tried:
         return (f"no shift back fits the opening: the object is {1000 * c.width_m:.0f} mm across the pinch "
