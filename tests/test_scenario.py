@@ -287,6 +287,10 @@ def test_backbone_parameters_numbers_and_strings():
         p.number("d")
     with pytest.raises(ValueError, match=r"'backbone.parameters.missing'"):
         p.number("missing")
+    # true/false and integers as YAML writes them (a switch such as the DepthTracker's exclude_robot).
+    s = load_scenario(scenario_text="{backbone: {name: depth_tracker, parameters: {exclude_robot: true, "
+                                    "icp_iterations: 12, use_label_image: false}}}")
+    assert s.backbone.parameters == {"exclude_robot": True, "icp_iterations": 12, "use_label_image": False}
 
 
 @pytest.mark.parametrize("config, module, params, own", [

@@ -138,14 +138,15 @@ class BackboneConfig:
         ``vitadrake.backbones.registry.register_backbone``: "synthetic" (ground truth plus noise, simulation only),
         "depth_tracker" (ICP of the depth image against the object model), "onnx" (a network run
         with onnxruntime: FoundationPose's refine/score networks, see vitadrake.backbones.onnx_pose).
-    parameters: backbone-specific settings by name, numbers or strings (e.g. ``refine_model: refine_model.onnx``,
-        ``translation_noise_m: 0.01``); each backbone documents its own names. Read numbers with
+    parameters: backbone-specific settings by name, numbers, true/false or strings (e.g. ``refine_model:
+        refine_model.onnx``, ``translation_noise_m: 0.01``, ``exclude_robot: true``); each backbone
+        documents its own names. Read numbers with
         ``number()``: PyYAML (YAML 1.1) reads an exponent without a dot, ``1e-3``, as the string
         "1e-3", and this mixed-type mapping keeps it a string (write ``1.0e-3``, or use ``number()``).
     """
 
     name: str = "synthetic"
-    parameters: Dict[str, Union[float, str]] = dataclasses.field(default_factory=dict)
+    parameters: Dict[str, Union[bool, int, float, str]] = dataclasses.field(default_factory=dict)
 
     def number(self, key: str, default: Optional[float] = None) -> float:
         """``parameters[key]`` as a float (``default`` if absent; ValueError naming the field if it is
