@@ -422,3 +422,53 @@ def test_a_15mm_slab_on_the_table_is_tracked_with_the_support_plane_dropped(tmp_
     scenario = with_object(load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text=text), path)
     metrics = run_episode(scenario, str(tmp_path / "out"), progress=False)
     assert metrics["visual"]["add_s_auc"] > 90.0, metrics["visual"]
+
+
+def _finger_beside(X_WO):
+    """A 2 x 2 x 8 cm "finger" 35 mm beside the box across the view, 1 cm nearer the camera: inside the
+    box's dilated silhouette and depth window. (depth, robot mask as an ImageLabel16I, finger pixels)."""
+    finger = trimesh.creation.box(extents=(0.02, 0.02, 0.08))
+    R_WC = X_WC.rotation().matrix()
+    X_WF = RigidTransform(X_WO.rotation(), X_WO.translation() + 0.035 * R_WC[:, 0] - 0.01 * R_WC[:, 2])
+    depth, label = render([(X_WO, BOX), (X_WF, finger)])
+    return depth, label_image((label == 2).astype(np.int16)), label == 2
+
+
+def test_with_exclude_robot_the_robots_pixels_stay_out_of_the_segmentation_and_the_track(box_stand_in):
+    """A finger beside the object: its depth points fall in the object's segmentation and ICP pulls the
+    pose 15 mm onto it in five frames (measured); with ``exclude_robot`` and the finger's pixels as the
+    robot mask, the segmentation holds only the box's surface and the pose stays within 1 mm."""
+    depth, robot_mask, finger = _finger_beside(X_WO0)
+    assert finger.sum() > 100
+    X_CO = X_WC.inverse() @ X_WO0
+    errors = {}
+    for exclude in (False, True):
+        tracker, ctx = make(box_stand_in, exclude_robot=exclude)
+        P = tracker.segment(depth.astype(float), X_CO.rotation().matrix(), X_CO.translation(),
+                            finger if exclude else None)
+        _, off_surface, _ = trimesh.proximity.closest_point(BOX, (P - X_CO.translation()) @ X_CO.rotation().matrix())
+        assert (np.sum(off_surface > 0.003) == 0) if exclude else (np.sum(off_surface > 0.003) > 100)
+        clear, _ = render([(X_WO0, BOX)])
+        step(tracker, ctx, clear, initial_pose=X_WO0, robot_mask=label_image(np.zeros((H, W), np.int16)))
+        for _ in range(5):
+            s = step(tracker, ctx, depth, robot_mask=robot_mask)
+        assert s.status.state == "tracking"
+        errors[exclude] = pose_error(s.X_WO, X_WO0)[0]
+    assert errors[True] < 0.001 and errors[False] > 0.008, errors
+
+
+def test_exclude_robot_needs_its_robot_mask_and_the_option_is_read_from_the_scenario(box_stand_in):
+    tracker, ctx = make(box_stand_in, exclude_robot=True)
+    depth, _ = render([(X_WO0, BOX)])
+    with pytest.raises(RuntimeError, match="robot_mask"):
+        step(tracker, ctx, depth, initial_pose=X_WO0)
+    with pytest.raises(ValueError, match="exclude_robot"):
+        DepthTrackerParams(exclude_robot="yes").validate()
+    from vitadrake.backbones.depth_tracker import params_from_backbone_config
+    from vitadrake.scenario import BackboneConfig
+
+    config = BackboneConfig(name="depth_tracker", parameters={"exclude_robot": "true"})
+    assert params_from_backbone_config(config).exclude_robot is True
+    # Off (the default), the mask port is never read: unconnected, nothing fails.
+    tracker, ctx = make(box_stand_in)
+    assert step(tracker, ctx, depth, initial_pose=X_WO0).status.state == "tracking"

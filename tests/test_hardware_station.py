@@ -335,3 +335,12 @@ def test_a_station_without_camera_is_an_error_naming_the_field():
     scenario = load_scenario(diagrams_dir() / "hardware.yaml", None, "{hardware: {camera: null}}")
     with pytest.raises(ValueError, match=re.escape("'hardware.camera'")):
         build_hardware_station(scenario)
+
+
+def test_exclude_robot_without_a_robot_mask_is_an_error_naming_the_field():
+    # The DepthTracker's exclude_robot reads the robot's pixels, which only the simulated front end
+    # renders (from its camera's label image); on hardware it is refused before any device is opened.
+    scenario = load_scenario(diagrams_dir() / "hardware.yaml", None,
+                             "{backbone: {name: depth_tracker, parameters: {exclude_robot: true}}}")
+    with pytest.raises(ValueError, match=re.escape("'backbone.parameters.exclude_robot'")):
+        build_hardware_station(scenario)

@@ -370,3 +370,19 @@ def test_the_depth_trackers_first_registration_finds_each_shipped_object(name, s
         pytest.xfail(f"the block's stud is a few depth pixels: {report['rotation_error_deg']:.0f} degrees")
     if name not in _SYMMETRIC:
         assert report["rotation_error_deg"] < 10.0, report
+
+
+def test_exclude_robot_keeps_the_depth_tracker_on_the_mug_as_the_hand_closes(tmp_path):
+    # The mug's pick at seed 2, the DepthTracker alone (never reseeded): the closing hand's fingers lie
+    # in the mug's segmentation and ICP walks the pose onto them (measured without the option: PE 61.5
+    # mm over the episode, this test's assertion fails). With exclude_robot the simulated front end
+    # gives the tracker the robot's pixels (its bodies in the camera's label image) and they are left
+    # out: PE 3.1 mm, and the pick still holds.
+    from vitadrake.eval.evaluate import episode_overrides, with_shipped_object
+
+    overrides = episode_overrides("mug", "pick", "depth_tracker", 2, "visual_only",
+                                  backbone_parameters={"exclude_robot": True})
+    scenario = with_shipped_object(load_scenario(diagrams_dir() / "sim_pick.yaml", None, json.dumps(overrides)), "mug")
+    metrics = run_episode(scenario, str(tmp_path), progress=False, record=False)
+    assert metrics["task_success"]["success"] and metrics["refined_frames"] == 0
+    assert metrics["refined"]["pe_mean_m"] < 0.01, metrics["refined"]

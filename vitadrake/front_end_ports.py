@@ -21,6 +21,8 @@ class FrontEndPorts:
     taxel_values: vector, raw readings of every hand's taxels, hands in scenario order.
     color_image / depth_image / label_image / object_mask: the first camera's images (None: no camera;
         label_image: simulation only; object_mask: ImageLabel16I, non-zero = object, first frame).
+    robot_mask: ImageLabel16I, non-zero = the robots' own pixels in that camera (simulation only, for
+        the DepthTracker's ``exclude_robot``; None elsewhere).
     camera_info / X_WC: that camera's intrinsics and calibrated pose in W.
     X_WO_true: abstract RigidTransform, the ground truth (simulation only; None elsewhere).
     object_label: the object's value in label_image.
@@ -32,6 +34,7 @@ class FrontEndPorts:
     depth_image: object = None
     label_image: object = None
     object_mask: object = None
+    robot_mask: object = None
     camera_info: Optional[CameraInfo] = None
     X_WC: Optional[RigidTransform] = None
     X_WO_true: object = None

@@ -202,6 +202,21 @@ def robot_model_of(scenario: Scenario) -> RobotModel:
     return RobotModel(specs)
 
 
+# The DepthTracker's exclude_robot reads the robot's pixels, which only the simulated front end renders.
+def no_robot_mask_error() -> ValueError:
+    return ValueError("scenario field 'backbone.parameters.exclude_robot': this front end gives no robot mask "
+                      "(only the simulated one does, from its camera's label image)")
+
+
+def wants_robot_mask(scenario: Scenario) -> bool:
+    """Whether the scenario's backbone is the DepthTracker with ``exclude_robot`` on."""
+    if scenario.backbone.name != "depth_tracker":
+        return False
+    from vitadrake.backbones.depth_tracker import params_from_backbone_config
+
+    return params_from_backbone_config(scenario.backbone).exclude_robot
+
+
 def make_backbone(scenario: Scenario, object_model: ObjectModel, camera_info, object_label: int):
     """The scenario's backbone System (not yet added to a builder): a registered backbone
     (vitadrake.backbones.registry) by its factory, a shipped one here."""
@@ -254,6 +269,11 @@ def add_estimation(builder, scenario: Scenario, ports: FrontEndPorts, object_mod
             builder.Connect(ports.label_image, backbone.GetInputPort("label_image"))
         if "object_mask" in names and ports.object_mask is not None:
             builder.Connect(ports.object_mask, backbone.GetInputPort("object_mask"))
+        if "robot_mask" in names and ports.robot_mask is not None:
+            builder.Connect(ports.robot_mask, backbone.GetInputPort("robot_mask"))
+    if getattr(getattr(backbone, "params", None), "exclude_robot", False) and (
+            ports.color_image is None or ports.robot_mask is None):
+        raise no_robot_mask_error()
     if "X_WO_true" in names:
         if ports.X_WO_true is None:
             raise ValueError("scenario field 'backbone.name': the synthetic backbone needs ground truth, which only "

@@ -19,8 +19,13 @@ identity when unconnected; intrinsics from the ``CameraInfo`` given at construct
    ``support_plane_tolerance_m`` of the supporting plane are dropped: the plane holding most of the depth
    points in a ring that many pixels wide around the dilated silhouette (``support_plane``, RANSAC with
    a fixed seed). A slab thinner than the depth window otherwise takes the table around it into the
-   segmentation, and ICP slides the model along the table's plane. At most ``icp_points`` of them (a
-   deterministic even subsample) enter ICP.
+   segmentation, and ICP slides the model along the table's plane. With ``exclude_robot`` (off by
+   default) the robot's pixels (the ``robot_mask`` input: in simulation the robot's bodies in the
+   camera's label image, i.e. the robot's own model at its joint angles) are left out: a hand that
+   closes on the object puts its fingers inside the object's dilated silhouette and depth window, and
+   ICP pulled the pose onto them (the spray nozzle turned 30 degrees in one frame as the hand
+   arrived). Their depth still occludes the model in the fitness (below). At most ``icp_points`` of
+   them (a deterministic even subsample) enter ICP.
 2. *Point-to-plane ICP* from the previous pose, ``icp_iterations`` Gauss-Newton steps on six
    parameters (rotation about the model's centre and translation, applied in O): correspondences are
    the nearest model surface points (a KD-tree over ``points_O``, built once), kept when closer than a
@@ -125,6 +130,9 @@ class DepthTrackerParams:
     # silhouette; points within the tolerance of it dropped. See the module docstring.
     support_plane_ring_px: int = 0
     support_plane_tolerance_m: float = 0.005
+    # Drop the robot's pixels (the ``robot_mask`` input) from the segmentation; their depth still
+    # occludes the model in the fitness. See the module docstring.
+    exclude_robot: bool = False
 
     def validate(self) -> None:
         for name in ("mask_margin_px", "icp_iterations", "icp_points", "min_icp_points", "min_mask_pixels",
@@ -148,6 +156,8 @@ class DepthTrackerParams:
         if self.max_depth_m <= self.min_depth_m:
             raise ValueError(f"DepthTrackerParams.max_depth_m ({self.max_depth_m}) must exceed min_depth_m "
                              f"({self.min_depth_m})")
+        if not isinstance(self.exclude_robot, (bool, np.bool_)):
+            raise ValueError(f"DepthTrackerParams.exclude_robot must be true or false, got {self.exclude_robot!r}")
         if not -32768 <= int(self.object_label) <= 32767:
             raise ValueError(f"DepthTrackerParams.object_label must fit an int16 label image, got {self.object_label}")
 
@@ -256,6 +266,7 @@ def _disk(radius: int) -> np.ndarray:
 class DepthTracker(BackboneBase):
     """Model-based depth tracker (see the module docstring). Inputs: ``depth_image`` (required),
     ``X_WC``, ``initial_pose``, ``reseed_pose``, ``object_mask`` (``ImageLabel16I``, non-zero = object),
+    ``robot_mask`` (``ImageLabel16I``, non-zero = the robot's pixels; read only with ``exclude_robot``),
     and ``label_image`` with ``use_label_image``; ``color_image`` is declared and never read.
     Outputs ``X_WO``, ``status`` (label "depth_tracker", synthetic False)."""
 
@@ -284,6 +295,7 @@ class DepthTracker(BackboneBase):
         super().__init__(period_s, DepthTrackerState(status=BackboneStatus(label=LABEL)),
                          label_image=params.use_label_image, offset_s=offset_s)
         self._mask_port = self.DeclareAbstractInputPort("object_mask", AbstractValue.Make(ImageLabel16I()))
+        self._robot_mask_port = self.DeclareAbstractInputPort("robot_mask", AbstractValue.Make(ImageLabel16I()))
         self.set_name("depth_tracker")
 
     # --- inputs ---------------------------------------------------------------------------------
@@ -320,9 +332,22 @@ class DepthTracker(BackboneBase):
         data = image.data[:, :, 0]
         return data == self.params.object_label if self.params.use_label_image else data != 0
 
+    def read_robot_mask(self, context) -> Optional[np.ndarray]:
+        """The robot's pixels (H, W) bool with ``exclude_robot``, else None (the port is then never
+        evaluated: in simulation it renders a label image)."""
+        if not self.params.exclude_robot:
+            return None
+        if not self._robot_mask_port.HasValue(context):
+            raise RuntimeError("DepthTracker: exclude_robot is set but its 'robot_mask' input is not connected")
+        image = self._robot_mask_port.Eval(context)
+        self._check_size("robot_mask", image)
+        return image.data[:, :, 0] != 0
+
     # --- the algorithm (camera frame) -------------------------------------------------------------
-    def segment(self, z: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """Depth points (n, 3) in C inside the dilated projection of the model at pose (R, t)."""
+    def segment(self, z: np.ndarray, R: np.ndarray, t: np.ndarray,
+                excluded: Optional[np.ndarray] = None) -> np.ndarray:
+        """Depth points (n, 3) in C inside the dilated projection of the model at pose (R, t), leaving out
+        the pixels of ``excluded`` (H, W) bool (the robot's, with ``exclude_robot``)."""
         p, K = self.params, self._K
         H, W = z.shape
         pc = self._p_O @ R.T + t
@@ -345,6 +370,8 @@ class DepthTracker(BackboneBase):
         zr = z[v0:v1, u0:u1]
         with np.errstate(invalid="ignore"):
             keep = roi & (zr > pc[:, 2].min() - p.depth_margin_m) & (zr < pc[:, 2].max() + p.depth_margin_m)
+        if excluded is not None:
+            keep &= ~excluded[v0:v1, u0:u1]
         vv, uu = np.nonzero(keep)
         P = backproject(uu + u0, vv + v0, zr[vv, uu], K)
         g = p.support_plane_ring_px
@@ -447,11 +474,12 @@ class DepthTracker(BackboneBase):
         end = min(self.params.gate_end_m, start)
         return np.geomspace(start, end, n) if n > 1 else np.array([end])
 
-    def track(self, z: np.ndarray, X_CO: RigidTransform, source: str = "track") -> _Fit:
-        """One tracking step from X_CO (segment, ICP, fitness)."""
+    def track(self, z: np.ndarray, X_CO: RigidTransform, source: str = "track",
+              excluded: Optional[np.ndarray] = None) -> _Fit:
+        """One tracking step from X_CO (segment, leaving out ``excluded`` pixels; ICP; fitness)."""
         R = X_CO.rotation().matrix()[None]
         t = X_CO.translation()[None]
-        P = self.segment(z, R[0], t[0])
+        P = self.segment(z, R[0], t[0], excluded)
         return self._refine_and_score(z, R, t, P, source)
 
     def _refine_and_score(self, z, R, t, P, source) -> _Fit:
@@ -544,6 +572,7 @@ class DepthTracker(BackboneBase):
     def frame_update(self, context, state: DepthTrackerState) -> DepthTrackerState:
         p = self.params
         z = self.read_depth(context)
+        robot = self.read_robot_mask(context)
         X_WC = self.read_camera_pose(context)
         X_CW = X_WC.inverse()
         frame = state.status.frame + 1
@@ -554,12 +583,12 @@ class DepthTracker(BackboneBase):
 
         reseed = self.read_reseed(context)
         if reseed is not None:
-            fit = self.track(z, X_CW @ reseed, "reseed")
+            fit = self.track(z, X_CW @ reseed, "reseed", robot)
             if fit.fitness >= p.lost_fitness:
                 return self._state("tracking", world(fit), frame, fit)
             return self._state("lost", copy.deepcopy(reseed), frame, fit)
         if mode == "tracking":
-            fit = self.track(z, X_CW @ state.X_WO)
+            fit = self.track(z, X_CW @ state.X_WO, excluded=robot)
             if fit.fitness >= p.lost_fitness:
                 return self._state("tracking", world(fit), frame, fit)
             return self._state("lost", copy.deepcopy(state.X_WO), frame, fit)
@@ -567,10 +596,10 @@ class DepthTracker(BackboneBase):
         # Not initialized or lost: (re-)registration.
         candidates = []
         if mode == "lost":
-            candidates.append(self.track(z, X_CW @ state.X_WO, "last_pose"))
+            candidates.append(self.track(z, X_CW @ state.X_WO, "last_pose", robot))
         initial = self.read_initial_pose(context)
         if initial is not None:
-            candidates.append(self.track(z, X_CW @ initial, "initial_pose"))
+            candidates.append(self.track(z, X_CW @ initial, "initial_pose", robot))
         mask = self.read_mask(context)
         if mask is not None:
             fit = self.register_from_mask(z, mask)
@@ -588,8 +617,8 @@ class DepthTracker(BackboneBase):
 
 def params_from_backbone_config(config) -> DepthTrackerParams:
     """DepthTrackerParams from a scenario's ``BackboneConfig`` (``backbone.parameters``): the names are the
-    fields of :class:`DepthTrackerParams` (numbers; ``use_label_image`` also as true/false). Unknown names
-    are an error naming the field, never ignored."""
+    fields of :class:`DepthTrackerParams` (numbers; ``use_label_image`` and ``exclude_robot`` as
+    true/false). Unknown names are an error naming the field, never ignored."""
     fields = {f.name: f for f in dataclasses.fields(DepthTrackerParams)}
     values = {}
     for key, value in config.parameters.items():

@@ -37,7 +37,7 @@ the robots at home and reported as a failed task (``TaskPlan.failure``; vitadrak
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List
+from typing import Dict, List, Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -103,6 +103,27 @@ class FirstFrameMask(LeafSystem):
             mask.mutable_data[:, :, 0] = (label == self._label).astype(np.int16)
         else:
             mask.mutable_data[:] = 0
+
+
+class RobotMask(LeafSystem):
+    """``robot_mask`` (ImageLabel16I, 1 = robot) from the label image: the pixels of the robot's bodies
+    (``labels``; MultibodyPlant labels visual geometry by body index). It renders the label image on
+    every frame it is evaluated, so only a backbone that asks for it (the DepthTracker's
+    ``exclude_robot``) pays for it. The robot's own model at its joint angles, as a front end on
+    hardware would render it from the measured joints."""
+
+    def __init__(self, width: int, height: int, labels: Sequence[int]):
+        super().__init__()
+        self._labels = np.array(sorted(int(v) for v in labels), dtype=np.int64)
+        self._size = (int(width), int(height))
+        self.DeclareAbstractInputPort("label_image", AbstractValue.Make(ImageLabel16I(*self._size)))
+        self.DeclareAbstractOutputPort("robot_mask", lambda: AbstractValue.Make(ImageLabel16I(*self._size)),
+                                       self._calc)
+
+    def _calc(self, context, output):
+        with section("render"):
+            label = self.get_input_port(0).Eval(context).data[:, :, 0]
+        output.get_mutable_value().mutable_data[:, :, 0] = np.isin(label, self._labels).astype(np.int16)
 
 
 def _actuator_permutation(plant, instance, joint_names: List[str], what: str) -> np.ndarray:
@@ -297,4 +318,8 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model) -> SimFrontEnd:
                                                                          period))
         builder.Connect(ports.label_image, mask.get_input_port(0))
         ports.object_mask = mask.get_output_port(0)
+        robot_labels = [int(b) for instance in scene.robot_instances() for b in plant.GetBodyIndices(instance)]
+        robot_mask = builder.AddNamedSystem("robot_mask", RobotMask(info.width(), info.height(), robot_labels))
+        builder.Connect(ports.label_image, robot_mask.get_input_port(0))
+        ports.robot_mask = robot_mask.get_output_port(0)
     return SimFrontEnd(ports, scene, plan, object_models, truth, arm_joint_names)
