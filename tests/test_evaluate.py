@@ -541,3 +541,36 @@ def test_malformed_suite_files_are_one_line_errors(tmp_path, capsys, group, matc
     assert main(["evaluate", "--suite", str(suite_file), "--list"]) == 2
     err = capsys.readouterr().err
     assert re.search(match, err) and "Traceback" not in err, err
+
+
+def test_a_suite_file_names_a_shipped_backbone_with_parameters_of_its_own(tmp_path, monkeypatch):
+    """``backbones: {dt_excl: {base: depth_tracker, parameters: {exclude_robot: true}}}``: its episodes
+    are the depth tracker's with those parameters, under their own name (their own rows in the tables,
+    their own ids); a short sim_static episode runs with the option on, through the worker's path."""
+    path = tmp_path / "mine.yaml"
+    path.write_text("name: mine\nbackbones:\n  dt_excl: {base: depth_tracker, parameters: {exclude_robot: true}}\n"
+                    "groups:\n  - {objects: [camera], tasks: [static], backbones: [depth_tracker, dt_excl], "
+                    "seeds: [0], variants: [visual_only]}\n")
+    suite = ev.load_suite(path)
+    plain, named = ev.expand_suite(suite)
+    assert named.backbone == "dt_excl" and plain.id != named.id
+    assert json.loads(named.scenario_text)["backbone"] == {"name": "depth_tracker", "parameters": {"exclude_robot": True}}
+    from vitadrake.backbones.depth_tracker import DepthTracker
+
+    masks = []
+    real = DepthTracker.read_robot_mask
+    monkeypatch.setattr(DepthTracker, "read_robot_mask", lambda self, context: masks.append(real(self, context))
+                        or masks[-1])
+    text = json.loads(named.scenario_text)
+    text.update(duration_s=0.2)
+    record = ev.execute_episode(dataclasses.replace(named, scenario_text=json.dumps(text)))
+    assert record["status"] == "ok", record["traceback"]
+    assert record["metrics"]["backbone"] == "dt_excl" and record["metrics"]["first_registration"] is not None
+    assert masks and all(m is not None and m.shape == (240, 320) for m in masks)   # the option was on
+    for entry, match in (("{depth_tracker: {base: depth_tracker}}", "name of a shipped backbone"),
+                         ("{mine: {base: nope}}", "needs base"),
+                         ("{mine: {base: depth_tracker, parameters: {a: [1]}}}", "mine.parameters")):
+        path.write_text(f"backbones: {entry}\ngroups:\n  - {{objects: [camera], tasks: [static], "
+                        "backbones: [depth_tracker], seeds: [0], variants: [ours]}\n")
+        with pytest.raises(ValueError, match=match):
+            ev.load_suite(path)

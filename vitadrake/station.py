@@ -217,6 +217,14 @@ def wants_robot_mask(scenario: Scenario) -> bool:
     return params_from_backbone_config(scenario.backbone).exclude_robot
 
 
+def make_shipped_backbone(base: str, scenario: Scenario, object_model: ObjectModel, camera_info, object_label: int):
+    """The shipped backbone ``base`` with the scenario's ``backbone.parameters``, whatever name the scenario
+    gives it: a suite file's named backbone (vitadrake.eval.evaluate.suite_backbones), with
+    ``functools.partial(make_shipped_backbone, base)`` as its factory."""
+    renamed = dataclasses.replace(scenario, backbone=dataclasses.replace(scenario.backbone, name=base))
+    return make_backbone(renamed, object_model, camera_info, object_label)
+
+
 def make_backbone(scenario: Scenario, object_model: ObjectModel, camera_info, object_label: int):
     """The scenario's backbone System (not yet added to a builder): a registered backbone
     (vitadrake.backbones.registry) by its factory, a shipped one here."""

@@ -185,6 +185,8 @@ class Suite:
     groups: Sequence[Group]
     timeout_s: float = 900.0
     description: str = ""
+    # Named shipped backbones with parameters of their own (a suite file's ``backbones``), by name.
+    backbones: Dict[str, "BackboneFactory"] = dataclasses.field(default_factory=dict)
 
 
 SUITES: Dict[str, Suite] = {
@@ -304,8 +306,9 @@ def _check_object_names(groups) -> None:
 
 
 def load_suite(path) -> Suite:
-    """A suite from a JSON or YAML file: ``{name, timeout_s, description, groups: [{objects, tasks,
-    backbones, seeds, variants, duration_s}]}`` (every group field but ``duration_s`` required).
+    """A suite from a JSON or YAML file: ``{name, timeout_s, description, backbones, groups: [{objects,
+    tasks, backbones, seeds, variants, duration_s}]}`` (every group field but ``duration_s`` required;
+    the top-level ``backbones`` names shipped backbones with parameters, see ``suite_backbones``).
     ``objects`` may hold shipped names and meshes of your own (``suite_object``; paths relative to the
     suite file), e.g. ``[camera, mine.obj, {mesh: meshes/part.stl, scale: 0.001}]``."""
     path = Path(path)
@@ -358,7 +361,34 @@ def load_suite(path) -> Suite:
     timeout = data.get("timeout_s", 900.0)
     if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not timeout > 0:
         raise ValueError(f"{path}: timeout_s: a positive number of seconds, got {timeout!r}")
-    return Suite(str(data.get("name", path.stem)), tuple(groups), float(timeout), str(data.get("description", "")))
+    return Suite(str(data.get("name", path.stem)), tuple(groups), float(timeout), str(data.get("description", "")),
+                 suite_backbones(data.get("backbones", {}), path))
+
+
+def suite_backbones(entries, path) -> Dict[str, "BackboneFactory"]:
+    """A suite file's ``backbones``: ``{name: {base: <a shipped backbone>, parameters: {...}}}``, each a
+    shipped backbone run with those ``backbone.parameters`` under a name of its own (its own rows in
+    the tables), e.g. ``{dt_excl: {base: depth_tracker, parameters: {exclude_robot: true}}}``."""
+    from vitadrake.station import make_shipped_backbone
+
+    if not isinstance(entries, dict):
+        raise ValueError(f"{path}: backbones: a mapping of names to {{base, parameters}}, got {entries!r}")
+    out = {}
+    for name, entry in entries.items():
+        where = f"{path}: backbones.{name}"
+        if name in BACKBONES:
+            raise ValueError(f"{where}: the name of a shipped backbone; give it a name of its own")
+        if not isinstance(entry, dict) or set(entry) - {"base", "parameters"} or entry.get("base") not in BACKBONES:
+            raise ValueError(f"{where}: needs base (one of {', '.join(BACKBONES)}) and, optionally, parameters; "
+                             f"got {entry!r}")
+        parameters = entry.get("parameters", {})
+        if not isinstance(parameters, dict) or not all(isinstance(v, (bool, int, float, str))
+                                                       for v in parameters.values()):
+            raise ValueError(f"{where}.parameters: a mapping of names to numbers, true/false or strings, got "
+                             f"{parameters!r}")
+        out[str(name)] = BackboneFactory(functools.partial(make_shipped_backbone, entry["base"]), entry["base"],
+                                         tuple(sorted(parameters.items())), synthetic=entry["base"] == "synthetic")
+    return out
 
 
 def get_suite(name_or_file) -> Suite:
@@ -542,7 +572,7 @@ def expand_suite(suite: Suite, backbones: Optional[Dict[str, BackboneFactory]] =
     """The suite's episodes, in order, without duplicates. ``backbones``: custom backbones by name."""
     from vitadrake.geometry.mesh_io import file_sha256
 
-    backbones = backbones or {}
+    backbones = {**suite.backbones, **(backbones or {})}
     specs, seen = [], set()
     groups = [dataclasses.replace(g, objects=tuple(suite_object(o, f"groups[{i}].objects[{j}]",
                                                                 grasped=any(t != "static" for t in g.tasks))
