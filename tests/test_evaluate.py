@@ -557,10 +557,13 @@ def test_a_suite_file_names_a_shipped_backbone_with_parameters_of_its_own(tmp_pa
     assert json.loads(named.scenario_text)["backbone"] == {"name": "depth_tracker", "parameters": {"exclude_robot": True}}
     from vitadrake.backbones.depth_tracker import DepthTracker
 
-    masks = []
-    real = DepthTracker.read_robot_mask
-    monkeypatch.setattr(DepthTracker, "read_robot_mask", lambda self, context: masks.append(real(self, context))
-                        or masks[-1])
+    masks, real = [], DepthTracker.read_robot_mask
+
+    def recording(self, context):
+        masks.append(real(self, context))
+        return masks[-1]
+
+    monkeypatch.setattr(DepthTracker, "read_robot_mask", recording)
     text = json.loads(named.scenario_text)
     text.update(duration_s=0.2)
     record = ev.execute_episode(dataclasses.replace(named, scenario_text=json.dumps(text)))

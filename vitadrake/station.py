@@ -202,8 +202,9 @@ def robot_model_of(scenario: Scenario) -> RobotModel:
     return RobotModel(specs)
 
 
-# The DepthTracker's exclude_robot reads the robot's pixels, which only the simulated front end renders.
 def no_robot_mask_error() -> ValueError:
+    """The DepthTracker's ``exclude_robot`` reads the robot's pixels, which only the simulated front end
+    renders: the error where another front end is asked for them."""
     return ValueError("scenario field 'backbone.parameters.exclude_robot': this front end gives no robot mask "
                       "(only the simulated one does, from its camera's label image)")
 
