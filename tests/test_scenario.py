@@ -291,6 +291,9 @@ def test_backbone_parameters_numbers_and_strings():
     s = load_scenario(scenario_text="{backbone: {name: depth_tracker, parameters: {exclude_robot: true, "
                                     "icp_iterations: 12, use_label_image: false}}}")
     assert s.backbone.parameters == {"exclude_robot": True, "icp_iterations": 12, "use_label_image": False}
+    assert s.backbone.number("icp_iterations") == 12.0
+    with pytest.raises(ValueError, match=r"'backbone.parameters.exclude_robot'.*expected a number, got True"):
+        s.backbone.number("exclude_robot")
 
 
 @pytest.mark.parametrize("config, module, params, own", [

@@ -157,6 +157,8 @@ class BackboneConfig:
             return float(default)
         value = self.parameters[key]
         try:
+            if isinstance(value, bool):   # true/false is a switch, never the number 1 or 0
+                raise ValueError
             return float(value)
         except ValueError:
             raise ValueError(f"scenario field 'backbone.parameters.{key}': expected a number, got "
