@@ -319,29 +319,31 @@ class DepthTracker(BackboneBase):
         z[~((z > p.min_depth_m) & (z < p.max_depth_m))] = np.nan  # also NaN, inf and 0
         return z
 
-    def read_mask(self, context) -> Optional[np.ndarray]:
-        """The registration mask (H, W) bool, or None when no mask input is available."""
-        if self.params.use_label_image:
-            port, name = self.inputs["label_image"], "label_image"
-        else:
-            port, name = self._mask_port, "object_mask"
+    def _read_label_port(self, context, port, name: str) -> Optional[np.ndarray]:
+        """The (H, W) values of an ImageLabel16I input of the camera's size, or None when unconnected."""
         if not port.HasValue(context):
             return None
         image = port.Eval(context)
         self._check_size(name, image)
-        data = image.data[:, :, 0]
-        return data == self.params.object_label if self.params.use_label_image else data != 0
+        return image.data[:, :, 0]
+
+    def read_mask(self, context) -> Optional[np.ndarray]:
+        """The registration mask (H, W) bool, or None when no mask input is available."""
+        if self.params.use_label_image:
+            data = self._read_label_port(context, self.inputs["label_image"], "label_image")
+            return None if data is None else data == self.params.object_label
+        data = self._read_label_port(context, self._mask_port, "object_mask")
+        return None if data is None else data != 0
 
     def read_robot_mask(self, context) -> Optional[np.ndarray]:
         """The robot's pixels (H, W) bool with ``exclude_robot``, else None (the port is then never
         evaluated: in simulation it renders a label image)."""
         if not self.params.exclude_robot:
             return None
-        if not self._robot_mask_port.HasValue(context):
+        data = self._read_label_port(context, self._robot_mask_port, "robot_mask")
+        if data is None:
             raise RuntimeError("DepthTracker: exclude_robot is set but its 'robot_mask' input is not connected")
-        image = self._robot_mask_port.Eval(context)
-        self._check_size("robot_mask", image)
-        return image.data[:, :, 0] != 0
+        return data != 0
 
     # --- the algorithm (camera frame) -------------------------------------------------------------
     def segment(self, z: np.ndarray, R: np.ndarray, t: np.ndarray,
@@ -588,7 +590,7 @@ class DepthTracker(BackboneBase):
                 return self._state("tracking", world(fit), frame, fit)
             return self._state("lost", copy.deepcopy(reseed), frame, fit)
         if mode == "tracking":
-            fit = self.track(z, X_CW @ state.X_WO, excluded=robot)
+            fit = self.track(z, X_CW @ state.X_WO, "track", robot)
             if fit.fitness >= p.lost_fitness:
                 return self._state("tracking", world(fit), frame, fit)
             return self._state("lost", copy.deepcopy(state.X_WO), frame, fit)
