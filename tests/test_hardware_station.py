@@ -9,9 +9,11 @@ ur_rtde (RTDE receive / control) and pyserial clients:
 * faults: garbage, truncated frames and bad checksums on a hand's stream, a hand that disconnects and
   comes back, an RTDE server that stops and comes back: the station keeps running, counts each
   fault, reconnects, and the log holds every frame before and after;
-* an interrupted ``vitadrake run`` (SIGINT) keeps a complete log of everything up to the interruption.
+* an interrupted ``vitadrake run`` (SIGINT) keeps a complete log of everything up to the interruption;
+* the DepthTracker's exclude_robot reads the robots' mask rendered from the measured joints, and it lies
+  on the robot's pixels in the camera's depth image.
 
-The arms serve on 127.0.0.21-.22 and .41-.42 (other test files use .1, .2, .5, .9). No timing is asserted.
+The arms serve on 127.0.0.21-.24 and .41-.42 (other test files use .1, .2, .5, .9). No timing is asserted.
 """
 
 import io
@@ -308,6 +310,7 @@ def test_reconnecting_serial_reopens_the_same_path():
     ("{hardware: {hands: [{robot: right}]}}", "hardware.hands"),
     ("{hardware: {arms: [{robot: right, host: 10.0.0.2}, {robot: left, host: 127.0.0.3}]}}", "hardware.arms[0].host"),
     ("{hardware: {hands: [{robot: right, period_s: 0.5}, {robot: left}]}}", "hardware.hands[0].period_s"),
+    ("{hardware: {camera: {robot_mask_margin_px: -1}}}", "hardware.camera.robot_mask_margin_px"),
 ])
 def test_hardware_section_errors_name_the_field(text, field):
     scenario = load_scenario(SCENARIO, None, text)
@@ -337,10 +340,43 @@ def test_a_station_without_camera_is_an_error_naming_the_field():
         build_hardware_station(scenario)
 
 
-def test_exclude_robot_without_a_robot_mask_is_an_error_naming_the_field():
-    # The DepthTracker's exclude_robot reads the robot's pixels, which only the simulated front end
-    # renders (from its camera's label image); on hardware it is refused before any device is opened.
-    scenario = load_scenario(diagrams_dir() / "hardware.yaml", None,
-                             "{backbone: {name: depth_tracker, parameters: {exclude_robot: true}}}")
-    with pytest.raises(ValueError, match=re.escape("'backbone.parameters.exclude_robot'")):
-        build_hardware_station(scenario)
+def test_exclude_robot_on_hardware_masks_the_robots_pixels_from_the_measured_joints(tmp_path):
+    """With the DepthTracker's exclude_robot on, the hardware front end renders the robots' mask from
+    the measured joints at the calibrated X_WC: the tracker reads it, and on its pixels the robot
+    model's depth is the depth the (virtual) RealSense measured, so the mask lies on the robot's real
+    pixels. A replay renders the same mask from the
+    recorded joints and reproduces the live run."""
+    from vitadrake.replay.run import replay_session
+
+    scenario = load_scenario(SCENARIO, None, "{hardware: {arms: [{robot: right, host: 127.0.0.23}, "
+                             "{robot: left, host: 127.0.0.24}]}, "
+                             "backbone: {name: depth_tracker, parameters: {exclude_robot: true}}}")
+    seen = []
+
+    def on_status(t, station, context):
+        backbone = station.estimation.backbone
+        c = backbone.GetMyContextFromRoot(context)
+        mask = backbone.GetInputPort("robot_mask").Eval(c).data[:, :, 0] > 0
+        measured = np.array(backbone.GetInputPort("depth_image").Eval(c).data[:, :, 0], dtype=float)
+        model_camera = station.diagram.GetSubsystemByName("robot_mask_camera")
+        model = np.array(model_camera.depth_image_32F_output_port().Eval(
+            model_camera.GetMyContextFromRoot(context)).data[:, :, 0], dtype=float)
+        seen.append((t, mask, measured, model))
+
+    with VirtualDevices(scenario) as devices:
+        run_session(scenario, tmp_path, duration_s=3.0, devices=devices, on_status=on_status, stream=io.StringIO())
+    assert len(seen) == 3
+    t, mask, measured, model = seen[-1]
+    assert mask.sum() > 5000, f"{mask.sum()} robot pixels at t = {t} s"   # the arm fills a quarter of the image
+    on = mask & np.isfinite(model) & np.isfinite(measured) & (measured > 0)
+    close = np.abs(measured[on] - model[on]) < 0.01
+    # The few that differ: where the object hides the hand, and the depth camera's noise.
+    assert on.sum() > 5000 and close.mean() > 0.95, (on.sum(), close.mean())   # measured: 16004, 0.998
+    off = ~mask & np.isfinite(model)
+    assert off.sum() == 0   # the model renders nowhere the mask does not cover
+
+    live = np.load(tmp_path / "trajectory.npz")
+    replay_session(tmp_path / "session.mcap", tmp_path / "replay", html=False)
+    replay = np.load(tmp_path / "replay" / "trajectory.npz")
+    assert np.array_equal(live["X_visual"], replay["X_visual"], equal_nan=True)
+    assert np.isfinite(live["X_visual"][:, 0, 0]).sum() > 0.5 * len(live["time"])

@@ -21,8 +21,9 @@ class FrontEndPorts:
     taxel_values: vector, raw readings of every hand's taxels, hands in scenario order.
     color_image / depth_image / label_image / object_mask: the first camera's images (None: no camera;
         label_image: simulation only; object_mask: ImageLabel16I, non-zero = object, first frame).
-    robot_mask: ImageLabel16I, non-zero = the robots' own pixels in that camera (simulation only, for
-        the DepthTracker's ``exclude_robot``; None elsewhere).
+    robot_mask: ImageLabel16I, non-zero = the robots' own pixels in that camera, for the DepthTracker's
+        ``exclude_robot`` (vitadrake.robot_mask: from the label image in simulation, rendered from the
+        measured or recorded joints on hardware and in replay; None without a camera).
     camera_info / X_WC: that camera's intrinsics and calibrated pose in W.
     X_WO_true: abstract RigidTransform, the ground truth (simulation only; None elsewhere).
     object_label: the object's value in label_image.

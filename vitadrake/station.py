@@ -203,19 +203,10 @@ def robot_model_of(scenario: Scenario) -> RobotModel:
 
 
 def no_robot_mask_error() -> ValueError:
-    """The DepthTracker's ``exclude_robot`` reads the robot's pixels, which only the simulated front end
-    renders: the error where another front end is asked for them."""
+    """The DepthTracker's ``exclude_robot`` reads the robot's pixels (FrontEndPorts.robot_mask): the error
+    where a front end gives none (the shipped ones do wherever there is a camera)."""
     return ValueError("scenario field 'backbone.parameters.exclude_robot': this front end gives no robot mask "
-                      "(only the simulated one does, from its camera's label image)")
-
-
-def wants_robot_mask(scenario: Scenario) -> bool:
-    """Whether the scenario's backbone is the DepthTracker with ``exclude_robot`` on."""
-    if scenario.backbone.name != "depth_tracker":
-        return False
-    from vitadrake.backbones.depth_tracker import params_from_backbone_config
-
-    return params_from_backbone_config(scenario.backbone).exclude_robot
+                      "(FrontEndPorts.robot_mask: the robots' pixels in its camera)")
 
 
 def make_shipped_backbone(base: str, scenario: Scenario, object_model: ObjectModel, camera_info, object_label: int):

@@ -20,8 +20,9 @@ identity when unconnected; intrinsics from the ``CameraInfo`` given at construct
    points in a ring that many pixels wide around the dilated silhouette (``support_plane``, RANSAC with
    a fixed seed). A slab thinner than the depth window otherwise takes the table around it into the
    segmentation, and ICP slides the model along the table's plane. With ``exclude_robot`` (off by
-   default) the robot's pixels (the ``robot_mask`` input: in simulation the robot's bodies in the
-   camera's label image, i.e. the robot's own model at its joint angles) are left out: a hand that
+   default) the robot's pixels (the ``robot_mask`` input, vitadrake.robot_mask: the robot's own model at
+   its joint angles, taken from the camera's label image in simulation and rendered from the measured
+   or recorded joints on hardware and in replay) are left out: a hand that
    closes on the object puts its fingers inside the object's dilated silhouette and depth window, and
    ICP pulled the pose onto them (the spray nozzle turned 30 degrees in one frame as the hand
    arrived). Their depth still occludes the model in the fitness (below). At most ``icp_points`` of

@@ -82,6 +82,9 @@ class RealSenseConfig:
     fps: the stream rate, Hz.
     X_WC: the calibrated pose of the color camera's optical frame C (+z forward, +x right, +y down) in
         the world W (m).
+    robot_mask_margin_px: how far the robots' mask (their model rendered at the measured joints from
+        X_WC, for the DepthTracker's ``exclude_robot``) is grown around the model's pixels, to cover the
+        calibration's and the model's error (pixels, >= 0).
     """
 
     serial_number: str = ""
@@ -90,6 +93,7 @@ class RealSenseConfig:
     height: int = 480
     fps: float = 30.0
     X_WC: Transform = dataclasses.field(default_factory=Transform)
+    robot_mask_margin_px: int = 3
 
 
 @dataclasses.dataclass
@@ -188,6 +192,9 @@ def validate_hardware(scenario) -> HardwareConfig:
             raise ValueError(f"scenario field 'hardware.camera.fps': must be positive, got {c.fps}")
         if not c.X_WC.IsDeterministic():
             raise ValueError("scenario field 'hardware.camera.X_WC': the calibration must be a fixed pose")
+        if not 0 <= c.robot_mask_margin_px <= 50:
+            raise ValueError(f"scenario field 'hardware.camera.robot_mask_margin_px': expected a number of pixels "
+                             f"from 0 to 50, got {c.robot_mask_margin_px}")
     if not hw.status_period_s > 0:
         raise ValueError(f"scenario field 'hardware.status_period_s': must be positive, got {hw.status_period_s}")
     if hw.log.compression not in ("zstd", "lz4", "none"):

@@ -10,6 +10,7 @@
               FrameSampler: one consistent frame shortly before each estimator tick
                  -> robot_positions (RobotModel order, by joint name), taxel_values (hands in scenario
                     order), color_image, depth_image
+    with a camera  robot_positions -> the robot model rendered at X_WC (vitadrake.robot_mask) -> robot_mask
 
 and returns ``(FrontEndPorts, HardwareHandles)``. The ports are the seam ``vitadrake.station.add_estimation``
 wires the backbone and the estimator behind, the same as the simulated and the replay front ends.
@@ -29,12 +30,14 @@ errors and dropped frames, and the sampler counts frames in which a device's rea
 
 import dataclasses
 
+from vitadrake.front_end_ports import FrontEndPorts
 from vitadrake.hardware.ability_hand_driver import AbilityHandDriver
 from vitadrake.hardware.config import validate_hardware
 from vitadrake.hardware.frame_sampler import FrameSampler
 from vitadrake.hardware.realsense_camera import RealSenseCamera, RealSenseFrameSource
 from vitadrake.hardware.serial_link import ReconnectingSerial
 from vitadrake.hardware.ur_rtde_receiver import UrRtdeReceiver
+from vitadrake.robot_mask import add_rendered_robot_mask
 
 
 @dataclasses.dataclass
@@ -107,8 +110,6 @@ def add_hardware_front_end(builder, scenario, robot_model, camera_source=None, s
     ``(FrontEndPorts, HardwareHandles)``. ``camera_source``: a frame source for the RealSenseCamera
     (default: a RealSenseFrameSource from ``hardware.camera``); ``serial_opener(path, baud)``: opens a
     hand's port (default pyserial)."""
-    from vitadrake.station import FrontEndPorts
-
     hw = validate_hardware(scenario)
     period = scenario.estimator.period_s
     arms = {a.robot: a for a in hw.arms}
@@ -162,4 +163,7 @@ def add_hardware_front_end(builder, scenario, robot_model, camera_source=None, s
         ports.depth_image = sampler.GetOutputPort("depth_image")
         ports.camera_info = camera_info
         ports.X_WC = hw.camera.X_WC.GetDeterministicValue()
+        # The robots' pixels, rendered from the measured joints (for the DepthTracker's exclude_robot).
+        ports.robot_mask = add_rendered_robot_mask(builder, robot_model, ports.robot_positions, camera_info, ports.X_WC,
+                                                   hw.camera.robot_mask_margin_px)
     return ports, HardwareHandles(receivers, drivers, links, camera, sampler, commanders)

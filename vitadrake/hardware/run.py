@@ -89,12 +89,10 @@ def build_hardware_station(scenario, output_dir=None, camera_source=None, meshca
     from vitadrake.replay.log_recorder import SessionRecorder
     from vitadrake.replay.log_writer import SessionLogWriter
     from vitadrake.scenario import validate_scenario
-    from vitadrake.station import add_estimation, no_robot_mask_error, robot_model_of, wants_robot_mask
+    from vitadrake.station import add_estimation, robot_model_of
 
     validate_scenario(scenario)
     hw = validate_hardware(scenario)
-    if wants_robot_mask(scenario):   # before any device is opened
-        raise no_robot_mask_error()
     record = output_dir is not None and hw.log.enabled
     if hw.camera is None and scenario.backbone.name != "synthetic":
         raise ValueError(f"scenario field 'hardware.camera': the {scenario.backbone.name} backbone needs the camera's "

@@ -2,8 +2,8 @@
 
 ``add_replay_front_end(builder, log)`` adds a :class:`~vitadrake.replay.LogPlayer` and returns
 ``(FrontEndPorts, player)``: the recorded ``robot_positions``, ``taxel_values``, color and depth images,
-the recorded camera intrinsics and calibration ``X_WC``; no ground truth and no object mask (a hardware
-session has neither).
+the recorded camera intrinsics and calibration ``X_WC``, and (given the RobotModel) the robots' mask
+rendered from the recorded joints; no ground truth and no object mask (a hardware session has neither).
 
 Two helpers are shared with the live hardware station (vitadrake.hardware.run) so that both build the
 estimation half identically -- which is what makes a replay reproduce a live run exactly:
@@ -20,8 +20,10 @@ from pathlib import Path
 from pydrake.common.value import AbstractValue
 from pydrake.systems.primitives import ConstantValueSource
 
+from vitadrake.front_end_ports import FrontEndPorts
 from vitadrake.replay.log_player import LogPlayer
 from vitadrake.replay.log_reader import SessionLog
+from vitadrake.robot_mask import add_rendered_robot_mask
 
 
 def scenario_from_log(log: SessionLog):
@@ -65,14 +67,17 @@ def connect_initial_pose(builder, scenario, backbone) -> None:
     builder.Connect(source.get_output_port(), backbone.GetInputPort("initial_pose"))
 
 
-def add_replay_front_end(builder, log: SessionLog):
-    """Adds a LogPlayer of ``log``; returns ``(FrontEndPorts, player)``."""
-    from vitadrake.station import FrontEndPorts
-
+def add_replay_front_end(builder, log: SessionLog, robot_model=None, robot_mask_margin_px: int = 3):
+    """Adds a LogPlayer of ``log``; returns ``(FrontEndPorts, player)``. With ``robot_model`` (the
+    RobotModel of the recorded joints) the ports also have the robots' mask, rendered from the recorded
+    joints as the live station renders it from the measured ones (vitadrake.robot_mask)."""
     player = builder.AddSystem(LogPlayer(log))
     ports = FrontEndPorts(robot_positions=player.GetOutputPort("robot_positions"),
                           taxel_values=player.GetOutputPort("taxel_values"),
                           color_image=player.GetOutputPort("color_image"),
                           depth_image=player.GetOutputPort("depth_image"),
                           camera_info=log.camera_info, X_WC=log.X_WC)
+    if robot_model is not None:
+        ports.robot_mask = add_rendered_robot_mask(builder, robot_model, ports.robot_positions, log.camera_info,
+                                                   log.X_WC, robot_mask_margin_px)
     return ports, player

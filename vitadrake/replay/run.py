@@ -58,7 +58,9 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=sys.stde
 
         meshcat = start_meshcat(scenario)
     builder = DiagramBuilder()
-    ports, player = add_replay_front_end(builder, log)
+    hardware = getattr(scenario, "hardware", None)
+    margin = hardware.camera.robot_mask_margin_px if hardware is not None and hardware.camera is not None else 3
+    ports, player = add_replay_front_end(builder, log, robot_model, margin)
     estimation = add_estimation(builder, scenario, ports, object_model, robot_model, meshcat)
     connect_initial_pose(builder, scenario, estimation.backbone)
     diagram = builder.Build()

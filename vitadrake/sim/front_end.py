@@ -37,7 +37,7 @@ the robots at home and reported as a failed task (``TaskPlan.failure``; vitadrak
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Sequence
+from typing import Dict, List
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -50,6 +50,7 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from vitadrake.geometry.descriptions import load_arm_description, load_hand_description
 from vitadrake.front_end_ports import FrontEndPorts
+from vitadrake.robot_mask import RobotMask
 from vitadrake.geometry.object_model import ObjectModel, load_object_model
 from vitadrake.profiling import section
 from vitadrake.scenario import Scenario, check_fixed_pose, resolve_path
@@ -103,27 +104,6 @@ class FirstFrameMask(LeafSystem):
             mask.mutable_data[:, :, 0] = (label == self._label).astype(np.int16)
         else:
             mask.mutable_data[:] = 0
-
-
-class RobotMask(LeafSystem):
-    """``robot_mask`` (ImageLabel16I, 1 = robot) from the label image: the pixels of the robot's bodies
-    (``labels``; MultibodyPlant labels visual geometry by body index). It renders the label image on
-    every frame it is evaluated, so only a backbone that asks for it (the DepthTracker's
-    ``exclude_robot``) pays for it. The robot's own model at its joint angles, as a front end on
-    hardware would render it from the measured joints."""
-
-    def __init__(self, width: int, height: int, labels: Sequence[int]):
-        super().__init__()
-        self._labels = np.array(sorted(int(v) for v in labels), dtype=np.int64)
-        self._size = (int(width), int(height))
-        self.DeclareAbstractInputPort("label_image", AbstractValue.Make(ImageLabel16I(*self._size)))
-        self.DeclareAbstractOutputPort("robot_mask", lambda: AbstractValue.Make(ImageLabel16I(*self._size)),
-                                       self._calc)
-
-    def _calc(self, context, output):
-        with section("render"):
-            label = self.get_input_port(0).Eval(context).data[:, :, 0]
-        output.get_mutable_value().mutable_data[:, :, 0] = np.isin(label, self._labels).astype(np.int16)
 
 
 def _actuator_permutation(plant, instance, joint_names: List[str], what: str) -> np.ndarray:

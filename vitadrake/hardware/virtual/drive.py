@@ -141,16 +141,26 @@ class SampledArmTrajectory:
         return ((self._q[i + 1] - self._q[i]) / (self._times[i + 1] - self._times[i])).tolist()
 
 
-def _simulation_key(scenario, sample_period_s: float) -> str:
+def _simulated(scenario):
+    """The part of ``scenario`` the drive simulates: without its devices and its backbone, which do not
+    change what the robots, taxels and camera do (so sessions that differ only there share one drive)."""
     import copy
 
-    from pydrake.common.yaml import yaml_dump_typed
-
     from vitadrake.hardware.config import HardwareConfig
+    from vitadrake.scenario import BackboneConfig
 
     sim = copy.deepcopy(scenario)
-    sim.hardware = HardwareConfig()   # the devices do not change what is simulated
+    sim.source_file = scenario.source_file
+    sim.hardware = HardwareConfig()
+    sim.backbone = BackboneConfig()
     sim.meshcat = False
+    return sim
+
+
+def _simulation_key(scenario, sample_period_s: float) -> str:
+    from pydrake.common.yaml import yaml_dump_typed
+
+    sim = _simulated(scenario)
     text = yaml_dump_typed(sim) + f"\nsample_period_s: {sample_period_s!r}\nformat: {FORMAT}\n"
     text += f"source: {scenario.source_file}\n"  # relative paths resolve against it
     return hashlib.sha256(text.encode()).hexdigest()[:20]
@@ -184,7 +194,7 @@ def record_drive(scenario, sample_period_s: float = 0.01, use_cache: bool = True
     if not scenario.cameras:
         raise ValueError("scenario field 'cameras': the virtual camera plays the simulated first camera; "
                          "the scenario has none")
-    station = build_station(scenario)
+    station = build_station(_simulated(scenario))
     simulator = Simulator(station.diagram)
     context = simulator.get_mutable_context()
     station.initialize_context(context)
