@@ -24,7 +24,12 @@ and the steps between frames (``steps_per_frame`` times the mean step), adding u
 
 The backbone stage times one ``DepthTracker`` tracking step on rendered 320x240 depth (with the
 simulated camera's noise) of the mug moving 1 mm and 0.5 degrees a frame, 60 cm from the camera, and
-reports the tracker's median position error alongside.
+reports the tracker's median position error alongside; on the same frames, the same step with
+``exclude_robot`` leaving out a finger-wide stripe (``depth_tracker_exclude_robot_320x240``). The cost
+of the option's mask on hardware and in replay, the robots' model rendered from the joints
+(vitadrake.robot_mask), is ``robot_mask_render_320x240``: both arms and hands of
+diagrams/hardware_virtual.yaml through its camera. (In simulation the mask comes from the camera's label
+image, whose render the option makes happen on every frame instead of the first only.)
 """
 
 from __future__ import annotations
@@ -130,10 +135,11 @@ def _time_depth_noise(seed: int, frames: int = 60) -> list[float]:
     return times
 
 
-def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float], list[float]]:
+def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float], list[float], list[float]]:
     """Per-frame time of one DepthTracker tracking step at 320x240, and its position error (m), on
     rendered depth of ``model`` moving 1 mm and 0.5 degrees a frame 60 cm in front of the camera, with
-    the simulated camera's depth noise."""
+    the simulated camera's depth noise; and, on the same frame, the time of the same step leaving out a
+    robot mask (``exclude_robot``: a 24-pixel stripe across the object, a finger)."""
     from pydrake.geometry import (ClippingRange, DepthRange, DepthRenderCamera, MakeRenderEngineVtk, Mesh,
                                   RenderCameraCore, RenderEngineVtkParams, SceneGraph)
     from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
@@ -162,7 +168,9 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
     rng = np.random.default_rng(seed)
     X_CO = RigidTransform(RollPitchYaw(0.3, -0.4, 0.2), [0.0, 0.0, 0.6])
     X_track = X_CO
-    times, errors = [], []
+    finger = np.zeros((240, 320), dtype=bool)
+    finger[:, 148:172] = True
+    times, errors, excluding = [], [], []
     for k in range(frames):
         step = RigidTransform(RollPitchYaw(*np.radians(0.5) * rng.standard_normal(3)), 0.001 * rng.standard_normal(3))
         X_CO = X_CO @ step
@@ -170,12 +178,53 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
         query = scene_graph.get_query_output_port().Eval(sg_context)
         z = np.array(query.RenderDepthImage(camera, SceneGraph.world_frame_id(), RigidTransform()).data[:, :, 0])
         z = add_depth_noise(z, noise, k / 30.0)
-        start = time.perf_counter()
-        fit = tracker.track(z, X_track)
-        times.append((time.perf_counter() - start) * 1e3)
+        # Both steps from the same pose on the same frame, in turns first (the second finds warm caches).
+        for excluded in ((None, finger) if k % 2 else (finger, None)):
+            start = time.perf_counter()
+            result = tracker.track(z, X_track, excluded=excluded)
+            (times if excluded is None else excluding).append((time.perf_counter() - start) * 1e3)
+            if excluded is None:   # the tracked pose is the plain step's
+                fit = result
         X_track = RigidTransform(RotationMatrix(fit.R), fit.t)
         errors.append(float(np.linalg.norm(X_track.translation() - X_CO.translation())))
-    return times, errors
+    return times, errors, excluding
+
+
+def _time_robot_mask(seed: int, frames: int = 60) -> tuple[list[float], float]:
+    """Per-frame time of the robots' mask rendered from the joints (vitadrake.robot_mask, what the
+    hardware and replay front ends give ``exclude_robot``), for diagrams/hardware_virtual.yaml's two arms
+    and hands seen by its 320x240 camera, the joints moved by up to 0.05 rad a frame; and the mean share
+    of the image the mask covers."""
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.robot_mask import add_rendered_robot_mask
+    from vitadrake.scenario import load_scenario
+    from vitadrake.station import robot_model_of
+
+    scenario = load_scenario(diagrams_dir() / "hardware_virtual.yaml", None, None)
+    robot_model = robot_model_of(scenario)
+    color_camera, _ = scenario.cameras[0].MakeCameras()
+    X_WC = scenario.cameras[0].X_PB.GetDeterministicValue() @ color_camera.core().sensor_pose_in_camera_body()
+    builder = DiagramBuilder()
+    q0 = robot_model.default_positions()
+    source = builder.AddSystem(ConstantVectorSource(q0))
+    mask = add_rendered_robot_mask(builder, robot_model, source.get_output_port(), color_camera.core().intrinsics(),
+                                   X_WC)
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    source_context, mask_context = source.GetMyMutableContextFromRoot(context), mask.get_system().GetMyContextFromRoot(context)
+    rng = np.random.default_rng(seed)
+    mask.Eval(mask_context)   # warm-up: the render engine's first image builds its pipeline
+    times, shares = [], []
+    for _ in range(frames):
+        source.get_mutable_source_value(source_context).SetFromVector(q0 + rng.uniform(-0.05, 0.05, q0.size))
+        start = time.perf_counter()
+        image = mask.Eval(mask_context)
+        times.append((time.perf_counter() - start) * 1e3)
+        shares.append(float(np.mean(image.data > 0)))
+    return times, float(np.mean(shares))
 
 
 # The estimator stages a frame reports (FrameResult.timings_ms) and the rest of the frame's wall time.
@@ -339,12 +388,16 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
     frames = time_estimator_frames(mug, cases)
     robust = robustness(mug, params, starts=starts, seed=seed, progress=True)
     depth_ms = _time_depth_noise(seed)
-    tracker_ms, tracker_error = _time_depth_tracker(mug, seed)
+    tracker_ms, tracker_error, excluding_ms = _time_depth_tracker(mug, seed)
+    mask_ms, mask_share = _time_robot_mask(seed)
     report = {
         "machine": machine,
         "stages": {"feasibility": _stats(feas_ms), "refinement": _stats(refine_ms),
-                   "depth_noise_320x240": _stats(depth_ms), "depth_tracker_320x240": _stats(tracker_ms)},
+                   "depth_noise_320x240": _stats(depth_ms), "depth_tracker_320x240": _stats(tracker_ms),
+                   "depth_tracker_exclude_robot_320x240": _stats(excluding_ms),
+                   "robot_mask_render_320x240": _stats(mask_ms)},
         "depth_tracker": {"frames": len(tracker_ms), "median_position_error_m": float(np.median(tracker_error))},
+        "robot_mask": {"frames": len(mask_ms), "mean_image_share": mask_share},
         "cases": {"n": n_cases, "active_taxels": [int(c.active.sum()) for c, _ in cases],
                   "robot_points": int(np.median([len(c.p_WR) for c, _ in cases])),
                   "object_triangles": int(len(mug.mesh.faces)), "refinement_reduced_position_error": improved},
@@ -356,17 +409,17 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
     if as_json:
         print(json.dumps(report, indent=2))
         return 0
-    print(f"{'stage':<22}{'median ms':>11}{'p90 ms':>9}{'n':>6}")
+    print(f"{'stage':<36}{'median ms':>11}{'p90 ms':>9}{'n':>6}")
     for name, s in report["stages"].items():
-        print(f"{name:<22}{s['median_ms']:>11.3f}{s['p90_ms']:>9.3f}{s['n']:>6d}")
+        print(f"{name:<36}{s['median_ms']:>11.3f}{s['p90_ms']:>9.3f}{s['n']:>6d}")
     print(f"whole estimator per camera frame ({frames['frames']} frames, {frames['refined_frames']} refined):")
     rows = [("estimator_frame", frames["total"], None)] + [(f"  {n}", s, frames["share"][n])
                                                            for n, s in frames["stages"].items()]
     for name, s, share in rows:
         figures = "" if s is None else f"{s['median_ms']:>11.3f}{s['p90_ms']:>9.3f}{s['n']:>6d}"
-        print(f"{name:<22}{figures}" + ("" if share is None else f"   share {100 * share:5.1f}%"))
+        print(f"{name:<36}{figures}" + ("" if share is None else f"   share {100 * share:5.1f}%"))
     rate = frames[TACTILE_RATE_STAGE]
-    print(f"{TACTILE_RATE_STAGE:<22}{rate['median_ms']:>11.3f}{rate['p90_ms']:>9.3f}{rate['n']:>6d}   share "
+    print(f"{TACTILE_RATE_STAGE:<36}{rate['median_ms']:>11.3f}{rate['p90_ms']:>9.3f}{rate['n']:>6d}   share "
           f"{100 * frames['share'][TACTILE_RATE_STAGE]:5.1f}% (every {1e3 * rate['period_s']:.0f} ms, "
           f"{rate['steps_per_frame']:.1f} a frame; cpu median {rate['cpu_median_ms']:.3f}, p90 {rate['cpu_p90_ms']:.3f} ms; "
           f"{rate['refined']} repaired)")
