@@ -457,18 +457,25 @@ def test_with_exclude_robot_the_robots_pixels_stay_out_of_the_segmentation_and_t
     assert errors[True] < 0.001 and errors[False] > 0.008, errors
 
 
-def test_exclude_robot_needs_its_robot_mask_and_the_option_is_read_from_the_scenario(box_stand_in):
+def test_exclude_robot_is_on_by_default_and_the_option_is_read_from_the_scenario(box_stand_in):
+    assert DepthTrackerParams().exclude_robot is True
+    # The robot_mask input unconnected (a Diagram of one's own, no robot in view): nothing is left out.
+    # (The station refuses a front end without a robot mask: tests/test_station.py.)
     tracker, ctx = make(box_stand_in, exclude_robot=True)
     depth, _ = render([(X_WO0, BOX)])
-    with pytest.raises(RuntimeError, match="robot_mask"):
-        step(tracker, ctx, depth, initial_pose=X_WO0)
+    s = step(tracker, ctx, depth, initial_pose=X_WO0)
+    assert s.status.state == "tracking" and pose_error(s.X_WO, X_WO0)[0] < 0.002
     with pytest.raises(ValueError, match="exclude_robot"):
         DepthTrackerParams(exclude_robot="yes").validate()
     from vitadrake.backbones.depth_tracker import params_from_backbone_config
     from vitadrake.scenario import BackboneConfig
 
-    config = BackboneConfig(name="depth_tracker", parameters={"exclude_robot": "true"})
-    assert params_from_backbone_config(config).exclude_robot is True
-    # Off (the default), the mask port is never read: unconnected, nothing fails.
-    tracker, ctx = make(box_stand_in)
-    assert step(tracker, ctx, depth, initial_pose=X_WO0).status.state == "tracking"
+    config = BackboneConfig(name="depth_tracker", parameters={"exclude_robot": "false"})
+    assert params_from_backbone_config(config).exclude_robot is False
+    # Off, the mask port is never read: a mask of the wrong size (an error when read) changes nothing.
+    wrong = label_image(np.zeros((2, 2), np.int16))
+    tracker, ctx = make(box_stand_in, exclude_robot=True)
+    with pytest.raises(ValueError, match="robot_mask"):
+        step(tracker, ctx, depth, initial_pose=X_WO0, robot_mask=wrong)
+    tracker, ctx = make(box_stand_in, exclude_robot=False)
+    assert step(tracker, ctx, depth, initial_pose=X_WO0, robot_mask=wrong).status.state == "tracking"

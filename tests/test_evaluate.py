@@ -544,17 +544,17 @@ def test_malformed_suite_files_are_one_line_errors(tmp_path, capsys, group, matc
 
 
 def test_a_suite_file_names_a_shipped_backbone_with_parameters_of_its_own(tmp_path, monkeypatch):
-    """``backbones: {dt_excl: {base: depth_tracker, parameters: {exclude_robot: true}}}``: its episodes
+    """``backbones: {dt_incl: {base: depth_tracker, parameters: {exclude_robot: false}}}``: its episodes
     are the depth tracker's with those parameters, under their own name (their own rows in the tables,
-    their own ids); a short sim_static episode runs with the option on, through the worker's path."""
+    their own ids); a short sim_static episode runs with the option off, through the worker's path."""
     path = tmp_path / "mine.yaml"
-    path.write_text("name: mine\nbackbones:\n  dt_excl: {base: depth_tracker, parameters: {exclude_robot: true}}\n"
-                    "groups:\n  - {objects: [camera], tasks: [static], backbones: [depth_tracker, dt_excl], "
+    path.write_text("name: mine\nbackbones:\n  dt_incl: {base: depth_tracker, parameters: {exclude_robot: false}}\n"
+                    "groups:\n  - {objects: [camera], tasks: [static], backbones: [depth_tracker, dt_incl], "
                     "seeds: [0], variants: [visual_only]}\n")
     suite = ev.load_suite(path)
     plain, named = ev.expand_suite(suite)
-    assert named.backbone == "dt_excl" and plain.id != named.id
-    assert json.loads(named.scenario_text)["backbone"] == {"name": "depth_tracker", "parameters": {"exclude_robot": True}}
+    assert named.backbone == "dt_incl" and plain.id != named.id
+    assert json.loads(named.scenario_text)["backbone"] == {"name": "depth_tracker", "parameters": {"exclude_robot": False}}
     from vitadrake.backbones.depth_tracker import DepthTracker
 
     masks, real = [], DepthTracker.read_robot_mask
@@ -568,8 +568,13 @@ def test_a_suite_file_names_a_shipped_backbone_with_parameters_of_its_own(tmp_pa
     text.update(duration_s=0.2)
     record = ev.execute_episode(dataclasses.replace(named, scenario_text=json.dumps(text)))
     assert record["status"] == "ok", record["traceback"]
-    assert record["metrics"]["backbone"] == "dt_excl" and record["metrics"]["first_registration"] is not None
-    assert masks and all(m is not None and m.shape == (240, 320) for m in masks)   # the option was on
+    assert record["metrics"]["backbone"] == "dt_incl" and record["metrics"]["first_registration"] is not None
+    assert masks and all(m is None for m in masks)   # the option was off (on by default: a mask each frame)
+    plain_text = json.loads(plain.scenario_text)
+    plain_text.update(duration_s=0.2)
+    masks.clear()
+    assert ev.execute_episode(dataclasses.replace(plain, scenario_text=json.dumps(plain_text)))["status"] == "ok"
+    assert masks and all(m is not None and m.shape == (240, 320) for m in masks)
     for entry, match in (("{depth_tracker: {base: depth_tracker}}", "name of a shipped backbone"),
                          ("{mine: {base: nope}}", "needs base"),
                          ("{mine: {base: depth_tracker, parameters: {a: [1]}}}", "mine.parameters")):

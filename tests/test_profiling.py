@@ -55,19 +55,27 @@ def test_a_section_inside_one_of_the_same_name_is_the_same_call():
 
 
 def test_a_short_episode_renders_and_reads_every_sensor_once_per_camera_frame():
-    # The invariant behind the render and Python-system costs: one depth render per frame (plus the
-    # first frame's label image), depth noise and ground truth once per frame, and no Python system
-    # evaluated on every 1 ms plant step (the taxels and the penetration samples at most every 5).
+    # The invariant behind the render and Python-system costs: one depth render per frame, and the
+    # label image once a frame for the DepthTracker's robot mask (exclude_robot, on by default; the
+    # first frame's object mask reads the same image) or, with the option off, on the first frame only;
+    # depth noise and ground truth once per frame, and no Python system evaluated on every 1 ms plant
+    # step (the taxels and the penetration samples at most every 5).
     from vitadrake.eval.episode import run_episode
     from vitadrake.paths import diagrams_dir
     from vitadrake.scenario import load_scenario
 
+    off = "backbone: {name: depth_tracker, parameters: {exclude_robot: false}}"
+    scenario = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text=f"{{duration_s: 0.2, {off}}}")
+    render_calls = run_episode(scenario, progress=False, record=False)["profile"]["buckets"]["render"]["calls"]
     scenario = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text="{duration_s: 0.2}")
     profile = run_episode(scenario, progress=False, record=False)["profile"]
     buckets, steps = profile["buckets"], profile["plant_steps"]
     frames = buckets["backbone"]["calls"]
     assert frames == 6 and steps == 200                # frames at t = 0, 1/30, ..., 5/30 s
-    assert buckets["render"]["calls"] == frames + 1    # a depth image a frame, the label image once
+    # Timed sections: the depth image a frame, the robot mask a frame and the first frame's object mask
+    # (each mask's section holds its label render).
+    assert buckets["render"]["calls"] == 2 * frames + 1
+    assert render_calls == frames + 1                  # option off: the label image once
     assert buckets["depth_noise"]["calls"] == frames
     assert buckets["ground_truth"]["calls"] <= frames
     assert buckets["sim_taxels"]["calls"] <= steps // 5

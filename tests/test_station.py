@@ -7,6 +7,7 @@ the suite's two workers (pytest-xdist, one file each) share the long episodes.
 """
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -373,16 +374,38 @@ def test_the_depth_trackers_first_registration_finds_each_shipped_object(name, s
 
 
 def test_exclude_robot_keeps_the_depth_tracker_on_the_mug_as_the_hand_closes(tmp_path):
-    # The mug's pick at seed 2, the DepthTracker alone (never reseeded): the closing hand's fingers lie
-    # in the mug's segmentation and ICP walks the pose onto them (measured without the option: PE 61.5
-    # mm over the episode, this test's assertion fails). With exclude_robot the simulated front end
-    # gives the tracker the robot's pixels (its bodies in the camera's label image) and they are left
-    # out: PE 3.1 mm, and the pick still holds.
+    # The mug's pick at seed 2, the DepthTracker alone (never reseeded), with its default parameters:
+    # the closing hand's fingers lie in the mug's segmentation, and without exclude_robot ICP walks the
+    # pose onto them (measured with exclude_robot: false: PE 61.5 mm over the episode, this test's
+    # assertion fails). With it (the default) the simulated front end gives the tracker the robot's
+    # pixels (its bodies in the camera's label image) and they are left out: PE 3.1 mm, and the pick
+    # still holds.
     from vitadrake.eval.evaluate import episode_overrides, with_shipped_object
 
-    overrides = episode_overrides("mug", "pick", "depth_tracker", 2, "visual_only",
-                                  backbone_parameters={"exclude_robot": True})
+    overrides = episode_overrides("mug", "pick", "depth_tracker", 2, "visual_only")
     scenario = with_shipped_object(load_scenario(diagrams_dir() / "sim_pick.yaml", None, json.dumps(overrides)), "mug")
     metrics = run_episode(scenario, str(tmp_path), progress=False, record=False)
     assert metrics["task_success"]["success"] and metrics["refined_frames"] == 0
     assert metrics["refined"]["pe_mean_m"] < 0.01, metrics["refined"]
+
+
+def test_a_front_end_without_a_robot_mask_is_refused_naming_the_field():
+    """exclude_robot is on by default: a front end that gives the DepthTracker no robot mask is refused,
+    naming the field and the way out, rather than a tracker that silently takes the hand for the object."""
+    from pydrake.systems.framework import DiagramBuilder
+
+    from vitadrake.sim.front_end import add_sim_front_end
+    from vitadrake.station import add_estimation, robot_model_of
+
+    for text, refused in (("{}", True), ("{backbone: {name: depth_tracker, parameters: {exclude_robot: false}}}", False)):
+        scenario = load_scenario(diagrams_dir() / "sim_static.yaml", None, text)
+        builder = DiagramBuilder()
+        robot_model = robot_model_of(scenario)
+        sim = add_sim_front_end(builder, scenario, robot_model)
+        sim.ports.robot_mask = None   # a front end of one's own, without the robots' pixels
+        if refused:
+            with pytest.raises(ValueError, match=re.escape("'backbone.parameters.exclude_robot'") + ".*exclude_robot: false"):
+                add_estimation(builder, scenario, sim.ports, sim.object_models[0], robot_model)
+        else:
+            add_estimation(builder, scenario, sim.ports, sim.object_models[0], robot_model)
+            builder.Build()

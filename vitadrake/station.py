@@ -203,10 +203,12 @@ def robot_model_of(scenario: Scenario) -> RobotModel:
 
 
 def no_robot_mask_error() -> ValueError:
-    """The DepthTracker's ``exclude_robot`` reads the robot's pixels (FrontEndPorts.robot_mask): the error
-    where a front end gives none (the shipped ones do wherever there is a camera)."""
+    """The DepthTracker's ``exclude_robot`` (on by default) reads the robot's pixels
+    (FrontEndPorts.robot_mask): the error where a front end gives none (the shipped ones do wherever
+    there is a camera), rather than a tracker that silently takes the hand for the object."""
     return ValueError("scenario field 'backbone.parameters.exclude_robot': this front end gives no robot mask "
-                      "(FrontEndPorts.robot_mask: the robots' pixels in its camera)")
+                      "(FrontEndPorts.robot_mask: the robots' pixels in its camera); give one, or set "
+                      "exclude_robot: false")
 
 
 def make_shipped_backbone(base: str, scenario: Scenario, object_model: ObjectModel, camera_info, object_label: int):

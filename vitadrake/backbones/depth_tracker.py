@@ -19,7 +19,7 @@ identity when unconnected; intrinsics from the ``CameraInfo`` given at construct
    ``support_plane_tolerance_m`` of the supporting plane are dropped: the plane holding most of the depth
    points in a ring that many pixels wide around the dilated silhouette (``support_plane``, RANSAC with
    a fixed seed). A slab thinner than the depth window otherwise takes the table around it into the
-   segmentation, and ICP slides the model along the table's plane. With ``exclude_robot`` (off by
+   segmentation, and ICP slides the model along the table's plane. With ``exclude_robot`` (on by
    default) the robot's pixels (the ``robot_mask`` input, vitadrake.robot_mask: the robot's own model at
    its joint angles, taken from the camera's label image in simulation and rendered from the measured
    or recorded joints on hardware and in replay) are left out: a hand that
@@ -133,7 +133,7 @@ class DepthTrackerParams:
     support_plane_tolerance_m: float = 0.005
     # Drop the robot's pixels (the ``robot_mask`` input) from the segmentation; their depth still
     # occludes the model in the fitness. See the module docstring.
-    exclude_robot: bool = False
+    exclude_robot: bool = True
 
     def validate(self) -> None:
         for name in ("mask_margin_px", "icp_iterations", "icp_points", "min_icp_points", "min_mask_pixels",
@@ -338,13 +338,13 @@ class DepthTracker(BackboneBase):
 
     def read_robot_mask(self, context) -> Optional[np.ndarray]:
         """The robot's pixels (H, W) bool with ``exclude_robot``, else None (the port is then never
-        evaluated: in simulation it renders a label image)."""
+        evaluated: in simulation it renders a label image). Unconnected, nothing is left out: the
+        station refuses that case (vitadrake.station.no_robot_mask_error), a Diagram of one's own may
+        have no robot in view."""
         if not self.params.exclude_robot:
             return None
         data = self._read_label_port(context, self._robot_mask_port, "robot_mask")
-        if data is None:
-            raise RuntimeError("DepthTracker: exclude_robot is set but its 'robot_mask' input is not connected")
-        return data != 0
+        return None if data is None else data != 0
 
     # --- the algorithm (camera frame) -------------------------------------------------------------
     def segment(self, z: np.ndarray, R: np.ndarray, t: np.ndarray,
