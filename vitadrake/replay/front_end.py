@@ -1,6 +1,6 @@
 """The replay front end: a session log (vitadrake.replay) played into the station's seam.
 
-``add_replay_front_end(builder, log)`` adds a :class:`~vitadrake.replay.LogPlayer` and returns
+``add_replay_front_end(builder, log, robot_model)`` adds a :class:`~vitadrake.replay.LogPlayer` and returns
 ``(FrontEndPorts, player)``: the recorded ``robot_positions``, ``taxel_values``, color and depth images,
 the recorded camera intrinsics and calibration ``X_WC``, and (given the RobotModel) the robots' mask
 rendered from the recorded joints; no ground truth and no object mask (a hardware session has neither).

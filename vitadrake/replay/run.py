@@ -37,6 +37,7 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=sys.stde
     from pydrake.systems.framework import DiagramBuilder
 
     from vitadrake.eval.episode import estimate_metrics, frame_rows, write_episode_files
+    from vitadrake.hardware.config import RealSenseConfig
     from vitadrake.station import add_estimation, robot_model_of
 
     with warnings.catch_warnings(record=True) as caught:
@@ -58,8 +59,11 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=sys.stde
 
         meshcat = start_meshcat(scenario)
     builder = DiagramBuilder()
+    # The live station's margin: the recorded scenario's camera section (a virtual session's is filled in
+    # at run time, so it has none: the default).
     hardware = getattr(scenario, "hardware", None)
-    margin = hardware.camera.robot_mask_margin_px if hardware is not None and hardware.camera is not None else 3
+    camera = hardware.camera if hardware is not None and hardware.camera is not None else RealSenseConfig()
+    margin = camera.robot_mask_margin_px
     ports, player = add_replay_front_end(builder, log, robot_model, margin)
     estimation = add_estimation(builder, scenario, ports, object_model, robot_model, meshcat)
     connect_initial_pose(builder, scenario, estimation.backbone)

@@ -50,9 +50,9 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from vitadrake.geometry.descriptions import load_arm_description, load_hand_description
 from vitadrake.front_end_ports import FrontEndPorts
-from vitadrake.robot_mask import RobotMask
 from vitadrake.geometry.object_model import ObjectModel, load_object_model
 from vitadrake.profiling import section
+from vitadrake.robot_mask import RobotMask
 from vitadrake.scenario import Scenario, check_fixed_pose, resolve_path
 from vitadrake.sim.arm_ik import ArmIk
 from vitadrake.sim.depth_noise import DepthNoise, DepthNoiseParams
