@@ -344,8 +344,7 @@ def test_exclude_robot_on_hardware_masks_the_robots_pixels_from_the_measured_joi
     """With the DepthTracker's exclude_robot on, the hardware front end renders the robots' mask from
     the measured joints at the calibrated X_WC: the tracker reads it, and on its pixels the robot
     model's depth is the depth the (virtual) RealSense measured, so the mask lies on the robot's real
-    pixels. A replay renders the same mask from the
-    recorded joints and reproduces the live run."""
+    pixels. A replay renders the same mask from the recorded joints and reproduces the live run."""
     from vitadrake.replay.run import replay_session
 
     scenario = load_scenario(SCENARIO, None, "{hardware: {arms: [{robot: right, host: 127.0.0.23}, "

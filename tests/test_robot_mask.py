@@ -78,7 +78,7 @@ def test_joints_that_are_not_finite_give_an_empty_mask():
     # Looking down at the right arm's base from 1.5 m above it.
     X_WC = RigidTransform(RollPitchYaw(np.pi, 0, 0), [0.2, 0.0, 1.5])
     masks = []
-    for k, positions in enumerate((q, np.full_like(q, np.nan))):
+    for positions in (q, np.full_like(q, np.nan)):
         builder = DiagramBuilder()
         source = builder.AddSystem(ConstantVectorSource(positions))
         port = add_rendered_robot_mask(builder, robot_model, source.get_output_port(), info, X_WC)
