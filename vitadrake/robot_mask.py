@@ -6,8 +6,9 @@ Two ways to the same ``robot_mask`` port (ImageLabel16I, 1 = robot, 0 = not):
   its camera's label image, where MultibodyPlant labels each body's visual geometry by its index.
 * :func:`add_rendered_robot_mask` renders that label image itself, from the robot model posed at the
   front end's ``robot_positions``: the measured joints on hardware, the recorded ones in a replay. It
-  holds a SceneGraph of its own with the RobotModel's perception geometry (the project's model files,
-  no object, no table) and a VTK label camera at the calibrated ``X_WC`` with the camera's intrinsics,
+  holds a SceneGraph of its own with a copy of the RobotModel's perception geometry (the project's
+  model files, no object, no table; vitadrake.sim.render_scene.copy_perception_geometry, the copy the
+  simulated cameras render) and a VTK label camera at the calibrated ``X_WC`` with the camera's intrinsics,
   so the mask is where the robot's model says the robot is. An error in the calibration or in the
   model moves it off the robot's real pixels, so it is dilated by ``margin_px``.
 
@@ -21,13 +22,13 @@ from typing import Sequence
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import (ClippingRange, ColorRenderCamera, DepthRange, DepthRenderCamera, FramePoseVector,
-                              GeometryFrame, GeometryInstance, MakeRenderEngineVtk, RenderCameraCore,
-                              RenderEngineVtkParams, Role, SceneGraph)
+                              MakeRenderEngineVtk, RenderCameraCore, RenderEngineVtkParams, Role, SceneGraph)
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import CameraInfo, ImageLabel16I, RgbdSensor
 
 from vitadrake.profiling import section
+from vitadrake.sim.render_scene import copy_perception_geometry
 
 RENDERER_NAME = "robot_mask_vtk"
 # Clipping of the label camera: nothing of the robot nearer than 1 cm or beyond 10 m is drawn.
@@ -109,32 +110,19 @@ def add_rendered_robot_mask(builder, robot_model, robot_positions, camera_info: 
     scene_graph = builder.AddNamedSystem(f"{name}_scene_graph", SceneGraph())
     scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(RenderEngineVtkParams()))
     source = scene_graph.RegisterSource("robot_model")
-    inspector = robot_model.scene_graph.model_inspector()
-    plant = robot_model.plant
+    frames, _ = copy_perception_geometry(robot_model.plant, robot_model.scene_graph, scene_graph, source)
     body_position = {body.index(): k for k, body in enumerate(robot_model.bodies)}
-    frames, labels = {}, set()
-    world = SceneGraph.world_frame_id()
-    for geometry_id in inspector.GetAllGeometryIds(Role.kPerception):
-        frame_id = inspector.GetFrameId(geometry_id)
-        instance = GeometryInstance(inspector.GetPoseInFrame(geometry_id), inspector.GetShape(geometry_id),
-                                    inspector.GetName(geometry_id))
-        properties = inspector.GetPerceptionProperties(geometry_id)
-        labels.add(int(properties.GetProperty("label", "id")))
-        if frame_id == world:   # a robot part welded to the world (a hand's fixed mount)
-            new_id = scene_graph.RegisterAnchoredGeometry(source, instance)
-        else:
-            if frame_id not in frames:
-                body = plant.GetBodyFromFrameId(frame_id)
-                frames[frame_id] = (scene_graph.RegisterFrame(source, GeometryFrame(inspector.GetName(frame_id))),
-                                    body_position[body.index()])
-            new_id = scene_graph.RegisterGeometry(source, frames[frame_id][0], instance)
-        scene_graph.AssignRole(source, new_id, properties)
-    poses = builder.AddNamedSystem(f"{name}_body_poses", RobotBodyPoses(robot_model, list(frames.values())))
+    frames = [(frame_id, body_position[body_index]) for frame_id, body_index in frames]
+    inspector = robot_model.scene_graph.model_inspector()
+    labels = {int(inspector.GetPerceptionProperties(g).GetProperty("label", "id"))
+              for g in inspector.GetAllGeometryIds(Role.kPerception)}
+    poses = builder.AddNamedSystem(f"{name}_body_poses", RobotBodyPoses(robot_model, frames))
     builder.Connect(robot_positions, poses.get_input_port(0))
     builder.Connect(poses.get_output_port(0), scene_graph.get_source_pose_port(source))
     core = RenderCameraCore(RENDERER_NAME, camera_info, ClippingRange(*CLIPPING_M), RigidTransform())
-    camera = builder.AddNamedSystem(f"{name}_camera", RgbdSensor(
-        world, X_WC, ColorRenderCamera(core, False), DepthRenderCamera(core, DepthRange(*CLIPPING_M))))
+    camera = builder.AddNamedSystem(f"{name}_camera", RgbdSensor(SceneGraph.world_frame_id(), X_WC,
+                                                                 ColorRenderCamera(core, False),
+                                                                 DepthRenderCamera(core, DepthRange(*CLIPPING_M))))
     builder.Connect(scene_graph.get_query_output_port(), camera.query_object_input_port())
     mask = builder.AddNamedSystem(name, RobotMask(camera_info.width(), camera_info.height(), sorted(labels), margin_px))
     builder.Connect(camera.label_image_output_port(), mask.get_input_port(0))

@@ -45,13 +45,12 @@ class RenderScene:
     geometries: int
 
 
-def add_render_scene(builder, plant, scene_graph, renderer_name: str, render_engine) -> RenderScene:
-    """Adds a SceneGraph holding ``render_engine`` (as ``renderer_name``) and a copy of the perception
-    geometry of ``plant``'s ``scene_graph``, posed from the plant's body poses (see the module
-    docstring). Connect cameras to ``result.scene_graph.get_query_output_port()``."""
-    render_sg = builder.AddNamedSystem("render_scene_graph", SceneGraph())
-    render_sg.AddRenderer(renderer_name, render_engine)
-    source = render_sg.RegisterSource("plant_perception_copy")
+def copy_perception_geometry(plant, scene_graph, target: SceneGraph, source) -> tuple[list, int]:
+    """Registers in ``target`` (under its ``source``) a copy of every perception geometry of ``plant``'s
+    ``scene_graph``: same shapes, poses in their frames, names and perception properties (so the same
+    render labels); geometry on the world frame anchored, the rest on one new frame per plant body.
+    Returns ``([(new frame id, BodyIndex of the body it copies), ...], geometries copied)``: the frames
+    to pose."""
     inspector = scene_graph.model_inspector()
     world = SceneGraph.world_frame_id()
     frames = {}
@@ -61,16 +60,27 @@ def add_render_scene(builder, plant, scene_graph, renderer_name: str, render_eng
         instance = GeometryInstance(inspector.GetPoseInFrame(geometry_id), inspector.GetShape(geometry_id),
                                     inspector.GetName(geometry_id))
         if frame_id == world:
-            new_id = render_sg.RegisterAnchoredGeometry(source, instance)
+            new_id = target.RegisterAnchoredGeometry(source, instance)
         else:
             if frame_id not in frames:
                 body = plant.GetBodyFromFrameId(frame_id)
-                frames[frame_id] = (render_sg.RegisterFrame(source, GeometryFrame(inspector.GetName(frame_id))),
+                frames[frame_id] = (target.RegisterFrame(source, GeometryFrame(inspector.GetName(frame_id))),
                                     body.index())
-            new_id = render_sg.RegisterGeometry(source, frames[frame_id][0], instance)
-        render_sg.AssignRole(source, new_id, inspector.GetPerceptionProperties(geometry_id))
+            new_id = target.RegisterGeometry(source, frames[frame_id][0], instance)
+        target.AssignRole(source, new_id, inspector.GetPerceptionProperties(geometry_id))
         count += 1
-    poses = builder.AddNamedSystem("render_frame_poses", BodyFramePoses(plant, list(frames.values())))
+    return list(frames.values()), count
+
+
+def add_render_scene(builder, plant, scene_graph, renderer_name: str, render_engine) -> RenderScene:
+    """Adds a SceneGraph holding ``render_engine`` (as ``renderer_name``) and a copy of the perception
+    geometry of ``plant``'s ``scene_graph``, posed from the plant's body poses (see the module
+    docstring). Connect cameras to ``result.scene_graph.get_query_output_port()``."""
+    render_sg = builder.AddNamedSystem("render_scene_graph", SceneGraph())
+    render_sg.AddRenderer(renderer_name, render_engine)
+    source = render_sg.RegisterSource("plant_perception_copy")
+    frames, count = copy_perception_geometry(plant, scene_graph, render_sg, source)
+    poses = builder.AddNamedSystem("render_frame_poses", BodyFramePoses(plant, frames))
     builder.Connect(plant.get_body_poses_output_port(), poses.get_input_port(0))
     builder.Connect(poses.get_output_port(0), render_sg.get_source_pose_port(source))
     return RenderScene(render_sg, poses, count)
