@@ -202,15 +202,6 @@ def robot_model_of(scenario: Scenario) -> RobotModel:
     return RobotModel(specs)
 
 
-def no_robot_mask_error() -> ValueError:
-    """The DepthTracker's ``exclude_robot`` (on by default) reads the robot's pixels
-    (FrontEndPorts.robot_mask): the error where a front end gives none (the shipped ones do wherever
-    there is a camera), rather than a tracker that silently takes the hand for the object."""
-    return ValueError("scenario field 'backbone.parameters.exclude_robot': this front end gives no robot mask "
-                      "(FrontEndPorts.robot_mask: the robots' pixels in its camera); give one, or set "
-                      "exclude_robot: false")
-
-
 def make_shipped_backbone(base: str, scenario: Scenario, object_model: ObjectModel, camera_info, object_label: int):
     """The shipped backbone ``base`` with the scenario's ``backbone.parameters``, whatever name the scenario
     gives it: a suite file's named backbone (vitadrake.eval.evaluate.suite_backbones), with
@@ -275,7 +266,11 @@ def add_estimation(builder, scenario: Scenario, ports: FrontEndPorts, object_mod
             builder.Connect(ports.robot_mask, backbone.GetInputPort("robot_mask"))
     if getattr(getattr(backbone, "params", None), "exclude_robot", False) and (
             ports.color_image is None or ports.robot_mask is None):
-        raise no_robot_mask_error()
+        # The DepthTracker's exclude_robot (on by default) reads the robot's pixels: refused rather than a
+        # tracker that silently takes the hand for the object.
+        raise ValueError("scenario field 'backbone.parameters.exclude_robot': this front end gives no robot mask "
+                         "(FrontEndPorts.robot_mask: the robots' pixels in its camera); give one, or set "
+                         "exclude_robot: false")
     if "X_WO_true" in names:
         if ports.X_WO_true is None:
             raise ValueError("scenario field 'backbone.name': the synthetic backbone needs ground truth, which only "

@@ -339,7 +339,7 @@ class DepthTracker(BackboneBase):
     def read_robot_mask(self, context) -> Optional[np.ndarray]:
         """The robot's pixels (H, W) bool with ``exclude_robot``, else None (the port is then never
         evaluated: in simulation it renders a label image). Unconnected, nothing is left out: the
-        station refuses that case (vitadrake.station.no_robot_mask_error), a Diagram of one's own may
+        station refuses that case (vitadrake.station.add_estimation), a Diagram of one's own may
         have no robot in view."""
         if not self.params.exclude_robot:
             return None
