@@ -7,6 +7,7 @@ pyrealsense2's own ``software_device`` and ``recorder`` (no camera needed; 2.59 
 back through ``RealSenseFrameSource`` and ``RealSenseCamera``: depth scale, the color camera's
 intrinsics, depth aligned into the color camera (``rs.align``) and the frames in their recorded order."""
 
+import dataclasses
 import gc
 import importlib.util
 import os
@@ -98,6 +99,27 @@ def test_camera_outputs_latest_frame_and_intrinsics():
     assert (status.frames, status.dropped_frames, status.empty_polls) == (2, 0, 0)
 
 
+def test_a_color_frame_paired_with_another_moments_depth_is_refused():
+    def pair(k, depth_k):   # color k with the depth of frame depth_k (100 ms a frame, 10 fps)
+        return dataclasses.replace(raw(k), depth=raw(depth_k).depth, depth_timestamp_ms=100.0 * depth_k)
+
+    near = dataclasses.replace(raw(4), depth_timestamp_ms=100.0 * 4 + 49.0)   # within half a period
+    script = [pair(1, 1), pair(2, 4), pair(2, 4), raw(3), near]
+    camera, context = run(FakeSource(script), polls=len(script))
+    status = camera.GetOutputPort("status").Eval(context)
+    assert status.unpaired_frames == 1          # frame 2 (200 ms apart), counted once though seen twice
+    assert status.empty_polls == 1 and status.errors == 0
+    assert "frame 2: color and depth 200.0 ms apart" in status.last_error
+    assert status.frames == 3 and status.last_frame_number == 4   # 1; 3 (no depth time: taken); 4 (49 ms)
+    assert status.dropped_frames == 1                              # 2 never reached the station
+    depth = camera.GetOutputPort("depth_image").Eval(context).data[:, :, 0]
+    assert np.array_equal(depth, raw(4).depth.astype(np.float32) * np.float32(INFO.depth_scale_m))
+    # refused, the last good frame stays out
+    camera, context = run(FakeSource([pair(1, 1), pair(2, 4)]), polls=2)
+    assert camera.GetOutputPort("frame_number").Eval(context)[0] == 1
+    assert np.array_equal(camera.GetOutputPort("color_image").Eval(context).data[:, :, :3], raw(1).color)
+
+
 def test_dropped_and_repeated_frames_and_faults_are_counted_not_raised():
     bad = RawFrame(np.zeros((H, W, 4), np.uint8), raw(0).depth, 9)   # 4 channels: malformed
     script = [raw(1), None, raw(1), raw(5), RuntimeError("USB hiccup"), bad, raw(6)]
@@ -167,7 +189,9 @@ def recorded_color(k: int) -> np.ndarray:
     return color
 
 
-def write_recording(rs, path):
+def write_recording(rs, path, color_lag: int = 0):
+    """``color_lag``: color frame k is sent with depth frame k + color_lag (late, as under USB load);
+    the recorder stamps arrival times, so it also plays back late."""
     device = rs.software_device()
     depth_sensor, color_sensor = device.add_sensor("Depth"), device.add_sensor("Color")
 
@@ -192,9 +216,12 @@ def write_recording(rs, path):
     sink = rs.syncer()
     depth_sensor.start(sink)
     color_sensor.start(sink)
-    for k in range(N_FRAMES):
-        for sensor, profile, pixels, bpp in ((depth_sensor, depth_profile, recorded_depth(k), 2),
-                                             (color_sensor, color_profile, recorded_color(k), 3)):
+    for step in range(N_FRAMES + color_lag):
+        for sensor, profile, k, bpp in ((depth_sensor, depth_profile, step, 2),
+                                        (color_sensor, color_profile, step - color_lag, 3)):
+            if not 0 <= k < N_FRAMES:
+                continue
+            pixels = recorded_depth(k) if sensor is depth_sensor else recorded_color(k)
             f = rs.software_video_frame()
             f.pixels, f.bpp, f.stride = pixels, bpp, pixels.shape[1] * bpp
             f.timestamp, f.domain, f.frame_number = 1000.0 * k / FPS, rs.timestamp_domain.hardware_clock, k + 1
@@ -214,6 +241,14 @@ def recording(tmp_path_factory):
     path = tmp_path_factory.mktemp("realsense") / "session.db3"
     write_recording(rs, path)
     assert path.read_bytes()[:16] == b"SQLite format 3\x00"   # a rosbag2 .db3
+    return path
+
+
+@pytest.fixture(scope="module")
+def late_color_recording(tmp_path_factory):
+    rs = require_pyrealsense2()
+    path = tmp_path_factory.mktemp("realsense") / "late_color.db3"
+    write_recording(rs, path, color_lag=2)
     return path
 
 
@@ -238,7 +273,12 @@ def test_a_recording_plays_back_with_depth_scale_intrinsics_and_alignment(record
     # the frames in their recorded order, to the last (played in real time, a late poll may skip one)
     numbers = [f.frame_number for f in frames]
     assert numbers == sorted(set(numbers)) and numbers[-1] == N_FRAMES and len(numbers) >= N_FRAMES - 2
-    for f in frames:
+    # each pair says when its depth was taken; under load the pipeline can pair a late color frame with a
+    # later depth (see the late-color test): those the camera refuses, so only paired frames are read here
+    assert all(np.isfinite(f.depth_timestamp_ms) for f in frames)
+    paired = [f for f in frames if f.depth_timestamp_ms == f.timestamp_ms]
+    assert paired and paired[-1].frame_number == N_FRAMES
+    for f in paired:
         k = f.frame_number - 1
         assert np.array_equal(f.color, recorded_color(k))
         assert f.timestamp_ms == pytest.approx(1000.0 * k / FPS)
@@ -288,3 +328,32 @@ def test_a_recording_plays_through_the_camera_system_in_order(recording):
         assert far_m == pytest.approx(2.0, rel=1e-6)
     info = camera.camera_info
     assert (info.width(), info.height(), info.focal_x(), info.center_x()) == (C_W, C_H, C_F, C_W / 2)
+
+
+def test_late_color_in_a_recording_is_never_paired_with_later_depth(late_color_recording):
+    """Played back, librealsense's own pipeline pairs color k with depth k+2 when the color arrives two
+    frames late (measured with 2.59: (1, 3), (2, 4), ...). The camera refuses those pairs."""
+    camera = RealSenseCamera(RealSenseFrameSource(playback_file=str(late_color_recording)), poll_period_s=0.01)
+    builder = DiagramBuilder()
+    builder.AddSystem(camera)
+    simulator = Simulator(builder.Build())
+    context = camera.GetMyContextFromRoot(simulator.get_mutable_context())
+    seen = []
+
+    def monitor(root_context):
+        number = int(camera.GetOutputPort("frame_number").Eval(context)[0])
+        if number and (not seen or seen[-1][0] != number):
+            seen.append((number, float(camera.GetOutputPort("depth_image").Eval(context).data[29, 41, 0])))
+        return EventStatus.Succeeded()
+
+    simulator.set_monitor(monitor)
+    simulator.set_target_realtime_rate(1.0)
+    try:
+        simulator.AdvanceTo((N_FRAMES + 2) / FPS + 0.5)
+    finally:
+        camera.close()
+    status = camera.GetOutputPort("status").Eval(context)
+    assert status.unpaired_frames >= 1 and "ms apart" in status.last_error
+    assert seen and seen[-1][0] == N_FRAMES     # the last pair (6, 6) comes out whole
+    for number, near_m in seen:                 # every frame taken has its own depth
+        assert near_m == pytest.approx(1.0 + 0.01 * (number - 1))

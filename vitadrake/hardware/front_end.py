@@ -71,7 +71,7 @@ class HardwareHandles:
         if self.camera is not None:
             s = self.camera.GetOutputPort("status").Eval(self.camera.GetMyContextFromRoot(context))
             out["camera"] = {"frames": s.frames, "dropped_frames": s.dropped_frames, "errors": s.errors,
-                             "last_error": s.last_error}
+                             "unpaired_frames": s.unpaired_frames, "last_error": s.last_error}
         s = self.sampler.GetOutputPort("status").Eval(self.sampler.GetMyContextFromRoot(context))
         out["frames"] = {"latched": s.frames, "late_camera_frames": s.late_camera_frames,
                          "stale_arm_frames": dict(s.stale_arm_frames), "stale_hand_frames": dict(s.stale_hand_frames)}
@@ -84,7 +84,8 @@ class HardwareHandles:
         if s["camera"] is not None:
             c = s["camera"]
             parts.append(f"camera: {c['frames']} frames, {c['dropped_frames']} dropped, "
-                         f"{s['frames']['late_camera_frames']} late" + (f", {c['errors']} errors" if c["errors"] else ""))
+                         f"{s['frames']['late_camera_frames']} late" + (f", {c['errors']} errors" if c["errors"] else "")
+                         + (f", {c['unpaired_frames']} unpaired" if c["unpaired_frames"] else ""))
         for name, a in s["arms"].items():
             parts.append(f"arm {name}: {'ok' if a['connected'] and not a['stale'] else 'STALE'} {a['samples']} samples, "
                          f"{a['late_samples']} late, {a['disconnects']} disconnects, {a['reconnects']} reconnects")

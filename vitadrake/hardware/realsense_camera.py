@@ -24,7 +24,9 @@ its arrival) a periodic unrestricted update polls the source; a new frame is con
 the Context's abstract state. Outputs: ``color_image``, ``depth_image``, ``frame_number`` (1; the
 source's frame counter, 0 before the first frame) and ``status`` (:class:`CameraStatus`: frames taken,
 frames dropped -- gaps in the source's frame numbers, i.e. frames the station never saw --, polls that
-found nothing new, source errors). A source error is counted and reported, never raised: the outputs
+found nothing new, source errors, and unpaired frames: a color frame delivered with a depth frame more
+than half a frame period away from it, which librealsense's pipeline does when one stream's frames
+arrive late; such a frame is refused, and so is also counted as dropped). A source error is counted and reported, never raised: the outputs
 keep the last frame. The source is the one I/O resource held by the system (the documented exception
 to "all state in the Context").
 """
@@ -60,12 +62,15 @@ class StreamInfo:
 @dataclasses.dataclass(frozen=True)
 class RawFrame:
     """One aligned frame pair as the source delivers it: ``color`` (H, W, 3) uint8, ``depth`` (H, W)
-    uint16 depth units, the source's ``frame_number`` (increasing) and ``timestamp_ms`` (device clock)."""
+    uint16 depth units, the source's ``frame_number`` (increasing) and ``timestamp_ms`` (device clock),
+    both the color frame's; ``depth_timestamp_ms``: the depth frame's, on the same clock (NaN: the source
+    pairs its frames itself and does not say)."""
 
     color: np.ndarray
     depth: np.ndarray
     frame_number: int
     timestamp_ms: float = float("nan")
+    depth_timestamp_ms: float = float("nan")
 
 
 @dataclasses.dataclass
@@ -85,6 +90,8 @@ class CameraStatus:
     frames: int = 0                 # new frames taken
     dropped_frames: int = 0         # frames skipped in the source's numbering
     empty_polls: int = 0            # polls that found no new frame
+    unpaired_frames: int = 0        # color and depth from different moments, refused (see _poll)
+    last_unpaired_frame_number: int = 0
     errors: int = 0                 # polls that raised (the source's message in last_error)
     last_frame_number: int = 0
     last_frame_host_time_s: float = float("nan")
@@ -204,7 +211,22 @@ class RealSenseFrameSource:
         if not color or not depth:
             return None
         return RawFrame(np.asanyarray(color.get_data()).copy(), np.asanyarray(depth.get_data()).copy(),
-                        int(color.get_frame_number()), float(color.get_timestamp()))
+                        int(color.get_frame_number()), *self._timestamps(frames))
+
+    def _timestamps(self, frames) -> tuple[float, float]:
+        """The color and the depth frame's times (ms), on one clock: their own when both are stamped in
+        the same domain, else their arrival times (as librealsense's syncer compares them); NaN for the
+        depth when neither can be compared."""
+        color, depth = frames.get_color_frame(), frames.get_depth_frame()
+        t_color = float(color.get_timestamp())
+        if color.get_frame_timestamp_domain() == depth.get_frame_timestamp_domain():
+            return t_color, float(depth.get_timestamp())
+        arrival = self._rs.frame_metadata_value.time_of_arrival
+        if color.supports_frame_metadata(arrival) and depth.supports_frame_metadata(arrival):
+            # the pair is checked on arrival times; the frame keeps its device time
+            offset = float(color.get_frame_metadata(arrival)) - t_color
+            return t_color, float(depth.get_frame_metadata(arrival)) - offset
+        return t_color, float("nan")
 
     def stop(self) -> None:
         if self._pipeline is not None:
@@ -252,11 +274,22 @@ class RealSenseCamera(LeafSystem):
             status.last_error = f"{type(error).__name__}: {error}"
             state.get_mutable_abstract_state(self._status_index).set_value(status)
             return
-        if raw is None or raw.frame_number == status.last_frame_number:
+        if raw is None or raw.frame_number in (status.last_frame_number, status.last_unpaired_frame_number):
             status.empty_polls += 1
             state.get_mutable_abstract_state(self._status_index).set_value(status)
             return
         info = self.stream_info
+        # librealsense's pipeline hands out the newest frame of each stream: when one stream's frames
+        # arrive late (USB load; seen in playback too), color k comes paired with depth k+2. Such a pair
+        # is refused, with the syncer's own tolerance (half a frame period), and the last frame kept.
+        skew_ms = abs(raw.timestamp_ms - raw.depth_timestamp_ms)
+        if skew_ms >= 500.0 / info.fps:   # NaN (no depth time given) compares False: taken
+            status.unpaired_frames += 1
+            status.last_unpaired_frame_number = int(raw.frame_number)
+            status.last_error = (f"frame {raw.frame_number}: color and depth {skew_ms:.1f} ms apart "
+                                 f"(more than half a frame period at {info.fps:g} fps); frame refused")
+            state.get_mutable_abstract_state(self._status_index).set_value(status)
+            return
         try:
             color = color_image_from_raw(raw.color, info.width, info.height, info.color_format)
             depth = depth_image_from_z16(raw.depth, info.width, info.height, info.depth_scale_m)
