@@ -137,6 +137,12 @@ def test_the_two_tracebacks_of_issue_12_are_one_line_errors(tmp_path, capsys):
     (("--scenario-text", "{objects: [{name: camera, description: models/objects/camera/camera.yaml, "
                          "X_WO_initial: {translation: [0.95, 0.95, 0.0379]}}]}"),
      r"'objects\[0\]\.X_WO_initial': out of reach: robot 'right'.*arm reaches at most 1\.15 m"),
+    # these three were an "internal error", a silently failed task, and an internal error
+    (("--scenario-text", "{cameras: [{name: c, fps: 30, focal: {y: .nan}}]}"), r"'cameras\[0\]\.focal'"),
+    (("--scenario-text", "{task: {name: grasp, parameters: {close_s: -1}}}"),
+     r"'task\.parameters\.close_s': a duration must be > 0 s, got -1\.0"),
+    (("--scenario-text", "{random_seed: -3}"), r"'random_seed': must be a non-negative integer"),
+    (("--scenario-text", "{task: {name: grasp, parameters: {close_s: fast}}}"), r"task\.parameters\.close_s"),
 ])
 def test_malformed_simulate_input_is_one_line_naming_the_field(tmp_path, capsys, args, match):
     import re

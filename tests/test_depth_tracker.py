@@ -296,6 +296,9 @@ def test_params_from_backbone_config():
         params_from_backbone_config(BackboneConfig(name="depth_tracker", parameters={"nope": 1.0}))
     with pytest.raises(ValueError, match="expected an integer"):
         params_from_backbone_config(BackboneConfig(name="depth_tracker", parameters={"icp_iterations": 2.5}))
+    with pytest.raises(ValueError, match=r"'backbone.parameters': .*support_plane_ring_px must be a non-negative "
+                                         r"integer, got -5"):
+        params_from_backbone_config(BackboneConfig(name="depth_tracker", parameters={"support_plane_ring_px": -5}))
 
 
 def test_re_registers_from_the_mask_after_losing_track(box_stand_in):

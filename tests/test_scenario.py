@@ -205,6 +205,17 @@ def test_unknown_task_and_backbone_list_the_known_ones():
     ("{estimator: {period_s: 0}}", "estimator.period_s"),
     ("{robots: [{X_FH: {translation: !UniformVector {min: [0, 0, 0], max: [1, 1, 1]}}}]}",
      r"robots\[0\].X_FH"),
+    ("{random_seed: -3}", "random_seed"),
+    ("{cameras: [{name: c0, fps: 30, focal: {y: .nan}}]}", r"cameras\[0\].focal"),
+    ("{cameras: [{name: c0, fps: 30, focal: {x: -5, y: 200}}]}", r"cameras\[0\].focal"),
+    ("{cameras: [{name: c0, fps: 30, clipping_near: 2, clipping_far: 1}]}", r"cameras\[0\].clipping_near"),
+    ("{cameras: [{name: c0, fps: 30, z_near: 0}]}", r"cameras\[0\].z_near"),
+    ("{task: {name: pick, parameters: {lift_s: -1}}}", "task.parameters.lift_s"),
+    ("{task: {name: pick, parameters: {carry_s: .nan}}}", "task.parameters.carry_s"),
+    ("{task: {name: pick, parameters: {return_s: -0.5}}}", "task.parameters.return_s"),
+    ("{task: {name: handover, parameters: {release_s: 0}}}", "task.parameters.release_s"),
+    ("{task: {name: pick, parameters: {lift_height_m: -0.1}}}", "task.parameters.lift_height_m"),
+    ("{task: {name: grasp, parameters: {lift_s: 1}}}", "task.parameters.lift_s"),   # not the grasp's
 ])
 def test_semantic_checks_name_the_field(text, field):
     with pytest.raises(ValueError, match=f"'{field}'"):

@@ -17,7 +17,7 @@ fields below) or several named ones (its top-level keys are the names)::
         - name: mug
           description: models/objects/mug/mug.yaml
           X_WO_initial: {translation: [0.5, 0, 0.045]}
-      task: {name: grasp, parameters: {lift_height_m: 0.1}}
+      task: {name: pick, parameters: {lift_height_m: 0.1}}
       cameras:
         - {name: camera0, fps: 30, width: 320, height: 240, depth: true,
            X_PB: {translation: [1.0, 0, 0.5], rotation: !Rpy {deg: [-120, 0, 90]}}}
@@ -27,7 +27,8 @@ fields below) or several named ones (its top-level keys are the names)::
 on top, e.g. ``"{random_seed: 3, estimator: {feasibility: {contact_threshold_m: 0.02}}}"`` (a list in
 the overrides replaces the whole list, a mapping is merged key by key, as in Drake).
 ``validate_scenario`` adds the checks YAML types cannot express (known task and backbone names, at least
-one robot and one object, positive duration and camera rates). ``resolve_path`` turns a path written in
+one robot and one object, positive duration and camera rates, the task's parameters: known to the task,
+numbers, durations > 0). ``resolve_path`` turns a path written in
 a scenario into a file: first relative to the scenario file's folder, then to the shipped ``models/``
 and ``diagrams/`` folders.
 
@@ -504,7 +505,8 @@ def check_unique_names(names: List[str], field: str) -> None:
 
 def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
     """Checks what the YAML types cannot: known task and backbone names, at least one robot and one
-    object, unique names, positive duration, camera rates and estimator period, probabilities in [0, 1],
+    object, unique names, a non-negative seed, positive duration, camera rates, focal lengths and
+    clipping ranges, estimator period, probabilities in [0, 1],
     and (``check_files``) that every file the scenario names exists. Returns the scenario; raises
     ValueError naming the field (FileNotFoundError for a missing file)."""
     s = scenario
@@ -515,6 +517,9 @@ def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
         from vitadrake.sim.grasps import check_families  # noqa: PLC0415 (pulls in the IK's plant code)
 
         check_families([s.task.grasp])
+    from vitadrake.sim.tasks import task_parameters  # noqa: PLC0415 (as above)
+
+    task_parameters(s.task)   # unknown names, non-numbers, durations <= 0
     from vitadrake.backbones.registry import backbone_names  # noqa: PLC0415 (registrations made after import count)
 
     if s.backbone.name not in backbone_names():
@@ -525,6 +530,8 @@ def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
         raise ValueError("scenario field 'robots': the scenario has no robots; it needs at least one")
     if not s.objects:
         raise ValueError("scenario field 'objects': the scenario has no objects; it needs at least one")
+    if s.random_seed < 0:
+        raise ValueError(f"scenario field 'random_seed': must be a non-negative integer, got {s.random_seed}")
     if not (s.duration_s > 0 and np.isfinite(s.duration_s)):
         raise ValueError(f"scenario field 'duration_s': must be a positive number of seconds, got {s.duration_s}")
     if not s.plant_config.time_step >= 0:
@@ -578,6 +585,16 @@ def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
         if camera.width <= 0 or camera.height <= 0:
             raise ValueError(f"scenario field 'cameras[{i}]': width and height must be positive, got "
                              f"{camera.width} x {camera.height}")
+        # What Drake's CameraConfig checks only when the cameras are built, named here by field.
+        focal = (camera.focal_x(), camera.focal_y())
+        if not all(np.isfinite(f) and f > 0 for f in focal):
+            raise ValueError(f"scenario field 'cameras[{i}].focal': the focal lengths must be positive and finite, "
+                             f"got {focal[0]} x {focal[1]} px")
+        for near, far in (("clipping_near", "clipping_far"), ("z_near", "z_far")):
+            lo, hi = getattr(camera, near), getattr(camera, far)
+            if not (0 < lo < hi and np.isfinite(hi)):
+                raise ValueError(f"scenario field 'cameras[{i}].{near}', '{far}': need 0 < {near} < {far} "
+                                 f"(finite, m), got {lo} and {hi}")
 
     depth, taxels = s.noise.depth, s.noise.taxels
     if not 0.0 <= depth.dropout_fraction <= 1.0:

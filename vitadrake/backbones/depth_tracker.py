@@ -141,9 +141,10 @@ class DepthTrackerParams:
                      "registration_points", "registration_refine", "registration_model_points",
                      "support_plane_ring_px"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, np.integer))
-                    and v >= (0 if name in ("mask_margin_px", "support_plane_ring_px") else 1)):
-                raise ValueError(f"DepthTrackerParams.{name} must be a positive integer, got {v!r}")
+            zero_ok = name in ("mask_margin_px", "support_plane_ring_px")
+            if not (isinstance(v, (int, np.integer)) and v >= (0 if zero_ok else 1)):
+                raise ValueError(f"DepthTrackerParams.{name} must be a {'non-negative' if zero_ok else 'positive'} "
+                                 f"integer, got {v!r}")
         for name in ("depth_margin_m", "gate_start_m", "gate_end_m", "robust_scale_m", "inlier_distance_m",
                      "occlusion_tolerance_m", "min_depth_m", "max_depth_m", "registration_gate_start_m",
                      "support_plane_tolerance_m"):
@@ -642,5 +643,8 @@ def params_from_backbone_config(config) -> DepthTrackerParams:
             number = int(number)
         values[key] = number
     params = DepthTrackerParams(**values)
-    params.validate()
+    try:
+        params.validate()
+    except ValueError as error:
+        raise ValueError(f"scenario field 'backbone.parameters': {error}") from None
     return params

@@ -172,6 +172,9 @@ TASK_PARAMETERS = {
                  "min_height_m": 0.10, **GRASP_PARAMETERS},
     "static": {},
 }
+# Lengths that cannot be negative: the heights the task reaches and checks, and how far the hands back off.
+NON_NEGATIVE_PARAMETERS = ("lift_height_m", "min_lift_m", "meet_height_m", "min_height_m", "stage_back_m",
+                           "withdraw_m")
 
 
 def grasp_params_of(params: dict, base: "GraspParams" = None) -> "GraspParams":
@@ -195,10 +198,23 @@ def task_parameters(task) -> dict:
     known = TASK_PARAMETERS[task.name]
     out = dict(known)
     for key, value in task.parameters.items():
+        field = f"scenario field 'task.parameters.{key}'"
         if key not in known:
-            raise ValueError(f"scenario field 'task.parameters.{key}': unknown to the {task.name} task; known: "
-                             f"{', '.join(known) or 'none'}")
-        out[key] = float(value)
+            raise ValueError(f"{field}: unknown to the {task.name} task; known: {', '.join(known) or 'none'}")
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"{field}: expected a number, got {value!r}") from None
+        if not np.isfinite(number):
+            raise ValueError(f"{field}: must be finite, got {number}")
+        # Durations: a phase of zero or negative length would jump the arm (or run the script backwards);
+        # return_s 0 is the off switch. Heights and distances the task checks against are >= 0.
+        if key.endswith("_s") and not (number >= 0 if key == "return_s" else number > 0):
+            raise ValueError(f"{field}: a duration must be {'>= 0 (0: off)' if key == 'return_s' else '> 0'} s, "
+                             f"got {number}")
+        if key in NON_NEGATIVE_PARAMETERS and number < 0:
+            raise ValueError(f"{field}: must be >= 0 m, got {number}")
+        out[key] = number
     return out
 
 
