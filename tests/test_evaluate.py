@@ -524,7 +524,8 @@ def test_an_unplannable_mesh_is_recorded_as_a_failed_task_not_a_failed_episode(t
 
 @pytest.mark.parametrize("group, match", [
     ("{objects: [camera], tasks: pick, backbones: [synthetic], seeds: [0], variants: [ours]}", r"groups\[0\]\.tasks: a non-empty list"),
-    ("{objects: [camera], tasks: [pick], backbones: [synthetic], seeds: [zero], variants: [ours]}", r"groups\[0\]\.seeds\[0\]: an integer"),
+    ("{objects: [camera], tasks: [pick], backbones: [synthetic], seeds: [zero], variants: [ours]}", r"groups\[0\]\.seeds\[0\]: a non-negative integer"),
+    ("{objects: [camera], tasks: [pick], backbones: [synthetic], seeds: [-1], variants: [ours]}", r"groups\[0\]\.seeds\[0\]: a non-negative integer is needed, got -1"),
     ("{objects: [camera], tasks: [pick], backbones: [synthetic], seeds: [0], variants: [ours], duration_s: -1}",
      r"groups\[0\]\.duration_s: a positive number"),
     ("{objects: [camera], tasks: [[pick]], backbones: [synthetic], seeds: [0], variants: [ours]}", r"groups\[0\]\.tasks\[0\]: a name"),
@@ -577,7 +578,12 @@ def test_a_suite_file_names_a_shipped_backbone_with_parameters_of_its_own(tmp_pa
     assert masks and all(m is not None and m.shape == (240, 320) for m in masks)
     for entry, match in (("{depth_tracker: {base: depth_tracker}}", "name of a shipped backbone"),
                          ("{mine: {base: nope}}", "needs base"),
-                         ("{mine: {base: depth_tracker, parameters: {a: [1]}}}", "mine.parameters")):
+                         ("{mine: {base: depth_tracker, parameters: {a: [1]}}}", "mine.parameters"),
+                         # refused before any episode runs, as each episode would refuse them
+                         ("{mine: {base: depth_tracker, parameters: {support_plane_ring_px: -3}}}",
+                          r"mine\.parameters: .*support_plane_ring_px must be a non-negative integer"),
+                         ("{mine: {base: depth_tracker, parameters: {nope: 3}}}", r"mine\.parameters: .*nope"),
+                         ("{mine: {base: synthetic, parameters: {nope: 3}}}", r"mine\.parameters: .*synthetic")):
         path.write_text(f"backbones: {entry}\ngroups:\n  - {{objects: [camera], tasks: [static], "
                         "backbones: [depth_tracker], seeds: [0], variants: [ours]}\n")
         with pytest.raises(ValueError, match=match):

@@ -340,8 +340,8 @@ def load_suite(path) -> Suite:
                 if not isinstance(value, str):
                     raise ValueError(f"{path}: groups[{i}].{key}[{j}]: a name is needed, got {value!r}")
         for j, seed in enumerate(g["seeds"]):
-            if isinstance(seed, bool) or not isinstance(seed, int):
-                raise ValueError(f"{path}: groups[{i}].seeds[{j}]: an integer is needed, got {seed!r}")
+            if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+                raise ValueError(f"{path}: groups[{i}].seeds[{j}]: a non-negative integer is needed, got {seed!r}")
         duration = g.get("duration_s")
         if duration is not None and (isinstance(duration, bool) or not isinstance(duration, (int, float))
                                      or not (np.isfinite(duration) and duration > 0)):
@@ -386,9 +386,27 @@ def suite_backbones(entries, path) -> Dict[str, "BackboneFactory"]:
                                                        for v in parameters.values()):
             raise ValueError(f"{where}.parameters: a mapping of names to numbers, true/false or strings, got "
                              f"{parameters!r}")
+        _check_backbone_parameters(entry["base"], parameters, where)
         out[str(name)] = BackboneFactory(functools.partial(make_shipped_backbone, entry["base"]), entry["base"],
                                          tuple(sorted(parameters.items())), synthetic=entry["base"] == "synthetic")
     return out
+
+
+def _check_backbone_parameters(base: str, parameters: dict, where: str) -> None:
+    """Refuses, before any episode runs, parameters the backbone would refuse in every one of them (the
+    onnx backbone's model paths resolve per scenario, so its parameters are checked by its episodes)."""
+    from vitadrake.scenario import BackboneConfig
+
+    if base == "depth_tracker":
+        from vitadrake.backbones.depth_tracker import params_from_backbone_config
+    elif base == "synthetic":
+        from vitadrake.backbones.synthetic import params_from_backbone_config
+    else:
+        return
+    try:
+        params_from_backbone_config(BackboneConfig(name=base, parameters=dict(parameters)))
+    except ValueError as error:
+        raise ValueError(f"{where}.parameters: {error}") from None
 
 
 def get_suite(name_or_file) -> Suite:
