@@ -357,3 +357,48 @@ def test_late_color_in_a_recording_is_never_paired_with_later_depth(late_color_r
     assert seen and seen[-1][0] == N_FRAMES     # the last pair (6, 6) comes out whole
     for number, near_m in seen:                 # every frame taken has its own depth
         assert near_m == pytest.approx(1.0 + 0.01 * (number - 1))
+
+
+class _Frame:
+    """The few pyrealsense2 frame calls ``RealSenseFrameSource`` makes for the pair's times."""
+
+    def __init__(self, t_ms, domain, arrival_ms=None):
+        self.t_ms, self.domain, self.arrival_ms = t_ms, domain, arrival_ms
+
+    def get_timestamp(self):
+        return self.t_ms
+
+    def get_frame_timestamp_domain(self):
+        return self.domain
+
+    def supports_frame_metadata(self, key):
+        return self.arrival_ms is not None
+
+    def get_frame_metadata(self, key):
+        return self.arrival_ms
+
+
+class _Frameset:
+    def __init__(self, color, depth):
+        self.color, self.depth = color, depth
+
+    def get_color_frame(self):
+        return self.color
+
+    def get_depth_frame(self):
+        return self.depth
+
+
+def test_the_pair_is_timed_on_one_clock():
+    """Same domain: the frames' own times. Different domains (e.g. a color sensor without metadata on
+    the system clock): their arrival times, as librealsense's syncer compares them; neither: no time."""
+    import types
+
+    source = RealSenseFrameSource()
+    source._rs = types.SimpleNamespace(frame_metadata_value=types.SimpleNamespace(time_of_arrival="arrival"))
+    assert source._timestamps(_Frameset(_Frame(100.0, "hw"), _Frame(133.0, "hw"))) == (100.0, 133.0)
+    # color at 5000 ms system time arrived at 9000; depth (hardware clock) arrived 70 ms later
+    t_color, t_depth = source._timestamps(_Frameset(_Frame(5000.0, "sys", 9000.0), _Frame(12.0, "hw", 9070.0)))
+    assert (t_color, t_depth) == (5000.0, 5070.0)
+    t_color, t_depth = source._timestamps(_Frameset(_Frame(5000.0, "sys"), _Frame(12.0, "hw")))
+    assert t_color == 5000.0 and np.isnan(t_depth)
