@@ -114,6 +114,13 @@ def test_a_color_frame_paired_with_another_moments_depth_is_refused():
     assert status.dropped_frames == 1                              # 2 never reached the station
     depth = camera.GetOutputPort("depth_image").Eval(context).data[:, :, 0]
     assert np.array_equal(depth, raw(4).depth.astype(np.float32) * np.float32(INFO.depth_scale_m))
+    # the tolerance is half the slower stream's period: depth at 5 fps allows 100 ms, at 10 fps 50 ms
+    late_60 = dataclasses.replace(raw(2), depth_timestamp_ms=100.0 * 2 + 60.0)
+    slow_depth = dataclasses.replace(INFO, depth_fps=5.0)
+    assert (slow_depth.pair_tolerance_ms(), INFO.pair_tolerance_ms()) == (100.0, 50.0)
+    for info, taken in ((slow_depth, 2), (INFO, 1)):
+        camera, context = run(FakeSource([pair(1, 1), late_60], info=info), polls=2)
+        assert camera.GetOutputPort("status").Eval(context).frames == taken
     # refused, the last good frame stays out
     camera, context = run(FakeSource([pair(1, 1), pair(2, 4)]), polls=2)
     assert camera.GetOutputPort("frame_number").Eval(context)[0] == 1
@@ -269,7 +276,7 @@ def test_a_recording_plays_back_with_depth_scale_intrinsics_and_alignment(record
     # the depth sensor's units; the color camera's intrinsics (depth is aligned into it)
     assert info.depth_scale_m == pytest.approx(DEPTH_UNITS_M, rel=1e-6)
     assert (info.width, info.height, info.fx, info.fy, info.ppx, info.ppy) == (C_W, C_H, C_F, C_F, C_W / 2, C_H / 2)
-    assert info.color_format == "rgb8" and info.fps == FPS
+    assert info.color_format == "rgb8" and info.fps == FPS and info.depth_fps == FPS
     # the frames in their recorded order, to the last (played in real time, a late poll may skip one)
     numbers = [f.frame_number for f in frames]
     assert numbers == sorted(set(numbers)) and numbers[-1] == N_FRAMES and len(numbers) >= N_FRAMES - 2

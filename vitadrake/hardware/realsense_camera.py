@@ -46,7 +46,8 @@ EXTRA_HINT = "pip install 'vitadrake[realsense]' (or pip install pyrealsense2)"
 class StreamInfo:
     """What a started source streams: ``width`` x ``height`` pixels, the color camera's pinhole
     intrinsics (``fx``, ``fy``, ``ppx``, ``ppy`` in pixels, RealSense's names), ``depth_scale_m`` (metres
-    per depth unit; 0.001 on D400 cameras), ``fps`` and the color format ("rgb8" or "bgr8")."""
+    per depth unit; 0.001 on D400 cameras), ``fps`` and the color format ("rgb8" or "bgr8");
+    ``depth_fps``: the depth stream's rate, when it differs from the color's."""
 
     width: int
     height: int
@@ -57,6 +58,12 @@ class StreamInfo:
     depth_scale_m: float = 0.001
     fps: float = 30.0
     color_format: str = "rgb8"
+    depth_fps: float | None = None
+
+    def pair_tolerance_ms(self) -> float:
+        """How far apart a color and a depth frame may be and still be one moment's pair: half the
+        slower stream's frame period, the tolerance of librealsense's own syncer."""
+        return 500.0 / min(self.fps, self.depth_fps or self.fps)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -196,8 +203,9 @@ class RealSenseFrameSource:
         if fmt is None:
             raise RuntimeError(f"RealSenseCamera: the color stream is {color.format()}, expected rgb8 or bgr8")
         self._align = rs.align(rs.stream.color)  # depth resampled into the color camera
+        depth_fps = float(profile.get_stream(rs.stream.depth).fps())
         return StreamInfo(intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy, depth_scale,
-                          float(color.fps()), fmt)
+                          float(color.fps()), fmt, depth_fps)
 
     def poll(self) -> RawFrame | None:
         if self._paused is not None:
@@ -283,11 +291,12 @@ class RealSenseCamera(LeafSystem):
         # arrive late (USB load; seen in playback too), color k comes paired with depth k+2. Such a pair
         # is refused, with the syncer's own tolerance (half a frame period), and the last frame kept.
         skew_ms = abs(raw.timestamp_ms - raw.depth_timestamp_ms)
-        if skew_ms >= 500.0 / info.fps:   # NaN (no depth time given) compares False: taken
+        if skew_ms >= info.pair_tolerance_ms():   # NaN (no depth time given) compares False: taken
             status.unpaired_frames += 1
             status.last_unpaired_frame_number = int(raw.frame_number)
             status.last_error = (f"frame {raw.frame_number}: color and depth {skew_ms:.1f} ms apart "
-                                 f"(more than half a frame period at {info.fps:g} fps); frame refused")
+                                 f"(at least half the slower stream's frame period, "
+                                 f"{info.pair_tolerance_ms():.1f} ms); frame refused")
             state.get_mutable_abstract_state(self._status_index).set_value(status)
             return
         try:
