@@ -410,10 +410,10 @@ def test_the_segmentation_drops_the_table_under_a_thin_slab():
         DepthTrackerParams(support_plane_ring_px=-1).validate()
 
 
-def test_a_15mm_slab_on_the_table_is_tracked_with_the_support_plane_dropped(tmp_path):
-    """End to end on sim_static: without the supporting plane dropped (the default, ring 0) the tracker
-    loses the slab and takes it up again 22 cm away, sunk into the table (ADD-S AUC 52, this test fails);
-    with it, it stays on the slab."""
+def test_a_15mm_slab_on_the_table_is_tracked_with_the_support_plane_dropped_by_default(tmp_path):
+    """End to end on sim_static with the shipped parameters: the supporting plane is dropped (ring 20
+    px). Without it (``support_plane_ring_px: 0``) the tracker loses the slab and takes it up again 22 cm
+    away, sunk into the table (ADD-S AUC 52, this test fails); with it, it stays on the slab."""
     from vitadrake.eval.episode import run_episode
     from vitadrake.geometry.mesh_io import write_obj_with_normals
     from vitadrake.paths import diagrams_dir
@@ -421,8 +421,9 @@ def test_a_15mm_slab_on_the_table_is_tracked_with_the_support_plane_dropped(tmp_
 
     path = tmp_path / "slab.obj"
     write_obj_with_normals(trimesh.creation.box(extents=(0.10, 0.06, 0.015)), path)
-    text = "{backbone: {name: depth_tracker, parameters: {support_plane_ring_px: 20}}}"
-    scenario = with_object(load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text=text), path)
+    assert DepthTrackerParams().support_plane_ring_px == 20
+    scenario = with_object(load_scenario(diagrams_dir() / "sim_static.yaml"), path)
+    assert scenario.backbone.name == "depth_tracker" and not scenario.backbone.parameters
     metrics = run_episode(scenario, str(tmp_path / "out"), progress=False)
     assert metrics["visual"]["add_s_auc"] > 90.0, metrics["visual"]
 

@@ -15,11 +15,12 @@ identity when unconnected; intrinsics from the ``CameraInfo`` given at construct
    splatted into a mask, dilated by a disk of ``mask_margin_px`` pixels (it also fills the gaps between
    projected samples); depth pixels in the mask whose depth lies within the model's depth range at
    that pose +- ``depth_margin_m`` are back-projected to points (no label image is used unless
-   ``use_label_image``). With ``support_plane_ring_px`` > 0 (off by default), the points within
-   ``support_plane_tolerance_m`` of the supporting plane are dropped: the plane holding most of the depth
-   points in a ring that many pixels wide around the dilated silhouette (``support_plane``, RANSAC with
-   a fixed seed). A slab thinner than the depth window otherwise takes the table around it into the
-   segmentation, and ICP slides the model along the table's plane. With ``exclude_robot`` (on by
+   ``use_label_image``). With ``support_plane_ring_px`` > 0 (20 by default; 0 turns it off), the points
+   within ``support_plane_tolerance_m`` of the supporting plane are dropped: the plane holding most of
+   the depth points in a ring that many pixels wide around the dilated silhouette (``support_plane``,
+   RANSAC with a fixed seed; none when no plane holds half of them, as when the object is lifted). A
+   low or thin object otherwise takes the table around it into the segmentation, and ICP slides the
+   model along the table's plane. With ``exclude_robot`` (on by
    default) the robot's pixels (the ``robot_mask`` input, vitadrake.robot_mask: the robot's own model at
    its joint angles, taken from the camera's label image in simulation and rendered from the measured
    or recorded joints on hardware and in replay) are left out: a hand that
@@ -128,8 +129,9 @@ class DepthTrackerParams:
     registration_refine: int = 5
     registration_model_points: int = 512  # model points used for the coarse hypothesis scores
     # The supporting plane, dropped from the segmentation (0: off): found in a ring this wide around the
-    # silhouette; points within the tolerance of it dropped. See the module docstring.
-    support_plane_ring_px: int = 0
+    # silhouette; points within the tolerance of it dropped. On by default: measured on every shipped
+    # object and task and on meshes kept aside (README, Simulation). See the module docstring.
+    support_plane_ring_px: int = 20
     support_plane_tolerance_m: float = 0.005
     # Drop the robot's pixels (the ``robot_mask`` input) from the segmentation; their depth still
     # occludes the model in the fitness. See the module docstring.
