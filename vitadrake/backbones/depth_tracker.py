@@ -89,7 +89,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.sensors import CameraInfo, ImageLabel16I
-from scipy.ndimage import binary_dilation
+from scipy.ndimage import binary_dilation, distance_transform_edt
 from scipy.spatial import cKDTree
 
 from vitadrake.backbones.contract import BackboneBase, BackboneState, BackboneStatus, nan_pose
@@ -388,7 +388,9 @@ class DepthTracker(BackboneBase):
             inner[v0 - b0:v1 - b0, u0 - a0:u1 - a0] = roi
             zb = z[b0:b1, a0:a1]
             with np.errstate(invalid="ignore"):
-                ring = (binary_dilation(inner, structure=_disk(g)) & ~inner & np.isfinite(zb)
+                # Within g pixels of the silhouette: the dilation by a disk of radius g, by the distance
+                # transform (the same pixels; a 41-pixel disk's dilation took 20-30 ms a frame).
+                ring = ((distance_transform_edt(~inner) <= g) & ~inner & np.isfinite(zb)
                         & (zb > p.min_depth_m) & (zb < p.max_depth_m))
             rv, ru = np.nonzero(ring)
             plane = support_plane(backproject(ru + a0, rv + b0, zb[rv, ru], K))
