@@ -11,7 +11,8 @@ def test_bench_writes_its_report(tmp_path, capsys):
     assert main(["bench", "--cases", "3", "--starts", "4", "--output", str(out)]) == 0
     report = json.loads(out.read_text())
     assert set(report["stages"]) == {"feasibility", "refinement", "depth_noise_320x240", "depth_tracker_320x240",
-                                     "depth_tracker_exclude_robot_320x240", "robot_mask_render_320x240"}
+                                     "depth_tracker_exclude_robot_320x240", "depth_tracker_plane_kept_320x240",
+                                     "robot_mask_render_320x240"}
     # The robots' mask rendered from the joints: the arms and hands fill part of the image, not all of it.
     assert report["stages"]["robot_mask_render_320x240"]["n"] == report["robot_mask"]["frames"] == 60
     assert 0.02 < report["robot_mask"]["mean_image_share"] < 0.8
@@ -49,7 +50,7 @@ def test_bench_json_prints_the_report(capsys, monkeypatch):
 
     # The camera stages and the robustness starts are timed by the test above; here only the JSON.
     monkeypatch.setattr(bench, "_time_depth_noise", lambda seed: [1.0, 2.0])
-    monkeypatch.setattr(bench, "_time_depth_tracker", lambda model, seed: ([1.0, 2.0], [0.001, 0.002], [1.0, 1.5]))
+    monkeypatch.setattr(bench, "_time_depth_tracker", lambda model, seed: ([1.0, 2.0], [0.001, 0.002], [1.0, 1.5], [0.9, 1.4]))
     monkeypatch.setattr(bench, "_time_robot_mask", lambda seed: ([3.0, 4.0], 0.1))
     monkeypatch.setattr(bench, "robustness", lambda *a, **k: {"success_rate": 1.0, "starts": 2})
     assert main(["bench", "--cases", "2", "--starts", "2", "--json"]) == 0

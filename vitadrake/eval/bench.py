@@ -22,10 +22,12 @@ loaded machine does not inflate), how many steps needed a repair, and whether p9
 period. ``share``: the estimator's time per camera frame with the tactile rate on, the frame's stages
 and the steps between frames (``steps_per_frame`` times the mean step), adding up to 1.
 
-The backbone stage times one ``DepthTracker`` tracking step on rendered 320x240 depth (with the
-simulated camera's noise) of the mug moving 1 mm and 0.5 degrees a frame, 60 cm from the camera, and
-reports the tracker's median position error alongside; on the same frames, the same step with
-``exclude_robot`` leaving out a finger-wide stripe (``depth_tracker_exclude_robot_320x240``). The cost
+The backbone stage times one ``DepthTracker`` tracking step (its defaults) on rendered 320x240 depth
+(with the simulated camera's noise) of the mug standing upside down on a table, the two moving 1 mm and
+0.5 degrees a frame, 60 cm from the camera, and reports the tracker's median position error alongside;
+on the same frames, the same step with ``exclude_robot`` leaving out a finger-wide stripe
+(``depth_tracker_exclude_robot_320x240``) and with the supporting plane kept
+(``depth_tracker_plane_kept_320x240``: ``support_plane_ring_px`` 0, what dropping it costs). The cost
 of the option's mask on hardware and in replay, the robots' model rendered from the joints
 (vitadrake.robot_mask), is ``robot_mask_render_320x240``: both arms and hands of
 diagrams/hardware_virtual.yaml through its camera. (In simulation the mask comes from the camera's label
@@ -135,12 +137,15 @@ def _time_depth_noise(seed: int, frames: int = 60) -> list[float]:
     return times
 
 
-def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float], list[float], list[float]]:
+def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float], ...]:
     """Per-frame time of one DepthTracker tracking step at 320x240, and its position error (m), on
-    rendered depth of ``model`` moving 1 mm and 0.5 degrees a frame 60 cm in front of the camera, with
-    the simulated camera's depth noise; and, on the same frame, the time of the same step leaving out a
-    robot mask (``exclude_robot``: a 24-pixel stripe across the object, a finger)."""
-    from pydrake.geometry import (ClippingRange, DepthRange, DepthRenderCamera, MakeRenderEngineVtk, Mesh,
+    rendered depth of ``model`` standing upside down on a table (a 40 cm slab on its top, behind it from the
+    camera), the two moving 1 mm
+    and 0.5 degrees a frame 60 cm in front of the camera, with the simulated camera's depth noise; and,
+    on the same frame, the time of the same step leaving out a robot mask (``exclude_robot``: a 24-pixel
+    stripe across the object, a finger) and with the supporting plane kept (``support_plane_ring_px``
+    0). Returns (times, errors, times excluding the finger, times with the plane kept)."""
+    from pydrake.geometry import (Box, ClippingRange, DepthRange, DepthRenderCamera, MakeRenderEngineVtk, Mesh,
                                   RenderCameraCore, RenderEngineVtkParams, SceneGraph)
     from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
     from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
@@ -148,7 +153,7 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.sensors import CameraInfo
 
-    from vitadrake.backbones.depth_tracker import DepthTracker
+    from vitadrake.backbones.depth_tracker import DepthTracker, DepthTrackerParams
     from vitadrake.sim.depth_noise import DepthNoiseParams, add_depth_noise
 
     builder = DiagramBuilder()
@@ -156,6 +161,12 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
     scene_graph.AddRenderer("bench", MakeRenderEngineVtk(RenderEngineVtkParams()))
     body = plant.AddRigidBody("object", SpatialInertia.SolidSphereWithMass(0.1, 0.05))
     plant.RegisterVisualGeometry(body, RigidTransform(), Mesh(str(model.obj_path)), "object", np.ones(4))
+    # The table the object stands on moves with it: the tracker always sees an object on its support. The
+    # camera looks along the object's +z (at the mug's base), so the object stands upside down, on its
+    # top (the mug on its rim), and the table is behind it.
+    top_z = float(np.max(model.points_O[:, 2]))
+    plant.RegisterVisualGeometry(body, RigidTransform([0.0, 0.0, top_z + 0.005]), Box(0.4, 0.4, 0.01), "table",
+                                 np.ones(4))
     plant.Finalize()
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
@@ -164,13 +175,14 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
     camera = DepthRenderCamera(RenderCameraCore("bench", info, ClippingRange(0.05, 3.0), RigidTransform()),
                                DepthRange(0.1, 3.0))
     tracker = DepthTracker(model, info)
+    plane_kept = DepthTracker(model, info, params=DepthTrackerParams(support_plane_ring_px=0))
     noise = DepthNoiseParams(seed=seed)
     rng = np.random.default_rng(seed)
     X_CO = RigidTransform(RollPitchYaw(0.3, -0.4, 0.2), [0.0, 0.0, 0.6])
     X_track = X_CO
     finger = np.zeros((240, 320), dtype=bool)
     finger[:, 148:172] = True
-    times, errors, excluding = [], [], []
+    times, errors, excluding, kept = [], [], [], []
     for k in range(frames):
         step = RigidTransform(RollPitchYaw(*np.radians(0.5) * rng.standard_normal(3)), 0.001 * rng.standard_normal(3))
         X_CO = X_CO @ step
@@ -178,16 +190,18 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
         query = scene_graph.get_query_output_port().Eval(sg_context)
         z = np.array(query.RenderDepthImage(camera, SceneGraph.world_frame_id(), RigidTransform()).data[:, :, 0])
         z = add_depth_noise(z, noise, k / 30.0)
-        # Both steps from the same pose on the same frame, in turns first (the second finds warm caches).
-        for excluded in ((None, finger) if k % 2 else (finger, None)):
+        # The three steps from the same pose on the same frame, each first in turn (later ones find warm
+        # caches).
+        steps = [(tracker, None, times), (tracker, finger, excluding), (plane_kept, None, kept)]
+        for system, excluded, out in steps[k % 3:] + steps[:k % 3]:
             start = time.perf_counter()
-            result = tracker.track(z, X_track, excluded=excluded)
-            (times if excluded is None else excluding).append((time.perf_counter() - start) * 1e3)
-            if excluded is None:   # the tracked pose is the plain step's
+            result = system.track(z, X_track, excluded=excluded)
+            out.append((time.perf_counter() - start) * 1e3)
+            if out is times:   # the tracked pose is the default step's
                 fit = result
         X_track = RigidTransform(RotationMatrix(fit.R), fit.t)
         errors.append(float(np.linalg.norm(X_track.translation() - X_CO.translation())))
-    return times, errors, excluding
+    return times, errors, excluding, kept
 
 
 def _time_robot_mask(seed: int, frames: int = 60) -> tuple[list[float], float]:
@@ -388,13 +402,14 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
     frames = time_estimator_frames(mug, cases)
     robust = robustness(mug, params, starts=starts, seed=seed, progress=True)
     depth_ms = _time_depth_noise(seed)
-    tracker_ms, tracker_error, excluding_ms = _time_depth_tracker(mug, seed)
+    tracker_ms, tracker_error, excluding_ms, plane_kept_ms = _time_depth_tracker(mug, seed)
     mask_ms, mask_share = _time_robot_mask(seed)
     report = {
         "machine": machine,
         "stages": {"feasibility": _stats(feas_ms), "refinement": _stats(refine_ms),
                    "depth_noise_320x240": _stats(depth_ms), "depth_tracker_320x240": _stats(tracker_ms),
                    "depth_tracker_exclude_robot_320x240": _stats(excluding_ms),
+                   "depth_tracker_plane_kept_320x240": _stats(plane_kept_ms),
                    "robot_mask_render_320x240": _stats(mask_ms)},
         "depth_tracker": {"frames": len(tracker_ms), "median_position_error_m": float(np.median(tracker_error))},
         "robot_mask": {"frames": len(mask_ms), "mean_image_share": mask_share},
