@@ -28,9 +28,8 @@ on top, e.g. ``"{random_seed: 3, estimator: {feasibility: {contact_threshold_m: 
 the overrides replaces the whole list, a mapping is merged key by key, as in Drake).
 ``validate_scenario`` adds the checks YAML types cannot express (known task and backbone names, at least
 one robot and one object, positive duration and camera rates, the task's parameters: known to the task,
-numbers, durations > 0). ``resolve_path`` turns a path written in
-a scenario into a file: first relative to the scenario file's folder, then to the shipped ``models/``
-and ``diagrams/`` folders.
+numbers, durations > 0). ``resolve_path`` turns a path written in a scenario into a file: first
+relative to the scenario file's folder, then to the shipped ``models/`` and ``diagrams/`` folders.
 
 Units: metres, seconds, kilograms, radians (YAML rotations may be written in degrees with Drake's
 ``!Rpy {deg: [...]}``), unless a field's name or docstring says otherwise.
@@ -505,9 +504,9 @@ def check_unique_names(names: List[str], field: str) -> None:
 
 def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
     """Checks what the YAML types cannot: known task and backbone names, at least one robot and one
-    object, unique names, a non-negative seed, positive duration, camera rates, focal lengths and
-    clipping ranges, estimator period, probabilities in [0, 1],
-    and (``check_files``) that every file the scenario names exists. Returns the scenario; raises
+    object, unique names, the task's parameters, a non-negative seed, positive duration, camera rates,
+    focal lengths and clipping ranges, estimator period, probabilities in [0, 1], and (``check_files``)
+    that every file the scenario names exists. Returns the scenario; raises
     ValueError naming the field (FileNotFoundError for a missing file)."""
     s = scenario
     if s.task.name not in KNOWN_TASKS:

@@ -24,10 +24,10 @@ its arrival) a periodic unrestricted update polls the source; a new frame is con
 the Context's abstract state. Outputs: ``color_image``, ``depth_image``, ``frame_number`` (1; the
 source's frame counter, 0 before the first frame) and ``status`` (:class:`CameraStatus`: frames taken,
 frames dropped -- gaps in the source's frame numbers, i.e. frames the station never saw --, polls that
-found nothing new, source errors, and unpaired frames: a color frame delivered with a depth frame more
-than half a frame period away from it, which librealsense's pipeline does when one stream's frames
-arrive late; such a frame is refused, and so is also counted as dropped). A source error is counted and reported, never raised: the outputs
-keep the last frame. The source is the one I/O resource held by the system (the documented exception
+found nothing new, source errors, and unpaired frames: a color frame delivered with a depth frame half
+the slower stream's frame period or more away from it, which librealsense's pipeline does when one
+stream's frames arrive late; such a frame is refused, and so also counted as dropped). A source error
+is counted and reported, never raised: the outputs keep the last frame. The source is the one I/O resource held by the system (the documented exception
 to "all state in the Context").
 """
 
