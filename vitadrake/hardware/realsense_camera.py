@@ -27,8 +27,8 @@ frames dropped -- gaps in the source's frame numbers, i.e. frames the station ne
 found nothing new, source errors, and unpaired frames: a color frame delivered with a depth frame half
 the slower stream's frame period or more away from it, which librealsense's pipeline does when one
 stream's frames arrive late; such a frame is refused, and so also counted as dropped). A source error
-is counted and reported, never raised: the outputs keep the last frame. The source is the one I/O resource held by the system (the documented exception
-to "all state in the Context").
+is counted and reported, never raised: the outputs keep the last frame. The source is the one I/O
+resource held by the system (the documented exception to "all state in the Context").
 """
 
 import dataclasses
