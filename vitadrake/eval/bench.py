@@ -139,12 +139,12 @@ def _time_depth_noise(seed: int, frames: int = 60) -> list[float]:
 
 def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float], ...]:
     """Per-frame time of one DepthTracker tracking step at 320x240, and its position error (m), on
-    rendered depth of ``model`` standing upside down on a table (a 40 cm slab on its top, behind it from the
-    camera), the two moving 1 mm
-    and 0.5 degrees a frame 60 cm in front of the camera, with the simulated camera's depth noise; and,
-    on the same frame, the time of the same step leaving out a robot mask (``exclude_robot``: a 24-pixel
-    stripe across the object, a finger) and with the supporting plane kept (``support_plane_ring_px``
-    0). Returns (times, errors, times excluding the finger, times with the plane kept)."""
+    rendered depth of ``model`` standing upside down on a table (a 40 cm slab on its top, behind it from
+    the camera), the two moving 1 mm and 0.5 degrees a frame 60 cm in front of the camera, with the
+    simulated camera's depth noise; and, on the same frame, the time of the same step leaving out a robot
+    mask (``exclude_robot``: a 24-pixel stripe across the object, a finger) and with the supporting plane
+    kept (``support_plane_ring_px`` 0). Returns (times, errors, times excluding the finger, times with
+    the plane kept)."""
     from pydrake.geometry import (Box, ClippingRange, DepthRange, DepthRenderCamera, MakeRenderEngineVtk, Mesh,
                                   RenderCameraCore, RenderEngineVtkParams, SceneGraph)
     from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
