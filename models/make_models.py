@@ -629,6 +629,9 @@ UR5E_LINKS = ("base_link", "shoulder_link", "upper_arm_link", "forearm_link", "w
 UR5E_EFFORT = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)  # N m (UR5e data sheet)
 UR5E_VELOCITY = math.pi  # rad/s (180 deg/s) for every joint
 UR5E_LIMIT = 2 * math.pi
+# The elbow turns +-pi only: beyond it the forearm folds into the upper arm (Universal Robots' own
+# description limits it so, 'due to hardware limitations'); IK could otherwise reach a pose the real arm cannot.
+UR5E_ELBOW_LIMIT = math.pi
 # Offsets of the arm tubes along the (parallel) shoulder/elbow/wrist-1 axes, from the public UR5e
 # description: the upper-arm tube sits 0.138 m out along the shoulder axis, the forearm 0.131 m back.
 UR5E_UPPER_ARM_OFFSET = 0.138
@@ -685,8 +688,9 @@ def ur5e_model():
     joints = []
     for i, name in enumerate(UR5E_JOINTS):
         origin = np.eye(4) if i == 0 else dh(d[i - 1], a[i - 1], UR5E_DH_ALPHA[i - 1])
-        joints.append(Joint(name, "revolute", UR5E_LINKS[i], UR5E_LINKS[i + 1], origin, lower=-UR5E_LIMIT,
-                            upper=UR5E_LIMIT, effort=UR5E_EFFORT[i], velocity=UR5E_VELOCITY))
+        limit = UR5E_ELBOW_LIMIT if name == "elbow_joint" else UR5E_LIMIT
+        joints.append(Joint(name, "revolute", UR5E_LINKS[i], UR5E_LINKS[i + 1], origin, lower=-limit,
+                            upper=limit, effort=UR5E_EFFORT[i], velocity=UR5E_VELOCITY))
     joints.append(Joint("flange_joint", "fixed", "wrist_3_link", "flange", dh(d[5], a[5], UR5E_DH_ALPHA[5]),
                         comment="DH frame 6: the tool flange (ur_rtde's TCP with a zero TCP offset)"))
     return links, joints

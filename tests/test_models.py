@@ -429,7 +429,9 @@ def test_ur5e_joints_limits_masses(ur5e):
     for n in UR5E_JOINTS:
         j = plant.GetJointByName(n)
         assert isinstance(j, RevoluteJoint)
-        assert (j.position_lower_limit(), j.position_upper_limit()) == pytest.approx((-2 * math.pi, 2 * math.pi))
+        # The elbow turns +-pi (beyond, the forearm folds into the upper arm), the others +-2 pi.
+        limit = math.pi if n == "elbow_joint" else 2 * math.pi
+        assert (j.position_lower_limit(), j.position_upper_limit()) == pytest.approx((-limit, limit))
         assert (j.velocity_lower_limit(), j.velocity_upper_limit()) == pytest.approx((-math.pi, math.pi))
     masses = [plant.GetBodyByName(b).default_mass() for b in
               ("shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link")]

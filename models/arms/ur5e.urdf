@@ -194,7 +194,7 @@ Link masses: UR5e published values; inertias: uniform density over the collision
     <child link="forearm_link"/>
     <origin xyz="-0.425 0 0" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-6.283185307" upper="6.283185307" effort="150" velocity="3.141592654"/>
+    <limit lower="-3.141592654" upper="3.141592654" effort="150" velocity="3.141592654"/>
   </joint>
   <joint name="wrist_1_joint" type="revolute">
     <parent link="forearm_link"/>
