@@ -170,8 +170,12 @@ def test_commander_checks_its_limits_and_names_the_input():
         validate_joint_command([0.0] * 5)
     with pytest.raises(ValueError, match=r"input 'q_command': joint\(s\) \[2\] are not finite"):
         validate_joint_command([0.0, 0.0, float("nan"), 0.0, 0.0, 0.0])
-    with pytest.raises(ValueError, match="input 'q_command'.*2 pi"):
+    with pytest.raises(ValueError, match=r"input 'q_command': joint\(s\) \[1\] outside the joint limits \(\+-2 pi"):
         validate_joint_command([0.0, 7.0, 0.0, 0.0, 0.0, 0.0])
+    # The elbow folds the forearm into the upper arm beyond +-pi: refused there, the others not.
+    with pytest.raises(ValueError, match=r"joint\(s\) \[2\] outside .*the elbow, joint 2, \+-pi"):
+        validate_joint_command([0.0, 0.0, 3.3, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(validate_joint_command([6.0, -6.0, -3.1, 6.0, -6.0, 6.0]), [6.0, -6.0, -3.1, 6.0, -6.0, 6.0])
 
     class Recorder:
         def __init__(self):

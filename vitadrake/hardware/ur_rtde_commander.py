@@ -8,8 +8,10 @@ Building it connects at once (ur_rtde's constructor talks to the dashboard, uplo
 the script port and starts RTDE), and fails loudly when the controller cannot be reached: a motion that
 was asked for should not silently not happen.
 
-Input ``q_command`` (6, rad).  Every ``period_s`` it is checked -- six finite values within the +-2 pi
-joint limits, else a ``ValueError`` naming the input -- and then, by ``mode``:
+Input ``q_command`` (6, rad).  Every ``period_s`` it is checked -- six finite values within the joint
+limits, +-2 pi and the elbow's +-pi (beyond it the forearm folds into the upper arm: the controller's
+software limits allow it, the arm's construction does not), else a ``ValueError`` naming the input --
+and then, by ``mode``:
 
 * ``"moveJ"`` (default): when the command differs from the last target sent by more than
   ``target_tolerance`` (rad), an asynchronous ``moveJ(q, speed, acceleration)`` is sent (asynchronous so
@@ -35,6 +37,8 @@ from pydrake.systems.framework import LeafSystem
 
 NUM_JOINTS = 6
 JOINT_LIMIT = 2.0 * math.pi
+ELBOW = 2                     # the elbow's index in ur_rtde's joint order
+JOINT_LIMITS = tuple(math.pi if j == ELBOW else JOINT_LIMIT for j in range(6))
 MAX_SPEED = math.pi           # rad/s (180 deg/s)
 MAX_ACCELERATION = 40.0       # rad/s^2, ur_rtde's joint acceleration bound
 MODES = ("moveJ", "servoJ")
@@ -61,9 +65,10 @@ def validate_joint_command(q, name: str = "q_command") -> np.ndarray:
     bad = [j for j in range(NUM_JOINTS) if not math.isfinite(arr[j])]
     if bad:
         raise ValueError(f"input '{name}': joint(s) {bad} are not finite: {arr.tolist()}")
-    out = [j for j in range(NUM_JOINTS) if abs(arr[j]) > JOINT_LIMIT]
+    out = [j for j in range(NUM_JOINTS) if abs(arr[j]) > JOINT_LIMITS[j]]
     if out:
-        raise ValueError(f"input '{name}': joint(s) {out} outside the +-2 pi joint limits: {arr.tolist()}")
+        raise ValueError(f"input '{name}': joint(s) {out} outside the joint limits (+-2 pi; the elbow, joint {ELBOW}, "
+                         f"+-pi): {arr.tolist()}")
     return arr
 
 
