@@ -1,5 +1,7 @@
 """Grasps chosen from the mesh (vitadrake.sim.grasps) and the task plans built on them."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -60,7 +62,10 @@ def test_an_object_wider_than_the_hand_opens_is_refused_with_the_reason(ik):
     assert plan.failure.startswith("no feasible grasp: ")
     assert (plan.failure.count("top_pinch's opening (15-75 mm)") == plan.failure.count("tilted_pinch's opening (15-90 mm)")
             == plan.failure.count("edge_pinch's opening (15-90 mm)") >= 2)
-    assert plan.failure.count("is outside the") == len(plan.grasp_rejections)
+    # The power wrap closes round the whole section: 164 mm across its diagonal.
+    assert plan.failure.count("the object is 164 mm across at its widest (horizontally), more than the power_wrap "
+                              "closes round (100 mm)") == 2
+    assert plan.failure.count("is outside the") + 2 == len(plan.grasp_rejections)
     for t in (0.0, 4.0, 8.0):                     # nothing moves
         np.testing.assert_allclose(plan.arm_q["right"].value(t).ravel(), UR5E_HOME)
     assert plan.phases == [("hold", 0.0, 8.0)]
@@ -296,8 +301,8 @@ def test_every_family_is_proposed_from_each_side_that_does_not_face_the_robot():
 def test_an_unknown_grasp_family_is_refused_naming_the_field():
     from vitadrake.scenario import validate_scenario
 
-    scenario = load_scenario(None, scenario_text="{task: {name: pick, grasp: power_wrap}}")
-    with pytest.raises(ValueError, match=r"'task.grasp': 'power_wrap' is not a grasp family; known: auto, top_pinch"):
+    scenario = load_scenario(None, scenario_text="{task: {name: pick, grasp: hook_grip}}")
+    with pytest.raises(ValueError, match=r"'task.grasp': 'hook_grip' is not a grasp family; known: auto, top_pinch"):
         validate_scenario(scenario)
     assert validate_scenario(load_scenario(None, scenario_text="{task: {name: pick, grasp: tilted_pinch}}"))
 
@@ -366,3 +371,72 @@ def test_every_shipped_object_gets_a_feasible_grasp_where_the_pick_stands_it(nam
     edge = {"stapler", "soap_bar", "block"} if task == "grasp" else set()
     expected = "edge_pinch" if name in edge else "tilted_pinch" if name in tilted else "top_pinch"
     assert plan.grasp.family == expected, plan.grasp.describe()
+
+
+def wrap_of(mesh, mirrored=False, yaw_deg=0.0):
+    X_WO = standing(mesh, yaw_deg=yaw_deg)
+    params = dataclasses.replace(GraspParams(), center_x_m=0.015) if mirrored else GraspParams()
+    return X_WO, propose_grasps(X_WO, np.asarray(mesh.vertices), np.zeros(3), params, ("power_wrap",), mirrored)
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_the_power_wrap_puts_the_palm_on_the_side_and_the_fingers_round_it(mirrored):
+    """A 6 cm tall cylinder's wrap from +x: the palm faces +x against its side at the box centre's
+    height, the fingers run horizontally across the approach, either hand's thumb below them; the hand
+    comes in horizontally from 10 cm back and closes its fingers near their limit."""
+    mesh = trimesh.creation.cylinder(radius=0.03, height=0.16, sections=48)
+    X_WO, wraps = wrap_of(mesh, mirrored)
+    wrap = next(c for c in wraps if np.allclose(c.approach_W, [1.0, 0.0, 0.0]))
+    R = wrap.X_WH.rotation().matrix()
+    np.testing.assert_allclose(R[:, 1], [1.0, 0.0, 0.0], atol=1e-9)              # palm normal: the approach
+    assert abs(R[2, 2]) < 1e-9                                                   # fingers horizontal
+    thumb_side = R[:, 0] if mirrored else -R[:, 0]                               # the thumb's side of the hand
+    np.testing.assert_allclose(thumb_side, [0.0, 0.0, -1.0], atol=1e-9)          # ... is down
+    # The palm's front face (palm_front_y_m along H's y) on the near side of the cylinder, at its height.
+    p_W = wrap.X_WH.translation()
+    palm_x = p_W[0] + GraspParams().palm_front_y_m
+    assert palm_x == pytest.approx(X_WO.translation()[0] - 0.03, abs=1e-3)
+    # center_x_m puts the object's centre 15 mm to the thumb's side of the hand base: the base 15 mm above it.
+    assert p_W[2] == pytest.approx(0.08 + 0.015, abs=1e-6)
+    np.testing.assert_allclose(wrap.X_WH_pregrasp.translation() - p_W, [-0.10, 0.0, 0.0], atol=1e-9)
+    assert wrap.width_m == pytest.approx(0.06, abs=1e-3)
+    assert wrap.closed_posture[:4] == (1.7,) * 4 and wrap.closed_posture[4:] == GraspParams().closed_posture[4:]
+
+
+def test_a_tall_body_too_wide_for_every_pinch_is_wrapped(ik):
+    """9.5 cm across and 16 cm tall: wider than the pinches open, so the power wrap (20-100 mm) is the grasp;
+    11 cm is refused by it too, saying so, and a square prism by its diagonal; a 9 cm tall one is too low for it (the wrist would be under
+    the arm's 7 cm above the table)."""
+    plan = plan_of(ik, trimesh.creation.cylinder(radius=0.0475, height=0.16, sections=48))
+    assert plan.failure is None and plan.grasp.family == "power_wrap", plan.grasp_rejections
+    assert any(r.startswith("tilted_pinch") and "outside the tilted_pinch's opening" in r for r in plan.grasp_rejections)
+    np.testing.assert_allclose(plan.hand_q["right"].value(plan.phases[2][2]).ravel()[:4], 1.7)   # closed: settle's end
+    # The grasp task, which holds the hand where it closed, takes it too: its fingers close on the body.
+    held = plan_of(ik, trimesh.creation.cylinder(radius=0.0475, height=0.16, sections=48), task="grasp")
+    assert held.failure is None and held.grasp.family == "power_wrap", held.grasp_rejections
+    wider = plan_of(ik, trimesh.creation.cylinder(radius=0.055, height=0.16, sections=48))
+    assert "the object is 110 mm across at its widest (horizontally), more than the power_wrap closes" in wider.failure
+    # A square prism's corners (the wrap named: the pinches take these): 70 mm is 99 mm across its diagonal
+    # and wrapped; 80 mm, 113, is not.
+    prism = plan_of(ik, trimesh.creation.box(extents=(0.07, 0.07, 0.15)), grasp="power_wrap")
+    assert prism.failure is None and prism.grasp.family == "power_wrap"
+    assert "113 mm across at its widest" in plan_of(ik, trimesh.creation.box(extents=(0.08, 0.08, 0.15)),
+                                                    grasp="power_wrap").failure
+    low = plan_of(ik, trimesh.creation.cylinder(radius=0.0475, height=0.09, sections=48))
+    assert "too low for the power wrap: the hand would ride" in low.failure
+
+
+def test_a_tall_body_too_wide_for_every_pinch_is_picked_with_the_power_wrap(tmp_path):
+    """End to end in the simulator: the 9.5 cm wide, 16 cm tall cylinder is wrapped, lifted and carried."""
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import with_object
+
+    path = tmp_path / "jar.obj"
+    write_obj_with_normals(trimesh.creation.cylinder(radius=0.0475, height=0.16, sections=48), path)
+    scenario = with_object(load_scenario(diagrams_dir() / "sim_pick.yaml",
+                                         scenario_text="{cameras: [], backbone: {name: synthetic}}"), path)
+    metrics = run_episode(scenario, str(tmp_path / "out"), progress=False)
+    task = metrics["task_success"]
+    assert task["success"], task
+    assert task["grasp"].startswith("power_wrap") and task["lift_m"] > 0.15

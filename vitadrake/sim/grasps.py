@@ -26,19 +26,30 @@ Families (``GRASP_FAMILIES``; a scenario names one with ``task.grasp``, "auto" t
   (``place_edge_pinch``, by ``GraspChecker.closing_contacts``): the fingertips land on the far top edge
   of a low, flat object and draw it to the thumb. On such an object the tilted pinch is a scoop, its
   fingers stopping on the table beside it (caught only as the hand lifts).
+- ``power_wrap``: the hand comes in horizontally, its palm's normal along one of the same directions,
+  and puts its palm on the object's side at the height of the box centre (``wrap_frame``): the fingers
+  lie horizontal, across the approach, and close round the far side to ``GraspParams.wrap_close_rad``,
+  the thumb below them on the near side. The same hand-object placement as the top pinch, turned on its
+  side: it holds a tall body by its middle, where the pinches hold it by its top.
 
 The opening of each family (``OPENING_M``) bounds the object's width along the approach, horizontally:
 measured on the shipped right Ability Hand in the simulator, on boxes made for it (13 cm long, 5 and
-9 cm tall): the top pinch holds 68 mm and drops 80, the tilted pinch holds 90 mm and drops 100.
+9 cm tall): the top pinch holds 68 mm and drops 80, the tilted pinch holds 90 mm and drops 100. The power
+wrap's: it holds an object whose width across the approach is at least 20 mm and whose horizontal
+section is at most 100 mm across at its widest (``horizontal_diameter``), measured at seeds 0-2 on
+cylinders 16 cm tall (25 to 100 mm held, 110 dropped) and square prisms 15 cm tall (60 and 70 mm held,
+99 mm across their diagonal; 80 and 90 mm dropped, 113 and 127).
 
 Rejections, in order (``GraspCandidate.rejected`` says which and why): the width across the pinch out of
 the family's opening; an edge pinch that no shift places; the hand pose out of the arm's reach
 (``ArmIk.reach``); no IK solution at the grasp or the pregrasp pose; the open hand penetrating the
 object or the table by more than ``GraspChecker.tolerance_m`` anywhere on its straight approach
 (Drake's SceneGraph penetration query on the object's convex pieces, the ones the simulator collides
-with); with ``hold_standing`` (the grasp task, which holds the hand where it closed), a scoop: no
+with); a power wrap whose hand base would ride lower than the arm keeps its wrist (``ArmIk.min_link_height_m``:
+the wrist is level with the hand, so objects under about 10 cm tall); with ``hold_standing`` (the grasp task, which holds the hand where it closed), a scoop: no
 closing digit touches the object before the table. The rest are ranked (``rank_key``): the family's
-order in ``GRASP_FAMILIES``, then the narrowest width across the pinch (widths within ``WIDTH_TIE_M``
+order in ``GRASP_FAMILIES`` (the power wrap last: it is
+taken only when no pinch is feasible, or when named), then the narrowest width across the pinch (widths within ``WIDTH_TIE_M``
 tie), an edge pinch's shift (least first), then the approach best aligned with the direction from the
 robot's base to the object. For the shipped camera, spray nozzle and eye-drop bottle this is the top
 pinch the scripted grasp always used (the same arm plans at seeds 0-4 of every task); the box and the
@@ -72,10 +83,11 @@ from vitadrake.geometry.robot_model import add_robot, coupling_function
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
 from vitadrake.sim.scene import TABLE_SIZE_M
 
-GRASP_FAMILIES = ("top_pinch", "tilted_pinch", "edge_pinch")
+GRASP_FAMILIES = ("top_pinch", "tilted_pinch", "edge_pinch", "power_wrap")
 # The object's width along the approach (horizontal) each family holds, m (see the module docstring);
 # the edge pinch's width plus its shift back.
-OPENING_M = {"top_pinch": (0.015, 0.075), "tilted_pinch": (0.015, 0.090), "edge_pinch": (0.015, 0.090)}
+OPENING_M = {"top_pinch": (0.015, 0.075), "tilted_pinch": (0.015, 0.090), "edge_pinch": (0.015, 0.090),
+             "power_wrap": (0.020, 0.100)}   # the wrap's: across the approach, and the widest horizontal extent
 # How far the tilted and edge pinches point their fingers down from the horizontal.
 TILT_RAD = np.deg2rad(35.0)
 # The edge pinch: the tilted pinch moved back along its fingers by the first of these shifts at which
@@ -120,6 +132,9 @@ class GraspParams:
     # H's axes x, y, z in the grasp frame G (z up, y the approach direction, x = y cross z): fingers
     # along the approach, palm down.
     hand_axes_G: tuple = ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0))
+    # The power wrap closes its four fingers to this (near their 1.74 rad limit: beyond contact for any
+    # body it holds, down to 20 mm across), the thumb as ``closed_posture`` says.
+    wrap_close_rad: float = 1.7
 
 
 def object_box_O(mesh_vertices: np.ndarray) -> tuple:
@@ -228,11 +243,36 @@ class GraspCandidate:
     X_WH_stage: Optional[RigidTransform] = None
     # An edge pinch: how far the hand was moved back along its fingers (``place_edge_pinch``), m.
     shift_m: float = 0.0
+    # The hand's closed posture when the family's differs from ``GraspParams.closed_posture`` (the power
+    # wrap's), else None: see ``closed_posture_of``.
+    closed_posture: Optional[tuple] = None
+    # A power wrap: the object's widest horizontal extent (``horizontal_diameter``), which its fingers
+    # close round, m.
+    section_m: float = 0.0
 
     def describe(self) -> str:
         d = np.round(self.approach_W[:2], 2).tolist()
         back = f", {1000 * self.shift_m:.0f} mm back" if self.shift_m else ""
         return f"{self.family} from {d} (width {1000 * self.width_m:.0f} mm{back})"
+
+
+def closed_posture_of(candidate: GraspCandidate, params: GraspParams) -> tuple:
+    """The posture the hand closes towards in ``candidate``: its family's own, else ``params``'."""
+    return candidate.closed_posture if candidate.closed_posture is not None else tuple(params.closed_posture)
+
+
+def wrap_frame(X_WO: RigidTransform, box_center_O: np.ndarray, palm_normal_W: np.ndarray,
+               mirrored: bool = False) -> RigidTransform:
+    """The power wrap's grasp frame, for ``grasp_pose``: origin at the object's box centre, z pointing
+    back at the hand (against the horizontal ``palm_normal_W``), y horizontal across it (W's z cross the
+    palm normal; reversed for a mirrored hand, so either hand's thumb is below its fingers), x = y cross
+    z (up for the right hand). The top pinch's hand axes in this frame put the palm on the object's
+    side, the fingers round it horizontally and the thumb on its near side, under the index finger."""
+    c_W = X_WO.multiply(box_center_O)
+    n = np.asarray(palm_normal_W, dtype=float)
+    y = np.cross([0.0, 0.0, 1.0], n) * (-1.0 if mirrored else 1.0)
+    z = -n
+    return RigidTransform(RotationMatrix(np.column_stack([np.cross(y, z), y, z])), c_W)
 
 
 def check_families(families: Sequence[str], field: str = "task.grasp") -> tuple:
@@ -246,18 +286,49 @@ def check_families(families: Sequence[str], field: str = "task.grasp") -> tuple:
 
 
 def propose_grasps(X_WO: RigidTransform, vertices_O: np.ndarray, base_p_W: np.ndarray, params: GraspParams,
-                   families: Sequence[str] = GRASP_FAMILIES) -> List[GraspCandidate]:
+                   families: Sequence[str] = GRASP_FAMILIES, mirrored: bool = False) -> List[GraspCandidate]:
     """Every candidate of ``families`` for the object at ``X_WO``, unranked and unchecked (see the module
-    docstring). ``params`` is the hand's grasp (already mirrored for a left hand)."""
+    docstring). ``params`` is the hand's grasp (already mirrored for a left hand); ``mirrored``: the hand
+    is a left one (the power wrap's frame turns so that its thumb stays below the fingers)."""
     box_center_O, _ = object_box_O(vertices_O)
     out = []
     for family in check_families(families):
+        if family == "power_wrap":
+            out += _propose_wraps(X_WO, vertices_O, base_p_W, params, box_center_O, mirrored)
+            continue
         # The edge pinch starts as the tilted pinch; plan_grasps moves it back (place_edge_pinch).
         pitch = TILT_RAD if family in ("tilted_pinch", "edge_pinch") else 0.0
         for width, alignment, approach in approach_candidates(X_WO, vertices_O, base_p_W):
             X_WG = grasp_frame(X_WO, box_center_O, approach, pitch)
             X_WH = grasp_pose(X_WG, object_extents_G(X_WO, vertices_O, X_WG), params)
             out.append(GraspCandidate(family, approach, pitch, X_WH, pregrasp_pose(X_WH, params), width, alignment))
+    return out
+
+
+def horizontal_diameter(p_W: np.ndarray, directions: int = 90) -> float:
+    """The widest horizontal extent of the points ``p_W`` (3 x N): the largest spread of their projections
+    on ``directions`` horizontal directions 180/directions degrees apart (2 degrees: within 0.02%)."""
+    angles = np.linspace(0.0, np.pi, directions, endpoint=False)
+    spread = np.ptp(np.column_stack([np.cos(angles), np.sin(angles)]) @ p_W[:2], axis=1)
+    return float(spread.max())
+
+
+def _propose_wraps(X_WO, vertices_O, base_p_W, params: GraspParams, box_center_O, mirrored: bool) -> list:
+    """The power wrap from each of ``approach_candidates``' directions, the palm's normal along it: the
+    hand comes in horizontally from ``params.pregrasp_up_m`` back, its palm on the object's side at the
+    height of the box centre, and wraps its fingers round the object across the approach (``width_m``:
+    the object's extent that way)."""
+    p_W = X_WO.multiply(vertices_O.T)
+    section = horizontal_diameter(p_W)
+    closed = (params.wrap_close_rad,) * 4 + tuple(params.closed_posture[4:])
+    out = []
+    for _, alignment, normal in approach_candidates(X_WO, vertices_O, base_p_W):
+        X_WG = wrap_frame(X_WO, box_center_O, normal, mirrored)
+        X_WH = grasp_pose(X_WG, object_extents_G(X_WO, vertices_O, X_WG), params)
+        X_back = offset(X_WH, -params.pregrasp_up_m * normal)
+        across = X_WG.rotation().matrix()[:, 1]
+        out.append(GraspCandidate("power_wrap", normal, 0.0, X_WH, X_back, float(np.ptp(across @ p_W)), alignment,
+                                  closed_posture=closed, section_m=section))
     return out
 
 
@@ -479,6 +550,10 @@ def plan_grasps(candidates: List[GraspCandidate], X_WO: RigidTransform, params: 
 def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik: ArmIk, q_home,
                checker: Optional[GraspChecker], hold_standing: bool = False) -> Optional[str]:
     low, high = OPENING_M[c.family]
+    # A wrap closes round the whole section: a square prism's corners take its fingers wider than its sides.
+    if c.family == "power_wrap" and c.section_m > high + 1e-6:
+        return (f"the object is {1000 * c.section_m:.0f} mm across at its widest (horizontally), more than the "
+                f"power_wrap closes round ({1000 * high:.0f} mm)")
     if not low - 1e-6 <= c.width_m <= high + 1e-6:      # a micrometre for the mesh's rounding
         return (f"the object's width across the pinch, {1000 * c.width_m:.0f} mm, is outside the {c.family}'s opening "
                 f"({1000 * low:.0f}-{1000 * high:.0f} mm)")
@@ -489,6 +564,10 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
     out_of_reach = _reach_rejection(ik, ((c.X_WH, "grasp"), (c.X_WH_pregrasp, "pregrasp")))
     if out_of_reach:
         return out_of_reach
+    # The wrap holds the wrist level with the hand: IK keeps the wrist's links above the table by this.
+    if c.family == "power_wrap" and c.X_WH.translation()[2] < ik.min_link_height_m:
+        return (f"the object is too low for the power wrap: the hand would ride {100 * c.X_WH.translation()[2]:.1f} cm "
+                f"high, and the arm keeps its wrist {100 * ik.min_link_height_m:.0f} cm above the table")
     try:
         c.q_grasp = ik.solve(c.X_WH, q_home)
         ik.solve(c.X_WH_pregrasp, c.q_grasp)
@@ -499,7 +578,7 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
         if depth > checker.tolerance_m:
             return f"the open hand would go {1000 * depth:.1f} mm into the {what} on its approach"
         if hold_standing and c.family != "edge_pinch":   # an edge pinch is placed so that it does
-            rest = checker.closing_contacts(c.X_WH, X_WO, params.open_posture, params.closed_posture)
+            rest = checker.closing_contacts(c.X_WH, X_WO, params.open_posture, closed_posture_of(c, params))
             if "object" not in rest:
                 return ("the closing fingers would stop on the table before any touches the object (a scoop: "
                         "caught only when the hand lifts)")

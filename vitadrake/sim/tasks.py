@@ -11,8 +11,9 @@ object but contact: it is a free body, and the hands close on it under PD contro
 torque (vitadrake.sim.scene).
 
 The first robot's grasp is chosen from the object's mesh by vitadrake.sim.grasps (``plan_grasps``: a
-top, tilted or edge pinch from one side of the object's box, checked against the hand's opening, the
-arm's reach and IK, and collisions on the approach, and for the grasp task against a scoop, ranked);
+top, tilted or edge pinch from one side of the object's box, or a power wrap round its side, checked
+against the hand's opening, the arm's reach and IK, and collisions on the approach, and for the grasp
+task against a scoop, ranked);
 ``task.grasp`` may name a family. The grasp's
 numbers are task parameters (``GRASP_PARAMETERS``). A left hand (thumb at +x: ``is_mirrored_hand``)
 uses the mirror image.
@@ -59,7 +60,8 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
 from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspCandidate, GraspChecker, GraspParams, check_families,
-                                  object_box_O, offset, plan_grasps, plan_takes, propose_grasps, propose_takes)
+                                  closed_posture_of, object_box_O, offset, plan_grasps, plan_takes, propose_grasps,
+                                  propose_takes)
 
 # UR5e home: elbow up, wrist pointing the tool down and forward (joint order of ur_rtde).
 UR5E_HOME = np.array([np.pi, -1.75, 1.85, -1.7, -1.5708, 0.0])
@@ -162,7 +164,7 @@ def trajectories(waypoints: List[Waypoint], iks: Dict[str, ArmIk], q_home: Dict[
 
 # The grasp's own numbers, settable per task in the scenario (defaults: GraspParams).
 GRASP_PARAMETERS = {"finger_close_rad": 1.2, "thumb_flex_rad": 0.5, "thumb_rotation_rad": -1.6, "clearance_m": 0.0,
-                    "center_x_m": -0.015, "near_side_z_m": 0.079}
+                    "center_x_m": -0.015, "near_side_z_m": 0.079, "wrap_close_rad": 1.7}
 TASK_PARAMETERS = {
     "grasp": {"approach_s": 2.5, "close_s": 1.0, **GRASP_PARAMETERS},
     "pick": {"approach_s": 2.5, "close_s": 1.0, "lift_height_m": 0.18, "lift_s": 1.5, "carry_m": 0.15,
@@ -184,7 +186,8 @@ def grasp_params_of(params: dict, base: "GraspParams" = None) -> "GraspParams":
     closed = (fingers, fingers, fingers, fingers, params["thumb_flex_rad"], params["thumb_rotation_rad"])
     opened = tuple(base.open_posture[:5]) + (params["thumb_rotation_rad"],)
     return dataclasses.replace(base, closed_posture=closed, open_posture=opened, clearance_m=params["clearance_m"],
-                               center_x_m=params["center_x_m"], near_side_z_m=params["near_side_z_m"])
+                               center_x_m=params["center_x_m"], near_side_z_m=params["near_side_z_m"],
+                               wrap_close_rad=params["wrap_close_rad"])
 # How still the object must stay in the static control, m.
 STATIC_TOLERANCE_M = 0.005
 
@@ -270,7 +273,7 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
         return _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, None)
     giver = robots[0]
     grasp_giver = _mirrored(grasp, giver.mirrored)
-    candidates = propose_grasps(X_WO, vertices_O, giver.base_p_W, grasp_giver, families)
+    candidates = propose_grasps(X_WO, vertices_O, giver.base_p_W, grasp_giver, families, giver.mirrored)
     # The grasp task holds the hand where it closed: a scoop (fingers stopped on the table, the object
     # caught only by a lift) never holds it there.
     ranked = plan_grasps(candidates, X_WO, grasp_giver, giver.ik, UR5E_HOME.copy(), checker,
@@ -321,7 +324,8 @@ def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_
     giver = robots[0]
     grasp_giver = _mirrored(grasp, giver.mirrored)
     open_hand = np.array(grasp_giver.open_posture, dtype=float)
-    closed_hand = np.array(grasp_giver.closed_posture, dtype=float)
+    closed_hand = np.array(grasp_giver.closed_posture if candidate is None else closed_posture_of(candidate, grasp_giver),
+                           dtype=float)
     # Each robot's timeline: (t, X_WH, hand posture, straight); robots without entries stay home.
     timeline: Dict[str, list] = {r.name: [(0.0, X_home[r.name], rest, True)] for r in robots}
     phases = []
