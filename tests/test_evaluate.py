@@ -499,6 +499,23 @@ def test_suite_mesh_objects_are_checked_naming_the_entry(tmp_path, objects, matc
         ev.load_suite(suite_file)
 
 
+def test_a_users_mesh_is_baked_once_before_the_pool_not_by_every_worker(tmp_path, capfd):
+    """Two workers, two episodes of a mesh no one has baked yet (its size drawn for this run, so no cache
+    holds it): its signed-distance grid is baked once, by the suite, and both episodes use it."""
+    import trimesh
+
+    from vitadrake.geometry.mesh_io import write_obj_with_normals
+
+    size = 0.04 + 0.01 * np.random.default_rng().random()
+    write_obj_with_normals(trimesh.creation.box(extents=(size, 0.04, 0.06)), tmp_path / "fresh.obj")
+    suite = ev.Suite("fresh", (ev.Group((str(tmp_path / "fresh.obj"),), ("static",), ("synthetic",), (0, 1), ("ours",),
+                                        duration_s=0.5),), timeout_s=300.0)
+    summary = ev.run_suite(suite, tmp_path / "out", workers=2, progress=False, report=False)
+    assert [r["status"] for r in summary["records"]] == ["ok", "ok"], [r.get("traceback") for r in summary["records"]]
+    err = capfd.readouterr().err
+    assert err.count("baking signed distance of fresh: 100%") == 1, err
+
+
 def test_an_unplannable_mesh_is_recorded_as_a_failed_task_not_a_failed_episode(tmp_path):
     """The washer of tests/test_station.py (same bytes, so its grids are baked once) in a suite: its grasp
     cannot be planned; the episode is ``ok`` and its task failed, with the reason."""

@@ -6,7 +6,9 @@ path with a scale, named by its file stem; ``suite_object``). It expands into ep
 episode (``vitadrake.eval.episode.run_episode``, no Meshcat) of a shipped scenario with YAML
 overrides. Episodes are independent and deterministic given their seed, so they run anywhere:
 
-- by default in a local pool of worker processes (``--workers N``, default the number of cores);
+- by default in a local pool of worker processes (``--workers N``, default the number of cores); each
+  object's cached files (convex pieces, signed-distance grid) are made once before the pool starts, so
+  the workers do not each bake a new mesh at once;
 - with ``--ray ADDRESS`` (``auto``: the running cluster; ``local``: start one on this machine) as
   Ray tasks on a cluster (optional extra ``cluster``: ``pip install vitadrake[cluster]``); the nodes
   need vitadrake installed. The runner, the files and the tables are the same.
@@ -926,6 +928,24 @@ def run_inline(specs: Sequence[EpisodeSpec], on_done: Callable[[dict], None]) ->
 # The suite
 
 
+def _prepare_objects(specs: Sequence[EpisodeSpec]) -> None:
+    """Bakes each distinct object's cached files (convex pieces, signed-distance grid) once, here, before
+    the pool starts: otherwise every worker that meets an object first bakes it too, at once. An object
+    that cannot be read is left to its episodes, which record the error."""
+    from vitadrake.sim.scene import prepare_object_files
+
+    seen = set()
+    for spec in specs:
+        key = (spec.object, spec.mesh, spec.mesh_scale)
+        if key in seen:
+            continue
+        seen.add(key)
+        try:
+            prepare_object_files(load_episode_scenario(spec))
+        except Exception:   # noqa: BLE001 -- the episode reports it, with its traceback
+            continue
+
+
 def run_suite(suite: Suite | str, output, workers: Optional[int] = None, ray_address: Optional[str] = None,
               timeout_s: Optional[float] = None, retry_failed: bool = False, progress: bool = True,
               backbones: Optional[Dict[str, BackboneFactory]] = None, report: bool = True) -> dict:
@@ -954,6 +974,8 @@ def run_suite(suite: Suite | str, output, workers: Optional[int] = None, ray_add
         bar.update(record)
 
     started = time.perf_counter()
+    if todo and workers != 0 and not ray_address:
+        _prepare_objects(todo)
     if todo:
         if ray_address:
             run_ray(todo, ray_address, on_done)
