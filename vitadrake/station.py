@@ -223,23 +223,42 @@ def make_backbone(scenario: Scenario, object_model: ObjectModel, camera_info, ob
         raise ValueError(f"scenario field 'cameras': the {config.name} backbone needs a camera; the scenario has none")
     if custom is not None:
         return custom.fn(scenario, object_model, camera_info, object_label)
+    params = shipped_backbone_params(config, scenario)
     if config.name == "synthetic":
-        from vitadrake.backbones.synthetic import SyntheticBackbone, params_from_backbone_config
+        from vitadrake.backbones.synthetic import SyntheticBackbone
 
-        params = params_from_backbone_config(config, seed=scenario.random_seed)
         params.object_label = object_label
         return SyntheticBackbone(params, period)
     if config.name == "depth_tracker":
-        from vitadrake.backbones.depth_tracker import DepthTracker, params_from_backbone_config
+        from vitadrake.backbones.depth_tracker import DepthTracker
 
-        params = params_from_backbone_config(config)
         params.object_label = object_label
         return DepthTracker(object_model, camera_info, period, params)
+    from vitadrake.backbones import onnx_pose
+
+    return onnx_pose.OnnxPoseBackbone(object_model, camera_info, period, params)
+
+
+def shipped_backbone_params(config, scenario: Optional[Scenario] = None):
+    """The parsed ``backbone.parameters`` of the shipped backbone ``config`` names (ValueError naming the
+    field for a bad one): the synthetic backbone's (seeded by the scenario's ``random_seed``), the
+    DepthTracker's, the onnx backbone's. Without a ``scenario`` (a suite checking its backbones before
+    any episode), the synthetic one is seeded 0 and the onnx one's parameters are not parsed (its model
+    paths resolve against the scenario): None."""
+    if config.name == "synthetic":
+        from vitadrake.backbones.synthetic import params_from_backbone_config
+
+        return params_from_backbone_config(config, seed=scenario.random_seed if scenario is not None else 0)
+    if config.name == "depth_tracker":
+        from vitadrake.backbones.depth_tracker import params_from_backbone_config
+
+        return params_from_backbone_config(config)
     if config.name == "onnx":
+        if scenario is None:
+            return None
         from vitadrake.backbones import onnx_pose
 
-        return onnx_pose.OnnxPoseBackbone(object_model, camera_info, period,
-                                          onnx_pose.params_from_backbone_config(config, scenario))
+        return onnx_pose.params_from_backbone_config(config, scenario)
     raise ValueError(f"scenario field 'backbone.name': {config.name!r} is unknown")
 
 

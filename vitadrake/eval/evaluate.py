@@ -398,15 +398,10 @@ def _check_backbone_parameters(base: str, parameters: dict, where: str) -> None:
     """Refuses, before any episode runs, parameters the backbone would refuse in every one of them (the
     onnx backbone's model paths resolve per scenario, so its parameters are checked by its episodes)."""
     from vitadrake.scenario import BackboneConfig
+    from vitadrake.station import shipped_backbone_params
 
-    if base == "depth_tracker":
-        from vitadrake.backbones.depth_tracker import params_from_backbone_config
-    elif base == "synthetic":
-        from vitadrake.backbones.synthetic import params_from_backbone_config
-    else:
-        return
     try:
-        params_from_backbone_config(BackboneConfig(name=base, parameters=dict(parameters)))
+        shipped_backbone_params(BackboneConfig(name=base, parameters=dict(parameters)))
     except ValueError as error:
         raise ValueError(f"{where}.parameters: {error}") from None
 
