@@ -288,8 +288,10 @@ def test_a_handover_with_no_take_clear_of_the_giver_is_a_failed_plan(ik, left_ik
 def test_every_family_is_proposed_from_each_side_that_does_not_face_the_robot():
     mesh = trimesh.creation.box(extents=(0.05, 0.04, 0.08))
     candidates = propose_grasps(standing(mesh, yaw_deg=0.0), np.asarray(mesh.vertices), np.zeros(3), GraspParams())
-    assert {c.family for c in candidates} == set(GRASP_FAMILIES)
-    for family in GRASP_FAMILIES:
+    # The hole pinch only where a hole is (test_the_hole_pinch_takes_a_wall_with_a_gap_behind_it).
+    families = [f for f in GRASP_FAMILIES if f != "hole_pinch"]
+    assert {c.family for c in candidates} == set(families)
+    for family in families:
         sides = [c for c in candidates if c.family == family]
         # From the base at the origin the object at (0.5, 0.2) is approached along +x and +y; -x and -y
         # (cosines -0.93 and -0.37 with the base-to-object direction) would reach back towards the robot.
@@ -440,3 +442,91 @@ def test_a_tall_body_too_wide_for_every_pinch_is_picked_with_the_power_wrap(tmp_
     task = metrics["task_success"]
     assert task["success"], task
     assert task["grasp"].startswith("power_wrap") and task["lift_m"] > 0.15
+
+
+def tube(outer, wall, height):
+    """An open tube (a bore along z), centred."""
+    m = trimesh.boolean.difference([trimesh.creation.cylinder(radius=outer, height=height, sections=64),
+                                    trimesh.creation.cylinder(radius=outer - wall, height=2 * height, sections=64)],
+                                   engine="manifold")
+    m.apply_translation(-m.bounds.mean(axis=0))
+    return m
+
+
+def open_box(extents, wall):
+    """A box open at the top (walls and bottom ``wall`` thick), centred."""
+    cavity = trimesh.creation.box(extents=(extents[0] - 2 * wall, extents[1] - 2 * wall, extents[2]))
+    cavity.apply_translation([0.0, 0.0, wall])
+    m = trimesh.boolean.difference([trimesh.creation.box(extents=extents), cavity], engine="manifold")
+    m.apply_translation(-m.bounds.mean(axis=0))
+    return m
+
+
+def test_the_line_through_a_tube_crosses_its_two_walls():
+    from vitadrake.sim.grasps import solid_intervals
+
+    m = tube(0.04, 0.01, 0.10)
+    X_WO = RigidTransform([0.5, 0.2, 0.05])
+    intervals = solid_intervals(m, X_WO, [0.5, 0.2, 0.05], np.array([1.0, 0.0, 0.0]))
+    np.testing.assert_allclose(intervals, [(-0.04, -0.03), (0.03, 0.04)], atol=2e-4)   # 64-gon: 0.1 mm inside
+    assert solid_intervals(m, X_WO, [0.5, 0.2, 0.2], np.array([1.0, 0.0, 0.0])) == []     # above it: none
+
+
+def test_the_hole_pinch_takes_a_wall_with_a_gap_behind_it(ik):
+    """An open box 13 x 10 x 8 cm (6 mm walls): wider than every other family holds, so the wall round its
+    cavity is pinched, thumb outside and fingertips in; a solid box of the same size gets no hole pinch;
+    without the mesh's faces nothing is proposed; a tube whose wall is 25 mm is refused by its opening."""
+    box = open_box((0.13, 0.10, 0.08), 0.006)
+    X_WO = standing(box)
+    plan = plan_task(TaskConfig(name="pick"), 8.0, [RobotTaskInput("right", ik, np.zeros(3))], X_WO,
+                     np.asarray(box.vertices), checker=checker_for(box), faces_O=np.asarray(box.faces))
+    assert plan.failure is None and plan.grasp.family == "hole_pinch", plan.grasp_rejections
+    assert plan.grasp.width_m == pytest.approx(0.006, abs=5e-4)
+    assert any("164 mm across at its widest" in r for r in plan.grasp_rejections)     # the wrap's
+    params = GraspParams()
+    solid = trimesh.creation.box(extents=(0.13, 0.10, 0.08))
+    assert propose_grasps(standing(solid), np.asarray(solid.vertices), np.zeros(3), params, ("hole_pinch",),
+                          faces_O=np.asarray(solid.faces)) == []
+    assert propose_grasps(X_WO, np.asarray(box.vertices), np.zeros(3), params, ("hole_pinch",)) == []
+    thick = tube(0.05, 0.025, 0.10)
+    plan = plan_task(TaskConfig(name="pick", grasp="hole_pinch"), 8.0, [RobotTaskInput("right", ik, np.zeros(3))],
+                     standing(thick), np.asarray(thick.vertices), checker=checker_for(thick),
+                     faces_O=np.asarray(thick.faces))
+    assert "25 mm, is outside the hole_pinch's opening (3-20 mm)" in plan.failure
+
+
+def test_the_power_wrap_refuses_a_side_that_leans(ik):
+    """A cone 98 mm at its foot and 72 at its top leans 6 degrees: refused with the reason (it was pushed
+    away as the hand lifted); the shipped bottle, whose side is upright where the palm holds it, is not."""
+    import trimesh as tm
+
+    cone = tm.creation.revolve(np.array([[0, 0], [0.049, 0], [0.036, 0.13], [0, 0.13]]), sections=64)
+    cone.apply_translation(-cone.bounds.mean(axis=0))
+    plan = plan_task(TaskConfig(name="pick", grasp="power_wrap"), 8.0, [RobotTaskInput("right", ik, np.zeros(3))],
+                     standing(cone), np.asarray(cone.vertices), checker=checker_for(cone), faces_O=np.asarray(cone.faces))
+    assert "the object's side leans 6 degrees from upright where the power wrap holds it (at most 3" in plan.failure
+    from vitadrake.geometry.descriptions import load_object_description
+    from vitadrake.geometry.mesh_io import load_mesh
+
+    desc = load_object_description(models_dir() / "objects" / "bottle" / "bottle.yaml")
+    bottle = load_mesh(desc.mesh_path(), scale=desc.scale)
+    plan = plan_task(TaskConfig(name="pick", grasp="power_wrap"), 8.0, [RobotTaskInput("right", ik, np.zeros(3))],
+                     standing(bottle), np.asarray(bottle.vertices), checker=checker_for(bottle),
+                     faces_O=np.asarray(bottle.faces))
+    assert plan.failure is None and plan.grasp.family == "power_wrap"
+
+
+def test_an_open_box_too_wide_for_every_other_grasp_is_picked_by_its_wall(tmp_path):
+    """End to end in the simulator: the open box's wall is pinched, and the box lifted and carried."""
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import with_object
+
+    path = tmp_path / "bin.obj"
+    write_obj_with_normals(open_box((0.13, 0.10, 0.08), 0.006), path)
+    scenario = with_object(load_scenario(diagrams_dir() / "sim_pick.yaml",
+                                         scenario_text="{cameras: [], backbone: {name: synthetic}}"), path)
+    metrics = run_episode(scenario, str(tmp_path / "out"), progress=False)
+    task = metrics["task_success"]
+    assert task["success"], task
+    assert task["grasp"].startswith("hole_pinch") and task["lift_m"] > 0.15

@@ -217,7 +217,8 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model) -> SimFrontEnd:
                     if scenario.task.name == "handover" and len(iks) > 1 else None)
     plan = plan_task(scenario.task, scenario.duration_s,
                      [RobotTaskInput(name, ik, X_WB.translation(), is_mirrored_hand(ik)) for name, _, _, ik, X_WB in iks],
-                     first.X_WO_initial, vertices_O, checker=checker, take_checker=take_checker)
+                     first.X_WO_initial, vertices_O, checker=checker, take_checker=take_checker,
+                     faces_O=np.asarray(object_models[0].mesh.faces))
     arm_joint_names = {}
     for (name, hand, arm, _, _), robot in zip(iks, scene.robots):
         arm_joint_names[name] = list(arm.joints)

@@ -30,7 +30,16 @@ Families (``GRASP_FAMILIES``; a scenario names one with ``task.grasp``, "auto" t
   and puts its palm on the object's side at the height of the box centre (``wrap_frame``): the fingers
   lie horizontal, across the approach, and close round the far side to ``GraspParams.wrap_close_rad``,
   the thumb below them on the near side. The same hand-object placement as the top pinch, turned on its
-  side: it holds a tall body by its middle, where the pinches hold it by its top.
+  side: it holds a tall body by its middle, where the pinches hold it by its top. With the mesh's faces,
+  a side leaning more than ``WRAP_MAX_TAPER_RAD`` from upright where the palm holds it is refused.
+- ``hole_pinch``: where the line along the approach through the box centre, at half its height, crosses
+  a wall and then a gap of at least ``HOLE_MIN_GAP_M`` (a cup's or a bin's cavity, a tube's bore: found
+  by casting that line against the mesh, ``solid_intervals``), the top pinch (or the tilted one) of that
+  wall alone: the thumb on its outer face, the fingertips curling down into the gap onto its inner face.
+  Checked, like the edge pinch, by where the closing fingers land (at least ``EDGE_MIN_DIGITS`` on the
+  object). Needs the mesh's faces (``propose_grasps``' ``faces_O``). Like the top pinch it needs a body
+  about 6 cm tall or more: on rings 25 and 40 mm tall every proposal put the open hand into the table
+  or the wall.
 
 The opening of each family (``OPENING_M``) bounds the object's width along the approach, horizontally:
 measured on the shipped right Ability Hand in the simulator, on boxes made for it (13 cm long, 5 and
@@ -38,7 +47,9 @@ measured on the shipped right Ability Hand in the simulator, on boxes made for i
 wrap's: it holds an object whose width across the approach is at least 20 mm and whose horizontal
 section is at most 100 mm across at its widest (``horizontal_diameter``), measured at seeds 0-2 on
 cylinders 16 cm tall (25 to 100 mm held, 110 dropped) and square prisms 15 cm tall (60 and 70 mm held,
-99 mm across their diagonal; 80 and 90 mm dropped, 113 and 127).
+99 mm across their diagonal; 80 and 90 mm dropped, 113 and 127). The hole pinch's, the wall's thickness:
+3 to 20 mm held (tubes 10 cm tall, 80-90 mm across; an open box 130 x 100 x 80 mm with 6 mm walls, the
+shipped mug's 4 mm), 25 dropped: past about 20 mm the fingers' roots are over the wall, not the gap.
 
 Rejections, in order (``GraspCandidate.rejected`` says which and why): the width across the pinch out of
 the family's opening; an edge pinch that no shift places; the hand pose out of the arm's reach
@@ -48,8 +59,8 @@ object or the table by more than ``GraspChecker.tolerance_m`` anywhere on its st
 with); a power wrap whose hand base would ride lower than the arm keeps its wrist (``ArmIk.min_link_height_m``:
 the wrist is level with the hand, so objects under about 10 cm tall); with ``hold_standing`` (the grasp task, which holds the hand where it closed), a scoop: no
 closing digit touches the object before the table. The rest are ranked (``rank_key``): the family's
-order in ``GRASP_FAMILIES`` (the power wrap last: it is
-taken only when no pinch is feasible, or when named), then the narrowest width across the pinch (widths within ``WIDTH_TIE_M``
+order in ``GRASP_FAMILIES`` (the power wrap and the hole
+pinch last: taken only when no other family is feasible, or when named), then the narrowest width across the pinch (widths within ``WIDTH_TIE_M``
 tie), an edge pinch's shift (least first), then the approach best aligned with the direction from the
 robot's base to the object. For the shipped camera, spray nozzle and eye-drop bottle this is the top
 pinch the scripted grasp always used (the same arm plans at seeds 0-4 of every task); the box and the
@@ -83,11 +94,11 @@ from vitadrake.geometry.robot_model import add_robot, coupling_function
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
 from vitadrake.sim.scene import TABLE_SIZE_M
 
-GRASP_FAMILIES = ("top_pinch", "tilted_pinch", "edge_pinch", "power_wrap")
+GRASP_FAMILIES = ("top_pinch", "tilted_pinch", "edge_pinch", "power_wrap", "hole_pinch")
 # The object's width along the approach (horizontal) each family holds, m (see the module docstring);
 # the edge pinch's width plus its shift back.
 OPENING_M = {"top_pinch": (0.015, 0.075), "tilted_pinch": (0.015, 0.090), "edge_pinch": (0.015, 0.090),
-             "power_wrap": (0.020, 0.100)}   # the wrap's: across the approach, and the widest horizontal extent
+             "power_wrap": (0.020, 0.100), "hole_pinch": (0.003, 0.020)}   # the wrap's: across the approach, and the widest horizontal extent
 # How far the tilted and edge pinches point their fingers down from the horizontal.
 TILT_RAD = np.deg2rad(35.0)
 # The edge pinch: the tilted pinch moved back along its fingers by the first of these shifts at which
@@ -97,6 +108,15 @@ EDGE_MIN_DIGITS = 2
 # A digit touches when one of its links goes this far into the object (or this much deeper into the
 # table than at the open posture) while it closes (GraspChecker.closing_contacts), m.
 DIGIT_CONTACT_M = 0.001
+# The power wrap's band: heights about the box centre over the middle of its palm, m. There the object's
+# side must stand within WRAP_MAX_TAPER_RAD of upright (its reach from the centre line, towards the hand
+# and across, over the band): the wrap was measured on upright sides; a 6-degree cone and a vase whose
+# side leans 16 degrees there were pushed away or over as the hand lifted.
+WRAP_BAND_M = (-0.015, 0.0, 0.015)
+WRAP_MAX_TAPER_RAD = np.deg2rad(3.0)
+# The hole pinch: the gap behind the wall it pinches must be at least this wide for the fingertips to go
+# in (a finger's link is about 20 mm across, and curls), m.
+HOLE_MIN_GAP_M = 0.025
 # Extents across the pinch within this of the narrowest tie (the mug's body vs its handle side: no tie).
 WIDTH_TIE_M = 0.005
 
@@ -249,6 +269,9 @@ class GraspCandidate:
     # A power wrap: the object's widest horizontal extent (``horizontal_diameter``), which its fingers
     # close round, m.
     section_m: float = 0.0
+    # A power wrap: how much the object's reach from its centre line changes over the heights the palm
+    # holds (``WRAP_BAND_M``; see ``_propose_wraps``), m.
+    upright_m: float = 0.0
 
     def describe(self) -> str:
         d = np.round(self.approach_W[:2], 2).tolist()
@@ -286,15 +309,22 @@ def check_families(families: Sequence[str], field: str = "task.grasp") -> tuple:
 
 
 def propose_grasps(X_WO: RigidTransform, vertices_O: np.ndarray, base_p_W: np.ndarray, params: GraspParams,
-                   families: Sequence[str] = GRASP_FAMILIES, mirrored: bool = False) -> List[GraspCandidate]:
+                   families: Sequence[str] = GRASP_FAMILIES, mirrored: bool = False,
+                   faces_O: Optional[np.ndarray] = None) -> List[GraspCandidate]:
     """Every candidate of ``families`` for the object at ``X_WO``, unranked and unchecked (see the module
     docstring). ``params`` is the hand's grasp (already mirrored for a left hand); ``mirrored``: the hand
-    is a left one (the power wrap's frame turns so that its thumb stays below the fingers)."""
+    is a left one (the power wrap's frame turns so that its thumb stays below the fingers); ``faces_O``:
+    the mesh's triangles (vertex indices), which the hole pinch needs to find a hole (without them it
+    proposes nothing)."""
     box_center_O, _ = object_box_O(vertices_O)
     out = []
     for family in check_families(families):
         if family == "power_wrap":
-            out += _propose_wraps(X_WO, vertices_O, base_p_W, params, box_center_O, mirrored)
+            out += _propose_wraps(X_WO, vertices_O, base_p_W, params, box_center_O, mirrored, faces_O)
+            continue
+        if family == "hole_pinch":
+            if faces_O is not None:
+                out += _propose_hole_pinches(X_WO, vertices_O, faces_O, base_p_W, params, box_center_O)
             continue
         # The edge pinch starts as the tilted pinch; plan_grasps moves it back (place_edge_pinch).
         pitch = TILT_RAD if family in ("tilted_pinch", "edge_pinch") else 0.0
@@ -313,22 +343,97 @@ def horizontal_diameter(p_W: np.ndarray, directions: int = 90) -> float:
     return float(spread.max())
 
 
-def _propose_wraps(X_WO, vertices_O, base_p_W, params: GraspParams, box_center_O, mirrored: bool) -> list:
+def _propose_wraps(X_WO, vertices_O, base_p_W, params: GraspParams, box_center_O, mirrored: bool,
+                   faces_O: Optional[np.ndarray] = None) -> list:
     """The power wrap from each of ``approach_candidates``' directions, the palm's normal along it: the
     hand comes in horizontally from ``params.pregrasp_up_m`` back, its palm on the object's side at the
     height of the box centre, and wraps its fingers round the object across the approach (``width_m``:
-    the object's extent that way)."""
+    the object's extent that way). With the mesh's ``faces_O``, ``upright_m`` is how much the side's
+    reach from the centre line varies over ``WRAP_BAND_M`` (``section_reaches``), towards the hand and
+    across, checked by ``plan_grasps`` against ``WRAP_MAX_TAPER_RAD``."""
     p_W = X_WO.multiply(vertices_O.T)
     section = horizontal_diameter(p_W)
     closed = (params.wrap_close_rad,) * 4 + tuple(params.closed_posture[4:])
+    mesh_O = None
+    if faces_O is not None:
+        import trimesh
+
+        mesh_O = trimesh.Trimesh(vertices_O, faces_O, process=False)
     out = []
     for _, alignment, normal in approach_candidates(X_WO, vertices_O, base_p_W):
         X_WG = wrap_frame(X_WO, box_center_O, normal, mirrored)
         X_WH = grasp_pose(X_WG, object_extents_G(X_WO, vertices_O, X_WG), params)
         X_back = offset(X_WH, -params.pregrasp_up_m * normal)
         across = X_WG.rotation().matrix()[:, 1]
+        upright = 0.0
+        if mesh_O is not None:
+            reaches = [section_reaches(mesh_O, X_WO, X_WG.translation(), u, p_W[2].min(), p_W[2].max())
+                       for u in (-normal, across, -across)]
+            upright = max((float(np.ptp(r)) if len(r) else 0.0) for r in reaches)
         out.append(GraspCandidate("power_wrap", normal, 0.0, X_WH, X_back, float(np.ptp(across @ p_W)), alignment,
-                                  closed_posture=closed, section_m=section))
+                                  closed_posture=closed, section_m=section, upright_m=upright))
+    return out
+
+
+def section_reaches(mesh_O, X_WO: RigidTransform, c_W: np.ndarray, u_W: np.ndarray, bottom: float,
+                    top: float) -> np.ndarray:
+    """How far the object reaches from the vertical line through ``c_W`` along the horizontal ``u_W``, at
+    each of the heights ``WRAP_BAND_M`` about ``c_W`` that lie within the object (``bottom``-``top``,
+    2 mm in); heights whose line misses the object are left out."""
+    out = []
+    for h in WRAP_BAND_M:
+        if bottom + 0.002 < c_W[2] + h < top - 0.002:
+            intervals = solid_intervals(mesh_O, X_WO, np.asarray(c_W, float) + [0.0, 0.0, h], u_W)
+            if intervals:
+                out.append(intervals[-1][1])
+    return np.array(out)
+
+
+def solid_intervals(mesh_O, X_WO: RigidTransform, p_W: np.ndarray, d_W: np.ndarray) -> list:
+    """Where the line through ``p_W`` along the unit ``d_W`` runs inside the object (watertight ``mesh_O``
+    at ``X_WO``): (enter, leave) distances along it from ``p_W``, in order. A ray from beyond the object's
+    bounding sphere, its hits paired in turn."""
+    X_OW = X_WO.inverse()
+    reach = float(np.linalg.norm(np.ptp(mesh_O.vertices, axis=0))) + 0.05
+    start_O = X_OW.multiply(np.asarray(p_W, float) - reach * np.asarray(d_W, float))
+    d_O = X_OW.rotation().multiply(np.asarray(d_W, float))
+    hits, _, _ = mesh_O.ray.intersects_location([start_O], [d_O], multiple_hits=True)
+    if len(hits) == 0:
+        return []
+    t = np.unique(np.round((hits - start_O) @ d_O, 7)) - reach    # a hit on an edge is reported twice
+    return [(float(t[k]), float(t[k + 1])) for k in range(0, len(t) - 1, 2)]
+
+
+def _propose_hole_pinches(X_WO, vertices_O, faces_O, base_p_W, params: GraspParams, box_center_O) -> list:
+    """The hole pinch from each of ``approach_candidates``' directions along which the line through the
+    box centre, at half the object's height, crosses the object's near wall and then a gap of at least
+    ``HOLE_MIN_GAP_M`` (a hole, a cavity, the inside of a ring): the tilted pinch of that wall alone, its
+    thumb on the wall's outer face and its fingertips reaching down into the gap behind it.
+    ``width_m``: the wall's thickness along the approach."""
+    import trimesh
+
+    mesh_O = trimesh.Trimesh(vertices_O, faces_O, process=False)
+    c_W = X_WO.multiply(box_center_O)
+    p_W = X_WO.multiply(vertices_O.T)
+    top, bottom = float(p_W[2].max()), float(p_W[2].min())
+    out = []
+    for _, alignment, d in approach_candidates(X_WO, vertices_O, base_p_W):
+        intervals = solid_intervals(mesh_O, X_WO, c_W, d)
+        if len(intervals) < 2 or intervals[1][0] - intervals[0][1] < HOLE_MIN_GAP_M:
+            continue
+        (enter, leave), half_side = intervals[0], 0.5 * float(np.ptp(np.cross([0.0, 0.0, 1.0], d) @ p_W))
+        wall_W = c_W + 0.5 * (enter + leave) * d
+        # The wall as a box: its thickness along d, the object's height, the object's width across.
+        across = np.cross(d, [0.0, 0.0, 1.0])
+        corners = np.array([wall_W + a * 0.5 * (leave - enter) * d + b * half_side * across
+                            + np.array([0.0, 0.0, z - wall_W[2]])
+                            for a in (-1, 1) for b in (-1, 1) for z in (bottom, top)])
+        for pitch in (0.0, TILT_RAD):
+            X_WG = grasp_frame(RigidTransform(wall_W), np.zeros(3), d, pitch)
+            extents = object_extents_G(RigidTransform(), corners, X_WG)
+            X_WH = grasp_pose(X_WG, extents, params)
+            out.append(GraspCandidate("hole_pinch", d, pitch, X_WH, pregrasp_pose(X_WH, params), leave - enter,
+                                      alignment))
     return out
 
 
@@ -554,6 +659,11 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
     if c.family == "power_wrap" and c.section_m > high + 1e-6:
         return (f"the object is {1000 * c.section_m:.0f} mm across at its widest (horizontally), more than the "
                 f"power_wrap closes round ({1000 * high:.0f} mm)")
+    taper = np.arctan2(c.upright_m, np.ptp(WRAP_BAND_M))
+    if c.family == "power_wrap" and taper > WRAP_MAX_TAPER_RAD + 1e-9:
+        return (f"the object's side leans {np.degrees(taper):.0f} degrees from upright where the power wrap holds it "
+                f"(at most {np.degrees(WRAP_MAX_TAPER_RAD):.0f}: its reach changes by {1000 * c.upright_m:.1f} mm "
+                f"over {1000 * np.ptp(WRAP_BAND_M):.0f} mm of height)")
     if not low - 1e-6 <= c.width_m <= high + 1e-6:      # a micrometre for the mesh's rounding
         return (f"the object's width across the pinch, {1000 * c.width_m:.0f} mm, is outside the {c.family}'s opening "
                 f"({1000 * low:.0f}-{1000 * high:.0f} mm)")
@@ -561,6 +671,13 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
         unplaced = place_edge_pinch(c, X_WO, params, checker)
         if unplaced:
             return unplaced
+    if c.family == "hole_pinch":
+        if checker is None:
+            return "the hole pinch is checked by where its closing fingers land, which needs the collision checker"
+        rest = checker.closing_contacts(c.X_WH, X_WO, params.open_posture, params.closed_posture)
+        if rest.count("object") < EDGE_MIN_DIGITS:
+            return (f"fewer than {EDGE_MIN_DIGITS} of the closing fingers come to rest on the object's wall "
+                    f"({', '.join(rest)})")
     out_of_reach = _reach_rejection(ik, ((c.X_WH, "grasp"), (c.X_WH_pregrasp, "pregrasp")))
     if out_of_reach:
         return out_of_reach
@@ -577,7 +694,7 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
         depth, what = checker.approach_penetration(c, X_WO, params.open_posture)
         if depth > checker.tolerance_m:
             return f"the open hand would go {1000 * depth:.1f} mm into the {what} on its approach"
-        if hold_standing and c.family != "edge_pinch":   # an edge pinch is placed so that it does
+        if hold_standing and c.family not in ("edge_pinch", "hole_pinch"):   # those are placed so that it does
             rest = checker.closing_contacts(c.X_WH, X_WO, params.open_posture, closed_posture_of(c, params))
             if "object" not in rest:
                 return ("the closing fingers would stop on the table before any touches the object (a scoop: "

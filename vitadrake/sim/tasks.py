@@ -11,7 +11,8 @@ object but contact: it is a free body, and the hands close on it under PD contro
 torque (vitadrake.sim.scene).
 
 The first robot's grasp is chosen from the object's mesh by vitadrake.sim.grasps (``plan_grasps``: a
-top, tilted or edge pinch from one side of the object's box, or a power wrap round its side, checked
+top, tilted or edge pinch from one side of the object's box, a power wrap round its side or a pinch of
+the wall round a hole, checked
 against the hand's opening, the arm's reach and IK, and collisions on the approach, and for the grasp
 task against a scoop, ranked);
 ``task.grasp`` may name a family. The grasp's
@@ -249,9 +250,12 @@ def _mirrored(grasp: GraspParams, mirrored: bool) -> GraspParams:
 
 def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: RigidTransform,
               vertices_O: np.ndarray, grasp: Optional[GraspParams] = None,
-              checker: Optional[GraspChecker] = None, take_checker: Optional[GraspChecker] = None) -> TaskPlan:
+              checker: Optional[GraspChecker] = None, take_checker: Optional[GraspChecker] = None,
+              faces_O: Optional[np.ndarray] = None) -> TaskPlan:
     """The plan of ``task`` (a ``TaskConfig``) for the object whose initial pose is ``X_WO`` and whose
-    mesh vertices (in O) are ``vertices_O``: the first robot grasps it (and, for a handover, gives it to
+    mesh vertices (in O) are ``vertices_O`` (and its triangles ``faces_O``, with which the hole pinch finds
+    holes and the power wrap checks the side it holds: without them the one proposes nothing, the other
+    does not check): the first robot grasps it (and, for a handover, gives it to
     the second); every other robot stays home. The grasp is the best of ``plan_grasps`` (families:
     ``task.grasp``; collisions on the approach checked with ``checker`` when given) whose whole arm motion
     IK solves, trying at most ``MAX_GRASP_TRIES`` in rank order; a handover's take is the first of
@@ -273,7 +277,7 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
         return _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, None)
     giver = robots[0]
     grasp_giver = _mirrored(grasp, giver.mirrored)
-    candidates = propose_grasps(X_WO, vertices_O, giver.base_p_W, grasp_giver, families, giver.mirrored)
+    candidates = propose_grasps(X_WO, vertices_O, giver.base_p_W, grasp_giver, families, giver.mirrored, faces_O)
     # The grasp task holds the hand where it closed: a scoop (fingers stopped on the table, the object
     # caught only by a lift) never holds it there.
     ranked = plan_grasps(candidates, X_WO, grasp_giver, giver.ik, UR5E_HOME.copy(), checker,
