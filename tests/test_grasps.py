@@ -407,11 +407,12 @@ def test_the_power_wrap_puts_the_palm_on_the_side_and_the_fingers_round_it(mirro
 
 def test_a_tall_body_too_wide_for_every_pinch_is_wrapped(ik):
     """9.5 cm across and 16 cm tall: wider than the pinches open, so the power wrap (20-100 mm) is the grasp;
-    11 cm is refused by it too, saying so, and a square prism by its diagonal; a 9 cm tall one is too low for it (the wrist would be under
-    the arm's 7 cm above the table)."""
+    11 cm is refused by it too, saying so, and a square prism by its diagonal; a 9 cm tall one is too
+    low for it (the wrist would be under the arm's 7 cm above the table)."""
     plan = plan_of(ik, trimesh.creation.cylinder(radius=0.0475, height=0.16, sections=48))
     assert plan.failure is None and plan.grasp.family == "power_wrap", plan.grasp_rejections
-    assert any(r.startswith("tilted_pinch") and "outside the tilted_pinch's opening" in r for r in plan.grasp_rejections)
+    assert any(r.startswith("tilted_pinch") and "outside the tilted_pinch's opening" in r
+               for r in plan.grasp_rejections)
     np.testing.assert_allclose(plan.hand_q["right"].value(plan.phases[2][2]).ravel()[:4], 1.7)   # closed: settle's end
     # The grasp task, which holds the hand where it closed, takes it too: its fingers close on the body.
     held = plan_of(ik, trimesh.creation.cylinder(radius=0.0475, height=0.16, sections=48), task="grasp")
@@ -503,7 +504,8 @@ def test_the_power_wrap_refuses_a_side_that_leans(ik):
     cone = tm.creation.revolve(np.array([[0, 0], [0.049, 0], [0.036, 0.13], [0, 0.13]]), sections=64)
     cone.apply_translation(-cone.bounds.mean(axis=0))
     plan = plan_task(TaskConfig(name="pick", grasp="power_wrap"), 8.0, [RobotTaskInput("right", ik, np.zeros(3))],
-                     standing(cone), np.asarray(cone.vertices), checker=checker_for(cone), faces_O=np.asarray(cone.faces))
+                     standing(cone), np.asarray(cone.vertices), checker=checker_for(cone),
+                     faces_O=np.asarray(cone.faces))
     assert "the object's side leans 6 degrees from upright where the power wrap holds it (at most 3" in plan.failure
     from vitadrake.geometry.descriptions import load_object_description
     from vitadrake.geometry.mesh_io import load_mesh

@@ -52,20 +52,22 @@ cylinders 16 cm tall (25 to 100 mm held, 110 dropped) and square prisms 15 cm ta
 shipped mug's 4 mm), 25 dropped: past about 20 mm the fingers' roots are over the wall, not the gap.
 
 Rejections, in order (``GraspCandidate.rejected`` says which and why): the width across the pinch out of
-the family's opening; an edge pinch that no shift places; the hand pose out of the arm's reach
-(``ArmIk.reach``); no IK solution at the grasp or the pregrasp pose; the open hand penetrating the
-object or the table by more than ``GraspChecker.tolerance_m`` anywhere on its straight approach
-(Drake's SceneGraph penetration query on the object's convex pieces, the ones the simulator collides
-with); a power wrap whose hand base would ride lower than the arm keeps its wrist (``ArmIk.min_link_height_m``:
-the wrist is level with the hand, so objects under about 10 cm tall); with ``hold_standing`` (the grasp task, which holds the hand where it closed), a scoop: no
-closing digit touches the object before the table. The rest are ranked (``rank_key``): the family's
-order in ``GRASP_FAMILIES`` (the power wrap and the hole
-pinch last: taken only when no other family is feasible, or when named), then the narrowest width across the pinch (widths within ``WIDTH_TIE_M``
-tie), an edge pinch's shift (least first), then the approach best aligned with the direction from the
-robot's base to the object. For the shipped camera, spray nozzle and eye-drop bottle this is the top
-pinch the scripted grasp always used (the same arm plans at seeds 0-4 of every task); the box and the
-mug, 80 mm across, get the tilted pinch; in the grasp task the soap bar, the block and the stapler get
-the edge pinch (their tilted pinch is a scoop).
+the family's opening (a power wrap also by its section's widest extent, and by a side leaning more than
+``WRAP_MAX_TAPER_RAD``); an edge pinch that no shift places, a hole pinch whose closing fingers do not
+land on its wall; the hand pose out of the arm's reach (``ArmIk.reach``); a power wrap whose hand base
+would ride lower than the arm keeps its wrist (``ArmIk.min_link_height_m``: the wrist is level with the
+hand, so objects under about 10 cm tall); no IK solution at the grasp or the pregrasp pose; the open hand
+penetrating the object or the table by more than ``GraspChecker.tolerance_m`` anywhere on its straight
+approach (Drake's SceneGraph penetration query on the object's convex pieces, the ones the simulator
+collides with); with ``hold_standing`` (the grasp task, which holds the hand where it closed), a scoop:
+no closing digit touches the object before the table. The rest are ranked (``rank_key``): the family's
+order in ``GRASP_FAMILIES`` (the power wrap and the hole pinch last: taken only when no other family is
+feasible, or when named), then the narrowest width across the pinch (widths within ``WIDTH_TIE_M`` tie),
+an edge pinch's shift (least first), then the approach best aligned with the direction from the robot's
+base to the object. For the shipped camera, spray nozzle and eye-drop bottle this is the top pinch the
+scripted grasp always used (the same arm plans at seeds 0-4 of every task); the box and the mug, 80 mm
+across, get the tilted pinch; in the grasp task the soap bar, the block and the stapler get the edge
+pinch (their tilted pinch is a scoop).
 
 A handover's second grasp, the taker's (``propose_takes``, ``plan_takes``): the top pinch turned palm up
 under the object held by the giver, its fingers across the giver's (the faces the giver leaves free),
@@ -97,8 +99,10 @@ from vitadrake.sim.scene import TABLE_SIZE_M
 GRASP_FAMILIES = ("top_pinch", "tilted_pinch", "edge_pinch", "power_wrap", "hole_pinch")
 # The object's width along the approach (horizontal) each family holds, m (see the module docstring);
 # the edge pinch's width plus its shift back.
+# The power wrap's: its width across the approach, and its section's widest extent (at most the upper
+# bound); the hole pinch's: the wall's thickness.
 OPENING_M = {"top_pinch": (0.015, 0.075), "tilted_pinch": (0.015, 0.090), "edge_pinch": (0.015, 0.090),
-             "power_wrap": (0.020, 0.100), "hole_pinch": (0.003, 0.020)}   # the wrap's: across the approach, and the widest horizontal extent
+             "power_wrap": (0.020, 0.100), "hole_pinch": (0.003, 0.020)}
 # How far the tilted and edge pinches point their fingers down from the horizontal.
 TILT_RAD = np.deg2rad(35.0)
 # The edge pinch: the tilted pinch moved back along its fingers by the first of these shifts at which
@@ -407,9 +411,10 @@ def solid_intervals(mesh_O, X_WO: RigidTransform, p_W: np.ndarray, d_W: np.ndarr
 def _propose_hole_pinches(X_WO, vertices_O, faces_O, base_p_W, params: GraspParams, box_center_O) -> list:
     """The hole pinch from each of ``approach_candidates``' directions along which the line through the
     box centre, at half the object's height, crosses the object's near wall and then a gap of at least
-    ``HOLE_MIN_GAP_M`` (a hole, a cavity, the inside of a ring): the tilted pinch of that wall alone, its
-    thumb on the wall's outer face and its fingertips reaching down into the gap behind it.
-    ``width_m``: the wall's thickness along the approach."""
+    ``HOLE_MIN_GAP_M`` (a hole, a cavity, the inside of a ring): the top pinch and the tilted pinch of that
+    wall alone, the wall taken as a box (its thickness along the approach, the object's height and width),
+    the thumb on its outer face and the fingertips reaching down into the gap behind it. ``width_m``: the
+    wall's thickness along the approach."""
     import trimesh
 
     mesh_O = trimesh.Trimesh(vertices_O, faces_O, process=False)

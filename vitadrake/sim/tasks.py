@@ -328,8 +328,9 @@ def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_
     giver = robots[0]
     grasp_giver = _mirrored(grasp, giver.mirrored)
     open_hand = np.array(grasp_giver.open_posture, dtype=float)
-    closed_hand = np.array(grasp_giver.closed_posture if candidate is None else closed_posture_of(candidate, grasp_giver),
-                           dtype=float)
+    # A family may close its own way (the power wrap's fingers further than the pinches').
+    closed = grasp_giver.closed_posture if candidate is None else closed_posture_of(candidate, grasp_giver)
+    closed_hand = np.array(closed, dtype=float)
     # Each robot's timeline: (t, X_WH, hand posture, straight); robots without entries stay home.
     timeline: Dict[str, list] = {r.name: [(0.0, X_home[r.name], rest, True)] for r in robots}
     phases = []
