@@ -12,12 +12,10 @@ torque (vitadrake.sim.scene).
 
 The first robot's grasp is chosen from the object's mesh by vitadrake.sim.grasps (``plan_grasps``: a
 top, tilted or edge pinch from one side of the object's box, a power wrap round its side or a pinch of
-the wall round a hole, checked
-against the hand's opening, the arm's reach and IK, and collisions on the approach, and for the grasp
-task against a scoop, ranked);
-``task.grasp`` may name a family. The grasp's
-numbers are task parameters (``GRASP_PARAMETERS``). A left hand (thumb at +x: ``is_mirrored_hand``)
-uses the mirror image.
+the wall round a hole, checked against the hand's opening, the arm's reach and IK, and collisions on the
+approach, and for the grasp task against a scoop, ranked); ``task.grasp`` may name a family. The grasp's
+numbers are task parameters (``GRASP_PARAMETERS``). A left hand (thumb at +x: ``is_mirrored_hand``) uses
+the mirror image.
 
 Tasks (``TaskConfig.name``) and their parameters (``TaskConfig.parameters``, SI units; unknown names
 are errors; defaults in ``TASK_PARAMETERS``):
@@ -255,8 +253,8 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
     """The plan of ``task`` (a ``TaskConfig``) for the object whose initial pose is ``X_WO`` and whose
     mesh vertices (in O) are ``vertices_O`` (and its triangles ``faces_O``, with which the hole pinch finds
     holes and the power wrap checks the side it holds: without them the one proposes nothing, the other
-    does not check): the first robot grasps it (and, for a handover, gives it to
-    the second); every other robot stays home. The grasp is the best of ``plan_grasps`` (families:
+    does not check): the first robot grasps it (and, for a handover, gives it to the second); every other
+    robot stays home. The grasp is the best of ``plan_grasps`` (families:
     ``task.grasp``; collisions on the approach checked with ``checker`` when given) whose whole arm motion
     IK solves, trying at most ``MAX_GRASP_TRIES`` in rank order; a handover's take is the first of
     ``plan_takes`` (its way in checked against the giver's hand with ``take_checker``, a checker of the
