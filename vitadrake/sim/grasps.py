@@ -321,14 +321,21 @@ def propose_grasps(X_WO: RigidTransform, vertices_O: np.ndarray, base_p_W: np.nd
     the mesh's triangles (vertex indices), which the hole pinch needs to find a hole (without them it
     proposes nothing)."""
     box_center_O, _ = object_box_O(vertices_O)
+    families = check_families(families)
+    # One mesh (and one ray-casting tree, built on first use) for the families that cast lines against it.
+    mesh_O = None
+    if faces_O is not None and {"power_wrap", "hole_pinch"} & set(families):
+        import trimesh
+
+        mesh_O = trimesh.Trimesh(vertices_O, faces_O, process=False)
     out = []
-    for family in check_families(families):
+    for family in families:
         if family == "power_wrap":
-            out += _propose_wraps(X_WO, vertices_O, base_p_W, params, box_center_O, mirrored, faces_O)
+            out += _propose_wraps(X_WO, vertices_O, base_p_W, params, box_center_O, mirrored, mesh_O)
             continue
         if family == "hole_pinch":
-            if faces_O is not None:
-                out += _propose_hole_pinches(X_WO, vertices_O, faces_O, base_p_W, params, box_center_O)
+            if mesh_O is not None:
+                out += _propose_hole_pinches(X_WO, mesh_O, base_p_W, params, box_center_O)
             continue
         # The edge pinch starts as the tilted pinch; plan_grasps moves it back (place_edge_pinch).
         pitch = TILT_RAD if family in ("tilted_pinch", "edge_pinch") else 0.0
@@ -348,21 +355,16 @@ def horizontal_diameter(p_W: np.ndarray, directions: int = 90) -> float:
 
 
 def _propose_wraps(X_WO, vertices_O, base_p_W, params: GraspParams, box_center_O, mirrored: bool,
-                   faces_O: Optional[np.ndarray] = None) -> list:
+                   mesh_O=None) -> list:
     """The power wrap from each of ``approach_candidates``' directions, the palm's normal along it: the
     hand comes in horizontally from ``params.pregrasp_up_m`` back, its palm on the object's side at the
     height of the box centre, and wraps its fingers round the object across the approach (``width_m``:
-    the object's extent that way). With the mesh's ``faces_O``, ``upright_m`` is how much the side's
+    the object's extent that way). With the mesh (``mesh_O``, trimesh), ``upright_m`` is how much the side's
     reach from the centre line varies over ``WRAP_BAND_M`` (``section_reaches``), towards the hand and
     across, checked by ``plan_grasps`` against ``WRAP_MAX_TAPER_RAD``."""
     p_W = X_WO.multiply(vertices_O.T)
     section = horizontal_diameter(p_W)
     closed = (params.wrap_close_rad,) * 4 + tuple(params.closed_posture[4:])
-    mesh_O = None
-    if faces_O is not None:
-        import trimesh
-
-        mesh_O = trimesh.Trimesh(vertices_O, faces_O, process=False)
     out = []
     for _, alignment, normal in approach_candidates(X_WO, vertices_O, base_p_W):
         X_WG = wrap_frame(X_WO, box_center_O, normal, mirrored)
@@ -408,16 +410,14 @@ def solid_intervals(mesh_O, X_WO: RigidTransform, p_W: np.ndarray, d_W: np.ndarr
     return [(float(t[k]), float(t[k + 1])) for k in range(0, len(t) - 1, 2)]
 
 
-def _propose_hole_pinches(X_WO, vertices_O, faces_O, base_p_W, params: GraspParams, box_center_O) -> list:
+def _propose_hole_pinches(X_WO, mesh_O, base_p_W, params: GraspParams, box_center_O) -> list:
     """The hole pinch from each of ``approach_candidates``' directions along which the line through the
     box centre, at half the object's height, crosses the object's near wall and then a gap of at least
     ``HOLE_MIN_GAP_M`` (a hole, a cavity, the inside of a ring): the top pinch and the tilted pinch of that
     wall alone, the wall taken as a box (its thickness along the approach, the object's height and width),
     the thumb on its outer face and the fingertips reaching down into the gap behind it. ``width_m``: the
     wall's thickness along the approach."""
-    import trimesh
-
-    mesh_O = trimesh.Trimesh(vertices_O, faces_O, process=False)
+    vertices_O = np.asarray(mesh_O.vertices)
     c_W = X_WO.multiply(box_center_O)
     p_W = X_WO.multiply(vertices_O.T)
     top, bottom = float(p_W[2].max()), float(p_W[2].min())
