@@ -38,9 +38,25 @@ def standing(mesh, xy=(0.5, 0.2), yaw_deg=10.0):
 
 
 def plan_of(ik, mesh, task="pick", grasp="auto", duration=8.0):
+    """The plan of ``task`` for ``mesh`` standing on the table (``standing``), as the simulator plans it:
+    with its collision checker and the mesh's faces."""
     X_WO = standing(mesh)
     return plan_task(TaskConfig(name=task, grasp=grasp), duration, [RobotTaskInput("right", ik, np.zeros(3))], X_WO,
-                     np.asarray(mesh.vertices), checker=checker_for(mesh))
+                     np.asarray(mesh.vertices), checker=checker_for(mesh), faces_O=np.asarray(mesh.faces))
+
+
+def simulated(mesh, tmp_path, scenario_file="sim_pick.yaml") -> dict:
+    """metrics.json of the shipped scenario run end to end in the simulator with ``mesh`` as its object
+    (no camera, the synthetic backbone: only the task is under test)."""
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import with_object
+
+    path = tmp_path / "object.obj"
+    write_obj_with_normals(mesh, path)
+    scenario = with_object(load_scenario(diagrams_dir() / scenario_file,
+                                         scenario_text="{cameras: [], backbone: {name: synthetic}}"), path)
+    return run_episode(scenario, str(tmp_path / "out"), progress=False)
 
 
 def test_a_camera_sized_box_gets_the_top_pinch_across_its_narrowest_side(ik):
@@ -311,17 +327,7 @@ def test_an_unknown_grasp_family_is_refused_naming_the_field():
 
 def test_a_low_puck_is_picked_with_the_tilted_pinch(tmp_path):
     """End to end in the simulator: the 4 cm puck the top pinch could not reach is lifted and carried."""
-    from vitadrake.eval.episode import run_episode
-    from vitadrake.scenario import with_object
-
-    path = tmp_path / "puck.obj"
-    write_obj_with_normals(trimesh.creation.cylinder(radius=0.02, height=0.04, sections=48), path)
-    from vitadrake.paths import diagrams_dir
-
-    scenario = with_object(load_scenario(diagrams_dir() / "sim_pick.yaml",
-                                         scenario_text="{cameras: [], backbone: {name: synthetic}}"), path)
-    metrics = run_episode(scenario, str(tmp_path / "out"), progress=False)
-    task = metrics["task_success"]
+    task = simulated(trimesh.creation.cylinder(radius=0.02, height=0.04, sections=48), tmp_path)["task_success"]
     assert task["success"], task
     assert task["grasp"].startswith("tilted_pinch") and task["lift_m"] > 0.15
 
@@ -340,15 +346,7 @@ def test_a_slab_too_thin_for_the_tilted_pinch_is_picked_with_the_edge_pinch(ik):
 def test_a_low_slab_is_held_where_it_stands_by_the_edge_pinch(tmp_path):
     """End to end in the simulator, the grasp task: the tilted pinch's fingers would stop on the table
     beside the 26 mm slab and never touch it; the edge pinch's land on it and hold it."""
-    from vitadrake.eval.episode import run_episode
-    from vitadrake.paths import diagrams_dir
-    from vitadrake.scenario import with_object
-
-    path = tmp_path / "slab.obj"
-    write_obj_with_normals(trimesh.creation.box(extents=(0.10, 0.05, 0.026)), path)
-    scenario = with_object(load_scenario(diagrams_dir() / "sim_grasp.yaml",
-                                         scenario_text="{cameras: [], backbone: {name: synthetic}}"), path)
-    metrics = run_episode(scenario, str(tmp_path / "out"), progress=False)
+    metrics = simulated(trimesh.creation.box(extents=(0.10, 0.05, 0.026)), tmp_path, "sim_grasp.yaml")
     task = metrics["task_success"]
     assert task["success"], task
     assert task["grasp"].startswith("edge_pinch") and "24 mm back" in task["grasp"]
@@ -431,16 +429,7 @@ def test_a_tall_body_too_wide_for_every_pinch_is_wrapped(ik):
 
 def test_a_tall_body_too_wide_for_every_pinch_is_picked_with_the_power_wrap(tmp_path):
     """End to end in the simulator: the 9.5 cm wide, 16 cm tall cylinder is wrapped, lifted and carried."""
-    from vitadrake.eval.episode import run_episode
-    from vitadrake.paths import diagrams_dir
-    from vitadrake.scenario import with_object
-
-    path = tmp_path / "jar.obj"
-    write_obj_with_normals(trimesh.creation.cylinder(radius=0.0475, height=0.16, sections=48), path)
-    scenario = with_object(load_scenario(diagrams_dir() / "sim_pick.yaml",
-                                         scenario_text="{cameras: [], backbone: {name: synthetic}}"), path)
-    metrics = run_episode(scenario, str(tmp_path / "out"), progress=False)
-    task = metrics["task_success"]
+    task = simulated(trimesh.creation.cylinder(radius=0.0475, height=0.16, sections=48), tmp_path)["task_success"]
     assert task["success"], task
     assert task["grasp"].startswith("power_wrap") and task["lift_m"] > 0.15
 
@@ -479,8 +468,7 @@ def test_the_hole_pinch_takes_a_wall_with_a_gap_behind_it(ik):
     without the mesh's faces nothing is proposed; a tube whose wall is 25 mm is refused by its opening."""
     box = open_box((0.13, 0.10, 0.08), 0.006)
     X_WO = standing(box)
-    plan = plan_task(TaskConfig(name="pick"), 8.0, [RobotTaskInput("right", ik, np.zeros(3))], X_WO,
-                     np.asarray(box.vertices), checker=checker_for(box), faces_O=np.asarray(box.faces))
+    plan = plan_of(ik, box)
     assert plan.failure is None and plan.grasp.family == "hole_pinch", plan.grasp_rejections
     assert plan.grasp.width_m == pytest.approx(0.006, abs=5e-4)
     assert any("164 mm across at its widest" in r for r in plan.grasp_rejections)     # the wrap's
@@ -490,45 +478,28 @@ def test_the_hole_pinch_takes_a_wall_with_a_gap_behind_it(ik):
                           faces_O=np.asarray(solid.faces)) == []
     assert propose_grasps(X_WO, np.asarray(box.vertices), np.zeros(3), params, ("hole_pinch",)) == []
     thick = tube(0.05, 0.025, 0.10)
-    plan = plan_task(TaskConfig(name="pick", grasp="hole_pinch"), 8.0, [RobotTaskInput("right", ik, np.zeros(3))],
-                     standing(thick), np.asarray(thick.vertices), checker=checker_for(thick),
-                     faces_O=np.asarray(thick.faces))
+    plan = plan_of(ik, thick, grasp="hole_pinch")
     assert "25 mm, is outside the hole_pinch's opening (3-20 mm)" in plan.failure
 
 
 def test_the_power_wrap_refuses_a_side_that_leans(ik):
     """A cone 98 mm at its foot and 72 at its top leans 6 degrees: refused with the reason (it was pushed
     away as the hand lifted); the shipped bottle, whose side is upright where the palm holds it, is not."""
-    import trimesh as tm
-
-    cone = tm.creation.revolve(np.array([[0, 0], [0.049, 0], [0.036, 0.13], [0, 0.13]]), sections=64)
+    cone = trimesh.creation.revolve(np.array([[0, 0], [0.049, 0], [0.036, 0.13], [0, 0.13]]), sections=64)
     cone.apply_translation(-cone.bounds.mean(axis=0))
-    plan = plan_task(TaskConfig(name="pick", grasp="power_wrap"), 8.0, [RobotTaskInput("right", ik, np.zeros(3))],
-                     standing(cone), np.asarray(cone.vertices), checker=checker_for(cone),
-                     faces_O=np.asarray(cone.faces))
+    plan = plan_of(ik, cone, grasp="power_wrap")
     assert "the object's side leans 6 degrees from upright where the power wrap holds it (at most 3" in plan.failure
     from vitadrake.geometry.descriptions import load_object_description
     from vitadrake.geometry.mesh_io import load_mesh
 
     desc = load_object_description(models_dir() / "objects" / "bottle" / "bottle.yaml")
     bottle = load_mesh(desc.mesh_path(), scale=desc.scale)
-    plan = plan_task(TaskConfig(name="pick", grasp="power_wrap"), 8.0, [RobotTaskInput("right", ik, np.zeros(3))],
-                     standing(bottle), np.asarray(bottle.vertices), checker=checker_for(bottle),
-                     faces_O=np.asarray(bottle.faces))
+    plan = plan_of(ik, bottle, grasp="power_wrap")
     assert plan.failure is None and plan.grasp.family == "power_wrap"
 
 
 def test_an_open_box_too_wide_for_every_other_grasp_is_picked_by_its_wall(tmp_path):
     """End to end in the simulator: the open box's wall is pinched, and the box lifted and carried."""
-    from vitadrake.eval.episode import run_episode
-    from vitadrake.paths import diagrams_dir
-    from vitadrake.scenario import with_object
-
-    path = tmp_path / "bin.obj"
-    write_obj_with_normals(open_box((0.13, 0.10, 0.08), 0.006), path)
-    scenario = with_object(load_scenario(diagrams_dir() / "sim_pick.yaml",
-                                         scenario_text="{cameras: [], backbone: {name: synthetic}}"), path)
-    metrics = run_episode(scenario, str(tmp_path / "out"), progress=False)
-    task = metrics["task_success"]
+    task = simulated(open_box((0.13, 0.10, 0.08), 0.006), tmp_path)["task_success"]
     assert task["success"], task
     assert task["grasp"].startswith("hole_pinch") and task["lift_m"] > 0.15
