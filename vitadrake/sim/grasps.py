@@ -660,15 +660,16 @@ def plan_grasps(candidates: List[GraspCandidate], X_WO: RigidTransform, params: 
 def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik: ArmIk, q_home,
                checker: Optional[GraspChecker], hold_standing: bool = False) -> Optional[str]:
     low, high = OPENING_M[c.family]
-    # A wrap closes round the whole section: a square prism's corners take its fingers wider than its sides.
-    if c.family == "power_wrap" and c.section_m > high + 1e-6:
-        return (f"the object is {1000 * c.section_m:.0f} mm across at its widest (horizontally), more than the "
-                f"power_wrap closes round ({1000 * high:.0f} mm)")
-    taper = np.arctan2(c.upright_m, np.ptp(WRAP_BAND_M))
-    if c.family == "power_wrap" and taper > WRAP_MAX_TAPER_RAD + 1e-9:
-        return (f"the object's side leans {np.degrees(taper):.0f} degrees from upright where the power wrap holds it "
-                f"(at most {np.degrees(WRAP_MAX_TAPER_RAD):.0f}: its reach changes by {1000 * c.upright_m:.1f} mm "
-                f"over {1000 * np.ptp(WRAP_BAND_M):.0f} mm of height)")
+    if c.family == "power_wrap":
+        # A wrap closes round the whole section: a square prism's corners take its fingers wider than its sides.
+        if c.section_m > high + 1e-6:
+            return (f"the object is {1000 * c.section_m:.0f} mm across at its widest (horizontally), more than the "
+                    f"power_wrap closes round ({1000 * high:.0f} mm)")
+        taper = np.arctan2(c.upright_m, np.ptp(WRAP_BAND_M))
+        if taper > WRAP_MAX_TAPER_RAD + 1e-9:
+            return (f"the object's side leans {np.degrees(taper):.0f} degrees from upright where the power wrap holds "
+                    f"it (at most {np.degrees(WRAP_MAX_TAPER_RAD):.0f}: its reach changes by {1000 * c.upright_m:.1f} "
+                    f"mm over {1000 * np.ptp(WRAP_BAND_M):.0f} mm of height)")
     if not low - 1e-6 <= c.width_m <= high + 1e-6:      # a micrometre for the mesh's rounding
         return (f"the object's width across the pinch, {1000 * c.width_m:.0f} mm, is outside the {c.family}'s opening "
                 f"({1000 * low:.0f}-{1000 * high:.0f} mm)")
