@@ -252,6 +252,8 @@ def test_bad_params_and_model_are_rejected(box_stand_in):
         DepthTracker(box_stand_in, INFO, params=DepthTrackerParams(lost_fitness=1.5))
     with pytest.raises(ValueError, match="points_O and normals_O"):
         DepthTracker(types.SimpleNamespace(points_O=np.zeros((5, 3)), normals_O=np.zeros((5, 3))), INFO)
+    with pytest.raises(ValueError, match="all one point"):
+        DepthTracker(types.SimpleNamespace(points_O=np.ones((20, 3)), normals_O=np.ones((20, 3))), INFO)
 
 
 def test_tracks_a_cylinder_up_to_its_axis_symmetry():
@@ -369,6 +371,79 @@ def test_mask_recall_works_in_cells_when_the_points_lie_pixels_apart(mug_with_a_
     recall = tracker.mask_recall(np.stack([X_CO.rotation().matrix(), turned.rotation().matrix()]),
                                  np.stack([X_CO.translation(), turned.translation()]), mask)
     assert recall[0] > 0.99 and recall[1] < recall[0] - 0.02, recall
+
+
+def _open_bucket():
+    """An open cylinder 120 mm across and 110 mm tall, 5 mm walls and a 6 mm bottom, its frame at its
+    base centre."""
+    outer = trimesh.creation.cylinder(radius=0.06, height=0.11, sections=64)
+    inner = trimesh.creation.cylinder(radius=0.055, height=0.11, sections=64)
+    inner.apply_translation((0.0, 0.0, 0.006))
+    mesh = trimesh.boolean.difference([outer, inner], engine="manifold")
+    mesh.apply_translation((0.0, 0.0, 0.055))
+    return mesh
+
+
+def test_view_weights_are_the_models_own_view_of_itself():
+    # An open bucket seen from 62 degrees above the table: the inside of its bottom faces the camera,
+    # but the near wall hides a part of it. Where the surface faces the camera squarely enough to be
+    # measured (min_facing_cos), view_weights tells the points in view as ray casting the mesh does,
+    # and facing the camera alone does not.
+    mesh = _open_bucket()
+    points, faces = trimesh.sample.sample_surface_even(mesh, 2048, seed=0)
+    model = types.SimpleNamespace(points_O=np.asarray(points), normals_O=mesh.face_normals[faces])
+    tracker, _ = make(model)
+    X_WO = RigidTransform(RollPitchYaw(0.0, 0.0, 0.3), [0.0, 0.0, -0.05])
+    X_CO = look_at(np.array([0.15, -0.15, 0.45]), [0.0, 0.0, 0.0]).inverse() @ X_WO
+    R, t = X_CO.rotation().matrix(), X_CO.translation()
+    weights = tracker.view_weights(R[None], t[None])[0]
+    # The truth: a ray from the camera to each point first meets the mesh at that point.
+    p_C = model.points_O @ R.T + t
+    m = mesh.copy()
+    m.apply_transform(X_CO.GetAsMatrix4())
+    rays = p_C / np.linalg.norm(p_C, axis=1, keepdims=True)
+    hits, index, _ = m.ray.intersects_location(np.zeros_like(rays), rays, multiple_hits=False)
+    first = np.full(len(rays), np.inf)
+    first[index] = np.linalg.norm(hits, axis=1)
+    seen = first > np.linalg.norm(p_C, axis=1) - 0.002
+    cos = -np.sum((model.normals_O @ R.T) * rays, axis=1)
+    measured = cos >= DepthTrackerParams().min_facing_cos
+    inside_bottom = (np.abs(model.points_O[:, 2] - 0.006) < 1e-4) & (model.normals_O[:, 2] > 0.99)
+    assert (cos[inside_bottom] > 0).all() and 0.2 < seen[inside_bottom].mean() < 0.8
+    in_view = weights > 0
+    assert np.mean(in_view[measured] == seen[measured]) > 0.93, np.mean(in_view[measured] == seen[measured])
+    assert np.mean((cos > 0)[measured] == seen[measured]) < 0.86
+    # What the registration takes from it: the centroid of the surface in view, as the depth image
+    # samples it. Facing the camera alone puts it 11 mm off, into the bucket.
+    truth = seen * np.clip(cos, 0.0, None) / p_C[:, 2] ** 2
+    centroid_O = truth @ model.points_O / truth.sum()
+    assert np.linalg.norm(weights @ model.points_O / weights.sum() - centroid_O) < 0.004
+    assert np.linalg.norm(model.points_O[cos > 0].mean(axis=0) - centroid_O) > 0.008
+    # A point's weight is the share of the image its patch covers: cos over depth squared.
+    np.testing.assert_allclose(weights[in_view], (cos / p_C[:, 2] ** 2)[in_view], rtol=1e-9)
+    # Poses are batched: the same answer beside another pose.
+    both = tracker.view_weights(np.stack([R, np.eye(3)]), np.stack([t, [0.0, 0.0, 0.5]]))
+    np.testing.assert_allclose(both[0], weights, rtol=1e-12)
+
+
+def test_an_open_bucket_on_the_table_is_registered_upright(tmp_path):
+    # sim_static, the bucket where `vitadrake evaluate` draws it at seeds 2 and 4. Placed by its
+    # camera-facing surface, whose centroid includes the hidden inside of its bottom, the registration
+    # turned it upside down at both (translation error 110 mm: its frame is at its base).
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.eval.evaluate import with_mesh_object
+    from vitadrake.geometry.mesh_io import write_obj_with_normals
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import load_scenario
+
+    path = tmp_path / "bucket.obj"
+    write_obj_with_normals(_open_bucket(), path)
+    for seed in (2, 4):
+        base = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text=f"{{random_seed: {seed}, duration_s: 0.1}}")
+        report = run_episode(with_mesh_object(base, "bucket", path), str(tmp_path / f"out{seed}"), progress=False,
+                             record=False)["first_registration"]
+        assert report is not None and report["translation_error_m"] < 0.01, (seed, report)
+        assert report["add_s_m"] < 0.005, (seed, report)
 
 
 def test_the_support_plane_is_the_plane_most_points_lie_on():

@@ -336,13 +336,14 @@ def test_the_mask_recall_turns_the_mugs_handle_back_into_view(seed, tmp_path):
     assert report["rotation_error_deg"] < 10.0, report
 
 
-# Where the shipped mug stands at seeds 1 and 3 of sim_static, its handle is all but missing from the
-# depth image (at the truth 0 of 18 and 5 of 28 camera-facing, unoccluded handle points have a depth
-# point within the inlier distance; at seeds 0 and 4, 32 of 43 and 27 of 41): the registration turns
-# it 53 and 58 degrees, a pose that explains the depth and the mask as well as the truth does (fitness
-# x coverage x mask recall 0.877 and 0.876 against 0.838 and 0.843 refined from the truth). Only the
-# ADD-S goal holds there.
-_HANDLE_UNSEEN = {("mug", 1), ("mug", 3)}
+# Where the shipped mug stands at seed 3 of sim_static, its handle is all but missing from the depth
+# image (at the truth 5 of 28 camera-facing, unoccluded handle points have a depth point within the
+# inlier distance; at seeds 0 and 4, 32 of 43 and 27 of 41): the registration turns it 58 degrees, a
+# pose that explains the depth and the mask as well as the truth does (fitness x coverage x mask recall
+# 0.876 against 0.843 refined from the truth). Only the ADD-S goal holds there. (Seed 1, with 0 of 18
+# handle points, was turned 53 degrees too until the hypotheses were placed by their visible surface:
+# now 5.5.)
+_HANDLE_UNSEEN = {("mug", 3)}
 # The toy block's only asymmetry is its stud, 10 mm across and 4 mm proud: about 3 pixels of the 320 x
 # 240 depth image. Its body (36 x 32 x 34 mm) is all but symmetric under quarter turns, and the
 # registration lands turned 90 or 180 degrees at 4 of seeds 0-4 (ADD-S 1.2-1.5 mm): for a depth-only

@@ -52,7 +52,8 @@ reappear where it was), (c) when a mask is available (the ``label_image`` pixels
 ``object_label`` with ``use_label_image``; else a connected ``object_mask`` input, an ``ImageLabel16I``
 whose non-zero pixels are the object) with at least ``min_mask_pixels`` valid depth pixels: a global
 search of ``registration_directions`` (Fibonacci sphere) x ``registration_inplane`` rotations, each
-placed so that its camera-facing surface centroid is the mask's 3-D centroid, refined all at once by
+placed so that its visible surface centroid is the mask's 3-D centroid (the surface facing the camera
+and not hidden behind the model's own nearer surface, ``view_weights``), refined all at once by
 ``registration_iterations`` vectorized ICP steps on ``registration_points`` mask points, ranked by
 a coarse fitness times the *coverage* (share of mask points within ``inlier_distance_m`` of the
 model; fitness alone cannot tell a small face laid inside a larger observed one) times the *mask
@@ -89,7 +90,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.sensors import CameraInfo, ImageLabel16I
-from scipy.ndimage import binary_dilation, distance_transform_edt
+from scipy.ndimage import binary_dilation, distance_transform_edt, minimum_filter
 from scipy.spatial import cKDTree
 
 from vitadrake.backbones.contract import BackboneBase, BackboneState, BackboneStatus, nan_pose
@@ -292,6 +293,9 @@ class DepthTracker(BackboneBase):
         self._tree_O = cKDTree(p_O)
         # How far apart the model's points lie (the silhouette's grain, mask_recall).
         self._point_spacing_O = float(np.median(self._tree_O.query(p_O, k=2)[0][:, 1]))
+        self._diagonal_O = float(np.linalg.norm(p_O.max(axis=0) - p_O.min(axis=0)))
+        if not self._diagonal_O > 0.0:
+            raise ValueError("DepthTracker: the object model's points_O are all one point; expected surface samples")
         coarse = _even_subsample(len(p_O), params.registration_model_points)
         self._p_O_coarse, self._n_O_coarse = p_O[coarse], self._n_O[coarse]
         self._K = np.array(camera_info.intrinsic_matrix(), dtype=float)
@@ -540,6 +544,43 @@ class DepthTracker(BackboneBase):
                 hit[:, max(-dv, 0):shape[0] - max(dv, 0), max(-du, 0):shape[1] - max(du, 0)]
         return grown[:, cv - v0, cu - u0].mean(axis=1)
 
+    def view_weights(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Each model point's weight in the image (h, n) at each pose R (h, 3, 3), t (h, 3), by the model
+        alone: the pixels a patch of surface there covers (the cosine between its normal and the ray
+        back to the camera, over its depth squared), 0 where it faces away or lies behind the model's
+        own nearer surface. The z-buffer is coarse, its cells about as wide as the points lie apart in
+        the image: each point is compared with the nearest depth in the 3 x 3 cells round its own (one
+        cell may hold no sample of a near surface, and a far one would show through it), and is hidden
+        when farther than that by ``occlusion_tolerance_m`` or by the depth its own slant spans across
+        the neighbourhood, whichever is more."""
+        p, K = self.params, self._K
+        pc = self._p_O @ np.swapaxes(R, 1, 2) + t[:, None]                  # (h, n, 3); matmul, not einsum: 5x faster
+        # n_C . p_C = n_O . p_O + n_O . (R^T t)
+        n_dot_p = np.sum(self._n_O * self._p_O, axis=1) + np.einsum("hji,hj->hi", R, t) @ self._n_O.T
+        facing = n_dot_p < 0
+        zc = np.maximum(pc[..., 2], p.min_depth_m)
+        centre_depth = np.maximum(R[:, 2] @ self._center_O + t[:, 2], p.min_depth_m)[:, None]
+        # Cells 0.7 point spacings wide (each pose's own): the 3 x 3 round a point still spans two
+        # spacings, so a surface leaves no empty neighbourhood, and an occluding contour spreads as
+        # little as it can. At least 1/128 of the model's diagonal: the grid stays small whatever the points.
+        cell = max(0.7 * self._point_spacing_O, self._diagonal_O / 128.0) * K[0, 0] / centre_depth
+        u = np.floor((K[0, 0] * pc[..., 0] / zc + K[0, 2]) / cell).astype(np.intp)
+        v = np.floor((K[1, 1] * pc[..., 1] / zc + K[1, 2]) / cell).astype(np.intp)
+        u -= u.min(axis=1, keepdims=True) - 1                      # a cell of margin on each side
+        v -= v.min(axis=1, keepdims=True) - 1
+        h, width, height = len(R), int(u.max()) + 2, int(v.max()) + 2
+        key = (np.arange(h)[:, None] * height + v) * width + u
+        nearest = np.full(h * height * width, np.inf)
+        np.minimum.at(nearest, key[facing], zc[facing])
+        nearest = minimum_filter(nearest.reshape(h, height, width), size=(1, 3, 3), mode="nearest").reshape(-1)
+        cos = np.clip(-n_dot_p / np.linalg.norm(pc, axis=2), 0.0, 1.0)
+        # The slant is capped where the fitness stops expecting a face (min_facing_cos): beyond it a
+        # surface is all but edge-on, and its weight is small anyway.
+        capped = np.maximum(cos, p.min_facing_cos)
+        across_m = 2.0 * cell * zc / K[0, 0]
+        tolerance = np.maximum(p.occlusion_tolerance_m, across_m * np.sqrt(1.0 - capped ** 2) / capped)
+        return np.where(facing & (zc <= nearest[key] + tolerance), cos / zc ** 2, 0.0)
+
     def register_from_mask(self, z: np.ndarray, mask: np.ndarray) -> Optional[_Fit]:
         """Global registration from a mask: rotation hypotheses around the mask's 3-D centroid, ranked by
         fitness x coverage (the share of mask points the model explains: fitness alone cannot tell a
@@ -552,11 +593,18 @@ class DepthTracker(BackboneBase):
         centroid = P.mean(axis=0)
         R = rotation_hypotheses(centroid, p.registration_directions, p.registration_inplane)
         d = centroid / np.linalg.norm(centroid)
-        # Place each hypothesis so that the centroid of its camera-facing surface is the mask's centroid.
+        # Place each hypothesis so that the centroid of its visible surface is the mask's centroid: first
+        # by its camera-facing surface, then by the part of it that its own nearer surface leaves in
+        # view there, weighted as the depth image samples it (view_weights). An open container's facing surface includes the inside of its bottom, hidden
+        # behind its near wall: placed by it, the bucket sat 2.3 cm off along its axis, where its walls
+        # leave ICP no pull, and the registration turned it upside down.
         Rp = np.einsum("hij,nj->hni", R, self._p_O_coarse)
         facing = np.einsum("hij,nj,i->hn", R, self._n_O_coarse, d) < 0
         count = np.maximum(facing.sum(axis=1), 1)
         t = centroid - np.einsum("hni,hn->hi", Rp, facing) / count[:, None]
+        weights = self.view_weights(R, t)
+        visible_centroid_O = (weights @ self._p_O) / np.maximum(weights.sum(axis=1), 1e-12)[:, None]
+        t = centroid - np.einsum("hij,hj->hi", R, visible_centroid_O)
         sub = P[_even_subsample(len(P), p.registration_points)]
         R, t = self.icp(R, t, sub, self._gates(p.registration_gate_start_m, p.registration_iterations))
         tree = cKDTree(P)
