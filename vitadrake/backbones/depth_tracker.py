@@ -77,7 +77,8 @@ of the inputs and the state (no randomness), so clones of a Context replay exact
 
 Cost: one tracking step at 320x240 with a 2048-point model is a few ms to ~20 ms (see the issue's
 report); a mask registration is ~1.1-1.4 s on a 2-core 2 GHz Xeon (the mask recall is ~0.25 s of
-it), run only on the first frame and while lost with a mask.
+it; the visible-surface placement ~0.05 s, 0.7-0.8 s in all on a 2-core AMD EPYC), run only on the
+first frame and while lost with a mask.
 """
 
 from __future__ import annotations
@@ -554,7 +555,7 @@ class DepthTracker(BackboneBase):
         when farther than that by ``occlusion_tolerance_m`` or by the depth its own slant spans across
         the neighbourhood, whichever is more."""
         p, K = self.params, self._K
-        pc = self._p_O @ np.swapaxes(R, 1, 2) + t[:, None]                  # (h, n, 3); matmul, not einsum: 5x faster
+        pc = self._p_O @ np.swapaxes(R, 1, 2) + t[:, None]         # (h, n, 3): a matmul, 5x faster than einsum
         # n_C . p_C = n_O . p_O + n_O . (R^T t)
         n_dot_p = np.sum(self._n_O * self._p_O, axis=1) + np.einsum("hji,hj->hi", R, t) @ self._n_O.T
         facing = n_dot_p < 0
@@ -595,9 +596,10 @@ class DepthTracker(BackboneBase):
         d = centroid / np.linalg.norm(centroid)
         # Place each hypothesis so that the centroid of its visible surface is the mask's centroid: first
         # by its camera-facing surface, then by the part of it that its own nearer surface leaves in
-        # view there, weighted as the depth image samples it (view_weights). An open container's facing surface includes the inside of its bottom, hidden
-        # behind its near wall: placed by it, the bucket sat 2.3 cm off along its axis, where its walls
-        # leave ICP no pull, and the registration turned it upside down.
+        # view there, weighted as the depth image samples it (view_weights). An open container's facing
+        # surface includes the inside of its bottom, hidden behind its near wall: placed by it, a bucket
+        # sat 2.3 cm off along its axis, where its walls leave ICP no pull, and the registration turned
+        # it upside down.
         Rp = np.einsum("hij,nj->hni", R, self._p_O_coarse)
         facing = np.einsum("hij,nj,i->hn", R, self._n_O_coarse, d) < 0
         count = np.maximum(facing.sum(axis=1), 1)
