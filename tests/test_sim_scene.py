@@ -230,6 +230,15 @@ def test_missing_and_volumeless_meshes_raise_naming_the_field(tmp_path):
         build_scene(Scenario(objects=[ObjectConfig(name="x", mesh=str(path),
                                                    X_WO_initial=Transform(RigidTransform([0.5, 0, 0.2])))]),
                     DiagramBuilder())
+    # A closed box turned inside out (every face's winding reversed): its volume is negative.
+    inside_out = trimesh.creation.box(extents=[0.1, 0.1, 0.1])
+    inside_out.invert()
+    path = tmp_path / "inside_out.obj"
+    inside_out.export(str(path))
+    with pytest.raises(ValueError, match=r"objects\[0\]\.mesh.*inside out.*face inward"):
+        build_scene(Scenario(objects=[ObjectConfig(name="x", mesh=str(path),
+                                                   X_WO_initial=Transform(RigidTransform([0.5, 0, 0.2])))]),
+                    DiagramBuilder())
 
 
 def _inside_convex(piece: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:

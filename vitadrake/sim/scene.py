@@ -452,6 +452,10 @@ def _read_object(scenario: Scenario, i: int, obj, X_WO: RigidTransform, table_to
         raise type(error)(f"scenario field '{mesh_field}': {error}") from None
     with np.errstate(invalid="ignore", divide="ignore"):   # trimesh divides by a zero volume
         volume = float(mesh.volume)
+    if mesh.is_watertight and volume < -1e-12:
+        raise ValueError(f"scenario field '{mesh_field}': mesh {str(path)!r} is inside out (volume {volume:.3g} "
+                         "m^3: its triangles face inward); expected outward-facing triangles, e.g. with the "
+                         "winding of every face reversed")
     if not mesh.is_watertight or not volume > 1e-12:
         raise ValueError(f"scenario field '{mesh_field}': mesh {str(path)!r} encloses no volume "
                          f"(watertight: {mesh.is_watertight}, volume {volume:.3g} m^3); a simulated "
