@@ -12,13 +12,16 @@ def test_bench_writes_its_report(tmp_path, capsys):
     report = json.loads(out.read_text())
     assert set(report["stages"]) == {"feasibility", "refinement", "depth_noise_320x240", "depth_tracker_320x240",
                                      "depth_tracker_exclude_robot_320x240", "depth_tracker_plane_kept_320x240",
-                                     "robot_mask_render_320x240"}
+                                     "depth_tracker_registration_320x240", "robot_mask_render_320x240"}
     # The robots' mask rendered from the joints: the arms and hands fill part of the image, not all of it.
     assert report["stages"]["robot_mask_render_320x240"]["n"] == report["robot_mask"]["frames"] == 60
     assert 0.02 < report["robot_mask"]["mean_image_share"] < 0.8
     # The tracker stage tracks a moving object: it stays within a few millimetres of it.
     assert report["stages"]["depth_tracker_320x240"]["n"] == report["depth_tracker"]["frames"] == 60
     assert report["depth_tracker"]["median_position_error_m"] < 0.005
+    # A registration from the mask every 12th frame, each finding the mug upside down on its table.
+    assert report["stages"]["depth_tracker_registration_320x240"]["n"] == report["depth_tracker"]["registrations"] == 5
+    assert report["depth_tracker"]["registration_median_add_s_m"] < 0.005
     for stage in report["stages"].values():
         assert stage["median_ms"] > 0 and stage["p90_ms"] >= stage["median_ms"] and stage["n"] > 0
     assert report["stages"]["refinement"]["n"] == 3
@@ -50,7 +53,8 @@ def test_bench_json_prints_the_report(capsys, monkeypatch):
 
     # The camera stages and the robustness starts are timed by the test above; here only the JSON.
     monkeypatch.setattr(bench, "_time_depth_noise", lambda seed: [1.0, 2.0])
-    monkeypatch.setattr(bench, "_time_depth_tracker", lambda model, seed: ([1.0, 2.0], [0.001, 0.002], [1.0, 1.5], [0.9, 1.4]))
+    monkeypatch.setattr(bench, "_time_depth_tracker",
+                        lambda model, seed: ([1.0, 2.0], [0.001, 0.002], [1.0, 1.5], [0.9, 1.4], [700.0], [0.002]))
     monkeypatch.setattr(bench, "_time_robot_mask", lambda seed: ([3.0, 4.0], 0.1))
     monkeypatch.setattr(bench, "robustness", lambda *a, **k: {"success_rate": 1.0, "starts": 2})
     assert main(["bench", "--cases", "2", "--starts", "2", "--json"]) == 0

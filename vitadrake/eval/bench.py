@@ -48,6 +48,8 @@ import numpy as np
 from vitadrake.paths import model_path
 
 ROBUSTNESS_STARTS = 200
+# _time_depth_tracker: a mask registration timed every this many of its 60 frames.
+REGISTRATION_EVERY = 12
 ROBUSTNESS_TRANSLATION_M = 0.01
 ROBUSTNESS_ROTATION_DEG = 5.0
 SUCCESS_TRANSLATION_M = 0.002
@@ -143,8 +145,10 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
     the camera), the two moving 1 mm and 0.5 degrees a frame 60 cm in front of the camera, with the
     simulated camera's depth noise; and, on the same frame, the time of the same step leaving out a robot
     mask (``exclude_robot``: a 24-pixel stripe across the object, a finger) and with the supporting plane
-    kept (``support_plane_ring_px`` 0). Returns (times, errors, times excluding the finger, times with
-    the plane kept)."""
+    kept (``support_plane_ring_px`` 0); every ``REGISTRATION_EVERY``-th frame, the time of a
+    registration from the object's mask (``register_from_mask``; the mask: the depth points in front of
+    the table's face) and its ADD-S. Returns (times, errors, times excluding the finger, times with the
+    plane kept, registration times, registration ADD-S errors)."""
     from pydrake.geometry import (Box, ClippingRange, DepthRange, DepthRenderCamera, MakeRenderEngineVtk, Mesh,
                                   RenderCameraCore, RenderEngineVtkParams, SceneGraph)
     from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
@@ -153,7 +157,8 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.sensors import CameraInfo
 
-    from vitadrake.backbones.depth_tracker import DepthTracker, DepthTrackerParams
+    from vitadrake.backbones.depth_tracker import DepthTracker, DepthTrackerParams, backproject
+    from vitadrake.eval.metrics import adds_errors
     from vitadrake.sim.depth_noise import DepthNoiseParams, add_depth_noise
 
     builder = DiagramBuilder()
@@ -182,7 +187,7 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
     X_track = X_CO
     finger = np.zeros((240, 320), dtype=bool)
     finger[:, 148:172] = True
-    times, errors, excluding, kept = [], [], [], []
+    times, errors, excluding, kept, registration_ms, registration_adds = [], [], [], [], [], []
     for k in range(frames):
         step = RigidTransform(RollPitchYaw(*np.radians(0.5) * rng.standard_normal(3)), 0.001 * rng.standard_normal(3))
         X_CO = X_CO @ step
@@ -201,7 +206,20 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
                 fit = result
         X_track = RigidTransform(RotationMatrix(fit.R), fit.t)
         errors.append(float(np.linalg.norm(X_track.translation() - X_CO.translation())))
-    return times, errors, excluding, kept
+        if k % REGISTRATION_EVERY == 0:
+            # The object's mask: the measured depth points (the noise drops some to 0) more than 3 mm in
+            # front of the table's face (z_O = top_z).
+            v, u = np.mgrid[0:240, 0:320]
+            p_C = backproject(u.ravel(), v.ravel(), z.ravel(), np.array(info.intrinsic_matrix()))
+            z_O = X_CO.inverse().multiply(p_C.T)[2].reshape(z.shape)
+            with np.errstate(invalid="ignore"):
+                mask = (z > tracker.params.min_depth_m) & (z_O < top_z - 0.003)
+            start = time.perf_counter()
+            registered = tracker.register_from_mask(z, mask)
+            registration_ms.append((time.perf_counter() - start) * 1e3)
+            X_registered = RigidTransform(RotationMatrix(registered.R), registered.t)
+            registration_adds.append(float(adds_errors(model.points_O, [X_registered], [X_CO])[0]))
+    return times, errors, excluding, kept, registration_ms, registration_adds
 
 
 def _time_robot_mask(seed: int, frames: int = 60) -> tuple[list[float], float]:
@@ -402,7 +420,8 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
     frames = time_estimator_frames(mug, cases)
     robust = robustness(mug, params, starts=starts, seed=seed, progress=True)
     depth_ms = _time_depth_noise(seed)
-    tracker_ms, tracker_error, excluding_ms, plane_kept_ms = _time_depth_tracker(mug, seed)
+    tracker_ms, tracker_error, excluding_ms, plane_kept_ms, registration_ms, registration_adds = \
+        _time_depth_tracker(mug, seed)
     mask_ms, mask_share = _time_robot_mask(seed)
     report = {
         "machine": machine,
@@ -410,8 +429,11 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
                    "depth_noise_320x240": _stats(depth_ms), "depth_tracker_320x240": _stats(tracker_ms),
                    "depth_tracker_exclude_robot_320x240": _stats(excluding_ms),
                    "depth_tracker_plane_kept_320x240": _stats(plane_kept_ms),
+                   "depth_tracker_registration_320x240": _stats(registration_ms),
                    "robot_mask_render_320x240": _stats(mask_ms)},
-        "depth_tracker": {"frames": len(tracker_ms), "median_position_error_m": float(np.median(tracker_error))},
+        "depth_tracker": {"frames": len(tracker_ms), "median_position_error_m": float(np.median(tracker_error)),
+                          "registrations": len(registration_ms),
+                          "registration_median_add_s_m": float(np.median(registration_adds))},
         "robot_mask": {"frames": len(mask_ms), "mean_image_share": mask_share},
         "cases": {"n": n_cases, "active_taxels": [int(c.active.sum()) for c, _ in cases],
                   "robot_points": int(np.median([len(c.p_WR) for c, _ in cases])),
