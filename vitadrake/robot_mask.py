@@ -27,6 +27,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import CameraInfo, ImageLabel16I, RgbdSensor
 
+from vitadrake.geometry.pinhole import rendered_from_centred
 from vitadrake.profiling import section
 from vitadrake.sim.render_scene import copy_perception_geometry
 
@@ -119,7 +120,9 @@ def add_rendered_robot_mask(builder, robot_model, robot_positions, camera_info: 
     poses = builder.AddNamedSystem(f"{name}_body_poses", RobotBodyPoses(robot_model, frames))
     builder.Connect(robot_positions, poses.get_input_port(0))
     builder.Connect(poses.get_output_port(0), scene_graph.get_source_pose_port(source))
-    core = RenderCameraCore(RENDERER_NAME, camera_info, ClippingRange(*CLIPPING_M), RigidTransform())
+    # camera_info is the measured camera's (pixel centres at integers); Drake renders half a pixel on.
+    core = RenderCameraCore(RENDERER_NAME, rendered_from_centred(camera_info), ClippingRange(*CLIPPING_M),
+                            RigidTransform())
     camera = builder.AddNamedSystem(f"{name}_camera", RgbdSensor(SceneGraph.world_frame_id(), X_WC,
                                                                  ColorRenderCamera(core, False),
                                                                  DepthRenderCamera(core, DepthRange(*CLIPPING_M))))

@@ -133,6 +133,7 @@ from scipy.spatial.distance import pdist
 from vitadrake.backbones.contract import BackboneBase, BackboneState, BackboneStatus, nan_pose
 from vitadrake.backbones.depth_tracker import rotation_hypotheses
 from vitadrake.geometry.mesh_io import drake_obj_path
+from vitadrake.geometry.pinhole import rendered_from_centred
 from vitadrake.geometry.pose import rotation_exp
 
 LABEL = "onnx"
@@ -445,7 +446,8 @@ class CropRenderer:
             # huge: the crop shows nothing, and the lost test will say so.
             return (None if depth_only else np.zeros((size, size, 3), np.uint8)), np.full((size, size), np.nan)
         (ox, wc), (oy, hc) = (_canvas(Kc[0, 2], size), _canvas(Kc[1, 2], size))
-        info = CameraInfo(wc, hc, Kc[0, 0], Kc[1, 1], Kc[0, 2] + ox, Kc[1, 2] + oy)
+        # Kc has its pixel centres at integers (the warp's convention); Drake renders half a pixel on.
+        info = rendered_from_centred(CameraInfo(wc, hc, Kc[0, 0], Kc[1, 1], Kc[0, 2] + ox, Kc[1, 2] + oy))
         core = RenderCameraCore(_RENDERER, info, ClippingRange(near, far), RigidTransform())
         X_OC = X_CO.inverse()
         depth = self._query.RenderDepthImage(DepthRenderCamera(core, DepthRange(near * 1.0001, far * 0.9999)),

@@ -159,6 +159,7 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
 
     from vitadrake.backbones.depth_tracker import DepthTracker, DepthTrackerParams, backproject
     from vitadrake.eval.metrics import adds_errors
+    from vitadrake.geometry.pinhole import centred_from_rendered
     from vitadrake.sim.depth_noise import DepthNoiseParams, add_depth_noise
 
     builder = DiagramBuilder()
@@ -179,8 +180,9 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
     info = CameraInfo(320, 240, 240.0, 240.0, 159.5, 119.5)
     camera = DepthRenderCamera(RenderCameraCore("bench", info, ClippingRange(0.05, 3.0), RigidTransform()),
                                DepthRange(0.1, 3.0))
-    tracker = DepthTracker(model, info)
-    plane_kept = DepthTracker(model, info, params=DepthTrackerParams(support_plane_ring_px=0))
+    measured = centred_from_rendered(info)   # the rendered images' intrinsics, pixel centres at integers
+    tracker = DepthTracker(model, measured)
+    plane_kept = DepthTracker(model, measured, params=DepthTrackerParams(support_plane_ring_px=0))
     noise = DepthNoiseParams(seed=seed)
     rng = np.random.default_rng(seed)
     X_CO = RigidTransform(RollPitchYaw(0.3, -0.4, 0.2), [0.0, 0.0, 0.6])
@@ -210,7 +212,7 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
             # The object's mask: the measured depth points (the noise drops some to 0) more than 3 mm in
             # front of the table's face (z_O = top_z).
             v, u = np.mgrid[0:240, 0:320]
-            p_C = backproject(u.ravel(), v.ravel(), z.ravel(), np.array(info.intrinsic_matrix()))
+            p_C = backproject(u.ravel(), v.ravel(), z.ravel(), np.array(measured.intrinsic_matrix()))
             z_O = X_CO.inverse().multiply(p_C.T)[2].reshape(z.shape)
             with np.errstate(invalid="ignore"):
                 mask = (z > tracker.params.min_depth_m) & (z_O < top_z - 0.003)

@@ -51,6 +51,7 @@ from pydrake.trajectories import PiecewisePolynomial
 from vitadrake.geometry.descriptions import load_arm_description, load_hand_description
 from vitadrake.front_end_ports import FrontEndPorts
 from vitadrake.geometry.object_model import ObjectModel, load_object_model
+from vitadrake.geometry.pinhole import centred_from_rendered
 from vitadrake.profiling import section
 from vitadrake.robot_mask import RobotMask
 from vitadrake.scenario import Scenario, check_fixed_pose, resolve_path
@@ -285,7 +286,8 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model) -> SimFrontEnd:
         info = color_camera.core().intrinsics()
         X_WC = X_WB_cam @ color_camera.core().sensor_pose_in_camera_body()
         _check_camera_sees(scenario, i, X_WC, info, first.X_WO_initial.multiply(vertices_O.T).T)
-        ports.camera_info, ports.X_WC = info, X_WC
+        # The backbones measure the images with pixel centres at integers, as on hardware (pinhole).
+        ports.camera_info, ports.X_WC = centred_from_rendered(info), X_WC
         ports.color_image, ports.label_image = camera.color_image_output_port(), camera.label_image_output_port()
         depth = scenario.noise.depth
         ports.depth_image = camera.depth_image_32F_output_port()

@@ -31,8 +31,9 @@ from pathlib import Path
 import numpy as np
 
 DEPTH_SCALE_M = 0.001          # a D400's z16 unit
-# Bump when the recording's content changes (invalidates the cache); 2: FSR counts by PSYONIC's conversion.
-FORMAT = 2
+# Bump when the recording's content changes (invalidates the cache); 2: FSR counts by PSYONIC's conversion;
+# 3: intrinsics with pixel centres at integers (vitadrake.geometry.pinhole), as a RealSense reports them.
+FORMAT = 3
 
 
 class VirtualClock:
