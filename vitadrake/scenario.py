@@ -50,6 +50,7 @@ from vitadrake.backbones.registry import SHIPPED_BACKBONES
 from vitadrake.estimation.estimator import EstimatorParams
 from vitadrake.hardware.config import HardwareConfig
 from vitadrake.paths import diagrams_dir, models_dir
+from vitadrake.sim.task_vocabulary import check_families, task_parameters
 
 KNOWN_TASKS = ("grasp", "pick", "handover", "static")
 KNOWN_BACKBONES = SHIPPED_BACKBONES   # plus any registered with vitadrake.backbones.registry
@@ -514,11 +515,7 @@ def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
         raise ValueError(f"scenario field 'task.name': {s.task.name!r} is unknown; known tasks: "
                          f"{', '.join(KNOWN_TASKS)}")
     if s.task.grasp != "auto":
-        from vitadrake.sim.grasps import check_families  # noqa: PLC0415 (pulls in the IK's plant code)
-
         check_families([s.task.grasp])
-    from vitadrake.sim.tasks import task_parameters  # noqa: PLC0415 (as above)
-
     task_parameters(s.task)   # unknown names, non-numbers, durations <= 0
     from vitadrake.backbones.registry import backbone_names  # noqa: PLC0415 (registrations made after import count)
 

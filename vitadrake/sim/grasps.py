@@ -10,7 +10,7 @@ horizontal approach direction, x = y cross z) by ``GraspParams``: the hand base 
 where the object sits in H. ``grasp_pose`` puts the hand so the object's extents in G (its near side,
 top, ...: ``object_extents_G``) land where the params say.
 
-Families (``GRASP_FAMILIES``; a scenario names one with ``task.grasp``, "auto" tries them all):
+Families (``GRASP_FAMILIES``, from vitadrake.sim.task_vocabulary; a scenario names one with ``task.grasp``, "auto" tries them all):
 
 - ``top_pinch``: the hand comes straight down with its palm on the object's top, fingers pointing away
   from the robot along the approach, the thumb rotated under the palm on the object's near side; closing
@@ -95,8 +95,8 @@ from vitadrake.geometry.descriptions import HandDescription
 from vitadrake.geometry.robot_model import add_robot, coupling_function
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
 from vitadrake.sim.scene import TABLE_SIZE_M
+from vitadrake.sim.task_vocabulary import GRASP_FAMILIES, check_families
 
-GRASP_FAMILIES = ("top_pinch", "tilted_pinch", "edge_pinch", "power_wrap", "hole_pinch")
 # The object's width along the approach (horizontal) each family holds, m (see the module docstring);
 # the edge pinch's width plus its shift back.
 # The power wrap's: its width across the approach, and its section's widest extent (at most the upper
@@ -300,16 +300,6 @@ def wrap_frame(X_WO: RigidTransform, box_center_O: np.ndarray, palm_normal_W: np
     y = np.cross([0.0, 0.0, 1.0], n) * (-1.0 if mirrored else 1.0)
     z = -n
     return RigidTransform(RotationMatrix(np.column_stack([np.cross(y, z), y, z])), c_W)
-
-
-def check_families(families: Sequence[str], field: str = "task.grasp") -> tuple:
-    """``families`` as a tuple, each one of ``GRASP_FAMILIES`` (ValueError naming ``field`` otherwise)."""
-    families = tuple(families)
-    for name in families:
-        if name not in GRASP_FAMILIES:
-            raise ValueError(f"scenario field '{field}': {name!r} is not a grasp family; known: "
-                             f"auto, {', '.join(GRASP_FAMILIES)}")
-    return families
 
 
 def propose_grasps(X_WO: RigidTransform, vertices_O: np.ndarray, base_p_W: np.ndarray, params: GraspParams,

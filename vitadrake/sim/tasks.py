@@ -14,11 +14,11 @@ The first robot's grasp is chosen from the object's mesh by vitadrake.sim.grasps
 top, tilted or edge pinch from one side of the object's box, a power wrap round its side or a pinch of
 the wall round a hole, checked against the hand's opening, the arm's reach and IK, and collisions on the
 approach, and for the grasp task against a scoop, ranked); ``task.grasp`` may name a family. The grasp's
-numbers are task parameters (``GRASP_PARAMETERS``). A left hand (thumb at +x: ``is_mirrored_hand``) uses
+numbers are task parameters (``vitadrake.sim.task_vocabulary.GRASP_PARAMETERS``). A left hand (thumb at +x: ``is_mirrored_hand``) uses
 the mirror image.
 
 Tasks (``TaskConfig.name``) and their parameters (``TaskConfig.parameters``, SI units; unknown names
-are errors; defaults in ``TASK_PARAMETERS``):
+are errors; defaults in ``vitadrake.sim.task_vocabulary.TASK_PARAMETERS``):
 
 - ``grasp``: approach (``approach_s``), close (``close_s``), hold for the rest of the duration.
 - ``pick``: grasp, lift by ``lift_height_m`` (0.18) in ``lift_s``, carry sideways (across the approach)
@@ -58,9 +58,9 @@ from pydrake.math import RigidTransform
 from pydrake.trajectories import PiecewisePolynomial
 
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
-from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspCandidate, GraspChecker, GraspParams, check_families,
-                                  closed_posture_of, object_box_O, offset, plan_grasps, plan_takes, propose_grasps,
-                                  propose_takes)
+from vitadrake.sim.grasps import (GraspCandidate, GraspChecker, GraspParams, closed_posture_of, object_box_O, offset,
+                                  plan_grasps, plan_takes, propose_grasps, propose_takes)
+from vitadrake.sim.task_vocabulary import GRASP_FAMILIES, check_families, task_parameters
 
 # UR5e home: elbow up, wrist pointing the tool down and forward (joint order of ur_rtde).
 UR5E_HOME = np.array([np.pi, -1.75, 1.85, -1.7, -1.5708, 0.0])
@@ -161,23 +161,6 @@ def trajectories(waypoints: List[Waypoint], iks: Dict[str, ArmIk], q_home: Dict[
 # ---------------------------------------------------------------------------------------------------
 # Task scripts
 
-# The grasp's own numbers, settable per task in the scenario (defaults: GraspParams).
-GRASP_PARAMETERS = {"finger_close_rad": 1.2, "thumb_flex_rad": 0.5, "thumb_rotation_rad": -1.6, "clearance_m": 0.0,
-                    "center_x_m": -0.015, "near_side_z_m": 0.079, "wrap_close_rad": 1.7}
-TASK_PARAMETERS = {
-    "grasp": {"approach_s": 2.5, "close_s": 1.0, **GRASP_PARAMETERS},
-    "pick": {"approach_s": 2.5, "close_s": 1.0, "lift_height_m": 0.18, "lift_s": 1.5, "carry_m": 0.15,
-             "carry_s": 1.5, "return_s": 0.0, "min_lift_m": 0.15, **GRASP_PARAMETERS},
-    "handover": {"approach_s": 2.5, "close_s": 1.0, "lift_s": 1.5, "meet_height_m": 0.30, "meet_forward_m": 0.45,
-                 "taker_clearance_m": 0.01, "stage_back_m": 0.12, "release_s": 0.7, "withdraw_s": 1.0, "withdraw_m": 0.10,
-                 "min_height_m": 0.10, **GRASP_PARAMETERS},
-    "static": {},
-}
-# Lengths that cannot be negative: the heights the task reaches and checks, and how far the hands back off.
-NON_NEGATIVE_PARAMETERS = ("lift_height_m", "min_lift_m", "meet_height_m", "min_height_m", "stage_back_m",
-                           "withdraw_m")
-
-
 def grasp_params_of(params: dict, base: "GraspParams" = None) -> "GraspParams":
     """GraspParams with the task's grasp parameters (``GRASP_PARAMETERS`` names) applied."""
     base = base or GraspParams()
@@ -189,35 +172,6 @@ def grasp_params_of(params: dict, base: "GraspParams" = None) -> "GraspParams":
                                wrap_close_rad=params["wrap_close_rad"])
 # How still the object must stay in the static control, m.
 STATIC_TOLERANCE_M = 0.005
-
-
-def task_parameters(task) -> dict:
-    """The task's parameters: its defaults overridden by ``task.parameters`` (unknown names: ValueError
-    naming the field and listing the known ones)."""
-    if task.name not in TASK_PARAMETERS:
-        raise ValueError(f"scenario field 'task.name': {task.name!r} has no script; scripted tasks: "
-                         f"{', '.join(TASK_PARAMETERS)}")
-    known = TASK_PARAMETERS[task.name]
-    out = dict(known)
-    for key, value in task.parameters.items():
-        field = f"scenario field 'task.parameters.{key}'"
-        if key not in known:
-            raise ValueError(f"{field}: unknown to the {task.name} task; known: {', '.join(known) or 'none'}")
-        try:
-            number = float(value)
-        except (TypeError, ValueError):
-            raise ValueError(f"{field}: expected a number, got {value!r}") from None
-        if not np.isfinite(number):
-            raise ValueError(f"{field}: must be finite, got {number}")
-        # Durations: a phase of zero or negative length would jump the arm (or run the script backwards);
-        # return_s 0 is the off switch. Heights and distances the task checks against are >= 0.
-        if key.endswith("_s") and not (number >= 0 if key == "return_s" else number > 0):
-            raise ValueError(f"{field}: a duration must be {'>= 0 (0: off)' if key == 'return_s' else '> 0'} s, "
-                             f"got {number}")
-        if key in NON_NEGATIVE_PARAMETERS and number < 0:
-            raise ValueError(f"{field}: must be >= 0 m, got {number}")
-        out[key] = number
-    return out
 
 
 @dataclasses.dataclass
