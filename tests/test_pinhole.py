@@ -33,7 +33,8 @@ def _plane_depth(info: CameraInfo, X_CP: RigidTransform) -> np.ndarray:
     """The depth of the plate's face along each pixel's ray, pixel (u, v) looking along
     ((u - cx) / fx, (v - cy) / fy, 1): pixel centres at integers."""
     v, u = np.mgrid[0:info.height(), 0:info.width()].astype(float)
-    rays = np.stack([(u - info.center_x()) / info.focal_x(), (v - info.center_y()) / info.focal_y(), np.ones_like(u)], -1)
+    rays = np.stack([(u - info.center_x()) / info.focal_x(), (v - info.center_y()) / info.focal_y(),
+                     np.ones_like(u)], -1)
     n = X_CP.rotation().matrix()[:, 2]
     return (n @ X_CP.translation()) / (rays @ n)
 

@@ -10,7 +10,8 @@ horizontal approach direction, x = y cross z) by ``GraspParams``: the hand base 
 where the object sits in H. ``grasp_pose`` puts the hand so the object's extents in G (its near side,
 top, ...: ``object_extents_G``) land where the params say.
 
-Families (``GRASP_FAMILIES``, from vitadrake.sim.task_vocabulary; a scenario names one with ``task.grasp``, "auto" tries them all):
+Families (``GRASP_FAMILIES``, from vitadrake.sim.task_vocabulary; a scenario names one with
+``task.grasp``, "auto" tries them all):
 
 - ``top_pinch``: the hand comes straight down with its palm on the object's top, fingers pointing away
   from the robot along the approach, the thumb rotated under the palm on the object's near side; closing

@@ -14,8 +14,8 @@ The first robot's grasp is chosen from the object's mesh by vitadrake.sim.grasps
 top, tilted or edge pinch from one side of the object's box, a power wrap round its side or a pinch of
 the wall round a hole, checked against the hand's opening, the arm's reach and IK, and collisions on the
 approach, and for the grasp task against a scoop, ranked); ``task.grasp`` may name a family. The grasp's
-numbers are task parameters (``vitadrake.sim.task_vocabulary.GRASP_PARAMETERS``). A left hand (thumb at +x: ``is_mirrored_hand``) uses
-the mirror image.
+numbers are task parameters (``vitadrake.sim.task_vocabulary.GRASP_PARAMETERS``). A left hand (thumb at
++x: ``is_mirrored_hand``) uses the mirror image.
 
 Tasks (``TaskConfig.name``) and their parameters (``TaskConfig.parameters``, SI units; unknown names
 are errors; defaults in ``vitadrake.sim.task_vocabulary.TASK_PARAMETERS``):
