@@ -285,6 +285,11 @@ def test_failed_checks_are_given_in_words():
     reason = _failure_reason(station, {"held": False, "lifted": False}, expectation, None, 0.0, 0.001, np.inf)
     assert reason == ("not held: the object ended more than 5 mm from robot 'right''s hand (held: within 5 mm); "
                       "not lifted: it rose 0.0 cm, the task needs 15.0 cm")
+    # Ending far below where it stood: the object fell off the table (the world has no floor).
+    fell = _failure_reason(station, {"held": False, "lifted": False}, expectation, None, -2.504, 0.3, np.inf)
+    assert fell.endswith("not lifted: it rose -250.4 cm, the task needs 15.0 cm; it fell off the table")
+    dropped = _failure_reason(station, {"lifted": False}, expectation, None, -0.007, 0.2, np.inf)
+    assert dropped == "not lifted: it rose -0.7 cm, the task needs 15.0 cm"
     moved = _failure_reason(station, {"object_still": False}, {"task": "static", "robot": "right",
                                                                "max_motion_m": 0.005}, None, 0.0, 0.012, np.inf)
     assert moved == "moved: it moved 12.0 mm, at most 5.0 mm allowed"

@@ -57,6 +57,7 @@ TACTILE_FIELD = {name: i for i, name in enumerate(TactileRateMonitor.FIELDS)}
 # The issue's bar for physical contacts: robot-object penetration under 2 mm at every (sampled) step.
 MAX_PENETRATION_M = 0.002
 HELD_MAX_DISTANCE_M = 0.005     # the object counts as held when it touches (or is within this of) the hand
+FELL_OFF_TABLE_M = 0.05         # ending this far below its start, the object has fallen off the table
 
 
 def _poses(rows: np.ndarray, prefix: str) -> list:
@@ -158,12 +159,16 @@ def _failure_reason(station, checks: dict, expectation: dict, stopped, lift: flo
                 f"the object where it stood): {station.plan.failure}")
     if stopped is not None:
         return stopped
+    # An object that ends this far below where it stood on the table has fallen off it (the simulated
+    # world has no floor, so "it rose -250 cm" alone reads as a bug).
+    fell = "; it fell off the table" if lift < -FELL_OFF_TABLE_M else ""
     words = {
         "held": f"not held: the object ended {'more than 5 mm' if not np.isfinite(distance) else f'{1000 * distance:.1f} mm'} "
                 f"from robot {expectation['robot']!r}'s hand (held: within {1000 * HELD_MAX_DISTANCE_M:.0f} mm)",
-        "lifted": f"not lifted: it rose {100 * lift:.1f} cm, the task needs {100 * expectation.get('min_lift_m', 0):.1f} cm",
+        "lifted": f"not lifted: it rose {100 * lift:.1f} cm, the task needs "
+                  f"{100 * expectation.get('min_lift_m', 0):.1f} cm{fell}",
         "off_table": f"not off the table: it ended {100 * lift:.1f} cm above where it started, the task needs "
-                     f"{100 * expectation.get('min_height_m', 0):.1f} cm",
+                     f"{100 * expectation.get('min_height_m', 0):.1f} cm{fell}",
         "released": f"not released: it still touches robot {expectation.get('released_by')!r}'s hand",
         "object_still": f"moved: it moved {1000 * motion:.1f} mm, at most {1000 * expectation.get('max_motion_m', 0):.1f} "
                         "mm allowed",
