@@ -352,9 +352,9 @@ def test_the_mask_recall_turns_the_mugs_handle_back_into_view(seed, tmp_path):
 # image (at the truth 5 of 28 camera-facing, unoccluded handle points have a depth point within the
 # inlier distance; at seeds 0 and 4, 32 of 43 and 27 of 41): the registration turns it 58 degrees, a
 # pose that explains the depth and the mask as well as the truth does (fitness x coverage x mask recall
-# 0.876 against 0.843 refined from the truth). Only the ADD-S goal holds there. (Seed 1, with 0 of 18
-# handle points, was turned 53 degrees too until the hypotheses were placed by their visible surface:
-# now 5.5.)
+# 0.876 against 0.843 refined from the truth, measured before vitadrake.geometry.pinhole). Only the
+# ADD-S goal holds there. (Seed 1, with 0 of 18 handle points, was turned 53 degrees too until the
+# hypotheses were placed by their visible surface: now 5.7.)
 _HANDLE_UNSEEN = {("mug", 3)}
 # The toy block's only asymmetry is its stud, 10 mm across and 4 mm proud: about 3 pixels of the 320 x
 # 240 depth image. Its body (36 x 32 x 34 mm) is all but symmetric under quarter turns, and the
