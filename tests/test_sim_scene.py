@@ -221,24 +221,20 @@ def test_missing_and_volumeless_meshes_raise_naming_the_field(tmp_path):
     descriptor.write_text("name: ghost\nmesh: ghost.obj\nmass: 0.1\n")
     with pytest.raises(FileNotFoundError, match=r"objects\[0\]\.description.*ghost\.obj"):
         build_scene(Scenario(objects=[ObjectConfig(name="x", description=str(descriptor))]), DiagramBuilder())
-    # An open box (no lid) encloses no volume.
     box = trimesh.creation.box(extents=[0.1, 0.1, 0.1])
+    # An open box (no lid) encloses no volume.
     open_box = trimesh.Trimesh(box.vertices, box.faces[box.face_normals[:, 2] < 0.5])
-    path = tmp_path / "open.obj"
-    open_box.export(str(path))
-    with pytest.raises(ValueError, match=r"objects\[0\]\.mesh.*no volume"):
-        build_scene(Scenario(objects=[ObjectConfig(name="x", mesh=str(path),
-                                                   X_WO_initial=Transform(RigidTransform([0.5, 0, 0.2])))]),
-                    DiagramBuilder())
     # A closed box turned inside out (every face's winding reversed): its volume is negative.
-    inside_out = trimesh.creation.box(extents=[0.1, 0.1, 0.1])
+    inside_out = box.copy()
     inside_out.invert()
-    path = tmp_path / "inside_out.obj"
-    inside_out.export(str(path))
-    with pytest.raises(ValueError, match=r"objects\[0\]\.mesh.*inside out.*face inward"):
-        build_scene(Scenario(objects=[ObjectConfig(name="x", mesh=str(path),
-                                                   X_WO_initial=Transform(RigidTransform([0.5, 0, 0.2])))]),
-                    DiagramBuilder())
+    cases = [("open", open_box, r"no volume"), ("inside_out", inside_out, r"inside out.*face inward")]
+    for name, mesh, message in cases:
+        path = tmp_path / f"{name}.obj"
+        mesh.export(str(path))
+        with pytest.raises(ValueError, match=r"objects\[0\]\.mesh.*" + message):
+            build_scene(Scenario(objects=[ObjectConfig(name="x", mesh=str(path),
+                                                       X_WO_initial=Transform(RigidTransform([0.5, 0, 0.2])))]),
+                        DiagramBuilder())
 
 
 def _inside_convex(piece: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
