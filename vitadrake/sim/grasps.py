@@ -417,10 +417,10 @@ def _propose_hole_pinches(X_WO, mesh_O, base_p_W, params: GraspParams, box_cente
         intervals = solid_intervals(mesh_O, X_WO, c_W, d)
         if len(intervals) < 2 or intervals[1][0] - intervals[0][1] < HOLE_MIN_GAP_M:
             continue
-        (enter, leave), half_side = intervals[0], 0.5 * float(np.ptp(np.cross([0.0, 0.0, 1.0], d) @ p_W))
+        across = np.cross(d, [0.0, 0.0, 1.0])
+        (enter, leave), half_side = intervals[0], 0.5 * float(np.ptp(across @ p_W))
         wall_W = c_W + 0.5 * (enter + leave) * d
         # The wall as a box: its thickness along d, the object's height, the object's width across.
-        across = np.cross(d, [0.0, 0.0, 1.0])
         corners = np.array([wall_W + a * 0.5 * (leave - enter) * d + b * half_side * across
                             + np.array([0.0, 0.0, z - wall_W[2]])
                             for a in (-1, 1) for b in (-1, 1) for z in (bottom, top)])
