@@ -59,3 +59,14 @@ def test_handover_passes_the_object_from_the_right_hand_to_the_left(tmp_path_fac
     assert task["take"].startswith("under_pinch") and "(width 110 mm)" in task["take"], task["take"]
     # Both hands' taxels felt it: the right hand's (0-29) while it carried it, the left's (30-59) at the end.
     assert trajectory["active_taxels"].max() >= 3
+
+
+def test_the_out_of_view_pick_at_seed_2_keeps_the_camera_clear_of_the_arm_and_holds_it(tmp_path_factory):
+    """Carried 30 cm towards the robot's base, the camera hit the upper arm at the end of the carry and fell
+    (the task failed, lift -0.7 cm). The plan now cuts that carry short of the arm (the other way is out of
+    the arm's reach), and the pick succeeds. No camera: only the task is under test."""
+    metrics, _, _ = run_shipped_scenario("pick_out_of_view", tmp_path_factory,
+                                         "{random_seed: 2, cameras: [], backbone: {name: synthetic}}")
+    task = metrics["task_success"]
+    assert task["success"], task
+    assert "cut short from 30 cm" in task["carry"] and "upper_arm_link" in task["carry"], task["carry"]

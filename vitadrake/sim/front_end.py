@@ -56,6 +56,7 @@ from vitadrake.profiling import section
 from vitadrake.robot_mask import RobotMask
 from vitadrake.scenario import Scenario, check_fixed_pose, resolve_path
 from vitadrake.sim.arm_ik import ArmIk
+from vitadrake.sim.carry_check import CarryChecker
 from vitadrake.sim.depth_noise import DepthNoise, DepthNoiseParams
 from vitadrake.sim.render_scene import add_render_scene
 from vitadrake.sim.scene import SimScene, build_scene
@@ -216,10 +217,14 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model) -> SimFrontEnd:
     # A handover's taker: its open hand on its way in against the object and the giver's holding hand.
     take_checker = (GraspChecker(iks[1][1], first.collision_pieces, scene.table_top_z, other_hand=iks[0][1])
                     if scenario.task.name == "handover" and len(iks) > 1 else None)
+    # The giver's arm against the object it carries.
+    giver_robot = scenario.robots[0]
+    carry_checker = None if scenario.task.name == "static" else CarryChecker(
+        iks[0][1], iks[0][2], iks[0][4], giver_robot.X_FH.GetDeterministicValue(), first.collision_pieces)
     plan = plan_task(scenario.task, scenario.duration_s,
                      [RobotTaskInput(name, ik, X_WB.translation(), is_mirrored_hand(ik)) for name, _, _, ik, X_WB in iks],
                      first.X_WO_initial, vertices_O, checker=checker, take_checker=take_checker,
-                     faces_O=np.asarray(object_models[0].mesh.faces))
+                     faces_O=np.asarray(object_models[0].mesh.faces), carry_checker=carry_checker)
     arm_joint_names = {}
     for (name, hand, arm, _, _), robot in zip(iks, scene.robots):
         arm_joint_names[name] = list(arm.joints)

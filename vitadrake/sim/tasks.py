@@ -58,6 +58,7 @@ from pydrake.math import RigidTransform
 from pydrake.trajectories import PiecewisePolynomial
 
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
+from vitadrake.sim.carry_check import CarryChecker
 from vitadrake.sim.grasps import (GraspCandidate, GraspChecker, GraspParams, closed_posture_of, object_box_O, offset,
                                   plan_grasps, plan_takes, propose_grasps, propose_takes)
 from vitadrake.sim.task_vocabulary import GRASP_FAMILIES, check_families, task_parameters
@@ -95,6 +96,10 @@ class TaskPlan:
     # it were not taken.
     take: Optional[GraspCandidate] = None
     take_rejections: List[str] = dataclasses.field(default_factory=list)
+    # Why the plan failed when the carried object would hit the carrying arm (CarryChecker), else None.
+    carry_hit: Optional[str] = None
+    # When that was in a pick's carry: the share of the carry done by then.
+    carry_share: Optional[float] = None
 
 
 def _same(X_a: RigidTransform, X_b: RigidTransform) -> bool:
@@ -203,7 +208,7 @@ def _mirrored(grasp: GraspParams, mirrored: bool) -> GraspParams:
 def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: RigidTransform,
               vertices_O: np.ndarray, grasp: Optional[GraspParams] = None,
               checker: Optional[GraspChecker] = None, take_checker: Optional[GraspChecker] = None,
-              faces_O: Optional[np.ndarray] = None) -> TaskPlan:
+              faces_O: Optional[np.ndarray] = None, carry_checker: Optional[CarryChecker] = None) -> TaskPlan:
     """The plan of ``task`` (a ``TaskConfig``) for the object whose initial pose is ``X_WO`` and whose
     mesh vertices (in O) are ``vertices_O`` (and its triangles ``faces_O``, with which the hole pinch finds
     holes and the power wrap checks the side it holds: without them the one proposes nothing, the other
@@ -245,8 +250,8 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
         plan.grasp_rejections = rejections
         return plan
     for candidate in feasible[:MAX_GRASP_TRIES]:
-        plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidate, checker=checker,
-                          take_checker=take_checker)
+        plan = _plan_clear_of_the_arm(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidate,
+                                      checker=checker, take_checker=take_checker, carry_checker=carry_checker)
         if plan.failure is None:
             break
         rejections.append(f"{candidate.describe()}: {plan.failure}")
@@ -258,6 +263,36 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
 
 # How many feasible grasps plan_task tries, best first, before it reports a failed plan.
 MAX_GRASP_TRIES = 3
+# A pick's carry that would bring the object to the arm is cut this share of the carry short of where it
+# would (the hit is found at 50 ms steps, and the object lags and slips in the hand).
+CARRY_CUT_MARGIN = 0.1
+
+
+def _plan_clear_of_the_arm(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidate, **checkers) -> TaskPlan:
+    """``_plan_with`` on ``candidate``, and for a pick whose carry would bring the object within the
+    carry checker's clearance of the arm (carried towards the robot's base, ``TaskPlan.carry_hit``): the
+    same carry the other way, else the carry cut short of where it would meet the arm. What was given up
+    and why is in the plan's ``expectation["carry"]`` (``task_success.carry``), or its failure."""
+    plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidate, **checkers)
+    if plan.carry_hit is None or task.name != "pick" or params["carry_m"] <= 0:
+        return plan
+    given_up = [f"not {plan.expectation['carry']}: {plan.carry_hit}"]
+    other = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidate, carry_side=-1.0,
+                       **checkers)
+    if other.failure is None:
+        other.expectation["carry"] += f" ({given_up[0]})"
+        return other
+    given_up.append(f"not the other way, {other.expectation['carry']}: {other.failure}")
+    if plan.carry_share is not None and plan.carry_share > 2 * CARRY_CUT_MARGIN:
+        cut = dict(params, carry_m=params["carry_m"] * (plan.carry_share - CARRY_CUT_MARGIN))
+        short = _plan_with(task, cut, duration_s, robots, X_WO, vertices_O, grasp, candidate, **checkers)
+        if short.failure is None:
+            short.expectation["carry"] += (f", cut short from {params['carry_m'] * 100:.0f} cm ("
+                                           + "; ".join(given_up) + ")")
+            return short
+        given_up.append(f"not cut short to {cut['carry_m'] * 100:.0f} cm: {short.failure}")
+    plan.failure = "; ".join(given_up)
+    return plan
 
 
 def grasp_families(task) -> tuple:
@@ -269,11 +304,13 @@ def grasp_families(task) -> tuple:
 def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_WO: RigidTransform,
                vertices_O: np.ndarray, grasp: GraspParams, candidate: Optional[GraspCandidate],
                failure: Optional[str] = None, checker: Optional[GraspChecker] = None,
-               take_checker: Optional[GraspChecker] = None) -> TaskPlan:
+               take_checker: Optional[GraspChecker] = None, carry_checker: Optional[CarryChecker] = None,
+               carry_side: float = 1.0) -> TaskPlan:
     """The plan of ``task`` on the giver's grasp ``candidate`` (None for ``static``); see ``plan_task``.
     With a ``failure`` already known, the timeline is checked but no arm motion is solved (nor a take
-    checked): the plan holds every robot at home and says why. ``checker``, ``take_checker``: see
-    ``plan_task``."""
+    checked): the plan holds every robot at home and says why. ``checker``, ``take_checker``,
+    ``carry_checker``: see ``plan_task``. ``carry_side``: +1 carries a pick to the side
+    ``z x approach``, -1 to the other."""
     homes = {r.name: UR5E_HOME.copy() for r in robots}
     X_home = {r.name: r.ik.hand_pose(homes[r.name]) for r in robots}
     rest = np.zeros(6)
@@ -286,6 +323,7 @@ def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_
     # Each robot's timeline: (t, X_WH, hand posture, straight); robots without entries stay home.
     timeline: Dict[str, list] = {r.name: [(0.0, X_home[r.name], rest, True)] for r in robots}
     phases = []
+    carry_window = None   # a pick's carry: (start, end), s
     expectation = {"task": task.name, "robot": giver.name}
     end = 0.0
     take, take_rejections = None, []
@@ -306,13 +344,16 @@ def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_
         expectation["grasp"] = candidate.describe()
         if task.name == "pick":
             X_lifted = offset(X_grasp, [0.0, 0.0, params["lift_height_m"]])
-            side = np.cross([0.0, 0.0, 1.0], approach)          # sideways: across the approach
+            side = carry_side * np.cross([0.0, 0.0, 1.0], approach)          # sideways: across the approach
             X_carried = offset(X_lifted, params["carry_m"] * side)
             t_lifted = t_settled + params["lift_s"]
             t_carried = t_lifted + params["carry_s"]
+            carry_window = (t_lifted, t_carried)
             timeline[giver.name] += [(t_lifted, X_lifted, closed_hand, True), (t_carried, X_carried, closed_hand, True)]
             phases += [("lift", t_settled, t_lifted), ("carry", t_lifted, t_carried)]
             expectation["min_lift_m"] = params["min_lift_m"]
+            if params["carry_m"] > 0:
+                expectation["carry"] = f"p_WH + {np.round(params['carry_m'] * side[:2], 3).tolist()} m"
             end = t_carried
             if params["return_s"] > 0:   # carried back to the lifted pose (out of a camera's view and back)
                 timeline[giver.name].append((t_carried + params["return_s"], X_lifted, closed_hand, True))
@@ -335,10 +376,23 @@ def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_
             arm_q, hand_q = trajectories(waypoints, {r.name: r.ik for r in robots}, homes)
         except IkError as error:
             failure = f"the arm's motion cannot be solved: {error}"
+    carry_hit = carry_share = None
+    if failure is None and carry_checker is not None and candidate is not None:
+        # From the closed grasp until the giver lets go (the pick: to the end of its script).
+        t_let_go = next((t0 for name, t0, _ in phases if name == "release"), end)
+        hit = carry_checker.first_hit(arm_q[giver.name], X_grasp.inverse() @ X_WO, t_settled, t_let_go)
+        if hit is not None:
+            t_hit, distance, link = hit
+            phase = next((p for p, t0, t1 in phases if t0 - 1e-9 <= t_hit <= t1 + 1e-9), "hold")
+            carry_hit = (f"the object would come within {max(distance, 0.0) * 1000:.0f} mm of the arm's own {link} "
+                         f"({phase}, t = {t_hit:.2f} s; it must keep {carry_checker.clearance_m * 1000:.0f} mm clear)")
+            failure = carry_hit
+            if carry_window is not None and carry_window[0] <= t_hit <= carry_window[1]:
+                carry_share = (t_hit - carry_window[0]) / (carry_window[1] - carry_window[0])
     if failure is not None:
         return TaskPlan(task.name, duration_s, *_hold_home(homes, duration_s), [("hold", 0.0, duration_s)],
                         expectation, waypoints, failure=failure, grasp=candidate, take=take,
-                        take_rejections=take_rejections)
+                        take_rejections=take_rejections, carry_hit=carry_hit, carry_share=carry_share)
     return TaskPlan(task.name, duration_s, arm_q, hand_q, phases, expectation, waypoints, grasp=candidate, take=take,
                     take_rejections=take_rejections)
 
