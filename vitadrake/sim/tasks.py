@@ -23,7 +23,9 @@ are errors; defaults in ``vitadrake.sim.task_vocabulary.TASK_PARAMETERS``):
 - ``grasp``: approach (``approach_s``), close (``close_s``), hold for the rest of the duration.
 - ``pick``: grasp, lift by ``lift_height_m`` (0.18) in ``lift_s``, carry sideways (across the approach)
   by ``carry_m`` (0.15) in ``carry_s``, with ``return_s`` > 0 (default 0: off) carry it back to the
-  lifted pose in that time, hold. Success needs a rise of at least ``min_lift_m`` (0.15).
+  lifted pose in that time, hold. Success needs a rise of at least ``min_lift_m`` (0.15). A carry that
+  would bring the object within ``CARRY_CLEARANCE_M`` of the carrying arm (vitadrake.sim.carry_check)
+  goes the other way, else is cut short (``_plan_clear_of_the_arm``).
 - ``handover``: the first robot grasps the object and lifts it to the meeting point (between the two
   bases, ``meet_forward_m`` ahead of them, ``meet_height_m`` high); the second comes up under it palm up
   (staged ``stage_back_m`` back along its fingers so its arm never sweeps through the object), stops
