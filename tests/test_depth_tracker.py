@@ -178,6 +178,40 @@ def test_lost_when_the_object_leaves_the_depth_image_and_pose_freezes(box_stand_
     assert s.status.state == "tracking" and s.source == "last_pose"
 
 
+def in_view_share(model, X_WO, X_WC=X_WC, info=INFO, min_facing_cos=0.3):
+    """The share of the model's camera-facing points whose projections land inside the image."""
+    X_CO = (X_WC.inverse() @ X_WO).GetAsMatrix4()
+    p_C = model.points_O @ X_CO[:3, :3].T + X_CO[:3, 3]
+    n_C = model.normals_O @ X_CO[:3, :3].T
+    front = -np.sum(n_C * p_C, axis=1) / np.linalg.norm(p_C, axis=1) >= min_facing_cos
+    K = info.intrinsic_matrix()
+    u = np.rint(K[0, 0] * p_C[:, 0] / p_C[:, 2] + K[0, 2])
+    v = np.rint(K[1, 1] * p_C[:, 1] / p_C[:, 2] + K[1, 2])
+    inside = front & (u >= 0) & (u < info.width()) & (v >= 0) & (v < info.height())
+    return inside.sum() / front.sum()
+
+
+@pytest.mark.parametrize("min_in_view_share", [0.5, 0.0])
+def test_a_pose_mostly_outside_the_image_is_not_vouched_for(box_stand_in, min_in_view_share):
+    """The box slid sideways to the image's edge, registered at its true pose: with most of its
+    camera-facing surface in the image it is tracked; with a third or less it is lost (fitness 0) by
+    default, although the sliver left matches the depth (with min_in_view_share 0 it says "tracking")."""
+    right_C = X_WC.rotation().matrix()[:, 0]
+    for shift in (0.195, 0.237):
+        X_WO = RigidTransform(X_WO0.rotation(), X_WO0.translation() + shift * right_C)
+        share = in_view_share(box_stand_in, X_WO)
+        tracker, ctx = make(box_stand_in, min_in_view_share=min_in_view_share)
+        s = step(tracker, ctx, render([(X_WO, BOX)])[0], initial_pose=X_WO)
+        if share > 0.7:
+            assert s.status.state == "tracking" and s.fitness > 0.8, (share, s)
+        else:
+            assert 0.1 < share < 0.35, share
+            if min_in_view_share > 0:
+                assert s.status.state == "lost" and s.fitness == 0.0, (share, s)
+            else:
+                assert s.status.state == "tracking" and s.fitness > 0.8, (share, s)
+
+
 def test_lost_when_an_occluder_covers_the_object(box_stand_in):
     tracker, ctx = make(box_stand_in)
     depth, _ = render([(X_WO0, BOX)])

@@ -42,7 +42,10 @@ identity when unconnected; intrinsics from the ``CameraInfo`` given at construct
    ``inlier_distance_m``. The denominator is at least ``min_evidence_share`` times the number of
    camera-facing model points in the image: an object hidden behind the hand has most of its points
    "occluded", and without that floor the few left would vouch for it; with it, fitness falls as
-   the evidence disappears (fully covered: 0). Fitness >= ``lost_fitness``: status "tracking",
+   the evidence disappears (fully covered: 0). A pose with fewer than ``min_in_view_share`` of its
+   camera-facing model points inside the image has fitness 0: what is left of an object leaving the
+   image does not hold its pose (``sim_pick_out_of_view``: with a third of the camera in view the
+   tracker slid 12 mm along the image's edge, then 25 mm, still "tracking"). Fitness >= ``lost_fitness``: status "tracking",
    confidence = fitness, pose = the ICP result. Below: status "lost", confidence 0, and the pose
    freezes at the last tracked pose.
 
@@ -116,6 +119,7 @@ class DepthTrackerParams:
     occlusion_tolerance_m: float = 0.01  # fitness: measured depth this much closer occludes a model point
     min_facing_cos: float = 0.3          # fitness: expected visible only if facing the camera this squarely
     min_evidence_share: float = 0.25     # fitness denominator >= this x camera-facing model points in view
+    min_in_view_share: float = 0.5       # fitness 0 when fewer of the camera-facing model points project in the image
     lost_fitness: float = 0.5            # fitness below this: "lost"
     min_icp_points: int = 20             # fewer segmented points: no ICP step (pose kept, fitness decides)
     min_depth_m: float = 0.01            # depth outside [min, max] is no measurement
@@ -155,7 +159,7 @@ class DepthTrackerParams:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"DepthTrackerParams.{name} must be positive and finite, got {v}")
-        for name in ("min_evidence_share", "lost_fitness", "min_facing_cos"):
+        for name in ("min_evidence_share", "min_in_view_share", "lost_fitness", "min_facing_cos"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"DepthTrackerParams.{name} must be within [0, 1], got {v}")
@@ -468,6 +472,9 @@ class DepthTracker(BackboneBase):
         u = np.rint(K[0, 0] * pc[..., 0] / zs + K[0, 2])
         v = np.rint(K[1, 1] * pc[..., 1] / zs + K[1, 2])
         cand = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        # An object mostly outside the image: what is left of it does not hold the pose (ICP slides it
+        # along the image's edge), so the pose is not vouched for.
+        in_view = cand.sum(1) >= p.min_in_view_share * front.sum(1)
         zm = np.full(cand.shape, np.nan)
         zm[cand] = z[v[cand].astype(np.intp), u[cand].astype(np.intp)]
         with np.errstate(invalid="ignore"):
@@ -480,7 +487,7 @@ class DepthTracker(BackboneBase):
             matched[expected] = np.isfinite(d)
         n_front, n_exp, n_match = cand.sum(1), expected.sum(1), matched.sum(1)
         denom = np.maximum(np.maximum(n_exp, p.min_evidence_share * n_front), 1)
-        fit = np.where(n_front > 0, n_match / denom, 0.0)
+        fit = np.where((n_front > 0) & in_view, n_match / denom, 0.0)
         return fit, n_match, n_exp
 
     def _gates(self, start: float, n: int) -> np.ndarray:
