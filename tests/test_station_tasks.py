@@ -70,3 +70,26 @@ def test_the_out_of_view_pick_at_seed_2_keeps_the_camera_clear_of_the_arm_and_ho
     task = metrics["task_success"]
     assert task["success"], task
     assert "cut short from 30 cm" in task["carry"] and "upper_arm_link" in task["carry"], task["carry"]
+
+
+def test_out_of_view_the_pose_is_held_by_touch_within_a_centimetre_and_the_tracker_takes_it_back(tmp_path_factory):
+    """sim_pick_out_of_view at seed 3: the carry takes the camera out of the image and back. The tracker
+    says lost for over a second once less than half of the object is in the image (before, it slid 25 mm
+    along the image's edge while still tracking, and the pose held by touch kept that: 32 mm off); the
+    pose is held by touch within a centimetre at every lost frame, and the tracker tracks again, reseeded
+    from it, once the object is back."""
+    metrics, trajectory, _ = run_shipped_scenario("pick_out_of_view", tmp_path_factory, "{random_seed: 3}")
+    assert metrics["task_success"]["success"], metrics["task_success"]
+    t, state = trajectory["time"], trajectory["backbone_state"]
+    source = np.array(trajectory["pose_source_names"])[trajectory["pose_source"]]
+    lost = state == BACKBONE_STATES.index("lost")
+    assert lost[t > 5.5].sum() / 30.0 > 1.0, lost.sum()            # the carry starts at 5.5 s
+    # Held by touch from the third frame the tracker says lost (the first two, as in the occluded pick,
+    # can still be the tracker's last pose, checked or repaired).
+    lost_run = lost & np.roll(lost, 1) & np.roll(lost, 2)
+    assert np.all(source[lost_run & (t > 5.5)] == "held_by_touch"), source[lost]
+    pe = np.linalg.norm(trajectory["X_refined"][:, :3, 3] - trajectory["X_true"][:, :3, 3], axis=1)
+    assert pe[lost & (t > 5.5)].max() < 0.01, pe[lost].max()
+    back = t > 8.7                                                   # back at the lifted pose from 8.5 s
+    assert np.all(state[back] == BACKBONE_STATES.index("tracking")), state[back]
+    assert pe[back].max() < 0.01, pe[back].max()

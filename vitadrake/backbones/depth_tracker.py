@@ -45,9 +45,9 @@ identity when unconnected; intrinsics from the ``CameraInfo`` given at construct
    the evidence disappears (fully covered: 0). A pose with fewer than ``min_in_view_share`` of its
    camera-facing model points inside the image has fitness 0: what is left of an object leaving the
    image does not hold its pose (``sim_pick_out_of_view``: with a third of the camera in view the
-   tracker slid 12 mm along the image's edge, then 25 mm, still "tracking"). Fitness >= ``lost_fitness``: status "tracking",
-   confidence = fitness, pose = the ICP result. Below: status "lost", confidence 0, and the pose
-   freezes at the last tracked pose.
+   tracker slid 12 mm along the image's edge, then 25 mm, still "tracking"). Fitness >=
+   ``lost_fitness``: status "tracking", confidence = fitness, pose = the ICP result. Below: status
+   "lost", confidence 0, and the pose freezes at the last tracked pose.
 
 **Registration** (first frame, and every frame while lost): candidates are (a) ICP from the
 ``initial_pose`` input when it is a valid pose, (b) ICP from the frozen pose when lost (the object may

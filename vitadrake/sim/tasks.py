@@ -270,7 +270,8 @@ MAX_GRASP_TRIES = 3
 CARRY_CUT_MARGIN = 0.1
 
 
-def _plan_clear_of_the_arm(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidate, **checkers) -> TaskPlan:
+def _plan_clear_of_the_arm(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidate,
+                           **checkers) -> TaskPlan:
     """``_plan_with`` on ``candidate``, and for a pick whose carry would bring the object within the
     carry checker's clearance of the arm (carried towards the robot's base, ``TaskPlan.carry_hit``): the
     same carry the other way, else the carry cut short of where it would meet the arm. What was given up
@@ -346,7 +347,7 @@ def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_
         expectation["grasp"] = candidate.describe()
         if task.name == "pick":
             X_lifted = offset(X_grasp, [0.0, 0.0, params["lift_height_m"]])
-            side = carry_side * np.cross([0.0, 0.0, 1.0], approach)          # sideways: across the approach
+            side = carry_side * np.cross([0.0, 0.0, 1.0], approach)    # sideways: across the approach
             X_carried = offset(X_lifted, params["carry_m"] * side)
             t_lifted = t_settled + params["lift_s"]
             t_carried = t_lifted + params["carry_s"]
