@@ -191,25 +191,29 @@ def in_view_share(model, X_WO, X_WC=X_WC, info=INFO, min_facing_cos=0.3):
     return inside.sum() / front.sum()
 
 
-@pytest.mark.parametrize("min_in_view_share", [0.5, 0.0])
-def test_a_pose_mostly_outside_the_image_is_not_vouched_for(box_stand_in, min_in_view_share):
-    """The box slid sideways to the image's edge, registered at its true pose: with most of its
-    camera-facing surface in the image it is tracked; with a third or less it is lost (fitness 0) by
-    default, although the sliver left matches the depth (with min_in_view_share 0 it says "tracking")."""
+def test_the_part_of_the_object_outside_the_image_counts_as_unmatched(box_stand_in):
+    """The box slid sideways to the image's edge, registered at its true pose: the fitness is scaled by
+    the share of its camera-facing surface in the image below min_in_view_share (0.5): tracked with most
+    of it in view, and with a third (as an object cut by the image's edge at rest), lost with a sliver
+    that still matches the depth (with min_in_view_share 0 the sliver says "tracking")."""
     right_C = X_WC.rotation().matrix()[:, 0]
-    for shift in (0.195, 0.237):
+    seen, states = [], []
+    for shift in (0.195, 0.225, 0.247):
         X_WO = RigidTransform(X_WO0.rotation(), X_WO0.translation() + shift * right_C)
+        depth = render([(X_WO, BOX)])[0]
+        fits = {}
+        for floor in (0.5, 0.0):
+            tracker, ctx = make(box_stand_in, min_in_view_share=floor)
+            fits[floor] = step(tracker, ctx, depth, initial_pose=X_WO)
         share = in_view_share(box_stand_in, X_WO)
-        tracker, ctx = make(box_stand_in, min_in_view_share=min_in_view_share)
-        s = step(tracker, ctx, render([(X_WO, BOX)])[0], initial_pose=X_WO)
-        if share > 0.7:
-            assert s.status.state == "tracking" and s.fitness > 0.8, (share, s)
-        else:
-            assert 0.1 < share < 0.35, share
-            if min_in_view_share > 0:
-                assert s.status.state == "lost" and s.fitness == 0.0, (share, s)
-            else:
-                assert s.status.state == "tracking" and s.fitness > 0.8, (share, s)
+        seen.append(share)
+        assert fits[0.0].status.state == "tracking" and fits[0.0].fitness > 0.8, (share, fits[0.0])
+        assert fits[0.5].fitness == pytest.approx(fits[0.0].fitness * min(1.0, share / 0.5), rel=0.05), (share, fits)
+        expected = "tracking" if fits[0.0].fitness * min(1.0, share / 0.5) >= 0.5 else "lost"
+        assert fits[0.5].status.state == expected, (share, fits[0.5])
+        states.append(fits[0.5].status.state)
+    assert seen[0] > 0.7 and 0.3 < seen[1] < 0.45 and seen[2] < 0.2, seen
+    assert states == ["tracking", "tracking", "lost"], (seen, states)
 
 
 def test_lost_when_an_occluder_covers_the_object(box_stand_in):

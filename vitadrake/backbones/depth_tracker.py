@@ -42,10 +42,12 @@ identity when unconnected; intrinsics from the ``CameraInfo`` given at construct
    ``inlier_distance_m``. The denominator is at least ``min_evidence_share`` times the number of
    camera-facing model points in the image: an object hidden behind the hand has most of its points
    "occluded", and without that floor the few left would vouch for it; with it, fitness falls as
-   the evidence disappears (fully covered: 0). A pose with fewer than ``min_in_view_share`` of its
-   camera-facing model points inside the image has fitness 0: what is left of an object leaving the
-   image does not hold its pose (``sim_pick_out_of_view``: with a third of the camera in view the
-   tracker slid 12 mm along the image's edge, then 25 mm, still "tracking"). Fitness >=
+   the evidence disappears (fully covered: 0). It is also at least ``min_in_view_share`` times all the
+   camera-facing model points, in the image or not: the part of an object outside the image counts as
+   unmatched, since what is left of an object leaving the image does not hold its pose
+   (``sim_pick_out_of_view``: with a third of the camera in view the tracker slid 12 mm along the
+   image's edge, then 25 mm, still "tracking"); registration ranks its hypotheses without that floor,
+   so that a pose is not preferred for lying more inside the image. Fitness >=
    ``lost_fitness``: status "tracking", confidence = fitness, pose = the ICP result. Below: status
    "lost", confidence 0, and the pose freezes at the last tracked pose.
 
@@ -119,7 +121,7 @@ class DepthTrackerParams:
     occlusion_tolerance_m: float = 0.01  # fitness: measured depth this much closer occludes a model point
     min_facing_cos: float = 0.3          # fitness: expected visible only if facing the camera this squarely
     min_evidence_share: float = 0.25     # fitness denominator >= this x camera-facing model points in view
-    min_in_view_share: float = 0.5       # fitness 0 when fewer of the camera-facing model points project in the image
+    min_in_view_share: float = 0.5       # fitness denominator >= this x all camera-facing model points
     lost_fitness: float = 0.5            # fitness below this: "lost"
     min_icp_points: int = 20             # fewer segmented points: no ICP step (pose kept, fitness decides)
     min_depth_m: float = 0.01            # depth outside [min, max] is no measurement
@@ -192,6 +194,7 @@ class _Fit:
     expected: int
     scene_points: int
     source: str
+    raw_fitness: float = 0.0   # without the floor for the part outside the image (ranks registrations)
 
 
 # --- geometry helpers (vectorized numpy) ----------------------------------------------------------
@@ -457,7 +460,8 @@ class DepthTracker(BackboneBase):
 
     def fitness(self, R: np.ndarray, t: np.ndarray, z: np.ndarray, scene_tree: Optional[cKDTree],
                 coarse: bool = False):
-        """(fitness, matched, expected) arrays (h,) of poses R (h, 3, 3), t (h, 3) against depth z."""
+        """(fitness, matched, expected, raw fitness) arrays (h,) of poses R (h, 3, 3), t (h, 3) against
+        depth z; the raw fitness leaves out the floor for the part outside the image."""
         p, K = self.params, self._K
         P, N = (self._p_O_coarse, self._n_O_coarse) if coarse else (self._p_O, self._n_O)
         H, W = z.shape
@@ -472,9 +476,6 @@ class DepthTracker(BackboneBase):
         u = np.rint(K[0, 0] * pc[..., 0] / zs + K[0, 2])
         v = np.rint(K[1, 1] * pc[..., 1] / zs + K[1, 2])
         cand = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        # An object mostly outside the image: what is left of it does not hold the pose (ICP slides it
-        # along the image's edge), so the pose is not vouched for.
-        in_view = cand.sum(1) >= p.min_in_view_share * front.sum(1)
         zm = np.full(cand.shape, np.nan)
         zm[cand] = z[v[cand].astype(np.intp), u[cand].astype(np.intp)]
         with np.errstate(invalid="ignore"):
@@ -487,8 +488,13 @@ class DepthTracker(BackboneBase):
             matched[expected] = np.isfinite(d)
         n_front, n_exp, n_match = cand.sum(1), expected.sum(1), matched.sum(1)
         denom = np.maximum(np.maximum(n_exp, p.min_evidence_share * n_front), 1)
-        fit = np.where((n_front > 0) & in_view, n_match / denom, 0.0)
-        return fit, n_match, n_exp
+        fit = np.where(n_front > 0, n_match / denom, 0.0)
+        # Partly outside the image: the part outside counts as unmatched, up to min_in_view_share of the
+        # camera-facing surface (what is left of an object leaving the image does not hold its pose: ICP
+        # slides it along the edge). The raw figure ranks registration hypotheses, so that a pose more
+        # inside the image is not preferred for being so.
+        in_view_fit = np.where(n_front > 0, n_match / np.maximum(denom, p.min_in_view_share * front.sum(1)), 0.0)
+        return in_view_fit, n_match, n_exp, fit
 
     def _gates(self, start: float, n: int) -> np.ndarray:
         end = min(self.params.gate_end_m, start)
@@ -508,8 +514,8 @@ class DepthTracker(BackboneBase):
             sub = P[_even_subsample(len(P), p.icp_points)]
             R, t = self.icp(R, t, sub, self._gates(p.gate_start_m, p.icp_iterations))
         tree = cKDTree(P) if len(P) else None
-        fit, matched, expected = self.fitness(R, t, z, tree)
-        return _Fit(R[0], t[0], float(fit[0]), int(matched[0]), int(expected[0]), len(P), source)
+        fit, matched, expected, raw = self.fitness(R, t, z, tree)
+        return _Fit(R[0], t[0], float(fit[0]), int(matched[0]), int(expected[0]), len(P), source, float(raw[0]))
 
     def coverage(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
         """Share of the depth points P (m, 3) within ``inlier_distance_m`` of the model at each pose (h,)."""
@@ -617,12 +623,12 @@ class DepthTracker(BackboneBase):
         sub = P[_even_subsample(len(P), p.registration_points)]
         R, t = self.icp(R, t, sub, self._gates(p.registration_gate_start_m, p.registration_iterations))
         tree = cKDTree(P)
-        fit, _, _ = self.fitness(R, t, z, tree, coarse=True)
+        _, _, _, fit = self.fitness(R, t, z, tree, coarse=True)
         score = fit * self.coverage(R, t, sub) * self.mask_recall(R, t, mask)
         best = np.argsort(-score, kind="stable")[:p.registration_refine]
         fits = [self._refine_and_score(z, R[i:i + 1], t[i:i + 1], P, "mask") for i in best]
-        scores = [f.fitness * self.coverage(f.R[None], f.t[None], P)[0] * self.mask_recall(f.R[None], f.t[None], mask)[0]
-                  for f in fits]
+        scores = [f.raw_fitness * self.coverage(f.R[None], f.t[None], P)[0]
+                  * self.mask_recall(f.R[None], f.t[None], mask)[0] for f in fits]
         return fits[int(np.argmax(scores))]
 
     # --- the frame update ---------------------------------------------------------------------------
