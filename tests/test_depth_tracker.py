@@ -191,29 +191,35 @@ def in_view_share(model, X_WO, X_WC=X_WC, info=INFO, min_facing_cos=0.3):
     return inside.sum() / front.sum()
 
 
-def test_the_part_of_the_object_outside_the_image_counts_as_unmatched(box_stand_in):
-    """The box slid sideways to the image's edge, registered at its true pose: the fitness is scaled by
-    the share of its camera-facing surface in the image below min_in_view_share (0.5): tracked with most
-    of it in view, and with a third (as an object cut by the image's edge at rest), lost with a sliver
-    that still matches the depth (with min_in_view_share 0 the sliver says "tracking")."""
+@pytest.mark.parametrize("min_in_view_share", [0.5, 0.0])
+def test_an_object_leaving_the_image_is_lost_but_one_cut_by_its_edge_where_it_stands_is_tracked(
+        box_stand_in, min_in_view_share):
+    """Cut by the image's edge where it stands (a third of its camera-facing surface in the image), the
+    box is registered and tracked. Tracked whole, then reseeded where only a sliver is left in the image
+    (the sliver matches the depth: fitness > 0.8), it is lost: less than half of the most of it tracked
+    is in view (with min_in_view_share 0 the sliver says "tracking")."""
     right_C = X_WC.rotation().matrix()[:, 0]
-    seen, states = [], []
-    for shift in (0.195, 0.225, 0.247):
+
+    def at(shift):
         X_WO = RigidTransform(X_WO0.rotation(), X_WO0.translation() + shift * right_C)
-        depth = render([(X_WO, BOX)])[0]
-        fits = {}
-        for floor in (0.5, 0.0):
-            tracker, ctx = make(box_stand_in, min_in_view_share=floor)
-            fits[floor] = step(tracker, ctx, depth, initial_pose=X_WO)
-        share = in_view_share(box_stand_in, X_WO)
-        seen.append(share)
-        assert fits[0.0].status.state == "tracking" and fits[0.0].fitness > 0.8, (share, fits[0.0])
-        assert fits[0.5].fitness == pytest.approx(fits[0.0].fitness * min(1.0, share / 0.5), rel=0.05), (share, fits)
-        expected = "tracking" if fits[0.0].fitness * min(1.0, share / 0.5) >= 0.5 else "lost"
-        assert fits[0.5].status.state == expected, (share, fits[0.5])
-        states.append(fits[0.5].status.state)
-    assert seen[0] > 0.7 and 0.3 < seen[1] < 0.45 and seen[2] < 0.2, seen
-    assert states == ["tracking", "tracking", "lost"], (seen, states)
+        return X_WO, render([(X_WO, BOX)])[0], in_view_share(box_stand_in, X_WO)
+
+    X_cut, depth_cut, share_cut = at(0.225)
+    assert 0.3 < share_cut < 0.45, share_cut
+    tracker, ctx = make(box_stand_in, min_in_view_share=min_in_view_share)
+    for k in range(3):
+        s = step(tracker, ctx, depth_cut, **({"initial_pose": X_cut} if k == 0 else {}))
+        assert s.status.state == "tracking" and s.fitness > 0.8, s
+    assert s.in_view == pytest.approx(share_cut, abs=0.02) and s.in_view_reference == s.in_view
+
+    X_sliver, depth_sliver, share_sliver = at(0.247)
+    assert share_sliver < 0.2, share_sliver
+    tracker, ctx = make(box_stand_in, min_in_view_share=min_in_view_share)
+    s = step(tracker, ctx, render([(X_WO0, BOX)])[0], initial_pose=X_WO0)
+    assert s.status.state == "tracking" and s.in_view_reference == 1.0, s
+    s = step(tracker, ctx, depth_sliver, reseed_pose=Reseed(valid=True, X_WO=X_sliver))
+    assert s.fitness > 0.8 and s.in_view == pytest.approx(share_sliver, abs=0.02), s
+    assert s.status.state == ("lost" if min_in_view_share > 0 else "tracking"), s
 
 
 def test_lost_when_an_occluder_covers_the_object(box_stand_in):

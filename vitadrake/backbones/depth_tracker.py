@@ -42,14 +42,15 @@ identity when unconnected; intrinsics from the ``CameraInfo`` given at construct
    ``inlier_distance_m``. The denominator is at least ``min_evidence_share`` times the number of
    camera-facing model points in the image: an object hidden behind the hand has most of its points
    "occluded", and without that floor the few left would vouch for it; with it, fitness falls as
-   the evidence disappears (fully covered: 0). It is also at least ``min_in_view_share`` times all the
-   camera-facing model points, in the image or not: the part of an object outside the image counts as
-   unmatched, since what is left of an object leaving the image does not hold its pose
-   (``sim_pick_out_of_view``: with a third of the camera in view the tracker slid 12 mm along the
-   image's edge, then 25 mm, still "tracking"); registration ranks its hypotheses without that floor,
-   so that a pose is not preferred for lying more inside the image. Fitness >=
-   ``lost_fitness``: status "tracking", confidence = fitness, pose = the ICP result. Below: status
-   "lost", confidence 0, and the pose freezes at the last tracked pose.
+   the evidence disappears (fully covered: 0). Fitness >= ``lost_fitness``: status "tracking",
+   confidence = fitness, pose = the ICP result. Below: status "lost", confidence 0, and the pose
+   freezes at the last tracked pose. *Leaving the image*: the tracker is also lost when the share of
+   the camera-facing model surface inside the image falls below ``min_in_view_share`` times the largest
+   share it has tracked (``in_view_reference``, in the state): what is left of an object leaving the
+   image does not hold its pose (``sim_pick_out_of_view``: with a third of the camera in view the
+   tracker slid 12 mm along the image's edge, then 25 mm, still "tracking"), while an object cut by the
+   image's edge where it stands (the tape roll under the narrow camera: a third of it in view) is
+   registered and tracked as it is. Registration and re-registration take the same test.
 
 **Registration** (first frame, and every frame while lost): candidates are (a) ICP from the
 ``initial_pose`` input when it is a valid pose, (b) ICP from the frozen pose when lost (the object may
@@ -121,7 +122,7 @@ class DepthTrackerParams:
     occlusion_tolerance_m: float = 0.01  # fitness: measured depth this much closer occludes a model point
     min_facing_cos: float = 0.3          # fitness: expected visible only if facing the camera this squarely
     min_evidence_share: float = 0.25     # fitness denominator >= this x camera-facing model points in view
-    min_in_view_share: float = 0.5       # fitness denominator >= this x all camera-facing model points
+    min_in_view_share: float = 0.5       # lost below this x the largest share of the object seen in the image
     lost_fitness: float = 0.5            # fitness below this: "lost"
     min_icp_points: int = 20             # fewer segmented points: no ICP step (pose kept, fitness decides)
     min_depth_m: float = 0.01            # depth outside [min, max] is no measurement
@@ -183,6 +184,8 @@ class DepthTrackerState(BackboneState):
     expected_points: int = 0      # model points expected visible
     scene_points: int = 0         # depth points segmented for ICP
     source: str = ""              # "track", "reseed", "initial_pose", "last_pose", "mask" or ""
+    in_view: float = 0.0          # the last frame's pose: share of its camera-facing surface in the image
+    in_view_reference: float = 0.0  # the largest such share of a tracked pose so far
 
 
 @dataclasses.dataclass
@@ -194,7 +197,7 @@ class _Fit:
     expected: int
     scene_points: int
     source: str
-    raw_fitness: float = 0.0   # without the floor for the part outside the image (ranks registrations)
+    in_view: float = 1.0       # the share of the camera-facing model surface inside the image
 
 
 # --- geometry helpers (vectorized numpy) ----------------------------------------------------------
@@ -460,8 +463,8 @@ class DepthTracker(BackboneBase):
 
     def fitness(self, R: np.ndarray, t: np.ndarray, z: np.ndarray, scene_tree: Optional[cKDTree],
                 coarse: bool = False):
-        """(fitness, matched, expected, raw fitness) arrays (h,) of poses R (h, 3, 3), t (h, 3) against
-        depth z; the raw fitness leaves out the floor for the part outside the image."""
+        """(fitness, matched, expected, in view) arrays (h,) of poses R (h, 3, 3), t (h, 3) against depth
+        z; in view: the share of the camera-facing model points that project inside the image."""
         p, K = self.params, self._K
         P, N = (self._p_O_coarse, self._n_O_coarse) if coarse else (self._p_O, self._n_O)
         H, W = z.shape
@@ -489,12 +492,8 @@ class DepthTracker(BackboneBase):
         n_front, n_exp, n_match = cand.sum(1), expected.sum(1), matched.sum(1)
         denom = np.maximum(np.maximum(n_exp, p.min_evidence_share * n_front), 1)
         fit = np.where(n_front > 0, n_match / denom, 0.0)
-        # Partly outside the image: the part outside counts as unmatched, up to min_in_view_share of the
-        # camera-facing surface (what is left of an object leaving the image does not hold its pose: ICP
-        # slides it along the edge). The raw figure ranks registration hypotheses, so that a pose more
-        # inside the image is not preferred for being so.
-        in_view_fit = np.where(n_front > 0, n_match / np.maximum(denom, p.min_in_view_share * front.sum(1)), 0.0)
-        return in_view_fit, n_match, n_exp, fit
+        in_view = n_front / np.maximum(front.sum(1), 1)      # the camera-facing surface's share in the image
+        return fit, n_match, n_exp, in_view
 
     def _gates(self, start: float, n: int) -> np.ndarray:
         end = min(self.params.gate_end_m, start)
@@ -514,8 +513,8 @@ class DepthTracker(BackboneBase):
             sub = P[_even_subsample(len(P), p.icp_points)]
             R, t = self.icp(R, t, sub, self._gates(p.gate_start_m, p.icp_iterations))
         tree = cKDTree(P) if len(P) else None
-        fit, matched, expected, raw = self.fitness(R, t, z, tree)
-        return _Fit(R[0], t[0], float(fit[0]), int(matched[0]), int(expected[0]), len(P), source, float(raw[0]))
+        fit, matched, expected, in_view = self.fitness(R, t, z, tree)
+        return _Fit(R[0], t[0], float(fit[0]), int(matched[0]), int(expected[0]), len(P), source, float(in_view[0]))
 
     def coverage(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
         """Share of the depth points P (m, 3) within ``inlier_distance_m`` of the model at each pose (h,)."""
@@ -623,22 +622,31 @@ class DepthTracker(BackboneBase):
         sub = P[_even_subsample(len(P), p.registration_points)]
         R, t = self.icp(R, t, sub, self._gates(p.registration_gate_start_m, p.registration_iterations))
         tree = cKDTree(P)
-        _, _, _, fit = self.fitness(R, t, z, tree, coarse=True)
+        fit, _, _, _ = self.fitness(R, t, z, tree, coarse=True)
         score = fit * self.coverage(R, t, sub) * self.mask_recall(R, t, mask)
         best = np.argsort(-score, kind="stable")[:p.registration_refine]
         fits = [self._refine_and_score(z, R[i:i + 1], t[i:i + 1], P, "mask") for i in best]
-        scores = [f.raw_fitness * self.coverage(f.R[None], f.t[None], P)[0]
+        scores = [f.fitness * self.coverage(f.R[None], f.t[None], P)[0]
                   * self.mask_recall(f.R[None], f.t[None], mask)[0] for f in fits]
         return fits[int(np.argmax(scores))]
 
     # --- the frame update ---------------------------------------------------------------------------
-    def _state(self, mode: str, X_WO: RigidTransform, frame: int, fit: Optional[_Fit]) -> DepthTrackerState:
+    def _state(self, mode: str, X_WO: RigidTransform, frame: int, fit: Optional[_Fit],
+               reference: float) -> DepthTrackerState:
         confidence = fit.fitness if (mode == "tracking" and fit is not None) else 0.0
         extra = {} if fit is None else dict(fitness=fit.fitness, matched_points=fit.matched,
                                             expected_points=fit.expected, scene_points=fit.scene_points,
-                                            source=fit.source)
+                                            source=fit.source, in_view=fit.in_view)
+        if mode == "tracking":
+            reference = max(reference, fit.in_view)
         return DepthTrackerState(X_WO=X_WO, status=BackboneStatus(mode, float(np.clip(confidence, 0, 1)), LABEL,
-                                                                  False, frame), **extra)
+                                                                  False, frame), in_view_reference=reference, **extra)
+
+    def _holds(self, fit: Optional[_Fit], reference: float) -> bool:
+        """Whether ``fit`` vouches for its pose: fitness at least ``lost_fitness``, and not leaving the image
+        (its share in view at least ``min_in_view_share`` x the largest share tracked, ``reference``)."""
+        p = self.params
+        return fit is not None and fit.fitness >= p.lost_fitness and fit.in_view >= p.min_in_view_share * reference
 
     def frame_update(self, context, state: DepthTrackerState) -> DepthTrackerState:
         p = self.params
@@ -652,17 +660,18 @@ class DepthTracker(BackboneBase):
         def world(fit: _Fit) -> RigidTransform:
             return X_WC @ RigidTransform(RotationMatrix(fit.R), fit.t)
 
+        ref = state.in_view_reference
         reseed = self.read_reseed(context)
         if reseed is not None:
             fit = self.track(z, X_CW @ reseed, "reseed", robot)
-            if fit.fitness >= p.lost_fitness:
-                return self._state("tracking", world(fit), frame, fit)
-            return self._state("lost", copy.deepcopy(reseed), frame, fit)
+            if self._holds(fit, ref):
+                return self._state("tracking", world(fit), frame, fit, ref)
+            return self._state("lost", copy.deepcopy(reseed), frame, fit, ref)
         if mode == "tracking":
             fit = self.track(z, X_CW @ state.X_WO, "track", robot)
-            if fit.fitness >= p.lost_fitness:
-                return self._state("tracking", world(fit), frame, fit)
-            return self._state("lost", copy.deepcopy(state.X_WO), frame, fit)
+            if self._holds(fit, ref):
+                return self._state("tracking", world(fit), frame, fit, ref)
+            return self._state("lost", copy.deepcopy(state.X_WO), frame, fit, ref)
 
         # Not initialized or lost: (re-)registration.
         candidates = []
@@ -676,14 +685,15 @@ class DepthTracker(BackboneBase):
             fit = self.register_from_mask(z, mask)
             if fit is not None:
                 candidates.append(fit)
-        best = max(candidates, key=lambda f: f.fitness) if candidates else None
-        if best is not None and best.fitness >= p.lost_fitness:
-            return self._state("tracking", world(best), frame, best)
+        holding = [f for f in candidates if self._holds(f, ref)]
+        best = max(holding or candidates, key=lambda f: f.fitness) if candidates else None
+        if holding:
+            return self._state("tracking", world(best), frame, best, ref)
         if mode == "lost":
-            return self._state("lost", copy.deepcopy(state.X_WO), frame, best)
+            return self._state("lost", copy.deepcopy(state.X_WO), frame, best, ref)
         if initial is not None:
-            return self._state("lost", copy.deepcopy(initial), frame, best)
-        return self._state("not_initialized", nan_pose(), frame, best)
+            return self._state("lost", copy.deepcopy(initial), frame, best, ref)
+        return self._state("not_initialized", nan_pose(), frame, best, ref)
 
 
 def params_from_backbone_config(config) -> DepthTrackerParams:
