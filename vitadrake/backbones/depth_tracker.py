@@ -649,7 +649,6 @@ class DepthTracker(BackboneBase):
         return fit is not None and fit.fitness >= p.lost_fitness and fit.in_view >= p.min_in_view_share * reference
 
     def frame_update(self, context, state: DepthTrackerState) -> DepthTrackerState:
-        p = self.params
         z = self.read_depth(context)
         robot = self.read_robot_mask(context)
         X_WC = self.read_camera_pose(context)
