@@ -142,8 +142,8 @@ def task_outcome(station, context, rows: np.ndarray, penetration_rows: np.ndarra
             "grasp": expectation.get("grasp"),
             # A handover's take: the taker's grasp under the object (None for other tasks).
             "take": expectation.get("take"),
-            # A pick's carry: where the hand goes from the lifted pose (and, when the other way would have
-            # driven the object into the arm, why it goes this way; None for other tasks).
+            # A pick's carry: where the hand goes from the lifted pose (and, when the planned carry would
+            # have brought the object to the arm, what was given up for this one; None for other tasks).
             "carry": expectation.get("carry"),
             "reason": None if success else _failure_reason(station, checks, expectation, stopped, lift, motion,
                                                            distance),
