@@ -45,9 +45,9 @@ def plan_of(ik, mesh, task="pick", grasp="auto", duration=8.0):
                      np.asarray(mesh.vertices), checker=checker_for(mesh), faces_O=np.asarray(mesh.faces))
 
 
-def simulated(mesh, tmp_path, scenario_file="sim_pick.yaml") -> dict:
+def simulated(mesh, tmp_path, scenario_file="sim_pick.yaml", grasp="auto") -> dict:
     """metrics.json of the shipped scenario run end to end in the simulator with ``mesh`` as its object
-    (no camera, the synthetic backbone: only the task is under test)."""
+    (no camera, the synthetic backbone: only the task is under test), the grasp of family ``grasp``."""
     from vitadrake.eval.episode import run_episode
     from vitadrake.paths import diagrams_dir
     from vitadrake.scenario import with_object
@@ -55,7 +55,8 @@ def simulated(mesh, tmp_path, scenario_file="sim_pick.yaml") -> dict:
     path = tmp_path / "object.obj"
     write_obj_with_normals(mesh, path)
     scenario = with_object(load_scenario(diagrams_dir() / scenario_file,
-                                         scenario_text="{cameras: [], backbone: {name: synthetic}}"), path)
+                                         scenario_text=f"{{cameras: [], backbone: {{name: synthetic}}, "
+                                                       f"task: {{grasp: {grasp}}}}}"), path)
     return run_episode(scenario, str(tmp_path / "out"), progress=False)
 
 
@@ -308,12 +309,15 @@ def test_every_family_is_proposed_from_each_side_that_does_not_face_the_robot():
     families = [f for f in GRASP_FAMILIES if f != "hole_pinch"]
     assert {c.family for c in candidates} == set(families)
     for family in families:
-        sides = [c for c in candidates if c.family == family]
+        # The side pinch from each side twice: level, and with its fingers pitched down.
+        sides = [c for c in candidates if c.family == family and (family != "side_pinch" or c.pitch_rad == 0.0)]
         # From the base at the origin the object at (0.5, 0.2) is approached along +x and +y; -x and -y
         # (cosines -0.93 and -0.37 with the base-to-object direction) would reach back towards the robot.
         np.testing.assert_allclose(sorted(c.alignment for c in sides), [0.371391, 0.928477], atol=1e-6)
         np.testing.assert_allclose(sorted(tuple(np.round(c.approach_W, 9)) for c in sides), [(0, 1, 0), (1, 0, 0)],
                                    atol=1e-9)
+    pitched = [c for c in candidates if c.family == "side_pinch" and c.pitch_rad != 0.0]
+    assert len(pitched) == 2 and all(c.pitch_rad == pytest.approx(np.deg2rad(35.0)) for c in pitched)
 
 
 def test_an_unknown_grasp_family_is_refused_naming_the_field():
@@ -480,6 +484,61 @@ def test_the_hole_pinch_takes_a_wall_with_a_gap_behind_it(ik):
     thick = tube(0.05, 0.025, 0.10)
     plan = plan_of(ik, thick, grasp="hole_pinch")
     assert "25 mm, is outside the hole_pinch's opening (3-20 mm)" in plan.failure
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_the_side_pinch_is_the_top_pinch_rolled_onto_the_objects_side(mirrored):
+    """A 4 x 4 x 12 cm box approached along +x: the palm against its side, facing across the approach
+    (either hand's thumb below its fingers), the fingers horizontal along the approach, the object's near
+    side just beyond the thumb's pad and its side on the palm's front face; the pitched one points its
+    fingers 35 degrees down, turned about the palm's normal; both come straight down from 10 cm above."""
+    mesh = trimesh.creation.box(extents=(0.04, 0.04, 0.12))
+    X_WO = standing(mesh, yaw_deg=0.0)
+    params = dataclasses.replace(GraspParams(), center_x_m=0.015) if mirrored else GraspParams()
+    side = [c for c in propose_grasps(X_WO, np.asarray(mesh.vertices), np.zeros(3), params, ("side_pinch",), mirrored)
+            if np.allclose(c.approach_W, [1.0, 0.0, 0.0])]
+    level, pitched = sorted(side, key=lambda c: c.pitch_rad)
+    R = level.X_WH.rotation().matrix()
+    palm_normal = np.array([0.0, 1.0, 0.0]) if mirrored else np.array([0.0, -1.0, 0.0])
+    np.testing.assert_allclose(R[:, 1], palm_normal, atol=1e-9)                 # across the approach
+    np.testing.assert_allclose(R[:, 2], [1.0, 0.0, 0.0], atol=1e-9)             # fingers along it
+    thumb_side = R[:, 0] if mirrored else -R[:, 0]
+    np.testing.assert_allclose(thumb_side, [0.0, 0.0, -1.0], atol=1e-9)
+    c_W = X_WO.translation()
+    p_H = level.X_WH.inverse().multiply(c_W)          # the box centre in the hand's frame
+    assert p_H[1] == pytest.approx(params.palm_front_y_m + 0.02, abs=1e-9)       # its side on the palm
+    assert p_H[2] == pytest.approx(params.near_side_z_m + 0.02, abs=1e-9)        # near side beyond the thumb
+    assert p_H[0] == pytest.approx(params.center_x_m, abs=1e-9)
+    R = pitched.X_WH.rotation().matrix()
+    np.testing.assert_allclose(R[:, 1], palm_normal, atol=1e-9)
+    np.testing.assert_allclose(R[:, 2], [np.cos(np.deg2rad(35.0)), 0.0, -np.sin(np.deg2rad(35.0))], atol=1e-9)
+    for c in (level, pitched):
+        np.testing.assert_allclose(c.X_WH_pregrasp.translation() - c.X_WH.translation(), [0.0, 0.0, 0.10], atol=1e-9)
+        assert c.width_m == pytest.approx(0.04, abs=1e-9) and c.closed_posture is None
+
+
+def test_the_side_pinch_is_taken_level_on_a_tall_body_pitched_on_a_lower_one_and_refused_when_too_wide(ik):
+    """Named: a 12 cm tall box 4 cm square is side-pinched level; a 10 cm tall cylinder would hold the
+    level hand 6.5 cm high, under the wrist's 7 cm, so its pitched one is taken; a prism 80 mm square is
+    wider than the side pinch opens (75 mm: 80 mm prisms dropped in the simulator)."""
+    plan = plan_of(ik, trimesh.creation.box(extents=(0.04, 0.04, 0.12)), grasp="side_pinch")
+    assert plan.failure is None and plan.grasp.family == "side_pinch" and plan.grasp.pitch_rad == 0.0
+    assert plan.grasp.describe() == "side_pinch from [0.98, 0.17] (width 40 mm)"
+    plan = plan_of(ik, trimesh.creation.cylinder(radius=0.025, height=0.10, sections=48), grasp="side_pinch")
+    assert plan.failure is None and plan.grasp.pitch_rad == pytest.approx(np.deg2rad(35.0)), plan.grasp_rejections
+    assert plan.grasp.describe().endswith("(width 50 mm, fingers 35 degrees down)")
+    assert any("too low for the side pinch: the hand would ride 6.5 cm high" in r for r in plan.grasp_rejections)
+    wide = plan_of(ik, trimesh.creation.box(extents=(0.08, 0.08, 0.12)), grasp="side_pinch")
+    assert "80 mm, is outside the side_pinch's opening (15-75 mm)" in wide.failure
+
+
+def test_a_domed_body_is_picked_with_the_side_pinch_named(tmp_path):
+    """End to end in the simulator: a capsule 4 cm across and 12 cm tall, its top a dome, is pinched by
+    its middle from the side (level), lifted and carried."""
+    mesh = trimesh.creation.capsule(height=0.08, radius=0.02, count=[24, 24])
+    task = simulated(mesh, tmp_path, grasp="side_pinch")["task_success"]
+    assert task["success"], task
+    assert task["grasp"].startswith("side_pinch") and "degrees down" not in task["grasp"] and task["lift_m"] > 0.15
 
 
 def test_the_power_wrap_refuses_a_side_that_leans(ik):

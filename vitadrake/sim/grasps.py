@@ -41,6 +41,13 @@ Families (``GRASP_FAMILIES``, from vitadrake.sim.task_vocabulary; a scenario nam
   object). Needs the mesh's faces (``propose_grasps``' ``faces_O``). Like the top pinch it needs a body
   about 6 cm tall or more: on rings 25 and 40 mm tall every proposal put the open hand into the table
   or the wall.
+- ``side_pinch``: the top pinch rolled onto the object's side (``side_frame``): the palm on the side
+  across the approach, facing it horizontally, the fingers horizontal along the approach beside the
+  object, curling round its far side, the thumb below them on its near side; the hand comes straight
+  down beside it. The object is pinched along the approach at the height of its box centre, so its top
+  need not carry the palm (a cone's point, a capsule's dome). Proposed level and with the fingers pitched
+  ``TILT_RAD`` down (turned about the palm's normal: the wrist rides higher, so a body about 10 cm tall
+  can still be reached); the level one holds the wrist level with the hand, like the power wrap.
 
 The opening of each family (``OPENING_M``) bounds the object's width along the approach, horizontally:
 measured on the shipped right Ability Hand in the simulator, on boxes made for it (13 cm long, 5 and
@@ -51,19 +58,21 @@ cylinders 16 cm tall (25 to 100 mm held, 110 dropped) and square prisms 15 cm ta
 99 mm across their diagonal; 80 and 90 mm dropped, 113 and 127). The hole pinch's, the wall's thickness:
 3 to 20 mm held (tubes 10 cm tall, 80-90 mm across; an open box 130 x 100 x 80 mm with 6 mm walls, the
 shipped mug's 4 mm), 25 dropped: past about 20 mm the fingers' roots are over the wall, not the gap.
+The side pinch's, the same as the top pinch's: measured at seeds 0-2 on square prisms 12 cm tall (60 and
+70 mm held, 80 and 90 dropped) and cylinders as tall (60 to 90 mm held: the fingertips close round them).
 
 Rejections, in order (``GraspCandidate.rejected`` says which and why): the width across the pinch out of
 the family's opening (a power wrap also by its section's widest extent, and by a side leaning more than
 ``WRAP_MAX_TAPER_RAD``); an edge pinch that no shift places, a hole pinch whose closing fingers do not
-land on its wall; the hand pose out of the arm's reach (``ArmIk.reach``); a power wrap whose hand base
-would ride lower than the arm keeps its wrist (``ArmIk.min_link_height_m``: the wrist is level with the
+land on its wall; the hand pose out of the arm's reach (``ArmIk.reach``); a power wrap or a level side
+pinch whose hand base would ride lower than the arm keeps its wrist (``ArmIk.min_link_height_m``: the wrist is level with the
 hand, so objects under about 10 cm tall); no IK solution at the grasp or the pregrasp pose; the open hand
 penetrating the object or the table by more than ``GraspChecker.tolerance_m`` anywhere on its straight
 approach (Drake's SceneGraph penetration query on the object's convex pieces, the ones the simulator
 collides with); with ``hold_standing`` (the grasp task, which holds the hand where it closed), a scoop:
 no closing digit touches the object before the table. The rest are ranked (``rank_key``): the family's
-order in ``GRASP_FAMILIES`` (the power wrap and the hole pinch last: taken only when no other family is
-feasible, or when named), then the narrowest width across the pinch (widths within ``WIDTH_TIE_M`` tie),
+order in ``GRASP_FAMILIES`` (the power wrap, the hole pinch and the side pinch last: taken only when no
+other family is feasible, or when named), then the narrowest width across the pinch (widths within ``WIDTH_TIE_M`` tie),
 an edge pinch's shift (least first), then the approach best aligned with the direction from the robot's
 base to the object. For the shipped camera, spray nozzle and eye-drop bottle this is the top pinch the
 scripted grasp always used (the same arm plans at seeds 0-4 of every task); the box and the mug, 80 mm
@@ -81,6 +90,7 @@ its palm (the shipped camera's 110 mm and stapler's 130 mm are taken so).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from pathlib import Path
 from typing import List, Optional, Sequence
 
@@ -103,7 +113,7 @@ from vitadrake.sim.task_vocabulary import GRASP_FAMILIES, check_families
 # The power wrap's: its width across the approach, and its section's widest extent (at most the upper
 # bound); the hole pinch's: the wall's thickness.
 OPENING_M = {"top_pinch": (0.015, 0.075), "tilted_pinch": (0.015, 0.090), "edge_pinch": (0.015, 0.090),
-             "power_wrap": (0.020, 0.100), "hole_pinch": (0.003, 0.020)}
+             "power_wrap": (0.020, 0.100), "hole_pinch": (0.003, 0.020), "side_pinch": (0.015, 0.075)}
 # How far the tilted and edge pinches point their fingers down from the horizontal.
 TILT_RAD = np.deg2rad(35.0)
 # The edge pinch: the tilted pinch moved back along its fingers by the first of these shifts at which
@@ -281,7 +291,9 @@ class GraspCandidate:
     def describe(self) -> str:
         d = np.round(self.approach_W[:2], 2).tolist()
         back = f", {1000 * self.shift_m:.0f} mm back" if self.shift_m else ""
-        return f"{self.family} from {d} (width {1000 * self.width_m:.0f} mm{back})"
+        # The side pinch comes level or pitched; the tilted families' pitch is their name's.
+        down = f", fingers {np.degrees(self.pitch_rad):.0f} degrees down" if self.family == "side_pinch" and self.pitch_rad else ""
+        return f"{self.family} from {d} (width {1000 * self.width_m:.0f} mm{back}{down})"
 
 
 def closed_posture_of(candidate: GraspCandidate, params: GraspParams) -> tuple:
@@ -303,14 +315,31 @@ def wrap_frame(X_WO: RigidTransform, box_center_O: np.ndarray, palm_normal_W: np
     return RigidTransform(RotationMatrix(np.column_stack([np.cross(y, z), y, z])), c_W)
 
 
+def side_frame(X_WO: RigidTransform, box_center_O: np.ndarray, approach_W: np.ndarray,
+               mirrored: bool = False, pitch_rad: float = 0.0) -> RigidTransform:
+    """The side pinch's grasp frame, for ``grasp_pose``: origin at the object's box centre, y the horizontal
+    ``approach_W``, z horizontal across it, pointing back at the hand, which stands on the side ``up x
+    approach`` of the object (the other side for a mirrored hand, so either hand's thumb is below its
+    fingers), x = y cross z (up for the right hand). The top pinch's hand axes in this frame put the palm
+    on the object's side, across the approach, the fingers along the approach beside it and curling round
+    its far side, the thumb on its near side: the top pinch rolled onto its side. ``pitch_rad`` turns the
+    frame about its z, the palm's normal, so that the fingers point that far down from the horizontal."""
+    c_W = X_WO.multiply(box_center_O)
+    y = np.asarray(approach_W, dtype=float)
+    z = np.cross(y, [0.0, 0.0, 1.0]) * (1.0 if mirrored else -1.0)
+    R = RotationMatrix(np.column_stack([np.cross(y, z), y, z])) @ RotationMatrix.MakeZRotation(
+        -pitch_rad if mirrored else pitch_rad)
+    return RigidTransform(R, c_W)
+
+
 def propose_grasps(X_WO: RigidTransform, vertices_O: np.ndarray, base_p_W: np.ndarray, params: GraspParams,
                    families: Sequence[str] = GRASP_FAMILIES, mirrored: bool = False,
                    faces_O: Optional[np.ndarray] = None) -> List[GraspCandidate]:
     """Every candidate of ``families`` for the object at ``X_WO``, unranked and unchecked (see the module
     docstring). ``params`` is the hand's grasp (already mirrored for a left hand); ``mirrored``: the hand
-    is a left one (the power wrap's frame turns so that its thumb stays below the fingers); ``faces_O``:
-    the mesh's triangles (vertex indices), which the hole pinch needs to find a hole (without them it
-    proposes nothing)."""
+    is a left one (the power wrap's and the side pinch's frames turn so that its thumb stays below
+    the fingers); ``faces_O``: the mesh's triangles (vertex indices), which the hole pinch needs to find a
+    hole (without them it proposes nothing)."""
     box_center_O, _ = object_box_O(vertices_O)
     families = check_families(families)
     # One mesh (and one ray-casting tree, built on first use) for the families that cast lines against it.
@@ -327,6 +356,13 @@ def propose_grasps(X_WO: RigidTransform, vertices_O: np.ndarray, base_p_W: np.nd
         if family == "hole_pinch":
             if mesh_O is not None:
                 out += _propose_hole_pinches(X_WO, mesh_O, base_p_W, params, box_center_O)
+            continue
+        if family == "side_pinch":
+            for (width, alignment, approach), pitch in itertools.product(
+                    approach_candidates(X_WO, vertices_O, base_p_W), (0.0, TILT_RAD)):
+                X_WG = side_frame(X_WO, box_center_O, approach, mirrored, pitch)
+                X_WH = grasp_pose(X_WG, object_extents_G(X_WO, vertices_O, X_WG), params)
+                out.append(GraspCandidate(family, approach, pitch, X_WH, pregrasp_pose(X_WH, params), width, alignment))
             continue
         # The edge pinch starts as the tilted pinch; plan_grasps moves it back (place_edge_pinch).
         pitch = TILT_RAD if family in ("tilted_pinch", "edge_pinch") else 0.0
@@ -678,10 +714,13 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
     out_of_reach = _reach_rejection(ik, ((c.X_WH, "grasp"), (c.X_WH_pregrasp, "pregrasp")))
     if out_of_reach:
         return out_of_reach
-    # The wrap holds the wrist level with the hand: IK keeps the wrist's links above the table by this.
-    if c.family == "power_wrap" and c.X_WH.translation()[2] < ik.min_link_height_m:
-        return (f"the object is too low for the power wrap: the hand would ride {100 * c.X_WH.translation()[2]:.1f} cm "
-                f"high, and the arm keeps its wrist {100 * ik.min_link_height_m:.0f} cm above the table")
+    # The wrap and the level side pinch hold the wrist level with the hand: IK keeps the wrist's links
+    # above the table by this.
+    level = c.family == "power_wrap" or (c.family == "side_pinch" and c.pitch_rad == 0.0)
+    if level and c.X_WH.translation()[2] < ik.min_link_height_m:
+        return (f"the object is too low for the {c.family.replace('_', ' ')}: the hand would ride "
+                f"{100 * c.X_WH.translation()[2]:.1f} cm high, and the arm keeps its wrist "
+                f"{100 * ik.min_link_height_m:.0f} cm above the table")
     try:
         c.q_grasp = ik.solve(c.X_WH, q_home)
         ik.solve(c.X_WH_pregrasp, c.q_grasp)

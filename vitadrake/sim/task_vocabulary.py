@@ -10,7 +10,7 @@ from typing import Sequence
 import numpy as np
 
 # The grasp families, in their rank order (vitadrake.sim.grasps, whose docstring says what each is).
-GRASP_FAMILIES = ("top_pinch", "tilted_pinch", "edge_pinch", "power_wrap", "hole_pinch")
+GRASP_FAMILIES = ("top_pinch", "tilted_pinch", "edge_pinch", "power_wrap", "hole_pinch", "side_pinch")
 
 
 def check_families(families: Sequence[str], field: str = "task.grasp") -> tuple:
