@@ -532,13 +532,26 @@ def test_the_side_pinch_is_taken_level_on_a_tall_body_pitched_on_a_lower_one_and
     assert "80 mm, is outside the side_pinch's opening (15-75 mm)" in wide.failure
 
 
+def test_the_level_side_pinch_is_refused_where_its_thumb_would_not_reach_the_object(ik):
+    """The level side pinch's thumb stands out in front of the palm: on a cylinder 36 mm across (the
+    shipped bottle's body) it closes touching nothing, and the pinch is refused saying so, the pitched
+    one taken; a box 30 mm deep across the approach is within the thumb's reach and keeps the level one."""
+    thin = plan_of(ik, trimesh.creation.cylinder(radius=0.018, height=0.14, sections=48), grasp="side_pinch")
+    assert thin.failure is None and thin.grasp.pitch_rad > 0.0
+    assert any("the closing thumb would not reach the object's near side (none)" in r for r in thin.grasp_rejections)
+    deep = plan_of(ik, trimesh.creation.box(extents=(0.04, 0.03, 0.12)), grasp="side_pinch")
+    assert deep.failure is None and deep.grasp.pitch_rad == 0.0, deep.grasp_rejections
+
+
 def test_a_domed_body_is_picked_with_the_side_pinch_named(tmp_path):
     """End to end in the simulator: a capsule 4 cm across and 12 cm tall, its top a dome, is pinched by
-    its middle from the side (level), lifted and carried."""
+    its middle from the side, lifted and carried: with the fingers pitched down, since the level pinch's
+    thumb would not reach its near side (the shipped bottle, 36 mm across, was not lifted at any of seeds
+    0-4 by the level one, which was taken before that check)."""
     mesh = trimesh.creation.capsule(height=0.08, radius=0.02, count=[24, 24])
     task = simulated(mesh, tmp_path, grasp="side_pinch")["task_success"]
     assert task["success"], task
-    assert task["grasp"].startswith("side_pinch") and "degrees down" not in task["grasp"] and task["lift_m"] > 0.15
+    assert task["grasp"].startswith("side_pinch") and "fingers 35 degrees down" in task["grasp"] and task["lift_m"] > 0.15
 
 
 def test_the_power_wrap_refuses_a_side_that_leans(ik):

@@ -47,7 +47,11 @@ Families (``GRASP_FAMILIES``, from vitadrake.sim.task_vocabulary; a scenario nam
   down beside it. The object is pinched along the approach at the height of its box centre, so its top
   need not carry the palm (a cone's point, a capsule's dome). Proposed level and with the fingers pitched
   ``TILT_RAD`` down (turned about the palm's normal: the wrist rides higher, so a body about 10 cm tall
-  can still be reached); the level one holds the wrist level with the hand, like the power wrap.
+  can still be reached); the level one holds the wrist level with the hand, like the power wrap, and
+  is refused when its closing thumb, which stands out in front of the palm, would not reach the
+  object's near side (cylinders under about 50 mm across, boxes under 30 mm deep across the approach:
+  the shipped bottle, 36 mm, was not lifted at any of seeds 0-4 by the level one; the pitched one,
+  whose fingers draw the object in, lifted it at all five).
 
 The opening of each family (``OPENING_M``) bounds the object's width along the approach, horizontally:
 measured on the shipped right Ability Hand in the simulator, on boxes made for it (13 cm long, 5 and
@@ -64,9 +68,10 @@ The side pinch's, the same as the top pinch's: measured at seeds 0-2 on square p
 Rejections, in order (``GraspCandidate.rejected`` says which and why): the width across the pinch out of
 the family's opening (a power wrap also by its section's widest extent, and by a side leaning more than
 ``WRAP_MAX_TAPER_RAD``); an edge pinch that no shift places, a hole pinch whose closing fingers do not
-land on its wall; the hand pose out of the arm's reach (``ArmIk.reach``); a power wrap or a level side
-pinch whose hand base would ride lower than the arm keeps its wrist (``ArmIk.min_link_height_m``: the wrist is level with the
-hand, so objects under about 10 cm tall); no IK solution at the grasp or the pregrasp pose; the open hand
+land on its wall, a level side pinch whose closing thumb does not reach the object; the hand pose out
+of the arm's reach (``ArmIk.reach``); a power wrap or a level side pinch whose hand base would ride
+lower than the arm keeps its wrist (``ArmIk.min_link_height_m``: the wrist is level with the hand, so
+objects under about 10 cm tall); no IK solution at the grasp or the pregrasp pose; the open hand
 penetrating the object or the table by more than ``GraspChecker.tolerance_m`` anywhere on its straight
 approach (Drake's SceneGraph penetration query on the object's convex pieces, the ones the simulator
 collides with); with ``hold_standing`` (the grasp task, which holds the hand where it closed), a scoop:
@@ -132,6 +137,8 @@ WRAP_MAX_TAPER_RAD = np.deg2rad(3.0)
 # The hole pinch: the gap behind the wall it pinches must be at least this wide for the fingertips to go
 # in (a finger's link is about 20 mm across, and curls), m.
 HOLE_MIN_GAP_M = 0.025
+# The thumb's flexor in the hand's command order (index, middle, ring, pinky, thumb flexor, thumb rotator).
+THUMB_FLEXOR = 4
 # Extents across the pinch within this of the narrowest tie (the mug's body vs its handle side: no tie).
 WIDTH_TIE_M = 0.005
 
@@ -711,6 +718,13 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
         if rest.count("object") < EDGE_MIN_DIGITS:
             return (f"fewer than {EDGE_MIN_DIGITS} of the closing fingers come to rest on the object's wall "
                     f"({', '.join(rest)})")
+    if c.family == "side_pinch" and c.pitch_rad == 0.0:
+        if checker is None:
+            return "the level side pinch is checked by where its closing thumb lands, which needs the collision checker"
+        rest = checker.closing_contacts(c.X_WH, X_WO, params.open_posture, params.closed_posture)
+        if rest[THUMB_FLEXOR] != "object":
+            return (f"the closing thumb would not reach the object's near side ({rest[THUMB_FLEXOR]}): the object is "
+                    f"too thin across the approach for the level side pinch, whose thumb stands out in front of the palm")
     out_of_reach = _reach_rejection(ik, ((c.X_WH, "grasp"), (c.X_WH_pregrasp, "pregrasp")))
     if out_of_reach:
         return out_of_reach
