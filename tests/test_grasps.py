@@ -551,7 +551,8 @@ def test_a_domed_body_is_picked_with_the_side_pinch_named(tmp_path):
     mesh = trimesh.creation.capsule(height=0.08, radius=0.02, count=[24, 24])
     task = simulated(mesh, tmp_path, grasp="side_pinch")["task_success"]
     assert task["success"], task
-    assert task["grasp"].startswith("side_pinch") and "fingers 35 degrees down" in task["grasp"] and task["lift_m"] > 0.15
+    assert task["grasp"].startswith("side_pinch") and "fingers 35 degrees down" in task["grasp"]
+    assert task["lift_m"] > 0.15
 
 
 def test_the_power_wrap_refuses_a_side_that_leans(ik):

@@ -123,8 +123,8 @@ class TaskConfig:
     parameters: task-specific numbers by name (e.g. ``lift_height_m``); each task documents its own
         names and units and rejects names it does not know.
     grasp: the grasp family the first hand uses (vitadrake.sim.grasps.GRASP_FAMILIES: "top_pinch",
-        "tilted_pinch", "edge_pinch", "power_wrap", "hole_pinch", "side_pinch"), or "auto": the best feasible grasp of
-        any family, chosen from the mesh.
+        "tilted_pinch", "edge_pinch", "power_wrap", "hole_pinch", "side_pinch"), or "auto": the best
+        feasible grasp of any family, chosen from the mesh.
     """
 
     name: str = "grasp"

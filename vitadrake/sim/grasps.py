@@ -68,17 +68,17 @@ The side pinch's, the same as the top pinch's: measured at seeds 0-2 on square p
 Rejections, in order (``GraspCandidate.rejected`` says which and why): the width across the pinch out of
 the family's opening (a power wrap also by its section's widest extent, and by a side leaning more than
 ``WRAP_MAX_TAPER_RAD``); an edge pinch that no shift places, a hole pinch whose closing fingers do not
-land on its wall, a level side pinch whose closing thumb does not reach the object; the hand pose out
-of the arm's reach (``ArmIk.reach``); a power wrap or a level side pinch whose hand base would ride
-lower than the arm keeps its wrist (``ArmIk.min_link_height_m``: the wrist is level with the hand, so
-objects under about 10 cm tall); no IK solution at the grasp or the pregrasp pose; the open hand
+land on its wall; the hand pose out of the arm's reach (``ArmIk.reach``); a power wrap or a level side
+pinch whose hand base would ride lower than the arm keeps its wrist (``ArmIk.min_link_height_m``: the
+wrist is level with the hand, so objects under about 10 cm tall); a level side pinch whose closing
+thumb does not reach the object; no IK solution at the grasp or the pregrasp pose; the open hand
 penetrating the object or the table by more than ``GraspChecker.tolerance_m`` anywhere on its straight
 approach (Drake's SceneGraph penetration query on the object's convex pieces, the ones the simulator
 collides with); with ``hold_standing`` (the grasp task, which holds the hand where it closed), a scoop:
 no closing digit touches the object before the table. The rest are ranked (``rank_key``): the family's
 order in ``GRASP_FAMILIES`` (the power wrap, the hole pinch and the side pinch last: taken only when no
-other family is feasible, or when named), then the narrowest width across the pinch (widths within ``WIDTH_TIE_M`` tie),
-an edge pinch's shift (least first), then the approach best aligned with the direction from the robot's
+other family is feasible, or when named), then the narrowest width across the pinch (widths within
+``WIDTH_TIE_M`` tie), an edge pinch's shift (least first), then the approach best aligned with the direction from the robot's
 base to the object. For the shipped camera, spray nozzle and eye-drop bottle this is the top pinch the
 scripted grasp always used (the same arm plans at seeds 0-4 of every task); the box and the mug, 80 mm
 across, get the tilted pinch; in the grasp task the soap bar, the block and the stapler get the edge
@@ -299,7 +299,8 @@ class GraspCandidate:
         d = np.round(self.approach_W[:2], 2).tolist()
         back = f", {1000 * self.shift_m:.0f} mm back" if self.shift_m else ""
         # The side pinch comes level or pitched; the tilted families' pitch is their name's.
-        down = f", fingers {np.degrees(self.pitch_rad):.0f} degrees down" if self.family == "side_pinch" and self.pitch_rad else ""
+        pitched = self.family == "side_pinch" and self.pitch_rad
+        down = f", fingers {np.degrees(self.pitch_rad):.0f} degrees down" if pitched else ""
         return f"{self.family} from {d} (width {1000 * self.width_m:.0f} mm{back}{down})"
 
 
@@ -718,13 +719,6 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
         if rest.count("object") < EDGE_MIN_DIGITS:
             return (f"fewer than {EDGE_MIN_DIGITS} of the closing fingers come to rest on the object's wall "
                     f"({', '.join(rest)})")
-    if c.family == "side_pinch" and c.pitch_rad == 0.0:
-        if checker is None:
-            return "the level side pinch is checked by where its closing thumb lands, which needs the collision checker"
-        rest = checker.closing_contacts(c.X_WH, X_WO, params.open_posture, params.closed_posture)
-        if rest[THUMB_FLEXOR] != "object":
-            return (f"the closing thumb would not reach the object's near side ({rest[THUMB_FLEXOR]}): the object is "
-                    f"too thin across the approach for the level side pinch, whose thumb stands out in front of the palm")
     out_of_reach = _reach_rejection(ik, ((c.X_WH, "grasp"), (c.X_WH_pregrasp, "pregrasp")))
     if out_of_reach:
         return out_of_reach
@@ -735,6 +729,14 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
         return (f"the object is too low for the {c.family.replace('_', ' ')}: the hand would ride "
                 f"{100 * c.X_WH.translation()[2]:.1f} cm high, and the arm keeps its wrist "
                 f"{100 * ik.min_link_height_m:.0f} cm above the table")
+    if level and c.family == "side_pinch":
+        if checker is None:
+            return "the level side pinch is checked by where its closing thumb lands, which needs the collision checker"
+        rest = checker.closing_contacts(c.X_WH, X_WO, params.open_posture, params.closed_posture)
+        if rest[THUMB_FLEXOR] != "object":
+            return (f"the closing thumb would not reach the object's near side ({rest[THUMB_FLEXOR]}): the object is "
+                    "too thin across the approach for the level side pinch, whose thumb stands out in front of "
+                    "the palm")
     try:
         c.q_grasp = ik.solve(c.X_WH, q_home)
         ik.solve(c.X_WH_pregrasp, c.q_grasp)
