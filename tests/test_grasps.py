@@ -535,12 +535,14 @@ def test_the_side_pinch_is_taken_level_on_a_tall_body_pitched_on_a_lower_one_and
 def test_the_level_side_pinch_is_refused_where_its_thumb_would_not_reach_the_object(ik):
     """The level side pinch's thumb stands out in front of the palm: on a cylinder 36 mm across (the
     shipped bottle's body) it closes touching nothing, and the pinch is refused saying so, the pitched
-    one taken; a box 30 mm deep across the approach is within the thumb's reach and keeps the level one."""
+    one taken; a box 30 mm square (30 mm deep across the approach) is within the thumb's reach and keeps
+    the level one."""
     thin = plan_of(ik, trimesh.creation.cylinder(radius=0.018, height=0.14, sections=48), grasp="side_pinch")
     assert thin.failure is None and thin.grasp.pitch_rad > 0.0
     assert any("the closing thumb would not reach the object's near side (none)" in r for r in thin.grasp_rejections)
-    deep = plan_of(ik, trimesh.creation.box(extents=(0.04, 0.03, 0.12)), grasp="side_pinch")
+    deep = plan_of(ik, trimesh.creation.box(extents=(0.03, 0.03, 0.12)), grasp="side_pinch")
     assert deep.failure is None and deep.grasp.pitch_rad == 0.0, deep.grasp_rejections
+    assert deep.grasp.describe() == "side_pinch from [0.98, 0.17] (width 30 mm)"
 
 
 def test_a_domed_body_is_picked_with_the_side_pinch_named(tmp_path):
