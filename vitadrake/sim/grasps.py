@@ -78,11 +78,11 @@ collides with); with ``hold_standing`` (the grasp task, which holds the hand whe
 no closing digit touches the object before the table. The rest are ranked (``rank_key``): the family's
 order in ``GRASP_FAMILIES`` (the power wrap, the hole pinch and the side pinch last: taken only when no
 other family is feasible, or when named), then the narrowest width across the pinch (widths within
-``WIDTH_TIE_M`` tie), an edge pinch's shift (least first), then the approach best aligned with the direction from the robot's
-base to the object. For the shipped camera, spray nozzle and eye-drop bottle this is the top pinch the
-scripted grasp always used (the same arm plans at seeds 0-4 of every task); the box and the mug, 80 mm
-across, get the tilted pinch; in the grasp task the soap bar, the block and the stapler get the edge
-pinch (their tilted pinch is a scoop).
+``WIDTH_TIE_M`` tie), an edge pinch's shift (least first), then the approach best aligned with the
+direction from the robot's base to the object. For the shipped camera, spray nozzle and eye-drop
+bottle this is the top pinch the scripted grasp always used (the same arm plans at seeds 0-4 of every
+task); the box and the mug, 80 mm across, get the tilted pinch; in the grasp task the soap bar, the
+block and the stapler get the edge pinch (their tilted pinch is a scoop).
 
 A handover's second grasp, the taker's (``propose_takes``, ``plan_takes``): the top pinch turned palm up
 under the object held by the giver, its fingers across the giver's (the faces the giver leaves free),
@@ -331,13 +331,11 @@ def side_frame(X_WO: RigidTransform, box_center_O: np.ndarray, approach_W: np.nd
     fingers), x = y cross z (up for the right hand). The top pinch's hand axes in this frame put the palm
     on the object's side, across the approach, the fingers along the approach beside it and curling round
     its far side, the thumb on its near side: the top pinch rolled onto its side. ``pitch_rad`` turns the
-    frame about its z, the palm's normal, so that the fingers point that far down from the horizontal."""
-    c_W = X_WO.multiply(box_center_O)
-    y = np.asarray(approach_W, dtype=float)
-    z = np.cross(y, [0.0, 0.0, 1.0]) * (1.0 if mirrored else -1.0)
-    R = RotationMatrix(np.column_stack([np.cross(y, z), y, z])) @ RotationMatrix.MakeZRotation(
-        -pitch_rad if mirrored else pitch_rad)
-    return RigidTransform(R, c_W)
+    frame about its z, the palm's normal, so that the fingers point that far down from the horizontal.
+    Level, it is the power wrap's frame (``wrap_frame``) with the palm's normal across the approach."""
+    across_W = np.cross(np.asarray(approach_W, dtype=float), [0.0, 0.0, 1.0])
+    X_WG = wrap_frame(X_WO, box_center_O, -across_W if mirrored else across_W, mirrored)
+    return X_WG @ RigidTransform(RotationMatrix.MakeZRotation(-pitch_rad if mirrored else pitch_rad))
 
 
 def propose_grasps(X_WO: RigidTransform, vertices_O: np.ndarray, base_p_W: np.ndarray, params: GraspParams,
@@ -725,6 +723,7 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
     # The wrap and the level side pinch hold the wrist level with the hand: IK keeps the wrist's links
     # above the table by this.
     level = c.family == "power_wrap" or (c.family == "side_pinch" and c.pitch_rad == 0.0)
+    closing = None
     if level and c.X_WH.translation()[2] < ik.min_link_height_m:
         return (f"the object is too low for the {c.family.replace('_', ' ')}: the hand would ride "
                 f"{100 * c.X_WH.translation()[2]:.1f} cm high, and the arm keeps its wrist "
@@ -732,11 +731,11 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
     if level and c.family == "side_pinch":
         if checker is None:
             return "the level side pinch is checked by where its closing thumb lands, which needs the collision checker"
-        rest = checker.closing_contacts(c.X_WH, X_WO, params.open_posture, params.closed_posture)
-        if rest[THUMB_FLEXOR] != "object":
-            return (f"the closing thumb would not reach the object's near side ({rest[THUMB_FLEXOR]}): the object is "
-                    "too thin across the approach for the level side pinch, whose thumb stands out in front of "
-                    "the palm")
+        closing = checker.closing_contacts(c.X_WH, X_WO, params.open_posture, closed_posture_of(c, params))
+        if closing[THUMB_FLEXOR] != "object":
+            return (f"the closing thumb would not reach the object's near side ({closing[THUMB_FLEXOR]}): the "
+                    "object is too thin across the approach for the level side pinch, whose thumb stands out in "
+                    "front of the palm")
     try:
         c.q_grasp = ik.solve(c.X_WH, q_home)
         ik.solve(c.X_WH_pregrasp, c.q_grasp)
@@ -747,8 +746,9 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
         if depth > checker.tolerance_m:
             return f"the open hand would go {1000 * depth:.1f} mm into the {what} on its approach"
         if hold_standing and c.family not in ("edge_pinch", "hole_pinch"):   # those are placed so that it does
-            rest = checker.closing_contacts(c.X_WH, X_WO, params.open_posture, closed_posture_of(c, params))
-            if "object" not in rest:
+            if closing is None:       # a level side pinch's, from its thumb check: the same closing
+                closing = checker.closing_contacts(c.X_WH, X_WO, params.open_posture, closed_posture_of(c, params))
+            if "object" not in closing:
                 return ("the closing fingers would stop on the table before any touches the object (a scoop: "
                         "caught only when the hand lifts)")
     return None
