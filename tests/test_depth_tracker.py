@@ -294,6 +294,9 @@ def test_wrong_image_size_names_the_expected_size(box_stand_in):
 def test_bad_params_and_model_are_rejected(box_stand_in):
     with pytest.raises(ValueError, match="lost_fitness"):
         DepthTracker(box_stand_in, INFO, params=DepthTrackerParams(lost_fitness=1.5))
+    for bad in (-0.01, float("nan")):
+        with pytest.raises(ValueError, match="registration_support_tolerance_m must be non-negative"):
+            DepthTracker(box_stand_in, INFO, params=DepthTrackerParams(registration_support_tolerance_m=bad))
     with pytest.raises(ValueError, match="points_O and normals_O"):
         DepthTracker(types.SimpleNamespace(points_O=np.zeros((5, 3)), normals_O=np.zeros((5, 3))), INFO)
     with pytest.raises(ValueError, match="all one point"):
@@ -363,13 +366,17 @@ def test_re_registers_from_the_mask_after_losing_track(box_stand_in):
     assert add_s(s.X_WO, X_new, box_stand_in.points_O[::4]) < 0.003
 
 
+def _handle():
+    handle = trimesh.creation.box(extents=(0.012, 0.014, 0.05))
+    handle.apply_translation((0.036, 0.0, 0.012))
+    return handle
+
+
 @pytest.fixture(scope="module")
 def mug_with_a_handle():
     """A cup (a closed cylinder) with a box handle on one side, above the middle: the handle is all that
     tells the cup's rotation about its axis."""
-    handle = trimesh.creation.box(extents=(0.012, 0.014, 0.05))
-    handle.apply_translation((0.036, 0.0, 0.012))
-    mesh = trimesh.boolean.union([trimesh.creation.cylinder(radius=0.03, height=0.08, sections=48), handle],
+    mesh = trimesh.boolean.union([trimesh.creation.cylinder(radius=0.03, height=0.08, sections=48), _handle()],
                                  engine="manifold")
     points, faces = trimesh.sample.sample_surface_even(mesh, 2048, seed=0)
     return mesh, types.SimpleNamespace(points_O=np.asarray(points), normals_O=mesh.face_normals[faces])
@@ -397,6 +404,39 @@ def test_mask_recall_is_the_share_of_the_mask_the_silhouette_covers(mug_with_a_h
     # Away from the mask: nothing covered; an empty mask constrains nothing.
     assert tracker.mask_recall(R, t + [0.3, 0.0, 0.0], mask)[0] == 0.0
     assert tracker.mask_recall(R, t, np.zeros_like(mask))[0] == 1.0
+
+
+def test_a_model_point_on_a_mask_pixel_without_depth_is_not_expected(mug_with_a_handle):
+    # The camera loses a thin handle (all edge: DepthNoise drops it) while the mask still shows it.
+    # Counted as unmatched, the handle's points made the truth score below the cup turned half a turn
+    # (its handle off the mask, over the wall's depth); as "unmeasured" they are left out, and the
+    # turned pose's handle still counts against it.
+    from scipy.spatial import cKDTree
+
+    mesh, model = mug_with_a_handle
+    tracker, _ = make(model)
+    X_true = RigidTransform(RollPitchYaw(0.15, -0.1, np.deg2rad(20.0)), [0.005, -0.005, 0.0])
+    depth, label = render([(X_true, mesh)])
+    handle_depth, _ = render([(X_true, _handle())])
+    mask = label == 1
+    handle_px = mask & (np.abs(handle_depth - depth) < 1e-4)
+    assert handle_px.sum() > 50
+    z = depth.astype(float)
+    z[handle_px] = np.nan
+    unmeasured = mask & ~np.isfinite(z)
+    tree = cKDTree(tracker.mask_points(z, mask))
+    X_CO = X_WC.inverse() @ X_true
+    turned = X_CO @ RigidTransform(RollPitchYaw(0.0, 0.0, np.pi), [0.0, 0.0, 0.0])
+    R = np.stack([X_CO.rotation().matrix(), turned.rotation().matrix()])
+    t = np.stack([X_CO.translation(), turned.translation()])
+    plain, _, expected_plain, _ = tracker.fitness(R, t, z, tree)
+    fit, _, expected, _ = tracker.fitness(R, t, z, tree, unmeasured=unmeasured)
+    assert plain[0] < plain[1]                            # the truth loses, counted unmatched
+    assert fit[0] > 0.98 and fit[0] > fit[1] + 0.05       # the truth wins, left out
+    assert expected[0] < expected_plain[0] - 50           # the handle's points, left out
+    # With no unmeasured pixel, the same figures as without the argument.
+    same = tracker.fitness(R, t, z, tree, unmeasured=np.zeros_like(mask))
+    np.testing.assert_array_equal(same[0], plain)
 
 
 def test_mask_recall_works_in_cells_when_the_points_lie_pixels_apart(mug_with_a_handle):
@@ -488,6 +528,30 @@ def test_an_open_bucket_on_the_table_is_registered_upright(tmp_path):
                              record=False)["first_registration"]
         assert report is not None and report["translation_error_m"] < 0.01, (seed, report)
         assert report["add_s_m"] < 0.005, (seed, report)
+
+
+def test_a_hypothesis_is_scored_down_by_its_share_behind_the_plane_round_the_mask(box_stand_in):
+    # The box standing on a table seen from above at an angle: the plane round its mask is the table's,
+    # its normal towards the camera. At the truth no model point is behind it; sunk 5 cm into it, the
+    # part below the table is; with the tolerance at 0 nothing is counted.
+    table = trimesh.creation.box(extents=(1.0, 1.0, 0.02))
+    table.apply_translation((0.0, 0.0, -0.061))                      # its top 1 mm under the box
+    X_WO = RigidTransform(RollPitchYaw(0.0, 0.0, 0.4), [0.0, 0.0, 0.0])
+    depth, label = render([(X_WO, BOX), (RigidTransform(), table)])
+    tracker, _ = make(box_stand_in)
+    n, p0 = tracker.plane_around(depth.astype(float), label == 1)
+    n_W = X_WC.rotation().multiply(n)
+    assert n_W[2] == pytest.approx(1.0, abs=0.02)                     # the table's normal, up
+    assert X_WC.multiply(p0)[2] == pytest.approx(-0.051, abs=0.003)
+    X_CO = X_WC.inverse() @ X_WO
+    sunk = X_WC.inverse() @ RigidTransform(X_WO.rotation(), [0.0, 0.0, -0.05])
+    R = np.stack([X_CO.rotation().matrix(), sunk.rotation().matrix()])
+    t = np.stack([X_CO.translation(), sunk.translation()])
+    behind = tracker.share_behind(R, t, (n, p0))
+    assert behind[0] == 0.0 and 0.25 < behind[1] < 0.5               # the bottom 4 of its 10 cm, and its base
+    off, _ = make(box_stand_in, registration_support_tolerance_m=0.0)
+    np.testing.assert_array_equal(off.share_behind(R, t, (n, p0)), [0.0, 0.0])
+    assert tracker.plane_around(depth.astype(float), np.zeros_like(label, dtype=bool)) is None
 
 
 def test_the_support_plane_is_the_plane_most_points_lie_on():

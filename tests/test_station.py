@@ -338,24 +338,17 @@ def test_the_mask_recall_turns_the_mugs_handle_back_into_view(seed, tmp_path):
     report = run_episode(scenario, str(tmp_path), progress=False, record=False)["first_registration"]
     assert report is not None and report["frame"] <= 1
     assert report["translation_error_m"] < 0.01 and report["add_s_m"] < 0.005
-    # Seed 3, since the images are measured with Drake's pixel centres (vitadrake.geometry.pinhole):
-    # the truth, refined, scores 0.844 (fitness x coverage x mask recall), above the pose chosen, turned
-    # 74 degrees (0.823), but the coarse score leaves it out of the registration_refine (5) hypotheses it
-    # refines. 12 find it, and lose the mug's seed 1 where `vitadrake evaluate` stands it (5.7 -> 52
-    # degrees); refining only distinct poses did the same. Not tuned away.
-    if seed == 3 and report["rotation_error_deg"] >= 10.0:
-        pytest.xfail(f"the search leaves the mug's true pose unrefined: {report['rotation_error_deg']:.0f} degrees")
+    # Seed 3 was turned 74 degrees until the registration's fitness left out the model points on mask
+    # pixels without depth (the handle's, lost at its edges) and the recall's disks shrank to one point
+    # spacing (DepthTracker.register_from_mask).
     assert report["rotation_error_deg"] < 10.0, report
 
 
 # Where the shipped mug stands at seed 3 of sim_static, its handle is all but missing from the depth
 # image (at the truth 5 of 28 camera-facing, unoccluded handle points have a depth point within the
-# inlier distance; at seeds 0 and 4, 32 of 43 and 27 of 41): the registration turns it 58 degrees, a
-# pose that explains the depth and the mask as well as the truth does (fitness x coverage x mask recall
-# 0.876 against 0.843 refined from the truth, measured before vitadrake.geometry.pinhole). Only the
-# ADD-S goal holds there. (Seed 1, with 0 of 18 handle points, was turned 53 degrees too until the
-# hypotheses were placed by their visible surface: now 5.7.)
-_HANDLE_UNSEEN = {("mug", 3)}
+# inlier distance): it was registered 58 degrees off, its handle turned out of sight, until the
+# registration stopped counting model points on the mask's pixels without depth as unmatched and the
+# mask recall's disks shrank to one point spacing (each change alone: 30 and 58 degrees). Now 0.4.
 # The toy block's only asymmetry is its stud, 10 mm across and 4 mm proud: about 3 pixels of the 320 x
 # 240 depth image. Its body (36 x 32 x 34 mm) is all but symmetric under quarter turns, and the
 # registration lands turned 90 or 180 degrees at 4 of seeds 0-4 (ADD-S 1.2-1.5 mm): for a depth-only
@@ -376,14 +369,34 @@ def test_the_depth_trackers_first_registration_finds_each_shipped_object(name, s
     report = report["first_registration"]
     assert report is not None and report["frame"] <= 1
     assert report["translation_error_m"] < 0.01
-    if name in _SYMMETRIC or name in _FEATURE_UNSEEN or (name, seed) in _HANDLE_UNSEEN:
+    if name in _SYMMETRIC or name in _FEATURE_UNSEEN:
         assert report["add_s_m"] < 0.01
-    if (name, seed) in _HANDLE_UNSEEN and report["rotation_error_deg"] >= 10.0:
-        pytest.xfail(f"the mug's handle is missing from the depth image: {report['rotation_error_deg']:.0f} degrees")
     if name in _FEATURE_UNSEEN and report["rotation_error_deg"] >= 10.0:
         pytest.xfail(f"the block's stud is a few depth pixels: {report['rotation_error_deg']:.0f} degrees")
     if name not in _SYMMETRIC:
         assert report["rotation_error_deg"] < 10.0, report
+
+
+_OVERHEAD_CAMERA = ("{name: camera0, width: 320, height: 240, fps: 30.0, focal: {y: 240.0}, depth: true, "
+                    "label: true, clipping_near: 0.05, clipping_far: 3.0, z_near: 0.1, z_far: 3.0, "
+                    "X_PB: {translation: [0.5, 0.2, 0.8], rotation: !Rpy {deg: [180.0, 0.0, -90.0]}}}")
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_a_mug_seen_from_straight_above_is_registered_standing_on_the_table(seed, tmp_path):
+    # sim_pick_occluded's camera, 60 cm straight above the mug. From there an upside-down mug whose
+    # closed bottom lies on the depth of its inside bottom explains the depth as well as the truth,
+    # its body under the table: the registration was 89 mm and 180 degrees off at seeds 0-4 until it
+    # scored hypotheses down by their share behind the table round the mask
+    # (registration_support_tolerance_m; 0 turns it off, and this test fails).
+    from vitadrake.eval.evaluate import with_shipped_object
+
+    text = f"{{random_seed: {seed}, duration_s: 0.1, cameras: [{_OVERHEAD_CAMERA}]}}"
+    base = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text=text)
+    report = run_episode(with_shipped_object(base, "mug"), str(tmp_path), progress=False, record=False)
+    report = report["first_registration"]
+    assert report is not None and report["frame"] <= 1
+    assert report["translation_error_m"] < 0.01 and report["add_s_m"] < 0.005, report
 
 
 def test_exclude_robot_keeps_the_depth_tracker_on_the_mug_as_the_hand_closes(tmp_path):

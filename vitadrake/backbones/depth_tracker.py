@@ -67,11 +67,17 @@ recall* (share of the mask's pixels the model's projected silhouette covers: cov
 part turned out of sight, such as a mug's handle turned behind the cup, whose surface still passes
 within millimetres of the handle's depth points); the best ``registration_refine`` are refined by the
 full tracking ICP on the mask points and ranked again by full fitness x coverage x mask recall. An
-occluder only removes pixels from the mask, so the recall costs no pose under occlusion. The best
-candidate wins if its fitness reaches
-``lost_fitness``. Otherwise: a lost tracker stays lost (frozen); before the first pose the output is
-the initial pose (status "lost", it is a pose the depth does not confirm) when one was given, else
-NaN with status "not_initialized".
+occluder only removes pixels from the mask, so the recall costs no pose under occlusion. In these
+fitnesses a model point that falls on a mask pixel without depth is not expected: the camera loses
+thin parts (a mug's handle is all edge, ``DepthNoise``), and counting them unmatched favoured a pose
+that turns them out of sight. Both scores are also multiplied by one minus the share of the model's
+points more than ``registration_support_tolerance_m`` behind the plane the depth round the mask lies
+on (``plane_around``: the table the object stands on): from straight above, a mug upside down with
+its closed bottom on the depth of its inside bottom, its body under the table, explained the depth as
+well as the truth. The best candidate wins if its fitness reaches ``lost_fitness``.
+Otherwise: a lost tracker stays lost (frozen); before the first pose the output is the initial pose
+(status "lost", it is a pose the depth does not confirm) when one was given, else NaN with status
+"not_initialized".
 
 A reseed whose ICP result does not reach ``lost_fitness`` still moves the output to the reseed pose
 (status "lost"): the estimator knows where the object is better than the absent evidence, and the
@@ -137,6 +143,11 @@ class DepthTrackerParams:
     registration_gate_start_m: float = 0.04
     registration_refine: int = 5
     registration_model_points: int = 512  # model points used for the coarse hypothesis scores
+    # A registration hypothesis is scored down by the share of its model points farther than this behind
+    # the plane the depth round the mask lies on (the table it stands on; 0: off): seen from above, a mug
+    # or a bottle turned upside down with its closed end on the depth of its inside or its cap, the rest
+    # of it under the table, explains the depth as well as the truth.
+    registration_support_tolerance_m: float = 0.01
     # The supporting plane, dropped from the segmentation (0: off): found in a ring this wide around the
     # silhouette; points within the tolerance of it dropped. On by default: measured on every shipped
     # object and task and on meshes kept aside (README, Simulation). See the module docstring.
@@ -162,6 +173,10 @@ class DepthTrackerParams:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"DepthTrackerParams.{name} must be positive and finite, got {v}")
+        v = self.registration_support_tolerance_m
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"DepthTrackerParams.registration_support_tolerance_m must be non-negative and finite "
+                             f"(0: off), got {v}")
         for name in ("min_evidence_share", "min_in_view_share", "lost_fitness", "min_facing_cos"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
@@ -414,6 +429,35 @@ class DepthTracker(BackboneBase):
                 P = P[np.abs((P - p0) @ n) > p.support_plane_tolerance_m]
         return P
 
+    def plane_around(self, z: np.ndarray, silhouette: np.ndarray) -> Optional[tuple]:
+        """(unit normal towards the camera, a point on it) in C of the plane the depth in a ring
+        ``support_plane_ring_px`` wide round ``silhouette`` (H, W) bool, dilated by ``mask_margin_px``,
+        lies on (``support_plane``); None when none holds half of it or the ring is off."""
+        p = self.params
+        if p.support_plane_ring_px <= 0 or not silhouette.any():
+            return None
+        outside = distance_transform_edt(~silhouette)
+        with np.errstate(invalid="ignore"):
+            ring = ((outside > p.mask_margin_px) & (outside <= p.mask_margin_px + p.support_plane_ring_px)
+                    & np.isfinite(z) & (z > p.min_depth_m) & (z < p.max_depth_m))
+        vv, uu = np.nonzero(ring)
+        plane = support_plane(backproject(uu, vv, z[vv, uu], self._K))
+        if plane is None:
+            return None
+        n, p0 = plane
+        return (-n, p0) if n @ p0 > 0 else (n, p0)       # the camera (C's origin) on the normal's side
+
+    def share_behind(self, R: np.ndarray, t: np.ndarray, plane: Optional[tuple]) -> np.ndarray:
+        """Share of the coarse model points at each pose R (h, 3, 3), t (h, 3) (h,) farther than
+        ``registration_support_tolerance_m`` behind ``plane`` (from ``plane_around``; None: 0)."""
+        tolerance = self.params.registration_support_tolerance_m
+        if plane is None or tolerance <= 0:
+            return np.zeros(len(R))
+        n, p0 = plane
+        # n . (R p + t - p0) = (R^T n) . p + n . (t - p0)
+        heights = np.einsum("hji,j->hi", R, n) @ self._p_O_coarse.T + ((t - p0) @ n)[:, None]
+        return (heights < -tolerance).mean(axis=1)
+
     def mask_points(self, z: np.ndarray, mask: np.ndarray) -> np.ndarray:
         vv, uu = np.nonzero(mask & np.isfinite(z))
         return backproject(uu, vv, z[vv, uu], self._K)
@@ -462,9 +506,11 @@ class DepthTracker(BackboneBase):
         return (U * D[:, None, :]) @ Vt, t
 
     def fitness(self, R: np.ndarray, t: np.ndarray, z: np.ndarray, scene_tree: Optional[cKDTree],
-                coarse: bool = False):
+                coarse: bool = False, unmeasured: Optional[np.ndarray] = None):
         """(fitness, matched, expected, in view) arrays (h,) of poses R (h, 3, 3), t (h, 3) against depth
-        z; in view: the share of the camera-facing model points that project inside the image."""
+        z; in view: the share of the camera-facing model points that project inside the image.
+        ``unmeasured`` (H, W) bool: pixels known to show the object but without depth (the mask's, in a
+        registration); a model point there is not expected, since nothing was measured to match it."""
         p, K = self.params, self._K
         P, N = (self._p_O_coarse, self._n_O_coarse) if coarse else (self._p_O, self._n_O)
         H, W = z.shape
@@ -484,6 +530,10 @@ class DepthTracker(BackboneBase):
         with np.errstate(invalid="ignore"):
             occluded = zm < zc - p.occlusion_tolerance_m                     # NaN (no depth) never occludes
         expected = cand & ~occluded
+        if unmeasured is not None:
+            at = np.zeros(cand.shape, dtype=bool)
+            at[cand] = unmeasured[v[cand].astype(np.intp), u[cand].astype(np.intp)]
+            expected &= ~at
         matched = np.zeros(cand.shape, dtype=bool)
         if scene_tree is not None and expected.any():
             d, _ = scene_tree.query(pc[expected], distance_upper_bound=p.inlier_distance_m,
@@ -507,13 +557,13 @@ class DepthTracker(BackboneBase):
         P = self.segment(z, R[0], t[0], excluded)
         return self._refine_and_score(z, R, t, P, source)
 
-    def _refine_and_score(self, z, R, t, P, source) -> _Fit:
+    def _refine_and_score(self, z, R, t, P, source, unmeasured: Optional[np.ndarray] = None) -> _Fit:
         p = self.params
         if len(P) >= p.min_icp_points:
             sub = P[_even_subsample(len(P), p.icp_points)]
             R, t = self.icp(R, t, sub, self._gates(p.gate_start_m, p.icp_iterations))
         tree = cKDTree(P) if len(P) else None
-        fit, matched, expected, in_view = self.fitness(R, t, z, tree)
+        fit, matched, expected, in_view = self.fitness(R, t, z, tree, unmeasured=unmeasured)
         return _Fit(R[0], t[0], float(fit[0]), int(matched[0]), int(expected[0]), len(P), source, float(in_view[0]))
 
     def coverage(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -525,11 +575,13 @@ class DepthTracker(BackboneBase):
 
     def mask_recall(self, R: np.ndarray, t: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """Share of the mask's pixels that the model's silhouette covers at each pose R (h, 3, 3), t (h, 3)
-        (h,): the model's points projected, each grown to a disk as wide as the points lie apart in the
-        image. Coverage is measured in 3-D within ``inlier_distance_m`` and cannot see a part of the
-        mask left unexplained when a pose's surface passes near it: a mug turned so that its handle
-        hides behind the cup still lies within millimetres of most of the handle's pixels, but leaves
-        its outline uncovered. An occluder only removes pixels from the mask, so it costs no pose."""
+        (h,): the model's points projected, each grown to a disk whose radius is how far the points lie
+        apart in the image (enough to close the silhouette's gaps; twice that covered the shipped mug's
+        handle, 3 pixels wide beside the cup, from the cup's own points at seed 3). Coverage is measured
+        in 3-D within ``inlier_distance_m`` and cannot see a part of the mask left unexplained when a
+        pose's surface passes near it: a mug turned so that its handle hides behind the cup still lies
+        within millimetres of most of the handle's pixels, but leaves its outline uncovered. An
+        occluder only removes pixels from the mask, so it costs no pose."""
         vv, uu = np.nonzero(mask)
         if len(vv) == 0:
             return np.ones(len(R))
@@ -538,11 +590,11 @@ class DepthTracker(BackboneBase):
         zc = np.maximum(pc[..., 2], self.params.min_depth_m)
         # The points' spacing on the object (their median nearest-neighbour distance), in pixels at the
         # mask's depth. Where it spans several pixels (a close object, a fine camera) the test runs on
-        # cells of about that size, so its cost does not grow with the image; the disk is twice the
+        # cells of about that size, so its cost does not grow with the image; the disk's radius is one
         # spacing.
         spacing_px = self._point_spacing_O * K[0, 0] / max(float(np.median(zc)), 1e-6)
         cell = max(1, int(spacing_px // 1.5))
-        radius = int(np.ceil(2.0 * spacing_px / cell))
+        radius = int(np.ceil(spacing_px / cell))
         cv, cu = vv // cell, uu // cell
         v0, u0 = cv.min() - radius, cu.min() - radius
         shape = (cv.max() + radius - v0 + 1, cu.max() + radius - u0 + 1)
@@ -622,12 +674,19 @@ class DepthTracker(BackboneBase):
         sub = P[_even_subsample(len(P), p.registration_points)]
         R, t = self.icp(R, t, sub, self._gates(p.registration_gate_start_m, p.registration_iterations))
         tree = cKDTree(P)
-        fit, _, _, _ = self.fitness(R, t, z, tree, coarse=True)
-        score = fit * self.coverage(R, t, sub) * self.mask_recall(R, t, mask)
+        # The mask's pixels without depth (a thin handle is all edge, and the camera loses it) are the
+        # object's, but nothing there can match a model point: a pose showing its handle there must not
+        # score below one that turns the handle out of sight (the shipped mug at seed 3: 58 degrees).
+        unmeasured = mask & ~np.isfinite(z)
+        plane = self.plane_around(z, mask)
+        fit, _, _, _ = self.fitness(R, t, z, tree, coarse=True, unmeasured=unmeasured)
+        score = (fit * self.coverage(R, t, sub) * self.mask_recall(R, t, mask)
+                 * (1.0 - self.share_behind(R, t, plane)))
         best = np.argsort(-score, kind="stable")[:p.registration_refine]
-        fits = [self._refine_and_score(z, R[i:i + 1], t[i:i + 1], P, "mask") for i in best]
+        fits = [self._refine_and_score(z, R[i:i + 1], t[i:i + 1], P, "mask", unmeasured) for i in best]
         scores = [f.fitness * self.coverage(f.R[None], f.t[None], P)[0]
-                  * self.mask_recall(f.R[None], f.t[None], mask)[0] for f in fits]
+                  * self.mask_recall(f.R[None], f.t[None], mask)[0]
+                  * (1.0 - self.share_behind(f.R[None], f.t[None], plane)[0]) for f in fits]
         return fits[int(np.argmax(scores))]
 
     # --- the frame update ---------------------------------------------------------------------------
