@@ -212,9 +212,9 @@ def _time_depth_tracker(model, seed: int, frames: int = 60) -> tuple[list[float]
             # The object's mask: the measured depth points (the noise drops some to 0) more than 3 mm in
             # front of the table's face (z_O = top_z).
             v, u = np.mgrid[0:240, 0:320]
-            p_C = backproject(u.ravel(), v.ravel(), z.ravel(), np.array(measured.intrinsic_matrix()))
-            z_O = X_CO.inverse().multiply(p_C.T)[2].reshape(z.shape)
-            with np.errstate(invalid="ignore"):
+            with np.errstate(invalid="ignore"):   # the pixels with no depth (0, inf) are left out below
+                p_C = backproject(u.ravel(), v.ravel(), z.ravel(), np.array(measured.intrinsic_matrix()))
+                z_O = X_CO.inverse().multiply(p_C.T)[2].reshape(z.shape)
                 mask = (z > tracker.params.min_depth_m) & (z_O < top_z - 0.003)
             start = time.perf_counter()
             registered = tracker.register_from_mask(z, mask)
