@@ -145,8 +145,8 @@ class DepthTrackerParams:
     registration_model_points: int = 512  # model points used for the coarse hypothesis scores
     # A registration hypothesis is scored down by the share of its model points farther than this behind
     # the plane the depth round the mask lies on (the table it stands on; 0: off): seen from above, a mug
-    # or a bottle turned upside down with its closed end on the depth of its inside or its cap, the rest
-    # of it under the table, explains the depth as well as the truth.
+    # turned upside down with its closed bottom on the depth of its inside bottom, the rest of it under
+    # the table, explains the depth as well as the truth.
     registration_support_tolerance_m: float = 0.01
     # The supporting plane, dropped from the segmentation (0: off): found in a ring this wide around the
     # silhouette; points within the tolerance of it dropped. On by default: measured on every shipped
