@@ -437,6 +437,13 @@ def test_a_model_point_on_a_mask_pixel_without_depth_is_not_expected(mug_with_a_
     # With no unmeasured pixel, the same figures as without the argument.
     same = tracker.fitness(R, t, z, tree, unmeasured=np.zeros_like(mask))
     np.testing.assert_array_equal(same[0], plain)
+    # A registration ranks its hypotheses so, but reports (and is accepted by) the fitness that tracking
+    # holds every pose to, with the depthless pixels counted.
+    registered = tracker.register_from_mask(z, mask)
+    counted = tracker.fitness(registered.R[None], registered.t[None], z, tree)
+    assert registered.fitness == pytest.approx(counted[0][0], abs=1e-12) and registered.expected == counted[2][0]
+    left_out = tracker.fitness(registered.R[None], registered.t[None], z, tree, unmeasured=unmeasured)[0][0]
+    assert registered.fitness < left_out - 0.02
 
 
 def test_mask_recall_works_in_cells_when_the_points_lie_pixels_apart(mug_with_a_handle):

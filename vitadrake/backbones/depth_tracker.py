@@ -74,7 +74,8 @@ that turns them out of sight. Both scores are also multiplied by one minus the s
 points more than ``registration_support_tolerance_m`` behind the plane the depth round the mask lies
 on (``plane_around``: the table the object stands on): from straight above, a mug upside down with
 its closed bottom on the depth of its inside bottom, its body under the table, explained the depth as
-well as the truth. The best candidate wins if its fitness reaches ``lost_fitness``.
+well as the truth. The best candidate wins if its fitness reaches ``lost_fitness``; that fitness, and
+the status's confidence, are the tracking fitness at its pose, with the depthless pixels counted.
 Otherwise: a lost tracker stays lost (frozen); before the first pose the output is the initial pose
 (status "lost", it is a pose the depth does not confirm) when one was given, else NaN with status
 "not_initialized".
@@ -687,7 +688,12 @@ class DepthTracker(BackboneBase):
         scores = [f.fitness * self.coverage(f.R[None], f.t[None], P)[0]
                   * self.mask_recall(f.R[None], f.t[None], mask)[0]
                   * (1.0 - self.share_behind(f.R[None], f.t[None], plane)[0]) for f in fits]
-        return fits[int(np.argmax(scores))]
+        best = fits[int(np.argmax(scores))]
+        # Chosen with the depthless pixels left out, the pose still vouches for itself (lost_fitness, the
+        # status's confidence) by the fitness every tracked pose is held to: left out there too, a bottle
+        # seen from above (30 of its 119 mask pixels with depth) rose from 0.34 to 0.53 and passed 14 cm off.
+        fit, matched, expected, _ = self.fitness(best.R[None], best.t[None], z, tree)
+        return dataclasses.replace(best, fitness=float(fit[0]), matched=int(matched[0]), expected=int(expected[0]))
 
     # --- the frame update ---------------------------------------------------------------------------
     def _state(self, mode: str, X_WO: RigidTransform, frame: int, fit: Optional[_Fit],
