@@ -351,7 +351,7 @@ def test_the_mask_recall_turns_the_mugs_handle_back_into_view(seed, tmp_path):
 # mask recall's disks shrank to one point spacing (each change alone: 30 and 58 degrees). Now 0.4.
 # The toy block's only asymmetry is its stud, 10 mm across and 4 mm proud: about 3 pixels of the 320 x
 # 240 depth image. Its body (36 x 32 x 34 mm) is all but symmetric under quarter turns, and the
-# registration lands turned 90 or 180 degrees at 4 of seeds 0-4 (ADD-S 1.2-1.5 mm): for a depth-only
+# registration lands turned a half turn at 3 of seeds 0-4 (ADD-S 1.2 mm): for a depth-only
 # tracker it is a symmetric object, and only the ADD-S goal holds.
 _FEATURE_UNSEEN = {"block"}
 
@@ -384,7 +384,7 @@ _OVERHEAD_CAMERA = ("{name: camera0, width: 320, height: 240, fps: 30.0, focal: 
 
 @pytest.mark.parametrize("seed", [0, 3])
 def test_a_mug_seen_from_straight_above_is_registered_standing_on_the_table(seed, tmp_path):
-    # sim_pick_occluded's camera, 60 cm straight above the mug. From there an upside-down mug whose
+    # sim_pick_occluded's camera, 80 cm above the table, straight over the mug. An upside-down mug whose
     # closed bottom lies on the depth of its inside bottom explains the depth as well as the truth,
     # its body under the table: the registration was 89 mm and 180 degrees off at seeds 0-4 until it
     # scored hypotheses down by their share behind the table round the mask
