@@ -363,17 +363,14 @@ def propose_grasps(X_WO: RigidTransform, vertices_O: np.ndarray, base_p_W: np.nd
             if mesh_O is not None:
                 out += _propose_hole_pinches(X_WO, mesh_O, base_p_W, params, box_center_O)
             continue
-        if family == "side_pinch":
-            for (width, alignment, approach), pitch in itertools.product(
-                    approach_candidates(X_WO, vertices_O, base_p_W), (0.0, TILT_RAD)):
-                X_WG = side_frame(X_WO, box_center_O, approach, mirrored, pitch)
-                X_WH = grasp_pose(X_WG, object_extents_G(X_WO, vertices_O, X_WG), params)
-                out.append(GraspCandidate(family, approach, pitch, X_WH, pregrasp_pose(X_WH, params), width, alignment))
-            continue
-        # The edge pinch starts as the tilted pinch; plan_grasps moves it back (place_edge_pinch).
-        pitch = TILT_RAD if family in ("tilted_pinch", "edge_pinch") else 0.0
-        for width, alignment, approach in approach_candidates(X_WO, vertices_O, base_p_W):
-            X_WG = grasp_frame(X_WO, box_center_O, approach, pitch)
+        # The pinches, from each approach at each of the family's pitches. The edge pinch starts as the
+        # tilted pinch; plan_grasps moves it back (place_edge_pinch). The side pinch comes level and pitched.
+        pitches = ((0.0, TILT_RAD) if family == "side_pinch"
+                   else (TILT_RAD,) if family in ("tilted_pinch", "edge_pinch") else (0.0,))
+        for (width, alignment, approach), pitch in itertools.product(
+                approach_candidates(X_WO, vertices_O, base_p_W), pitches):
+            X_WG = (side_frame(X_WO, box_center_O, approach, mirrored, pitch) if family == "side_pinch"
+                    else grasp_frame(X_WO, box_center_O, approach, pitch))
             X_WH = grasp_pose(X_WG, object_extents_G(X_WO, vertices_O, X_WG), params)
             out.append(GraspCandidate(family, approach, pitch, X_WH, pregrasp_pose(X_WH, params), width, alignment))
     return out
