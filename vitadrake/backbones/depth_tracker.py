@@ -411,38 +411,52 @@ class DepthTracker(BackboneBase):
             keep &= ~excluded[v0:v1, u0:u1]
         vv, uu = np.nonzero(keep)
         P = backproject(uu + u0, vv + v0, zr[vv, uu], K)
-        g = p.support_plane_ring_px
-        if g > 0 and len(P):
-            # The ring around the dilated silhouette, in a window g pixels larger each way.
-            a0, a1, b0, b1 = max(u0 - g, 0), min(u1 + g, W), max(v0 - g, 0), min(v1 + g, H)
-            inner = np.zeros((b1 - b0, a1 - a0), dtype=bool)
-            inner[v0 - b0:v1 - b0, u0 - a0:u1 - a0] = roi
-            zb = z[b0:b1, a0:a1]
-            with np.errstate(invalid="ignore"):
-                # Within g pixels of the silhouette: the dilation by a disk of radius g, by the distance
-                # transform (the same pixels; a 41-pixel disk's dilation took 20-30 ms a frame).
-                ring = ((distance_transform_edt(~inner) <= g) & ~inner & np.isfinite(zb)
-                        & (zb > p.min_depth_m) & (zb < p.max_depth_m))
-            rv, ru = np.nonzero(ring)
-            plane = support_plane(backproject(ru + a0, rv + b0, zb[rv, ru], K))
+        if len(P):
+            plane = self._ring_plane(z, roi, u0, v0)
             if plane is not None:
                 n, p0 = plane
                 P = P[np.abs((P - p0) @ n) > p.support_plane_tolerance_m]
         return P
 
+    def _ring_plane(self, z: np.ndarray, inner: np.ndarray, u0: int, v0: int) -> Optional[tuple]:
+        """``support_plane`` of the depth in the ring ``support_plane_ring_px`` wide round ``inner``, a
+        dilated silhouette given as a window of the image whose corner is pixel (u0, v0); None when the
+        ring is off or no plane holds half of it."""
+        p, K = self.params, self._K
+        g = p.support_plane_ring_px
+        if g <= 0:
+            return None
+        H, W = z.shape
+        u1, v1 = u0 + inner.shape[1], v0 + inner.shape[0]
+        # The ring around the dilated silhouette, in a window g pixels larger each way.
+        a0, a1, b0, b1 = max(u0 - g, 0), min(u1 + g, W), max(v0 - g, 0), min(v1 + g, H)
+        grown = np.zeros((b1 - b0, a1 - a0), dtype=bool)
+        grown[v0 - b0:v1 - b0, u0 - a0:u1 - a0] = inner
+        zb = z[b0:b1, a0:a1]
+        with np.errstate(invalid="ignore"):
+            # Within g pixels of the silhouette: the dilation by a disk of radius g, by the distance
+            # transform (the same pixels; a 41-pixel disk's dilation took 20-30 ms a frame).
+            ring = ((distance_transform_edt(~grown) <= g) & ~grown & np.isfinite(zb)
+                    & (zb > p.min_depth_m) & (zb < p.max_depth_m))
+        rv, ru = np.nonzero(ring)
+        return support_plane(backproject(ru + a0, rv + b0, zb[rv, ru], K))
+
     def plane_around(self, z: np.ndarray, silhouette: np.ndarray) -> Optional[tuple]:
         """(unit normal towards the camera, a point on it) in C of the plane the depth in a ring
         ``support_plane_ring_px`` wide round ``silhouette`` (H, W) bool, dilated by ``mask_margin_px``,
-        lies on (``support_plane``); None when none holds half of it or the ring is off."""
-        p = self.params
-        if p.support_plane_ring_px <= 0 or not silhouette.any():
+        lies on: the ring the segmentation finds the table in (``_ring_plane``); None when none holds
+        half of it or the ring is off."""
+        if not silhouette.any():
             return None
-        outside = distance_transform_edt(~silhouette)
-        with np.errstate(invalid="ignore"):
-            ring = ((outside > p.mask_margin_px) & (outside <= p.mask_margin_px + p.support_plane_ring_px)
-                    & np.isfinite(z) & (z > p.min_depth_m) & (z < p.max_depth_m))
-        vv, uu = np.nonzero(ring)
-        plane = support_plane(backproject(uu, vv, z[vv, uu], self._K))
+        H, W = z.shape
+        m = self.params.mask_margin_px
+        vv, uu = np.nonzero(silhouette)
+        u0, u1 = max(uu.min() - m, 0), min(uu.max() + m + 1, W)
+        v0, v1 = max(vv.min() - m, 0), min(vv.max() + m + 1, H)
+        inner = silhouette[v0:v1, u0:u1]
+        if m > 0:
+            inner = binary_dilation(inner, structure=_disk(m))
+        plane = self._ring_plane(z, inner, u0, v0)
         if plane is None:
             return None
         n, p0 = plane
