@@ -297,8 +297,6 @@ def test_bad_params_and_model_are_rejected(box_stand_in):
     for bad in (-0.01, float("nan")):
         with pytest.raises(ValueError, match="registration_support_tolerance_m must be non-negative"):
             DepthTracker(box_stand_in, INFO, params=DepthTrackerParams(registration_support_tolerance_m=bad))
-    with pytest.raises(ValueError, match="registration_twins must be true or false, got 'yes'"):
-        DepthTracker(box_stand_in, INFO, params=DepthTrackerParams(registration_twins="yes"))
     with pytest.raises(ValueError, match="points_O and normals_O"):
         DepthTracker(types.SimpleNamespace(points_O=np.zeros((5, 3)), normals_O=np.zeros((5, 3))), INFO)
     with pytest.raises(ValueError, match="all one point"):
@@ -347,9 +345,6 @@ def test_params_from_backbone_config():
         params_from_backbone_config(BackboneConfig(name="depth_tracker", parameters={"nope": 1.0}))
     with pytest.raises(ValueError, match="expected an integer"):
         params_from_backbone_config(BackboneConfig(name="depth_tracker", parameters={"icp_iterations": 2.5}))
-    assert params_from_backbone_config(BackboneConfig(name="depth_tracker", parameters={})).registration_twins is True
-    off = params_from_backbone_config(BackboneConfig(name="depth_tracker", parameters={"registration_twins": "false"}))
-    assert off.registration_twins is False
     with pytest.raises(ValueError, match=r"'backbone.parameters': .*support_plane_ring_px must be a non-negative "
                                          r"integer, got -5"):
         params_from_backbone_config(BackboneConfig(name="depth_tracker", parameters={"support_plane_ring_px": -5}))
@@ -678,74 +673,3 @@ def test_exclude_robot_is_on_by_default_and_the_option_is_read_from_the_scenario
         step(tracker, ctx, depth, initial_pose=X_WO0, robot_mask=wrong)
     tracker, ctx = make(box_stand_in, exclude_robot=False)
     assert step(tracker, ctx, depth, initial_pose=X_WO0, robot_mask=wrong).status.state == "tracking"
-
-
-def _block_with_a_stud():
-    """A toy block (36 x 32 x 34 mm) with one stud, 10 mm across and 4 mm proud, off-centre on its top:
-    no turn but the identity carries it onto itself, and every quarter or half turn all but does."""
-    stud = trimesh.creation.cylinder(radius=0.005, height=0.006, sections=32)
-    stud.apply_translation((0.008, 0.006, 0.018))
-    mesh = trimesh.boolean.union([trimesh.creation.box(extents=(0.036, 0.032, 0.034)), stud], engine="manifold")
-    mesh.apply_translation(-0.5 * (mesh.bounds[0] + mesh.bounds[1]))
-    points, faces = trimesh.sample.sample_surface_even(mesh, 2048, seed=0)
-    return mesh, types.SimpleNamespace(points_O=np.asarray(points), normals_O=mesh.face_normals[faces])
-
-
-def test_near_symmetries_are_the_turns_that_carry_the_model_all_but_onto_itself(mug_with_a_handle):
-    from scipy.spatial import cKDTree
-
-    from vitadrake.backbones.depth_tracker import near_symmetries
-
-    def twins(model, tolerance_m):
-        p = model.points_O
-        return near_symmetries(p, cKDTree(p), 0.5 * (p.min(axis=0) + p.max(axis=0)), tolerance_m)
-
-    _, block = _block_with_a_stud()
-    S = twins(block, 0.004)
-    assert len(S) >= 3
-    np.testing.assert_allclose(S @ np.swapaxes(S, 1, 2), np.broadcast_to(np.eye(3), S.shape), atol=1e-9)
-    angles = np.degrees([RotationMatrix(s).ToAngleAxis().angle() for s in S])
-    assert np.all(angles > 80.0)                       # never the identity
-    half_turn_z = RotationMatrix.MakeZRotation(np.pi).matrix()
-    assert min(np.abs(s - half_turn_z).max() for s in S) < 0.05
-    assert len(twins(block, 0.0)) == 0                 # tolerance 0: none
-    # The cup's handle, 12 mm proud over 5 cm, is more than any of its turns about its axis leaves.
-    _, mug = mug_with_a_handle
-    for s in twins(mug, 0.004):
-        axis = RotationMatrix(s).ToAngleAxis().axis()
-        assert abs(axis[2]) < 0.5, axis
-
-
-def test_a_block_is_told_from_its_half_turn_by_its_stud():
-    # Seen from the side and a little above, the stud is a few pixels: every count within
-    # inlier_distance_m (4 mm) takes it as matched at the half turn too, and the ranking chose a
-    # turned pose (88 degrees here; the shipped block in sim_static: a half turn at 3 of seeds 0-4).
-    # The chosen pose's twins are refined too and ranked by soft scores, which the stud tips.
-    from scipy.spatial import cKDTree
-
-    mesh, model = _block_with_a_stud()
-    X_true = RigidTransform(RollPitchYaw(0.0, 0.0, np.deg2rad(60.0)), [0.0, 0.0, 0.0])
-    depth, label = render([(X_true, mesh)])
-    z = depth.astype(float) + np.random.default_rng(0).normal(0.0, 0.0015, depth.shape)
-    mask = label == 1
-    errors = {}
-    for twins in (False, True):
-        tracker, _ = make(model, registration_twins=twins)
-        fit = tracker.register_from_mask(z, mask)
-        X = X_WC @ RigidTransform(RotationMatrix(fit.R), fit.t)
-        errors[twins] = np.degrees(X_true.rotation().InvertAndCompose(X.rotation()).ToAngleAxis().angle())
-    assert errors[True] < 5.0, errors
-    assert errors[False] > 45.0, errors                 # this view needs the twins
-    # The soft scores, at the truth and at its half turn about z (both refined): the hard counts all but
-    # tie, the soft ones favour the truth.
-    P = tracker.mask_points(z, mask)
-    tree = cKDTree(P)
-    X_CO = X_WC.inverse() @ X_true
-    turned = X_CO @ RigidTransform(RotationMatrix.MakeZRotation(np.pi), [0.0, 0.0, 0.0])
-    fits = [tracker._refine_and_score(z, X.rotation().matrix()[None], X.translation()[None], P, "test")
-            for X in (X_CO, turned)]
-    R, t = np.stack([f.R for f in fits]), np.stack([f.t for f in fits])
-    hard, soft = tracker.coverage(R, t, P), tracker.coverage(R, t, P, soft=True)
-    assert abs(hard[0] - hard[1]) < 0.02 and soft[0] > soft[1] + 0.02, (hard, soft)
-    hard_fit, soft_fit = tracker.fitness(R, t, z, tree)[0], tracker.fitness(R, t, z, tree, soft=True)[0]
-    assert np.all(soft_fit <= hard_fit + 1e-12) and soft_fit[0] > soft_fit[1], (hard_fit, soft_fit)

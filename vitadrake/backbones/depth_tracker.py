@@ -74,16 +74,8 @@ that turns them out of sight. Both scores are also multiplied by one minus the s
 points more than ``registration_support_tolerance_m`` behind the plane the depth round the mask lies
 on (``plane_around``: the table the object stands on): from straight above, a mug upside down with
 its closed bottom on the depth of its inside bottom, its body under the table, explained the depth as
-well as the truth. With ``registration_twins`` (on by default) the best is then refined from each of
-its *twins* too, the turns that carry the model all but onto itself (within ``inlier_distance_m`` on
-average: ``near_symmetries``, quarter and half turns about its principal and frame axes; a toy block's
-whole body, a stapler's half turn), and the pose and its twins are ranked again by the same product
-with *soft* fitness and coverage, each match weighted ``1 - (d / inlier_distance_m)^2`` by its
-distance: a feature a few millimetres proud (the block's stud, 3 depth pixels) is inside every count's
-distance at the twin too. Soft scores rank only twins: over all hypotheses they preferred a mug
-turned 36-58 degrees, its depthless handle out of sight. The best candidate wins if its fitness
-reaches ``lost_fitness``; that fitness, and the status's confidence, are the tracking fitness at its
-pose, with the depthless pixels counted.
+well as the truth. The best candidate wins if its fitness reaches ``lost_fitness``; that fitness, and
+the status's confidence, are the tracking fitness at its pose, with the depthless pixels counted.
 Otherwise: a lost tracker stays lost (frozen); before the first pose the output is the initial pose
 (status "lost", it is a pose the depth does not confirm) when one was given, else NaN with status
 "not_initialized".
@@ -110,7 +102,6 @@ from typing import Optional
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.sensors import CameraInfo, ImageLabel16I
 from scipy.ndimage import binary_dilation, distance_transform_edt, minimum_filter
@@ -158,11 +149,6 @@ class DepthTrackerParams:
     # turned upside down with its closed bottom on the depth of its inside bottom, the rest of it under
     # the table, explains the depth as well as the truth.
     registration_support_tolerance_m: float = 0.01
-    # After the ranking, the chosen pose's twins (the turns that carry the model onto itself within
-    # inlier_distance_m on average, near_symmetries) are refined too, and the pose and its twins are
-    # ranked again by soft scores (see register_from_mask). A toy block's stud, 3 depth pixels, left
-    # it a half turn round at 3 of sim_static's seeds 0-4.
-    registration_twins: bool = True
     # The supporting plane, dropped from the segmentation (0: off): found in a ring this wide around the
     # silhouette; points within the tolerance of it dropped. On by default: measured on every shipped
     # object and task and on meshes kept aside (README, Simulation). See the module docstring.
@@ -199,9 +185,8 @@ class DepthTrackerParams:
         if self.max_depth_m <= self.min_depth_m:
             raise ValueError(f"DepthTrackerParams.max_depth_m ({self.max_depth_m}) must exceed min_depth_m "
                              f"({self.min_depth_m})")
-        for name in ("exclude_robot", "registration_twins"):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise ValueError(f"DepthTrackerParams.{name} must be true or false, got {getattr(self, name)!r}")
+        if not isinstance(self.exclude_robot, (bool, np.bool_)):
+            raise ValueError(f"DepthTrackerParams.exclude_robot must be true or false, got {self.exclude_robot!r}")
         if not -32768 <= int(self.object_label) <= 32767:
             raise ValueError(f"DepthTrackerParams.object_label must fit an int16 label image, got {self.object_label}")
 
@@ -305,36 +290,6 @@ def support_plane(points: np.ndarray, max_points: int = 2000) -> Optional[tuple]
     return (n[best], p0[best]) if inliers[best] >= SUPPORT_PLANE_MIN_SHARE * len(points) else None
 
 
-def near_symmetries(p_O: np.ndarray, tree_O: cKDTree, center_O: np.ndarray, tolerance_m: float) -> np.ndarray:
-    """Rotations S (k, 3, 3) about ``center_O`` (p -> S (p - c) + c) that carry the surface points ``p_O``
-    to within ``tolerance_m`` of themselves on average (``tree_O``: a KD-tree over them): of the
-    quarter, half and three-quarter turns about the points' principal axes and the model frame's own
-    axes (a cube's principal axes are any three; meshes are mostly drawn along their frame's axes).
-    Exact symmetries land at about the points' spacing; a box's half turns, a toy block's all but its
-    stud, a stapler's half turn within 4 mm. None when ``tolerance_m`` is not positive."""
-    if not tolerance_m > 0:
-        return np.zeros((0, 3, 3))
-    q = p_O - center_O
-    _, principal = np.linalg.eigh(q.T @ q)
-    axes = []
-    for a in list(principal.T) + list(np.eye(3)):
-        if all(abs(a @ b) < 0.98 for b in axes):
-            axes.append(a)
-    out = []
-    for a in axes:
-        for k in (1, 2, 3):
-            S = RotationMatrix(AngleAxis(0.5 * np.pi * k, a)).matrix()
-            d, _ = tree_O.query(q @ S.T + center_O)
-            if d.mean() < tolerance_m:
-                out.append(S)
-    return np.array(out).reshape(-1, 3, 3)
-
-
-def _soft_match(d: np.ndarray, inlier_distance_m: float) -> np.ndarray:
-    """A match's soft weight, ``1 - (d / inlier_distance_m)^2``, 0 beyond it (d = inf: no match)."""
-    return np.clip(1.0 - (d / inlier_distance_m) ** 2, 0.0, None)
-
-
 def _disk(radius: int) -> np.ndarray:
     r = np.arange(-radius, radius + 1)
     return (r[:, None] ** 2 + r[None, :] ** 2) <= radius * radius + 1e-9
@@ -368,8 +323,6 @@ class DepthTracker(BackboneBase):
         self._diagonal_O = float(np.linalg.norm(p_O.max(axis=0) - p_O.min(axis=0)))
         if not self._diagonal_O > 0.0:
             raise ValueError("DepthTracker: the object model's points_O are all one point; expected surface samples")
-        self._twins_O = (near_symmetries(p_O, self._tree_O, self._center_O, params.inlier_distance_m)
-                         if params.registration_twins else np.zeros((0, 3, 3)))
         coarse = _even_subsample(len(p_O), params.registration_model_points)
         self._p_O_coarse, self._n_O_coarse = p_O[coarse], self._n_O[coarse]
         self._K = np.array(camera_info.intrinsic_matrix(), dtype=float)
@@ -568,13 +521,11 @@ class DepthTracker(BackboneBase):
         return (U * D[:, None, :]) @ Vt, t
 
     def fitness(self, R: np.ndarray, t: np.ndarray, z: np.ndarray, scene_tree: Optional[cKDTree],
-                coarse: bool = False, unmeasured: Optional[np.ndarray] = None, soft: bool = False):
+                coarse: bool = False, unmeasured: Optional[np.ndarray] = None):
         """(fitness, matched, expected, in view) arrays (h,) of poses R (h, 3, 3), t (h, 3) against depth
         z; in view: the share of the camera-facing model points that project inside the image.
         ``unmeasured`` (H, W) bool: pixels known to show the object but without depth (the mask's, in a
-        registration); a model point there is not expected, since nothing was measured to match it.
-        ``soft``: each match counts ``1 - (d / inlier_distance_m)^2`` (d: its distance to the nearest depth
-        point) instead of 1, so that a closer fit scores higher (``matched`` is then that sum)."""
+        registration); a model point there is not expected, since nothing was measured to match it."""
         p, K = self.params, self._K
         P, N = (self._p_O_coarse, self._n_O_coarse) if coarse else (self._p_O, self._n_O)
         H, W = z.shape
@@ -604,10 +555,6 @@ class DepthTracker(BackboneBase):
                                     workers=-1 if len(R) > 1 else 1)
             matched[expected] = np.isfinite(d)
         n_front, n_exp, n_match = cand.sum(1), expected.sum(1), matched.sum(1)
-        if soft and scene_tree is not None and expected.any():
-            weight = np.zeros(cand.shape)
-            weight[expected] = _soft_match(d, p.inlier_distance_m)
-            n_match = weight.sum(1)
         denom = np.maximum(np.maximum(n_exp, p.min_evidence_share * n_front), 1)
         fit = np.where(n_front > 0, n_match / denom, 0.0)
         in_view = n_front / np.maximum(front.sum(1), 1)      # the camera-facing surface's share in the image
@@ -634,14 +581,12 @@ class DepthTracker(BackboneBase):
         fit, matched, expected, in_view = self.fitness(R, t, z, tree, unmeasured=unmeasured)
         return _Fit(R[0], t[0], float(fit[0]), int(matched[0]), int(expected[0]), len(P), source, float(in_view[0]))
 
-    def coverage(self, R: np.ndarray, t: np.ndarray, P: np.ndarray, soft: bool = False) -> np.ndarray:
-        """Share of the depth points P (m, 3) within ``inlier_distance_m`` of the model at each pose (h,);
-        ``soft``: each weighted as in :meth:`fitness`."""
+    def coverage(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Share of the depth points P (m, 3) within ``inlier_distance_m`` of the model at each pose (h,)."""
         q = np.einsum("hji,hmj->hmi", R, P[None] - t[:, None])
         d, _ = self._tree_O.query(q.reshape(-1, 3), distance_upper_bound=self.params.inlier_distance_m,
                                   workers=-1 if len(R) > 1 else 1)
-        d = d.reshape(len(R), len(P))
-        return (_soft_match(d, self.params.inlier_distance_m) if soft else np.isfinite(d)).mean(axis=1)
+        return np.isfinite(d).reshape(len(R), len(P)).mean(axis=1)
 
     def mask_recall(self, R: np.ndarray, t: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """Share of the mask's pixels that the model's silhouette covers at each pose R (h, 3, 3), t (h, 3)
@@ -754,25 +699,10 @@ class DepthTracker(BackboneBase):
                  * (1.0 - self.share_behind(R, t, plane)))
         best = np.argsort(-score, kind="stable")[:p.registration_refine]
         fits = [self._refine_and_score(z, R[i:i + 1], t[i:i + 1], P, "mask", unmeasured) for i in best]
-
-        def score_of(f: _Fit, soft: bool = False) -> float:
-            fit = (self.fitness(f.R[None], f.t[None], z, tree, unmeasured=unmeasured, soft=True)[0][0] if soft
-                   else f.fitness)
-            return (fit * self.coverage(f.R[None], f.t[None], P, soft)[0]
-                    * self.mask_recall(f.R[None], f.t[None], mask)[0]
-                    * (1.0 - self.share_behind(f.R[None], f.t[None], plane)[0]))
-        best = max(fits, key=score_of)
-        if len(self._twins_O):
-            # A twin differs from the pose only in a feature a few millimetres proud (a stud), which every
-            # count within inlier_distance_m takes as matched either way; soft scores (each match weighted
-            # by how close it is) tell them apart. Only among twins: over all hypotheses they preferred a
-            # mug turned 36-58 degrees, its handle (without depth) out of sight, to the truth.
-            c = self._center_O
-            R_twin = best.R @ self._twins_O
-            t_twin = best.t + (c - self._twins_O @ c) @ best.R.T
-            twins = [self._refine_and_score(z, R_twin[i:i + 1], t_twin[i:i + 1], P, "mask", unmeasured)
-                     for i in range(len(R_twin))]
-            best = max([best] + twins, key=lambda f: score_of(f, soft=True))
+        scores = [f.fitness * self.coverage(f.R[None], f.t[None], P)[0]
+                  * self.mask_recall(f.R[None], f.t[None], mask)[0]
+                  * (1.0 - self.share_behind(f.R[None], f.t[None], plane)[0]) for f in fits]
+        best = fits[int(np.argmax(scores))]
         # Chosen with the depthless pixels left out, the pose still vouches for itself (lost_fitness, the
         # status's confidence) by the fitness every tracked pose is held to: left out there too, a bottle
         # seen from above (30 of its 119 mask pixels with depth) rose from 0.34 to 0.53 and passed 14 cm off.
@@ -846,8 +776,8 @@ class DepthTracker(BackboneBase):
 
 def params_from_backbone_config(config) -> DepthTrackerParams:
     """DepthTrackerParams from a scenario's ``BackboneConfig`` (``backbone.parameters``): the names are the
-    fields of :class:`DepthTrackerParams` (numbers; ``use_label_image``, ``exclude_robot`` and
-    ``registration_twins`` as true/false). Unknown names are an error naming the field, never ignored."""
+    fields of :class:`DepthTrackerParams` (numbers; ``use_label_image`` and ``exclude_robot`` as
+    true/false). Unknown names are an error naming the field, never ignored."""
     fields = {f.name: f for f in dataclasses.fields(DepthTrackerParams)}
     values = {}
     for key, value in config.parameters.items():
