@@ -106,6 +106,84 @@ def test_simulate_reports_an_unexpected_error_in_one_line(monkeypatch, capsys):
         main(["simulate", "--quiet"])
 
 
+def test_a_ctrl_c_outside_the_simulation_is_one_line_and_exit_code_130(monkeypatch, capsys):
+    from vitadrake import cli
+
+    monkeypatch.setattr(cli, "_simulate", lambda args: (_ for _ in ()).throw(KeyboardInterrupt()))
+    assert main(["simulate", "--quiet"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "vitadrake simulate: interrupted" and "Traceback" not in err
+
+
+def test_an_interrupted_episode_keeps_what_was_simulated_only_when_asked(tmp_path, monkeypatch):
+    # Ctrl-C arrives between (or inside) the simulator's steps as a KeyboardInterrupt: here from the
+    # progress report after 0.3 s.
+    import numpy as np
+    import pytest
+
+    from vitadrake.eval import episode
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import load_scenario
+
+    def interrupt_after(t, duration, started):
+        if t >= 0.3 - 1e-9:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(episode, "_progress", interrupt_after)
+    scenario = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text="{duration_s: 2.0}")
+    kept = tmp_path / "kept"
+    metrics = episode.run_episode(scenario, str(kept), progress=True, record=False, keep_on_interrupt=True)
+    assert metrics["interrupted"] is True and metrics["sim_time_s"] == pytest.approx(0.3, abs=1e-6)
+    outcome = metrics["task_success"]
+    assert not outcome["success"] and not outcome["checks"]["simulated"]
+    assert "interrupted (Ctrl-C) at t = 0.30 s of 2 s" in outcome["reason"]
+    written = json.loads((kept / "metrics.json").read_text())
+    assert written["interrupted"] is True and written["frames"] == metrics["frames"] > 0
+    assert len(np.load(kept / "trajectory.npz")["X_true"]) == metrics["frames"]
+    # Not asked (an evaluation's episodes): the interrupt propagates and nothing is written.
+    dropped = tmp_path / "dropped"
+    with pytest.raises(KeyboardInterrupt):
+        episode.run_episode(scenario, str(dropped), progress=True, record=False)
+    assert not (dropped / "metrics.json").exists()
+
+
+def test_simulate_stopped_by_sigterm_writes_what_was_simulated_and_exits_0(tmp_path):
+    """A real signal to a real process (as `timeout` sends it), while the simulator runs."""
+    import os
+    import select
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from vitadrake.paths import diagrams_dir
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "vitadrake.cli", "simulate", "--scenario",
+                             str(diagrams_dir() / "sim_static.yaml"), "--scenario-text", "{duration_s: 60.0}",
+                             "--output", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    err = b""
+    try:
+        deadline = time.monotonic() + 240
+        while b" 0.50/" not in err and time.monotonic() < deadline and proc.poll() is None:
+            ready, _, _ = select.select([proc.stderr], [], [], 1.0)
+            if ready:
+                err += os.read(proc.stderr.fileno(), 4096)
+        assert b" 0.50/" in err, err[-2000:]           # the progress bar: half a second simulated
+        proc.send_signal(signal.SIGTERM)
+        stdout, rest = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    err += rest
+    assert proc.returncode == 0, err[-3000:]
+    assert b"Traceback" not in err and b"interrupted at t = " in stdout
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["interrupted"] is True and 0.5 <= metrics["sim_time_s"] < 60.0
+    assert "interrupted" in metrics["task_success"]["reason"]
+    assert (out / "trajectory.npz").is_file() and (out / "recording.html").is_file()
+
+
 def test_simulate_compare_adds_the_backbone_alone_never_refined(tmp_path, capsys):
     """``simulate --compare``: the same short grasp (synthetic backbone) again as evaluate's visual_only
     variant. metrics.json keeps ``visual`` and ``refined`` and gains ``visual_only``, whose frames were

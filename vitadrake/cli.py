@@ -23,7 +23,14 @@ def _simulate(args) -> int:
     output = Path(args.output)
     print(f"vitadrake simulate: {filename} (task {scenario.task.name}, object {scenario.objects[0].name}, backbone "
           f"{scenario.backbone.name}) -> {output}/", file=sys.stderr)
-    metrics = run_episode(scenario, str(output), progress=not args.quiet)
+    metrics = run_episode(scenario, str(output), progress=not args.quiet, keep_on_interrupt=True)
+    if metrics.get("interrupted"):
+        # As `vitadrake run` ends on Ctrl-C: what was simulated is written and summarised (exit code 0);
+        # the comparison run is not started.
+        print_summary(metrics)
+        print(f"interrupted at t = {metrics['sim_time_s']:.2f} s of {scenario.duration_s:g} s; wrote what was "
+              f"simulated: {output / 'metrics.json'}, {output / 'trajectory.npz'}, {output / 'recording.html'}")
+        return 0
     if args.compare:
         _compare(scenario, metrics, output, progress=not args.quiet)
     print_summary(metrics)
@@ -115,9 +122,17 @@ def main(argv: list[str] | None = None) -> int:
         return run_bench(output=args.output, n_cases=args.cases, seed=args.seed, starts=args.starts,
                          as_json=args.json)
     if args.command == "simulate":
+        import signal
+
         from vitadrake.user_errors import run_reporting_errors
 
-        return run_reporting_errors("vitadrake simulate", lambda: _simulate(args))
+        # A termination request (a scheduler's or `timeout`'s SIGTERM) ends the simulation as Ctrl-C does:
+        # what was simulated is kept and written.
+        previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+        try:
+            return run_reporting_errors("vitadrake simulate", lambda: _simulate(args))
+        finally:
+            signal.signal(signal.SIGTERM, previous)
     return 2
 
 

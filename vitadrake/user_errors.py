@@ -13,10 +13,14 @@ INPUT_ERRORS: Tuple[Type[BaseException], ...] = (ValueError, OSError, MemoryErro
 
 
 def run_reporting_errors(prog: str, run: Callable[[], int], input_errors=INPUT_ERRORS) -> int:
-    """``run()``, with ``input_errors`` as one line on stderr and exit code 2, and anything else (a bug)
-    as one line and exit code 1; the traceback only with VITADRAKE_TRACEBACK=1."""
+    """``run()``, with ``input_errors`` as one line on stderr and exit code 2, anything else (a bug) as
+    one line and exit code 1, the traceback only with VITADRAKE_TRACEBACK=1; Ctrl-C as one line and exit
+    code 130 (the shell's for an interrupted command)."""
     try:
         return run()
+    except KeyboardInterrupt:
+        print(f"\n{prog}: interrupted", file=sys.stderr)
+        return 130
     except input_errors as error:
         if os.environ.get("VITADRAKE_TRACEBACK"):
             raise

@@ -200,10 +200,13 @@ def _write_atomic(path: Path, write) -> None:
 
 
 def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = True, meshcat=None,
-                record: bool = True) -> dict:
+                record: bool = True, keep_on_interrupt: bool = False) -> dict:
     """Simulates ``scenario`` and returns the metrics dict (also written to ``output_dir`` with the
     trajectory and the recording, when given). ``meshcat``: an existing Meshcat to use; None starts one
-    when ``record`` or ``scenario.meshcat`` asks for it."""
+    when ``record`` or ``scenario.meshcat`` asks for it. ``keep_on_interrupt`` (``vitadrake simulate``):
+    a KeyboardInterrupt (Ctrl-C) ends the simulation where it is, and the episode is reported and
+    written up to then, its task failed saying so and ``metrics["interrupted"]`` true (else false); otherwise it
+    propagates and nothing is written (an evaluation stops, and never records a cut episode as done)."""
     if meshcat is None and (record or scenario.meshcat):
         from pydrake.geometry import StartMeshcat
 
@@ -229,15 +232,22 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
     t = 0.0
     step = max(0.1, scenario.estimator.period_s)
     stopped = None   # why the simulation stopped early: a failed task, never a traceback
+    interrupted = False
     while t < duration - 1e-9:
         t = min(duration, t + step)
         try:
             simulator.AdvanceTo(t)
+            if progress:
+                _progress(t, duration, started)
+        except KeyboardInterrupt:
+            if not keep_on_interrupt:
+                raise
+            interrupted = True
+            stopped = f"the simulation was interrupted (Ctrl-C) at t = {context.get_time():.2f} s of {duration:g} s"
+            break
         except Exception as error:  # noqa: BLE001 - a System that raises ends the episode, which is still reported
             stopped = f"the simulation stopped at t = {context.get_time():.2f} s: {type(error).__name__}: {error}"
             break
-        if progress:
-            _progress(t, duration, started)
     wall = time.perf_counter() - started
     profile.stop()
     if progress:
@@ -257,6 +267,7 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
         "build_time_s": build_s,
         "real_time_factor": float(context.get_time()) / wall if wall > 0 else None,
         "random_seed": int(scenario.random_seed),
+        "interrupted": interrupted,
     }
     if station.estimation.tactile_log is not None:
         metrics["tactile_rate"] = tactile_rate_metrics(station.estimation.tactile_log.FindLog(context),
