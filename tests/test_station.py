@@ -283,7 +283,7 @@ def test_failed_checks_are_given_in_words():
     station = SimpleNamespace(plan=SimpleNamespace(failure=None))
     expectation = {"task": "pick", "robot": "right", "min_lift_m": 0.15}
     reason = _failure_reason(station, {"held": False, "lifted": False}, expectation, None, 0.0, 0.001, np.inf)
-    assert reason == ("not held: the object ended more than 5 mm from robot 'right''s hand (held: within 5 mm); "
+    assert reason == ("not held: the object ended more than 5 mm from the hand of robot 'right' (held: within 5 mm); "
                       "not lifted: it rose 0.0 cm, the task needs 15.0 cm")
     # Ending far below where it stood: the object fell off the table (the world has no floor).
     fell = _failure_reason(station, {"held": False, "lifted": False}, expectation, None, -2.504, 0.3, np.inf)

@@ -167,12 +167,12 @@ def _failure_reason(station, checks: dict, expectation: dict, stopped, lift: flo
     fell = "; it fell off the table" if lift < -FELL_OFF_TABLE_M else ""
     words = {
         "held": f"not held: the object ended {'more than 5 mm' if not np.isfinite(distance) else f'{1000 * distance:.1f} mm'} "
-                f"from robot {expectation['robot']!r}'s hand (held: within {1000 * HELD_MAX_DISTANCE_M:.0f} mm)",
+                f"from the hand of robot {expectation['robot']!r} (held: within {1000 * HELD_MAX_DISTANCE_M:.0f} mm)",
         "lifted": f"not lifted: it rose {100 * lift:.1f} cm, the task needs "
                   f"{100 * expectation.get('min_lift_m', 0):.1f} cm{fell}",
         "off_table": f"not off the table: it ended {100 * lift:.1f} cm above where it started, the task needs "
                      f"{100 * expectation.get('min_height_m', 0):.1f} cm{fell}",
-        "released": f"not released: it still touches robot {expectation.get('released_by')!r}'s hand",
+        "released": f"not released: it still touches the hand of robot {expectation.get('released_by')!r}",
         "object_still": f"moved: it moved {1000 * motion:.1f} mm, at most {1000 * expectation.get('max_motion_m', 0):.1f} "
                         "mm allowed",
     }
