@@ -203,10 +203,11 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
                 record: bool = True, keep_on_interrupt: bool = False) -> dict:
     """Simulates ``scenario`` and returns the metrics dict (also written to ``output_dir`` with the
     trajectory and the recording, when given). ``meshcat``: an existing Meshcat to use; None starts one
-    when ``record`` or ``scenario.meshcat`` asks for it. ``keep_on_interrupt`` (``vitadrake simulate``):
-    a KeyboardInterrupt (Ctrl-C) ends the simulation where it is, and the episode is reported and
-    written up to then, its task failed saying so and ``metrics["interrupted"]`` true (else false); otherwise it
-    propagates and nothing is written (an evaluation stops, and never records a cut episode as done)."""
+    when ``record`` or ``scenario.meshcat`` asks for it. ``metrics["interrupted"]``: whether a
+    KeyboardInterrupt (Ctrl-C) cut the simulation short, which only ``keep_on_interrupt``
+    (``vitadrake simulate``) lets happen: the simulation ends where it is, and the episode is reported
+    and written up to then, its task failed saying so. Otherwise the interrupt propagates and nothing is
+    written (an evaluation stops, and never records a cut episode as done)."""
     if meshcat is None and (record or scenario.meshcat):
         from pydrake.geometry import StartMeshcat
 
