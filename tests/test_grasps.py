@@ -1,6 +1,7 @@
 """Grasps chosen from the mesh (vitadrake.sim.grasps) and the task plans built on them."""
 
 import dataclasses
+import types
 
 import numpy as np
 import pytest
@@ -291,6 +292,44 @@ def test_the_handovers_take_is_free_of_the_givers_hand(ik, left_ik):
                                              X_WO_meet, GraspParams().open_posture,
                                              other=(X_give, holding))
     assert depth <= take_checker.tolerance_m
+
+
+def _taker_posture_when_taken(plan):
+    t_taken = next(t1 for name, _, t1 in plan.phases if name == "take")
+    return plan.hand_q["left"].value(t_taken).ravel()
+
+
+def test_a_take_across_more_than_the_pinch_opens_holds_the_object_on_the_palm_thumb_not_flexed(ik, left_ik):
+    # The 120 x 80 x 50 mm box's only take clear of the giver is across its 120 mm: no finger reaches its
+    # far side, and a flexed thumb pushed it off the palm when the giver let go (the shipped box's
+    # handover: 0 of 5; with the thumb not flexed, 5 of 5).
+    plan, _ = handover_of(ik, left_ik, trimesh.creation.box(extents=(0.12, 0.08, 0.05)))
+    assert plan.take.width_m == pytest.approx(0.12, abs=1e-6)
+    posture = _taker_posture_when_taken(plan)
+    closed = np.array(GraspParams().closed_posture)
+    np.testing.assert_allclose(posture[[0, 1, 2, 3, 5]], closed[[0, 1, 2, 3, 5]], atol=1e-9)
+    assert posture[4] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_take_within_the_pinch_opening_comes_first_and_keeps_its_thumb(ik, left_ik):
+    # A camera-like body 110 x 68 x 75 mm: the giver pinches its 68 mm; both takes are clear of the
+    # giver, across its fingers (110 mm, proposed first) and along them (68 mm). The one the pinch
+    # spans is taken, with the thumb flexed as the pinch closes it.
+    plan, _ = handover_of(ik, left_ik, trimesh.creation.box(extents=(0.110, 0.068, 0.075)))
+    assert plan.failure is None, plan.failure
+    assert plan.take.width_m == pytest.approx(0.068, abs=1e-6), plan.expectation["take"]
+    assert not plan.take_rejections, plan.take_rejections           # the wider one was feasible too
+    assert _taker_posture_when_taken(plan)[4] == pytest.approx(GraspParams().closed_posture[4], abs=1e-9)
+
+
+def test_take_closed_posture_unflexes_the_thumb_only_beyond_the_opening():
+    from vitadrake.sim.grasps import OPENING_M, take_closed_posture
+
+    closed = (1.2, 1.2, 1.2, 1.2, 0.5, -1.6)
+    high = OPENING_M["top_pinch"][1]
+    for width, thumb in ((high, 0.5), (high + 0.001, 0.0), (0.03, 0.5)):
+        take = types.SimpleNamespace(width_m=width)
+        np.testing.assert_allclose(take_closed_posture(take, closed), closed[:4] + (thumb, -1.6))
 
 
 def test_a_handover_with_no_take_clear_of_the_giver_is_a_failed_plan(ik, left_ik):

@@ -55,10 +55,29 @@ def test_handover_passes_the_object_from_the_right_hand_to_the_left(tmp_path_fac
     assert task["success"], task
     assert task["checks"] == {"held": True, "released": True, "off_table": True}
     assert task["max_penetration_m"] < MAX_PENETRATION_M
-    # The taker's grasp, planned clear of the giver's hand: under the camera, across the giver's pinch.
-    assert task["take"].startswith("under_pinch") and "(width 110 mm)" in task["take"], task["take"]
+    # The taker's grasp, planned clear of the giver's hand: under the camera, along the giver's pinch,
+    # whose 68 mm the taker's pinch spans (across it, 110 mm, is feasible too and comes second).
+    assert task["take"].startswith("under_pinch") and "(width 68 mm)" in task["take"], task["take"]
     # Both hands' taxels felt it: the right hand's (0-29) while it carried it, the left's (30-59) at the end.
     assert trajectory["active_taxels"].max() >= 3
+
+
+def test_the_box_is_handed_over_on_the_takers_palm(tmp_path):
+    # The shipped box is taken across its 120 mm, wider than the taker's pinch opens: its thumb, flexed,
+    # pushed the box off the palm when the giver let go (0 of 5 seeds); not flexed, the box stays.
+    import json
+
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.eval.evaluate import TASKS, with_shipped_object
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import load_scenario
+
+    text = json.dumps({"cameras": [], "backbone": {"name": "synthetic"}, "random_seed": 0})
+    scenario = with_shipped_object(load_scenario(diagrams_dir() / TASKS["handover"]["scenario"], scenario_text=text),
+                                   "box")
+    task = run_episode(scenario, str(tmp_path), progress=False, record=False)["task_success"]
+    assert "(width 120 mm)" in task["take"], task["take"]
+    assert task["success"], task
 
 
 def test_the_out_of_view_pick_at_seed_2_keeps_the_camera_clear_of_the_arm_and_holds_it(tmp_path_factory):

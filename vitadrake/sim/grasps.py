@@ -88,8 +88,15 @@ A handover's second grasp, the taker's (``propose_takes``, ``plan_takes``): the 
 under the object held by the giver, its fingers across the giver's (the faces the giver leaves free),
 else along them; rejected when out of the taker's reach or IK, or when its open hand, on its way in,
 goes into the giver's hand (``GraspChecker`` with ``other_hand``; the giver's posture that of its first
-touch, ``GraspChecker.contact_posture``) or the object. No opening range: the taker holds the object on
-its palm (the shipped camera's 110 mm and stapler's 130 mm are taken so).
+touch, ``GraspChecker.contact_posture``) or the object. The feasible takes whose width across the
+pinch is within the top pinch's opening come first (``plan_takes``); a wider one is not refused: the
+taker holds the object on its palm, its thumb not flexed (``take_closed_posture``). Measured (seed 0,
+the contact forces round the release): across the box's 120 mm the taker's fingers lie under it and
+its flexed thumb pushed the near side 8-9 N with no finger on the far side to oppose it; when the
+giver let go the box was thrown off the palm (the mug squeezed out at 19.5 N). Over seeds 0-4 the
+box's handover went from 0 to 5 of 5, the mug's from 0 to 2, the stapler's (130 mm) from 4 to 3, the
+tin and the soap bar (84 and 92 mm) held at 5 of 5; the camera, taken along the giver's fingers now
+(68 mm, not 110), at 5 of 5, and the spray nozzle (33 mm, not 80) at 5 of 5.
 """
 
 from __future__ import annotations
@@ -830,11 +837,28 @@ def plan_takes(takes: List[GraspCandidate], X_WO: RigidTransform, open_posture, 
                checker: Optional[GraspChecker] = None, giver: Optional[tuple] = None) -> List[GraspCandidate]:
     """``takes`` checked in order (reach and IK at the take, below and stage poses; the open hand's way in,
     stage to below to take, against the object and the giver's hand, ``giver`` = (X_WH, posture), with
-    ``checker``, built with the giver's hand as its ``other_hand``); the feasible ones first, in the
-    proposal's order, then the rejected ones (``rejected`` says why)."""
+    ``checker``, built with the giver's hand as its ``other_hand``); the feasible ones first, those within
+    the top pinch's opening across the pinch before the wider ones (each in the proposal's order), then
+    the rejected ones (``rejected`` says why)."""
     for t in takes:
         t.rejected = _take_rejection(t, X_WO, open_posture, ik, q_home, checker, giver)
-    return [t for t in takes if t.rejected is None] + [t for t in takes if t.rejected is not None]
+    feasible = [t for t in takes if t.rejected is None]
+    return ([t for t in feasible if _take_fits(t)] + [t for t in feasible if not _take_fits(t)]
+            + [t for t in takes if t.rejected is not None])
+
+
+def _take_fits(take: GraspCandidate) -> bool:
+    return take.width_m <= OPENING_M["top_pinch"][1]
+
+
+def take_closed_posture(take: GraspCandidate, closed_posture) -> np.ndarray:
+    """The posture the taker closes to for ``take``: ``closed_posture``, but with the thumb's flexor at 0
+    when the object is wider across the pinch than the top pinch's opening. No finger reaches the far
+    side of such an object, so a flexed thumb only pushes it off the palm once the giver lets go."""
+    posture = np.array(closed_posture, dtype=float)
+    if not _take_fits(take):
+        posture[4] = 0.0
+    return posture
 
 
 def _take_rejection(t: GraspCandidate, X_WO, open_posture, ik: ArmIk, q_home, checker, giver) -> Optional[str]:

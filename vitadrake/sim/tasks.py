@@ -62,7 +62,7 @@ from pydrake.trajectories import PiecewisePolynomial
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
 from vitadrake.sim.carry_check import CarryChecker
 from vitadrake.sim.grasps import (GraspCandidate, GraspChecker, GraspParams, closed_posture_of, object_box_O, offset,
-                                  plan_grasps, plan_takes, propose_grasps, propose_takes)
+                                  plan_grasps, plan_takes, propose_grasps, propose_takes, take_closed_posture)
 from vitadrake.sim.task_vocabulary import GRASP_FAMILIES, check_families, task_parameters
 
 # UR5e home: elbow up, wrist pointing the tool down and forward (joint order of ur_rtde).
@@ -462,6 +462,7 @@ def _plan_handover(params, grasp, timeline, phases, expectation, robots, X_WO, v
         if takes[0].rejected is not None:
             failure = "no feasible grasp for the taker: " + "; ".join(rejections)
     take = takes[0]
+    taker_closed = take_closed_posture(take, taker_closed)
     expectation["take"] = take.describe()
     X_take, X_below, X_stage = take.X_WH, take.X_WH_pregrasp, take.X_WH_stage
     t_stage = t_lifted + params["approach_s"] * 0.5
