@@ -807,7 +807,8 @@ def propose_takes(X_WO: RigidTransform, vertices_O: np.ndarray, X_WH_giver: Rigi
     the base (alignment <= -0.2) are left out. Each comes up ``below_m`` from below the grasp, after
     sliding in along its fingers from ``stage_back_m`` further back (so the joint-space move from home
     never sweeps the arm through the object). ``width_m``: the object's horizontal extent across the
-    pinch (the taker holds it on its palm: no opening range is checked)."""
+    pinch (none is refused for it: ``plan_takes`` puts those the pinch spans first, and a wider one is
+    held on the palm, ``take_closed_posture``)."""
     box_center_O, _ = object_box_O(vertices_O)
     c_W = X_WO.multiply(box_center_O)
     giver_fingers = X_WH_giver.rotation().matrix()[:, 2].copy()
