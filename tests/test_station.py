@@ -377,11 +377,6 @@ def test_the_depth_trackers_first_registration_finds_each_shipped_object(name, s
         assert report["rotation_error_deg"] < 10.0, report
 
 
-_OVERHEAD_CAMERA = ("{name: camera0, width: 320, height: 240, fps: 30.0, focal: {y: 240.0}, depth: true, "
-                    "label: true, clipping_near: 0.05, clipping_far: 3.0, z_near: 0.1, z_far: 3.0, "
-                    "X_PB: {translation: [0.5, 0.2, 0.8], rotation: !Rpy {deg: [180.0, 0.0, -90.0]}}}")
-
-
 @pytest.mark.parametrize("seed", [0, 3])
 def test_a_mug_seen_from_straight_above_is_registered_standing_on_the_table(seed, tmp_path):
     # sim_pick_occluded's camera, 80 cm above the table, straight over the mug. An upside-down mug whose
@@ -391,8 +386,9 @@ def test_a_mug_seen_from_straight_above_is_registered_standing_on_the_table(seed
     # (registration_support_tolerance_m; 0 turns it off, and this test fails).
     from vitadrake.eval.evaluate import with_shipped_object
 
-    text = f"{{random_seed: {seed}, duration_s: 0.1, cameras: [{_OVERHEAD_CAMERA}]}}"
-    base = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text=text)
+    base = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text=f"{{random_seed: {seed}, duration_s: 0.1}}")
+    base.cameras = load_scenario(diagrams_dir() / "sim_pick_occluded.yaml").cameras
+    assert base.cameras[0].X_PB.GetDeterministicValue().translation()[2] == pytest.approx(0.8)
     report = run_episode(with_shipped_object(base, "mug"), str(tmp_path), progress=False, record=False)
     report = report["first_registration"]
     assert report is not None and report["frame"] <= 1

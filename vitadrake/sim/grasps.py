@@ -858,7 +858,7 @@ def take_closed_posture(take: GraspCandidate, closed_posture) -> np.ndarray:
     side of such an object, so a flexed thumb only pushes it off the palm once the giver lets go."""
     posture = np.array(closed_posture, dtype=float)
     if not _take_fits(take):
-        posture[4] = 0.0
+        posture[THUMB_FLEXOR] = 0.0
     return posture
 
 
