@@ -296,3 +296,33 @@ def test_check_pose_errors_name_the_input():
     with pytest.raises(ValueError, match=r"^initial_pose: .*shape \(3, 3\)"):
         pose.check_pose(np.eye(3), "initial_pose")
     assert not pose.is_valid_pose(nan) and not pose.is_valid_pose(skewed) and not pose.is_valid_pose(np.eye(3))
+
+
+def _report_worker_signals(args):
+    # In a bake worker: 1 where Ctrl-C is left to the parent and SIGTERM ends it quietly, else 0.
+    import signal
+
+    _, points = args
+    quiet = signal.getsignal(signal.SIGINT) is signal.SIG_IGN and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    return np.full(len(points), 1.0 if quiet else 0.0)
+
+
+def test_bake_workers_leave_ctrl_c_and_sigterm_to_the_parent(tmp_path, monkeypatch):
+    # `vitadrake simulate` maps SIGTERM to KeyboardInterrupt. Forked, the pool's workers inherited that,
+    # and when the pool ended them with SIGTERM after a bake, one in about three printed a
+    # "Process ForkPoolWorker-1: Traceback ... KeyboardInterrupt" on a run that went on fine.
+    import signal
+
+    from vitadrake.geometry import signed_distance
+
+    obj = write_obj_with_normals(trimesh.creation.box(extents=[0.02, 0.02, 0.02]), tmp_path / "cube.obj")
+    monkeypatch.setattr(signed_distance, "_bake_chunk", _report_worker_signals)
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        grid = SignedDistanceGrid.bake(obj, np.array([[-0.01] * 3, [0.01] * 3]), spacing=0.005, margin=0.0,
+                                       workers=2, progress=False)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert grid.values.size > 0 and np.all(grid.values == 1.0)
+    # The parent's own handlers are untouched.
+    assert signal.getsignal(signal.SIGTERM) is previous

@@ -93,6 +93,17 @@ class ExactSignedDistance:
         return phi, grad
 
 
+def _leave_signals_to_the_parent() -> None:
+    """A bake worker's initializer: Ctrl-C (sent to the whole process group) is the parent's to handle,
+    and the SIGTERM with which the pool ends its workers ends them quietly. Forked, a worker would
+    otherwise inherit ``vitadrake simulate``'s SIGTERM handler, which raises KeyboardInterrupt, and print
+    its traceback when the pool closed after every bake."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _bake_chunk(args):
     obj_path, points = args
     return ExactSignedDistance(obj_path)(points)[0]
@@ -132,7 +143,7 @@ class SignedDistanceGrid:
         if workers > 1:
             import multiprocessing as mp
 
-            with mp.get_context("fork").Pool(workers) as pool:
+            with mp.get_context("fork").Pool(workers, initializer=_leave_signals_to_the_parent) as pool:
                 for i, chunk_values in enumerate(pool.imap(_bake_chunk, [(str(obj_path), c) for c in chunks])):
                     values.append(chunk_values)
                     _report(progress, name, i + 1, len(chunks), start)
