@@ -8,6 +8,7 @@ the suite's two workers (pytest-xdist, one file each) share the long episodes.
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ import trimesh
 from conftest import assert_not_blank, coloured_share, run_shipped_scenario, screenshot_of
 from vitadrake.eval.episode import MAX_PENETRATION_M, run_episode
 from vitadrake.paths import diagrams_dir
-from vitadrake.scenario import load_scenario, with_object
+from vitadrake.scenario import RESTING_HEIGHT_M, drawn_object_poses, load_scenario, with_object
 from vitadrake.station import build_station
 
 
@@ -119,9 +120,11 @@ def test_any_mesh_replaces_the_object_and_the_grasp_adapts_to_its_size(tmp_path)
     for name, extents in (("short", (0.05, 0.05, 0.075)), ("tall", (0.05, 0.05, 0.105))):
         scenario = with_object(base, _box_stl(tmp_path / f"{name}.stl", extents))
         obj = scenario.objects[0]
-        assert obj.name == name and obj.mesh.endswith(f"{name}.stl")
-        X = obj.X_WO_initial.GetDeterministicValue()
-        assert X.translation()[2] == pytest.approx(extents[2] / 2)     # standing on the table
+        # Used through a copy whose frame is its bottom centre (the box's own is its middle).
+        assert obj.name == name and Path(obj.mesh).stem == name
+        assert trimesh.load(obj.mesh).bounds[0] == pytest.approx([-extents[0] / 2, -extents[1] / 2, 0.0])
+        X = drawn_object_poses(scenario)[0]
+        assert X.translation()[2] == pytest.approx(RESTING_HEIGHT_M)     # standing on the table
         station = build_station(scenario)
         grasp = station.plan.waypoints[2]                                # the hand at the grasp
         heights[name] = grasp.X_WH["right"].translation()[2]
@@ -133,7 +136,46 @@ def test_any_mesh_replaces_the_object_and_the_grasp_adapts_to_its_size(tmp_path)
 def test_object_scale_turns_a_millimetre_mesh_into_metres(tmp_path):
     scenario = with_object(load_scenario(diagrams_dir() / "sim_grasp.yaml"),
                            _box_stl(tmp_path / "mm.stl", (50.0, 50.0, 70.0)), mesh_scale=0.001)
-    assert scenario.objects[0].X_WO_initial.GetDeterministicValue().translation()[2] == pytest.approx(0.035)
+    obj = scenario.objects[0]
+    assert obj.mesh_scale == 1.0
+    assert trimesh.load(obj.mesh).bounds == pytest.approx(np.array([[-0.025, -0.025, 0.0], [0.025, 0.025, 0.07]]))
+
+
+def test_an_object_option_mesh_stands_where_each_seed_draws_the_object(tmp_path):
+    # `simulate --object` stood every mesh at (0.5, 0.2), unturned, whatever the seed: seeds 0 and 4 were
+    # the same scene but for the depth noise, against the README's "each random_seed draws where the
+    # object stands", and not the scene `vitadrake evaluate` draws for that mesh and seed.
+    from vitadrake.eval.evaluate import with_mesh_object
+
+    mesh = _box_stl(tmp_path / "prism.stl", (0.05, 0.04, 0.08))
+    drawn = []
+    for seed in (0, 4):
+        base = load_scenario(diagrams_dir() / "sim_pick.yaml", scenario_text=f"{{random_seed: {seed}}}")
+        X = drawn_object_poses(with_object(base, mesh))[0]
+        X_evaluate = drawn_object_poses(with_mesh_object(base, "prism", mesh))[0]
+        X_shipped = drawn_object_poses(base)[0]
+        assert X.IsExactlyEqualTo(X_evaluate)
+        # The shipped camera's place and turn, on the mesh's bottom centre.
+        assert X.translation()[:2] == pytest.approx(X_shipped.translation()[:2])
+        assert X.rotation().matrix() == pytest.approx(X_shipped.rotation().matrix(), abs=1e-12)
+        drawn.append(X)
+    assert np.linalg.norm(drawn[0].translation() - drawn[1].translation()) > 1e-3
+
+
+def test_a_mesh_whose_origin_is_metres_away_is_picked_and_judged_on_itself(tmp_path):
+    # A hexagonal prism whose file puts it 10 m from its origin. Its pick was reported failed ("it rose
+    # -9.5 cm ... it fell off the table", PE 12 m) while the body itself was lifted and carried: a turn of
+    # a fraction of a degree moves an origin 10 m away by centimetres. Its poses are now of its bottom centre.
+    prism = trimesh.creation.cylinder(radius=0.025, height=0.10, sections=6)
+    prism.apply_translation([10.0, -7.0, 3.0])
+    prism.export(tmp_path / "far.obj")
+    scenario = with_object(load_scenario(diagrams_dir() / "sim_pick.yaml",
+                                         scenario_text="{cameras: [], backbone: {name: synthetic}}"),
+                           tmp_path / "far.obj")
+    metrics = run_episode(scenario, None, progress=False, record=False)
+    outcome = metrics["task_success"]
+    assert outcome["success"], outcome["reason"]
+    assert 0.15 <= outcome["lift_m"] < 0.25 and metrics["visual"]["pe_mean_m"] < 0.02
 
 
 # --- bad input: a clear error before simulation ------------------------------------------------------
@@ -229,7 +271,9 @@ def test_an_unplannable_object_is_a_failed_task_with_every_file_written(tmp_path
     task_success says why."""
     from vitadrake.cli import main
 
-    washer = _write_obj(washer_mesh(), tmp_path / "washer.obj")
+    ring = washer_mesh()
+    ring.apply_translation([0.01, -0.02, 0.005])     # its file's origin off its bottom centre
+    washer = _write_obj(ring, tmp_path / "washer.obj")
     out = tmp_path / "out"
     assert main(["simulate", "--scenario", str(diagrams_dir() / "sim_grasp.yaml"), "--object", str(washer),
                  "--scenario-text", SHORT_GRASP, "--output", str(out), "--quiet"]) == 0
@@ -242,6 +286,11 @@ def test_an_unplannable_object_is_a_failed_task_with_every_file_written(tmp_path
     assert task["reason"].startswith("no arm motion could be planned for the grasp task")
     assert "no feasible grasp: " in task["reason"] and "outside the tilted_pinch's opening (15-90 mm)" in task["reason"]
     assert abs(task["lift_m"]) < 0.002 and task["motion_m"] < 0.002         # left standing
+    # The poses are of the washer's bottom centre; metrics.json says where that is in its file.
+    frame = metrics["object_frame"]
+    assert frame["mesh"] == str(washer.resolve()) and frame["mesh_scale"] == 1.0
+    assert frame["p_MO_m"] == pytest.approx([0.01, -0.02, 0.005], abs=1e-9)
+    assert "the object's poses are of its bounding box's bottom centre, at [0.01, -0.02, 0.005] m" in printed.err
     trajectory = np.load(out / "trajectory.npz")
     assert len(trajectory["time"]) == metrics["frames"] == 36
     assert "meshcat" in (out / "recording.html").read_text().lower()
@@ -293,6 +342,38 @@ def test_failed_checks_are_given_in_words():
     moved = _failure_reason(station, {"object_still": False}, {"task": "static", "robot": "right",
                                                                "max_motion_m": 0.005}, None, 0.0, 0.012, np.inf)
     assert moved == "moved: it moved 12.0 mm, at most 5.0 mm allowed"
+    # A few tenths of a millimetre down is 0.0 cm, not "-0.0".
+    assert "it rose 0.0 cm" in _failure_reason(station, {"lifted": False}, expectation, None, -0.0004, 0.001, np.inf)
+
+
+def test_a_raised_object_that_fell_says_so_not_that_it_never_rose():
+    # A torus was lifted 17.5 cm and dropped during the carry; its reason said only "it rose -0.0 cm".
+    from types import SimpleNamespace
+
+    from vitadrake.eval.episode import FIELD, _failure_reason, fall
+    from vitadrake.station import EpisodeMonitor
+
+    times = np.arange(1, 101) * 0.1
+    z = np.interp(times, [0.0, 3.0, 5.0, 6.9, 7.1, 10.0], [0.04, 0.04, 0.215, 0.215, 0.04, 0.04])
+    rows = np.zeros((len(times), len(EpisodeMonitor.FIELDS)))
+    rows[:, FIELD["X_true_0"] + 11] = z
+    phases = [("approach", 0.0, 2.5), ("close", 2.5, 3.0), ("lift", 3.0, 5.0), ("carry", 5.0, 8.0)]
+    fell = fall(rows, times, 0.04, phases)
+    assert fell["highest_m"] == pytest.approx(0.175) and fell["phase"] == "carry"
+    assert 6.9 < fell["fell_t_s"] <= 7.1
+    station = SimpleNamespace(plan=SimpleNamespace(failure=None))
+    reason = _failure_reason(station, {"held": False, "lifted": False}, {"task": "pick", "robot": "right",
+                                                                         "min_lift_m": 0.15}, None, 0.0, 0.15,
+                             np.inf, fell)
+    assert reason.endswith(f"it was raised 17.5 cm (t = {fell['highest_t_s']:.2f} s) and fell at "
+                           f"t = {fell['fell_t_s']:.2f} s, in the carry phase")
+    # Held up, or never raised: nothing fell.
+    held = rows.copy()
+    held[:, FIELD["X_true_0"] + 11] = np.maximum(z, np.where(times > 5.0, 0.215, 0.0))
+    assert fall(held, times, 0.04, phases) is None
+    assert fall(np.zeros((0, rows.shape[1])), times[:0], 0.04, phases) is None
+    rows[:, FIELD["X_true_0"] + 11] = 0.04 + 0.02 * (times > 4.0)
+    assert fall(rows, times, 0.04, phases) is None
 
 
 def test_pick_metrics_say_where_the_wall_time_went(pick):
@@ -327,13 +408,16 @@ _SYMMETRIC = {"box", "eyedrop", "bottle", "can", "tin", "tape_roll", "soap_bar"}
 
 @pytest.mark.parametrize("seed", [1, 3])
 def test_the_mask_recall_turns_the_mugs_handle_back_into_view(seed, tmp_path):
-    # `simulate --object` stands a mesh at the scenario's nominal place, unturned, whatever the seed
-    # (scenario.with_object): the seeds here change only the depth noise. There the mug was registered
-    # 68 and 128 degrees off, its handle turned behind the cup (ADD-S 3.5 mm, coverage and fitness both
-    # a little higher than at the truth) before mask_recall.
+    # The mug's mesh standing at the scenario's nominal place, unturned, whatever the seed (as
+    # `simulate --object` stood every mesh until it drew the place per seed): the seeds here change only
+    # the depth noise. There the mug was registered 68 and 128 degrees off, its handle turned behind the
+    # cup (ADD-S 3.5 mm, coverage and fitness both a little higher than at the truth) before mask_recall.
+    from pydrake.common.schema import Transform
+
     from vitadrake.paths import model_path
 
     base = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text=f"{{random_seed: {seed}, duration_s: 0.1}}")
+    base.objects[0].X_WO_initial = Transform(translation=[0.5, 0.2, 0.0])
     scenario = with_object(base, model_path("objects/mug/mug.obj"))
     report = run_episode(scenario, str(tmp_path), progress=False, record=False)["first_registration"]
     assert report is not None and report["frame"] <= 1

@@ -645,16 +645,79 @@ def check_object_size(extents, field: str, name: str, grasped: bool = True) -> N
         raise ValueError(f"scenario field '{field}': {error}") from None
 
 
-def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scenario:
-    """``scenario`` with its first (tracked) object replaced by the mesh at ``mesh_path`` (OBJ or STL,
-    ``mesh_scale`` to metres), standing upright on the table where the old object stood: its lowest
-    point on the table top (z = 0), its bounding-box centre at the old object's x, y. The task's grasp
-    adapts to the new object's size. A scenario without objects gets the mesh where the default scenario
-    puts its mug. Raises FileNotFoundError / ValueError naming ``--object`` or ``--object-scale`` (a
-    size the hand cannot hold or whose grids cannot be baked: ``check_object_size``)."""
+# Where a mesh's frame is put on the table by ``with_object`` and ``vitadrake evaluate``'s suite meshes
+# (its bottom centre): a tenth of a millimetre above the table top, so it starts touching nothing.
+RESTING_HEIGHT_M = 0.0001
+# Where ``with_object`` stands a mesh in a scenario without objects: where the shipped ones draw theirs.
+DEFAULT_OBJECT_XY = (0.5, 0.2)
+
+
+def at_height(X: Transform, z: float) -> Transform:
+    """A copy of ``X`` (fixed, or drawn: ``UniformVector`` / ``GaussianVector`` translation) whose
+    translation's z is ``z`` whatever is drawn; its x, y and rotation are drawn as before."""
     import copy
 
-    import trimesh
+    X = copy.deepcopy(X)
+    translation = X.translation
+    if isinstance(translation, (list, tuple, np.ndarray)):
+        translation = np.array(translation, dtype=float)
+        translation[2] = z
+    elif hasattr(translation, "min") and hasattr(translation, "max"):   # UniformVector
+        lo, hi = np.array(translation.min, dtype=float), np.array(translation.max, dtype=float)
+        lo[2] = hi[2] = z
+        translation.min, translation.max = lo, hi
+    elif hasattr(translation, "mean") and hasattr(translation, "stddev"):   # GaussianVector
+        mean = np.array(translation.mean, dtype=float)
+        mean[2] = z
+        translation.mean = mean
+    else:
+        raise ValueError(f"scenario field 'objects[0].X_WO_initial.translation': expected a vector or a "
+                         f"UniformVector or GaussianVector, got {type(translation).__name__}")
+    X.translation = translation
+    return X
+
+
+def mesh_on_its_bottom_centre(mesh_path, mesh_scale: float = 1.0) -> tuple:
+    """(path, scale, p_MO): ``mesh_path`` (``mesh_scale`` to metres) as a mesh in metres whose frame O is
+    the centre of its bounding box's bottom face, and where that lies in the file's own frame M (its
+    axes, in metres).
+    A mesh already so is returned as it is; any other is written once, scaled and moved, to the cache
+    (``cache_dir()/"suite_objects"``, by the file's content and the scale). Poses of the object are then
+    poses of O: wherever a file puts its origin (a CAD export's corner, metres away), the object's pose,
+    its position error and the task's checks are taken on the object itself."""
+    import hashlib
+    import os
+
+    from vitadrake.geometry.mesh_io import file_sha256, load_mesh, write_obj_with_normals
+    from vitadrake.paths import cache_dir
+
+    path = Path(mesh_path)
+    mesh = load_mesh(path, scale=mesh_scale)
+    lo, hi = mesh.bounds
+    p_MO = np.array([0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), lo[2]])
+    if mesh_scale == 1.0 and not np.any(np.abs(p_MO) > 1e-9):
+        return path, 1.0, p_MO
+    key = hashlib.sha256(f"{file_sha256(path)}:{mesh_scale!r}".encode()).hexdigest()[:16]
+    target = cache_dir() / "suite_objects" / key / f"{path.stem}.obj"
+    if not target.is_file():
+        mesh.apply_translation(-p_MO)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.stem}-{os.getpid()}.obj")
+        write_obj_with_normals(mesh, tmp)
+        os.replace(tmp, target)   # atomic: evaluation workers may write the same copy at once
+    return target, 1.0, p_MO
+
+
+def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scenario:
+    """``scenario`` with its first (tracked) object replaced by the mesh at ``mesh_path`` (OBJ or STL,
+    ``mesh_scale`` to metres), drawn where the scenario draws its object, as ``vitadrake evaluate`` does a
+    suite's mesh: the centre of its bounding box at the drawn x, y (each ``random_seed`` its own, in the
+    shipped scenarios), turned by the drawn rotation about it, its bottom on the table. Its frame is the
+    centre of the bottom of its bounding box (``mesh_on_its_bottom_centre``; the object's poses are of
+    that frame). The task's grasp adapts to the new object's size. A scenario without objects gets the
+    mesh at ``DEFAULT_OBJECT_XY``. Raises FileNotFoundError / ValueError naming ``--object`` or
+    ``--object-scale`` (a size the hand cannot hold or whose grids cannot be baked: ``check_object_size``)."""
+    import copy
 
     path = Path(mesh_path)
     if not path.is_file():
@@ -663,27 +726,24 @@ def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scena
         raise ValueError(f"--object: {str(path)!r} is not one of {MESH_SUFFIXES}")
     if not (np.isfinite(mesh_scale) and mesh_scale > 0):
         raise ValueError(f"--object-scale: must be a positive number, got {mesh_scale}")
+    from vitadrake.geometry.mesh_io import load_mesh
+
     try:
-        mesh = trimesh.load(str(path), force="mesh")
-    except Exception as error:
-        raise ValueError(f"--object: {str(path)!r} could not be read as a mesh: {error}") from None
-    if len(getattr(mesh, "vertices", [])) == 0:
-        raise ValueError(f"--object: {str(path)!r} has no vertices")
-    lo, hi = np.asarray(mesh.bounds) * mesh_scale
+        lo, hi = np.asarray(load_mesh(path, scale=mesh_scale).bounds)
+    except ValueError as error:
+        raise ValueError(f"--object: {error}") from None
     try:
         check_object_size(hi - lo, "objects[0]", path.name, grasped=scenario.task.name != "static")
     except ValueError as error:
         where = "--object-scale" if mesh_scale != 1.0 else "--object"
         raise ValueError(f"{where}: {str(error).split(': ', 1)[1]}") from None
+    on_bottom, scale, _ = mesh_on_its_bottom_centre(path, mesh_scale)   # once the size is known to be sound
     out = copy.deepcopy(scenario)
     out.source_file = scenario.source_file
-    first = out.objects[0].X_WO_initial if out.objects else None
-    old = first.GetDeterministicValue().translation() if first is not None and first.IsDeterministic() \
-        else np.array([0.5, 0.2, 0.0])
-    center = 0.5 * (lo + hi)
-    config = ObjectConfig(name=path.stem or "object", mesh=str(path.resolve()), mesh_scale=float(mesh_scale),
-                          X_WO_initial=Transform(translation=[float(old[0] - center[0]), float(old[1] - center[1]),
-                                                              float(-lo[2])]))
+    X = (out.objects[0].X_WO_initial if out.objects
+         else Transform(translation=[DEFAULT_OBJECT_XY[0], DEFAULT_OBJECT_XY[1], 0.0]))
+    config = ObjectConfig(name=path.stem or "object", mesh=str(Path(on_bottom).resolve()), mesh_scale=float(scale),
+                          X_WO_initial=at_height(X, RESTING_HEIGHT_M))
     if out.objects:
         out.objects[0] = config
     else:

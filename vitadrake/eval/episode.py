@@ -58,6 +58,7 @@ TACTILE_FIELD = {name: i for i, name in enumerate(TactileRateMonitor.FIELDS)}
 MAX_PENETRATION_M = 0.002
 HELD_MAX_DISTANCE_M = 0.005     # the object counts as held when it touches (or is within this of) the hand
 FELL_OFF_TABLE_M = 0.05         # ending this far below its start, the object has fallen off the table
+DROP_M = 0.03                   # raised this far, then this far below the highest: it fell (``fall``)
 
 
 def _poses(rows: np.ndarray, prefix: str) -> list:
@@ -105,14 +106,36 @@ def _hand_distance(station, context, robot_name: str) -> float:
     return float(closest)
 
 
+def fall(rows: np.ndarray, times: np.ndarray, z_initial: float, phases=()) -> Optional[dict]:
+    """Where the object, raised, came down again: None unless it rose at least ``DROP_M`` above where it
+    started at some frame and ended at least ``DROP_M`` below the highest it rose. Else ``highest_m``
+    (above its start) and ``highest_t_s``, ``fell_t_s`` (the first frame after that at least ``DROP_M``
+    lower) and ``phase`` (the task's phase then, see ``TaskPlan.phases``)."""
+    if len(rows) == 0:
+        return None
+    z = rows[:, FIELD["X_true_0"] + 11] - z_initial      # the translation's z (pose_from_vector's layout)
+    top = int(np.nanargmax(z))
+    if not (z[top] >= DROP_M and z[top] - z[-1] >= DROP_M):
+        return None
+    below = np.nonzero(z[top:] <= z[top] - DROP_M)[0]
+    t_fell = float(times[top + below[0]])
+    phase = next((name for name, t0, t1 in phases if t0 - 1e-9 <= t_fell <= t1 + 1e-9), "hold")
+    return {"highest_m": float(z[top]), "highest_t_s": float(times[top]), "fell_t_s": t_fell, "phase": phase}
+
+
 def task_outcome(station, context, rows: np.ndarray, penetration_rows: np.ndarray,
-                 penetration_times: Optional[np.ndarray] = None, stopped: Optional[str] = None) -> dict:
+                 penetration_times: Optional[np.ndarray] = None, stopped: Optional[str] = None,
+                 times: Optional[np.ndarray] = None) -> dict:
     """Whether the run did what its task says (see vitadrake.sim.tasks), the numbers behind it, and
-    ``reason``: why it failed, in words (None on success). ``stopped``: why the simulation ended early."""
+    ``reason``: why it failed, in words (None on success). ``stopped``: why the simulation ended early.
+    ``times``: the rows' sample times, with which a failed task says where a raised object fell
+    (``fall``)."""
     expectation = station.plan.expectation
     X_initial = station.scene.objects[0].X_WO_initial
     X_last = pose_from_vector(rows[-1, FIELD["X_true_0"]:FIELD["X_true_0"] + 12]) if len(rows) else X_initial
     lift = float(X_last.translation()[2] - X_initial.translation()[2])
+    fell = (fall(rows, times, float(X_initial.translation()[2]), station.plan.phases)
+            if times is not None and len(times) == len(rows) else None)
     motion = float(np.linalg.norm(X_last.translation() - X_initial.translation()))
     distance = _hand_distance(station, context, expectation["robot"])
     held = bool(distance <= HELD_MAX_DISTANCE_M)
@@ -146,17 +169,25 @@ def task_outcome(station, context, rows: np.ndarray, penetration_rows: np.ndarra
             # have brought the object to the arm, what was given up for this one; None for other tasks).
             "carry": expectation.get("carry"),
             "reason": None if success else _failure_reason(station, checks, expectation, stopped, lift, motion,
-                                                           distance),
+                                                           distance, fell),
             "checks": checks,
+            # A raised object that came down again (``fall``): how high, and when and in which phase it fell.
+            "fell": fell,
             "lift_m": lift, "motion_m": motion, "hand_distance_m": distance if np.isfinite(distance) else None,
             "max_penetration_m": max_pen, "max_penetration_time_s": when,
             "penetration_ok": max_pen < MAX_PENETRATION_M}
 
 
+def _cm(length_m: float) -> str:
+    return f"{round(100 * length_m, 1) + 0.0:.1f}"   # + 0.0: no "-0.0"
+
+
 def _failure_reason(station, checks: dict, expectation: dict, stopped, lift: float, motion: float,
-                    distance: float) -> str:
+                    distance: float, fell: Optional[dict] = None) -> str:
     """The failed checks of ``task_outcome`` in words. A plan that could not be made, or a simulation
-    that stopped, is the reason on its own: the other checks fail because of it."""
+    that stopped, is the reason on its own: the other checks fail because of it. ``fell`` (``fall``):
+    a raised object that came down is said to, so that a drop during the carry does not read as a lift
+    that never happened."""
     if station.plan.failure is not None:
         return (f"no arm motion could be planned for the {expectation['task']} task (the robots stayed home and "
                 f"the object where it stood): {station.plan.failure}")
@@ -164,19 +195,23 @@ def _failure_reason(station, checks: dict, expectation: dict, stopped, lift: flo
         return stopped
     # An object that ends this far below where it stood on the table has fallen off it (the simulated
     # world has no floor, so "it rose -250 cm" alone reads as a bug).
-    fell = "; it fell off the table" if lift < -FELL_OFF_TABLE_M else ""
+    off = "; it fell off the table" if lift < -FELL_OFF_TABLE_M else ""
     words = {
         "held": f"not held: the object ended {'more than 5 mm' if not np.isfinite(distance) else f'{1000 * distance:.1f} mm'} "
                 f"from the hand of robot {expectation['robot']!r} (held: within {1000 * HELD_MAX_DISTANCE_M:.0f} mm)",
-        "lifted": f"not lifted: it rose {100 * lift:.1f} cm, the task needs "
-                  f"{100 * expectation.get('min_lift_m', 0):.1f} cm{fell}",
-        "off_table": f"not off the table: it ended {100 * lift:.1f} cm above where it started, the task needs "
-                     f"{100 * expectation.get('min_height_m', 0):.1f} cm{fell}",
+        "lifted": f"not lifted: it rose {_cm(lift)} cm, the task needs "
+                  f"{_cm(expectation.get('min_lift_m', 0))} cm{off}",
+        "off_table": f"not off the table: it ended {_cm(lift)} cm above where it started, the task needs "
+                     f"{_cm(expectation.get('min_height_m', 0))} cm{off}",
         "released": f"not released: it still touches the hand of robot {expectation.get('released_by')!r}",
         "object_still": f"moved: it moved {1000 * motion:.1f} mm, at most {1000 * expectation.get('max_motion_m', 0):.1f} "
                         "mm allowed",
     }
-    return "; ".join(words.get(name, f"{name} failed") for name, ok in checks.items() if not ok)
+    reason = "; ".join(words.get(name, f"{name} failed") for name, ok in checks.items() if not ok)
+    if fell is not None:
+        reason += (f"; it was raised {_cm(fell['highest_m'])} cm (t = {fell['highest_t_s']:.2f} s) and fell "
+                   f"at t = {fell['fell_t_s']:.2f} s, in the {fell['phase']} phase")
+    return reason
 
 
 def _timing(rows: np.ndarray) -> dict:
@@ -200,9 +235,10 @@ def _write_atomic(path: Path, write) -> None:
 
 
 def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = True, meshcat=None,
-                record: bool = True, keep_on_interrupt: bool = False) -> dict:
+                record: bool = True, keep_on_interrupt: bool = False, notes: Optional[dict] = None) -> dict:
     """Simulates ``scenario`` and returns the metrics dict (also written to ``output_dir`` with the
-    trajectory and the recording, when given). ``meshcat``: an existing Meshcat to use; None starts one
+    trajectory and the recording, when given), with ``notes`` (entries the caller adds, such as
+    ``vitadrake simulate --object``'s ``object_frame``) in it. ``meshcat``: an existing Meshcat to use; None starts one
     when ``record`` or ``scenario.meshcat`` asks for it. ``metrics["interrupted"]``: whether a
     KeyboardInterrupt (Ctrl-C) cut the simulation short, which only ``keep_on_interrupt``
     (``vitadrake simulate``) lets happen: the simulation ends where it is, and the episode is reported
@@ -262,13 +298,14 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
         "task": scenario.task.name,
         "object": scenario.objects[0].name,
         **estimate_metrics(rows, station.object_model, station.estimation.backbone_name),
-        "task_success": task_outcome(station, context, rows, penetration_rows, penetration_times, stopped),
+        "task_success": task_outcome(station, context, rows, penetration_rows, penetration_times, stopped, times),
         "sim_time_s": float(context.get_time()),
         "wall_time_s": wall,
         "build_time_s": build_s,
         "real_time_factor": float(context.get_time()) / wall if wall > 0 else None,
         "random_seed": int(scenario.random_seed),
         "interrupted": interrupted,
+        **(notes or {}),
     }
     if station.estimation.tactile_log is not None:
         metrics["tactile_rate"] = tactile_rate_metrics(station.estimation.tactile_log.FindLog(context),

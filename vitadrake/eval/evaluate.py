@@ -481,28 +481,14 @@ def with_shipped_object(scenario, name: str, resting_height: Optional[float] = N
     table (its frame ``resting_height`` above it; None: the shipped object's own)."""
     import copy
 
-    from vitadrake.scenario import ObjectConfig
+    from vitadrake.scenario import ObjectConfig, at_height
 
     if resting_height is None and scenario.objects and scenario.objects[0].name == name:
         return scenario
     out = copy.deepcopy(scenario)
     out.source_file = scenario.source_file
-    X = copy.deepcopy(out.objects[0].X_WO_initial)
     z = _resting_height(name) if resting_height is None else float(resting_height)
-    translation = X.translation
-    if hasattr(translation, "min") and hasattr(translation, "max"):   # UniformVector
-        lo, hi = np.array(translation.min, dtype=float), np.array(translation.max, dtype=float)
-        lo[2] = hi[2] = z
-        translation.min, translation.max = lo, hi
-    elif hasattr(translation, "mean") and hasattr(translation, "stddev"):   # GaussianVector
-        mean = np.array(translation.mean, dtype=float)
-        mean[2] = z
-        translation.mean = mean
-    else:
-        t = np.array(translation, dtype=float)
-        t[2] = z
-        translation = t
-    X.translation = translation
+    X = at_height(out.objects[0].X_WO_initial, z)
     out.objects[0] = ObjectConfig(name=name, description=f"models/objects/{name}/{name}.yaml", X_WO_initial=X)
     return out
 
@@ -511,29 +497,15 @@ def with_mesh_object(scenario, name: str, mesh_path, scale: float = 1.0):
     """``scenario`` with its first object replaced by the mesh at ``mesh_path`` (``scale`` to metres),
     named ``name``, drawn where the scenario draws its object (as ``with_shipped_object``): the centre of
     its bounding box at the drawn x, y, turned by the drawn rotation about it, its bottom on the table.
-    A mesh whose frame is not already there (origin at the box's bottom centre, in metres) is used
-    through a recentred, scaled copy in the cache (``cache_dir()/"suite_objects"``), so the trajectories'
-    poses are of that frame: the original's shifted by the box's bottom centre."""
+    The object's frame is its bounding box's bottom centre (``vitadrake.scenario.mesh_on_its_bottom_centre``,
+    as ``vitadrake simulate --object`` has it), so the trajectories' poses are of that frame: the file's
+    own shifted by the box's bottom centre."""
     import copy
 
-    from vitadrake.geometry.mesh_io import file_sha256, load_mesh, write_obj_with_normals
-    from vitadrake.paths import cache_dir
-    from vitadrake.scenario import ObjectConfig
+    from vitadrake.scenario import RESTING_HEIGHT_M, ObjectConfig, mesh_on_its_bottom_centre
 
-    path = Path(mesh_path)
-    mesh = load_mesh(path, scale=scale)
-    lo, hi = mesh.bounds
-    bottom_center = np.array([0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), lo[2]])
-    if scale != 1.0 or np.any(np.abs(bottom_center) > 1e-9):
-        key = hashlib.sha256(f"{file_sha256(path)}:{scale!r}".encode()).hexdigest()[:16]
-        target = cache_dir() / "suite_objects" / key / f"{path.stem}.obj"
-        if not target.is_file():
-            mesh.apply_translation(-bottom_center)
-            tmp = target.with_name(f".{target.stem}-{os.getpid()}.obj")
-            write_obj_with_normals(mesh, tmp)
-            os.replace(tmp, target)   # atomic: workers may write the same copy at once
-        path, scale = target, 1.0
-    out = with_shipped_object(scenario, name, resting_height=0.0001)
+    path, scale, _ = mesh_on_its_bottom_centre(mesh_path, scale)
+    out = with_shipped_object(scenario, name, resting_height=RESTING_HEIGHT_M)
     out.objects[0] = ObjectConfig(name=name, mesh=str(path), mesh_scale=float(scale),
                                   X_WO_initial=copy.deepcopy(out.objects[0].X_WO_initial))
     return out
