@@ -326,3 +326,25 @@ def test_bake_workers_leave_ctrl_c_and_sigterm_to_the_parent(tmp_path, monkeypat
     assert grid.values.size > 0 and np.all(grid.values == 1.0)
     # The parent's own handlers are untouched.
     assert signal.getsignal(signal.SIGTERM) is previous
+
+
+def test_a_body_stands_when_its_centre_of_mass_is_over_its_footprint():
+    from vitadrake.geometry.resting import overhang_m
+
+    # A unit square footprint under a point above it; the apex does not rest on the plane.
+    square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0.5, 0.5, 1]], float)
+    assert overhang_m(square, [0.5, 0.5, 0.3]) == 0.0
+    assert overhang_m(square, [1.5, 0.5, 0.3]) == pytest.approx(0.5)
+    assert overhang_m(square, [2.0, 2.0, 0.3]) == pytest.approx(np.sqrt(2.0))
+    # A line (a cylinder on its side) and a point (a cone on its tip) have no inside.
+    line = np.array([[0, 0, 0], [1, 0, 0], [0.5, 0, 0.0005], [0.5, 0.5, 1]], float)
+    assert overhang_m(line, [0.5, 0.0, 0.3]) == 0.0
+    assert overhang_m(line, [0.5, 0.2, 0.3]) == pytest.approx(0.2)
+    assert overhang_m(line, [1.3, 0.0, 0.3]) == pytest.approx(0.3)
+    assert overhang_m(np.array([[0, 0, 0], [1, 1, 1]], float), [0.3, 0.4, 1.0]) == pytest.approx(0.5)
+    # A box leaning on one edge.
+    box = trimesh.creation.box(extents=(0.05, 0.05, 0.08))
+    box.apply_transform(trimesh.transformations.rotation_matrix(np.radians(60), [1, 0, 0]))
+    assert overhang_m(box.vertices, box.center_mass) > 0.01
+    upright = trimesh.creation.box(extents=(0.05, 0.05, 0.08))
+    assert overhang_m(upright.vertices, upright.center_mass) == 0.0

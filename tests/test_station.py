@@ -219,6 +219,21 @@ def test_a_mesh_without_volume_is_refused(tmp_path):
         build_station(scenario)
 
 
+def test_a_mesh_that_would_tip_over_where_it_stands_is_refused_before_simulating(tmp_path):
+    # A box standing on one edge, turned 60 degrees: it would fall onto a face as the simulation starts,
+    # and the task was planned for it standing (a hull of random points so tipped 52 degrees and rolled
+    # 25 mm within 0.4 s; its static scene then failed, "moved 26.0 mm").
+    leaning = trimesh.creation.box(extents=(0.05, 0.05, 0.08))
+    leaning.apply_transform(trimesh.transformations.rotation_matrix(np.radians(60), [1, 0, 0]))
+    leaning.export(tmp_path / "leaning.stl")
+    with pytest.raises(ValueError, match=r"objects\[0\]\.X_WO_initial.*'leaning' would not stand on the table"
+                                         r".*centre of mass lies 22\.1 mm outside"):
+        build_station(with_object(load_scenario(diagrams_dir() / "sim_static.yaml"), tmp_path / "leaning.stl"))
+    # Upright, it stands.
+    trimesh.creation.box(extents=(0.05, 0.05, 0.08)).export(tmp_path / "upright.stl")
+    build_station(with_object(load_scenario(diagrams_dir() / "sim_static.yaml"), tmp_path / "upright.stl"))
+
+
 def test_object_option_names_a_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="--object"):
         with_object(load_scenario(diagrams_dir() / "sim_grasp.yaml"), tmp_path / "missing.obj")
