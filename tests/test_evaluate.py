@@ -45,6 +45,20 @@ def rows_by_method(table):
     return {r["Method"]: r for r in table.rows}
 
 
+def test_a_table_without_rows_says_which_variants_it_needs():
+    # A suite of `variants: [ours]` printed "(no episodes)" under Table I: it read as if nothing ran.
+    only_ours = [record("ours"), record("ours", seed=1)]
+    cell = tb.table1(only_ours).to_markdown().splitlines()[4]
+    assert cell.startswith("| (none: this table compares the variants visual_only, ours over the same episodes; "
+                           "this evaluation ran ours)")
+    assert "this evaluation ran ours)" in tb.per_object(only_ours).to_markdown()
+    assert "compares ours and one of the variants no_init" in tb.table4(only_ours).to_markdown()
+    # Both variants, but no episode of the tasks it covers; and nothing at all.
+    both = [record("ours", task="static"), record("visual_only", task="static")]
+    assert "(no episodes of the tasks it covers, with both variants)" in tb.table1(both).to_markdown()
+    assert "| (no episodes) |" in tb.table1([record("ours", status="failed")]).to_markdown()
+
+
 def test_table1_alone_vs_vitadrake_with_relative_change():
     records = [
         record("visual_only", visual=(26.30, 21.09, 0.24)),

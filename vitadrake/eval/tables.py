@@ -60,6 +60,8 @@ class Table:
     columns: List[str]
     rows: List[dict]
     notes: List[str] = dataclasses.field(default_factory=list)
+    # The one cell of a table without rows: why it has none.
+    empty: str = "(no episodes)"
 
     def to_markdown(self) -> str:
         def numeric(c):   # numbers and percentages right-aligned, text left-aligned
@@ -72,7 +74,7 @@ class Table:
         for row in self.rows:
             lines.append("| " + " | ".join(_format(c, row.get(c)) for c in self.columns) + " |")
         if not self.rows:
-            lines.append("| " + " | ".join(["(no episodes)"] + [""] * (len(self.columns) - 1)) + " |")
+            lines.append("| " + " | ".join([self.empty] + [""] * (len(self.columns) - 1)) + " |")
         for note in self.notes:
             lines += ["", note]
         return "\n".join(lines) + "\n"
@@ -207,6 +209,18 @@ def _change_row(label: str, new: dict, old: dict) -> dict:
             "PE (mm)": relative_change(new["pe_mm"], old["pe_mm"]), "change": True}
 
 
+def _empty(records: Sequence[dict], needed: Sequence[str], any_of: bool = False) -> str:
+    """A row-less table's cell: no episodes at all, or which variants it compares and which ran."""
+    ran = sorted({r["spec"]["variant"] for r in records if r.get("metrics")})
+    if not ran:
+        return "(no episodes)"
+    if ("ours" in ran and any(v in ran for v in needed)) if any_of else set(needed) <= set(ran):
+        return "(no episodes of the tasks it covers, with both variants)"
+    how = "ours and one of " if any_of else ""
+    return (f"(none: this table compares {how}the variants {', '.join(needed)} over the same episodes; "
+            f"this evaluation ran {', '.join(ran)})")
+
+
 # ---------------------------------------------------------------------------------------------------
 # Tables
 
@@ -226,18 +240,19 @@ def table1(records: Sequence[dict], vision_loss: bool = False) -> Table:
         o = summarize([ours[k] for k in keys], "refined")
         rows += [_row(label, a), _row(f"{label} + vitadrake", o), _change_row("change", o, a)]
     columns = ["Method", "ADD-S AUC", "ADD AUC", "PE (mm)", "episodes", "task success"]
+    empty = _empty(records, ("visual_only", "ours"))
     if vision_loss:
         return _finish(Table("table1_vision_loss", "Table I on vision loss (" + ", ".join(VISION_LOSS_TASKS)
                              + "): each backbone alone vs + vitadrake", columns, rows,
                              ["The camera loses the object behind the hand and arm, or the carry takes it out of "
                               "the image and back. Backbone alone: its own pose (never reseeded); + vitadrake: the "
                               "estimator's output, held by touch while the backbone says lost. Paper (FoundationPose, "
-                              "all scenes): +55% ADD-S, +60% ADD, -80% PE."]))
+                              "all scenes): +55% ADD-S, +60% ADD, -80% PE."], empty))
     return _finish(Table("table1_backbones", "Table I: each backbone alone vs + vitadrake (ADD-S/ADD AUC, higher "
                          "is better; PE, lower is better)", columns, rows,
                          ["Backbone alone: the visual pose of a run that never refines (and never reseeds the "
                           "tracker); + vitadrake: the estimator's output. Change rows: (new - old) / old. "
-                          "Paper (FoundationPose): +55% ADD-S, +60% ADD, -80% PE."]))
+                          "Paper (FoundationPose): +55% ADD-S, +60% ADD, -80% PE."], empty))
 
 
 PER_OBJECT_COLUMNS = ["Object", "Task", "Backbone", "ADD-S alone", "ADD-S + vitadrake", "ADD-S diff", "ADD alone",
@@ -274,7 +289,8 @@ def per_object(records: Sequence[dict]) -> Table:
     return Table("per_object", "Per object, task and backbone: alone vs + vitadrake", list(PER_OBJECT_COLUMNS), rows,
                  ["Backbone alone: the visual pose of the visual_only run; + vitadrake: the estimator's output of the "
                   "ours run, over the seeds both have. diff = + vitadrake minus alone (AUC points; PE in mm): a "
-                  "negative AUC diff or a positive PE diff is harm, listed under 'worse in'."])
+                  "negative AUC diff or a positive PE diff is harm, listed under 'worse in'."],
+                 _empty(records, ("visual_only", "ours")))
 
 
 def _finish(table: Table) -> Table:
@@ -307,7 +323,7 @@ def _variant_table(records, name: str, title: str, variants: Sequence[tuple], no
                                         if v != "ours" else None}))
     columns = ["Backbone", "Method", "ADD-S AUC", "ADD AUC", "PE (mm)", "vs ours ADD-S", "refined frames",
                "episodes", "task success"]
-    return Table(name, title, columns, rows, [note])
+    return Table(name, title, columns, rows, [note], _empty(records, [v for v, _ in variants if v != "ours"], True))
 
 
 def table2(records) -> Table:
