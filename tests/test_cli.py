@@ -180,7 +180,7 @@ def test_simulate_stopped_by_sigterm_writes_what_was_simulated_and_exits_0(tmp_p
     assert b"Traceback" not in err and b"interrupted at t = " in stdout
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["interrupted"] is True and 0.5 <= metrics["sim_time_s"] < 60.0
-    assert "interrupted" in metrics["task_success"]["reason"]
+    assert "the simulation was interrupted (SIGTERM) at t = " in metrics["task_success"]["reason"]
     assert (out / "trajectory.npz").is_file() and (out / "recording.html").is_file()
 
 

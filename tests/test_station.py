@@ -297,6 +297,10 @@ def test_an_unplannable_object_is_a_failed_task_with_every_file_written(tmp_path
     assert "why: no arm motion could be planned" in printed.out
     metrics = json.loads((out / "metrics.json").read_text())
     task = metrics["task_success"]
+    # Printed, each rejected grasp is on a line of its own, as the reason lists them.
+    printed_items = [line[4:] for line in printed.out.split("no feasible grasp:", 1)[1].splitlines()
+                     if line.startswith("  - ")]
+    assert len(printed_items) >= 2 and printed_items == task["reason"].split("no feasible grasp: ", 1)[1].split("; ")
     assert task["success"] is False and task["checks"]["planned"] is False
     assert task["reason"].startswith("no arm motion could be planned for the grasp task")
     assert "no feasible grasp: " in task["reason"] and "outside the tilted_pinch's opening (15-90 mm)" in task["reason"]

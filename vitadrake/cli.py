@@ -8,6 +8,10 @@ import sys
 from pathlib import Path
 
 
+def _terminated(signum, frame):
+    raise KeyboardInterrupt("SIGTERM")
+
+
 def _simulate(args) -> int:
     import numpy as np
 
@@ -140,8 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         from vitadrake.user_errors import run_reporting_errors
 
         # A termination request (a scheduler's or `timeout`'s SIGTERM) ends the simulation as Ctrl-C does:
-        # what was simulated is kept and written.
-        previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+        # what was simulated is kept and written, and the reason names the signal.
+        previous = signal.signal(signal.SIGTERM, _terminated)
         try:
             return run_reporting_errors("vitadrake simulate", lambda: _simulate(args))
         finally:

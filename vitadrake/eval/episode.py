@@ -214,6 +214,19 @@ def _failure_reason(station, checks: dict, expectation: dict, stopped, lift: flo
     return reason
 
 
+# The reasons that list every grasp tried, and why each was rejected (vitadrake.sim.tasks).
+_REJECTION_LISTS = ("no feasible grasp: ", "no feasible grasp could be planned: ", "no feasible grasp for the taker: ")
+
+
+def _listed(reason: str) -> str:
+    """``reason`` as printed: a list of rejected grasps (a dozen, some 2 kB on one line) one to a line."""
+    for marker in _REJECTION_LISTS:
+        if marker in reason:
+            head, rest = reason.split(marker, 1)
+            return head + marker.rstrip() + "".join(f"\n  - {item}" for item in rest.split("; "))
+    return reason
+
+
 def _timing(rows: np.ndarray) -> dict:
     out = {}
     for stage in STAGES + ("backbone",):
@@ -276,11 +289,13 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
             simulator.AdvanceTo(t)
             if progress:
                 _progress(t, duration, started)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as error:
             if not keep_on_interrupt:
                 raise
             interrupted = True
-            stopped = f"the simulation was interrupted (Ctrl-C) at t = {context.get_time():.2f} s of {duration:g} s"
+            # vitadrake simulate raises KeyboardInterrupt("SIGTERM") on a termination request.
+            how = "SIGTERM" if error.args == ("SIGTERM",) else "Ctrl-C"
+            stopped = f"the simulation was interrupted ({how}) at t = {context.get_time():.2f} s of {duration:g} s"
             break
         except Exception as error:  # noqa: BLE001 - a System that raises ends the episode, which is still reported
             stopped = f"the simulation stopped at t = {context.get_time():.2f} s: {type(error).__name__}: {error}"
@@ -543,8 +558,8 @@ def print_summary(metrics: dict, stream=None) -> None:
         stream.write(f"{metrics['frames']} frames, {metrics['refined_frames']} refined\n")
         return
     stream.write(f"task {task['task']}: {'succeeded' if task['success'] else 'FAILED'} {task['checks']}, lift "
-                 f"{100 * task['lift_m']:.1f} cm, deepest hand-object penetration {1000 * task['max_penetration_m']:.2f} mm\n")
+                 f"{_cm(task['lift_m'])} cm, deepest hand-object penetration {1000 * task['max_penetration_m']:.2f} mm\n")
     if task.get("reason"):
-        stream.write(f"why: {task['reason']}\n")
+        stream.write(f"why: {_listed(task['reason'])}\n")
     stream.write(f"{metrics['frames']} frames, {metrics['refined_frames']} refined; real-time factor "
                  f"{metrics['real_time_factor']:.2f}\n")
