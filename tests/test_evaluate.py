@@ -448,6 +448,9 @@ def _mesh_files(folder):
     open_box = trimesh.creation.box(extents=(0.05, 0.04, 0.07))
     open_box.update_faces(np.arange(1, len(open_box.faces)))   # one triangle missing: a hole
     write_obj_with_normals(open_box, folder / "open.obj")
+    leaning = trimesh.creation.box(extents=(0.05, 0.05, 0.08))    # on one edge, turned 60 degrees: it falls
+    leaning.apply_transform(trimesh.transformations.rotation_matrix(np.radians(60), [1, 0, 0]))
+    write_obj_with_normals(leaning, folder / "leaning.obj")
     return folder
 
 
@@ -503,6 +506,8 @@ def test_suite_objects_may_be_your_own_meshes(tmp_path):
     ("[mine.obj, {mesh: parts/part.stl, scale: 0.001, name: mine}]", r"groups\[0\]\.objects\[1\]: the name 'mine' is taken"),
     ("[]", r"groups\[0\]\.objects: a non-empty list"),
     ("[camera, open.obj]", r"groups\[0\]\.objects\[1\]: mesh '.*open\.obj' is not watertight"),
+    ("[leaning.obj]", r"groups\[0\]\.objects\[0\]: 'leaning\.obj' would not stand on the table upright as its "
+                      r"file has it: its centre of mass lies 22\.1 mm outside"),
 ])
 def test_suite_mesh_objects_are_checked_naming_the_entry(tmp_path, objects, match):
     _mesh_files(tmp_path)

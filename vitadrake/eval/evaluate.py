@@ -240,8 +240,9 @@ def suite_object(entry, field: str, base_dir: Optional[Path] = None, grasped: bo
 
     ``entry``: a shipped object's name; a mesh path (``.obj``/``.stl``; relative paths are relative to
     ``base_dir``, the suite file's folder, else the working folder); ``{mesh: PATH, scale: S, name: N}``;
-    or a ``MeshObject``. The mesh must exist, be readable and have a size the hand can hold (``grasped``)
-    and whose grids can be baked (``vitadrake.scenario.check_object_size``). Raises ValueError (or
+    or a ``MeshObject``. The mesh must exist, be readable, have a size the hand can hold (``grasped``)
+    and whose grids can be baked (``vitadrake.scenario.check_object_size``), and stand upright as its file
+    has it (``vitadrake.geometry.resting.not_standing``). Raises ValueError (or
     FileNotFoundError) naming ``field``, e.g. ``groups[0].objects[1]``."""
     from vitadrake.scenario import MESH_SUFFIXES, check_object_size
 
@@ -288,6 +289,13 @@ def suite_object(entry, field: str, base_dir: Optional[Path] = None, grasped: bo
         check_object_size(mesh.extents, field, path.name, grasped=grasped)
     except ValueError as error:
         raise ValueError(str(error).replace(f"scenario field '{field}'", field)) from None
+    from vitadrake.geometry.resting import not_standing
+
+    # Every task's scenario stands a suite mesh as its file has it, turned only about the vertical.
+    why = not_standing(np.asarray(mesh.vertices), np.asarray(mesh.center_mass))
+    if why:
+        raise ValueError(f"{field}: {path.name!r} would not stand on the table upright as its file has it: {why}; "
+                         "re-export it standing on a face")
     return MeshObject(str(path.resolve()), float(entry.scale), entry.name)
 
 

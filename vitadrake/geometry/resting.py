@@ -9,6 +9,20 @@ from scipy.spatial import ConvexHull, QhullError
 # The vertices this close to the lowest one rest on the plane (a face tessellated in metres, or one
 # a CAD export leaves a rounding off level), m.
 FOOTPRINT_HEIGHT_M = 0.001
+# A body stands when its centre of mass is within this of being over its footprint, m.
+STAND_TOLERANCE_M = 0.002
+
+
+def not_standing(p_W: np.ndarray, p_WCm: np.ndarray) -> str:
+    """Why a body whose vertices are ``p_W`` and centre of mass ``p_WCm`` would not stand on a level
+    plane under it, in words ('' when it stands: ``overhang_m`` within ``STAND_TOLERANCE_M``)."""
+    overhang = overhang_m(p_W, p_WCm)
+    if overhang <= STAND_TOLERANCE_M:
+        return ""
+    n = len(footprint_xy(p_W))
+    return (f"its centre of mass lies {1000 * overhang:.1f} mm outside the part of it resting on the table "
+            f"({n} {'vertex' if n == 1 else 'vertices'} within {1000 * FOOTPRINT_HEIGHT_M:.0f} mm of its lowest), "
+            "so it would tip over before anything touches it")
 
 
 def footprint_xy(p_W: np.ndarray, height_m: float = FOOTPRINT_HEIGHT_M) -> np.ndarray:

@@ -60,7 +60,7 @@ Errors before any simulation (ValueError, or FileNotFoundError for a missing fil
 scenario field): a missing mesh or descriptor, a mesh with no volume (not closed, or zero volume), an
 object of a size the hand cannot hold or whose grids cannot be baked (``scenario.check_object_size``), an
 object whose lowest point lies below the table top at its initial pose, an object resting on the table
-that would not stand there (its centre of mass past its footprint: ``STAND_TOLERANCE_M``).
+that would not stand there (its centre of mass past its footprint: ``resting.not_standing``).
 """
 
 from __future__ import annotations
@@ -89,7 +89,7 @@ from vitadrake.geometry.descriptions import (load_arm_description, load_hand_des
                                              load_object_description)
 from vitadrake.geometry.mesh_io import drake_obj_path, load_mesh, write_obj_with_normals
 from vitadrake.geometry.robot_model import add_robot
-from vitadrake.geometry.resting import FOOTPRINT_HEIGHT_M, footprint_xy, overhang_m
+from vitadrake.geometry.resting import not_standing
 from vitadrake.paths import cache_dir
 from vitadrake.scenario import (Scenario, check_fixed_pose, check_object_size, check_unique_names, drawn_object_poses,
                                 resolve_path)
@@ -114,9 +114,8 @@ DEFAULT_EFFORT_LIMIT = 10.0
 # An object's lowest point may sit this far below the table top (rounding of a pose written in mm).
 TABLE_PENETRATION_TOLERANCE_M = 1e-4
 # An object whose lowest point is within this of the table top rests on it, and must stand there: its
-# centre of mass within STAND_TOLERANCE_M of being over its footprint (vitadrake.geometry.resting).
+# centre of mass over its footprint (vitadrake.geometry.resting.not_standing).
 RESTING_GAP_M = 0.005
-STAND_TOLERANCE_M = 0.002
 
 
 @dataclasses.dataclass(frozen=True)
@@ -478,21 +477,13 @@ def _read_object(scenario: Scenario, i: int, obj, X_WO: RigidTransform, table_to
         # A body that would tip over as the simulation starts, before anything touches it, is in none of
         # the poses the task was planned for (a hull of random points, its centre of mass 22 mm past the
         # one vertex it stood on, turned 52 degrees and rolled 25 mm in 0.4 s).
-        p_W = X_WO.multiply(mesh.vertices.T).T
-        overhang = overhang_m(p_W, X_WO.multiply(np.asarray(mesh.center_mass, dtype=float)))
-        if overhang > STAND_TOLERANCE_M:
+        why = not_standing(X_WO.multiply(mesh.vertices.T).T, X_WO.multiply(np.asarray(mesh.center_mass, dtype=float)))
+        if why:
             raise ValueError(f"scenario field '{field}.X_WO_initial': object {obj.name!r} would not stand on the "
-                             f"table as placed: its centre of mass lies {1000 * overhang:.1f} mm outside the part "
-                             f"of it resting on the table ({_vertices(len(footprint_xy(p_W)))} within "
-                             f"{1000 * FOOTPRINT_HEIGHT_M:.0f} mm of its lowest), so it would tip over before "
-                             "anything touches it; turn it onto a face it stands on (its rotation, or the mesh "
+                             f"table as placed: {why}; turn it onto a face it stands on (its rotation, or the mesh "
                              "file re-exported standing)")
     visual = drake_obj_path(path, scale=scale)
     return _ObjectData(obj.name, float(mass), mesh, visual, [], X_WO)
-
-
-def _vertices(n: int) -> str:
-    return f"{n} vertex" if n == 1 else f"{n} vertices"
 
 
 def _add_table(plant: MultibodyPlant, top_z: float) -> None:
