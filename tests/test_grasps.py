@@ -617,3 +617,24 @@ def test_an_open_box_too_wide_for_every_other_grasp_is_picked_by_its_wall(tmp_pa
     task = simulated(open_box((0.13, 0.10, 0.08), 0.006), tmp_path)["task_success"]
     assert task["success"], task
     assert task["grasp"].startswith("hole_pinch") and task["lift_m"] > 0.15
+
+
+def test_how_far_the_hand_goes_into_the_table_is_its_depth_below_the_top():
+    # The open hand pointing straight down onto the table, well away from the object, lowered 1 cm at a
+    # time. Drake's (FCL's) depth of a fingertip cylinder deep in the table's box was no depth at all:
+    # "would go 483.5 mm into the table", the table being 100 mm thick.
+    checker = checker_for(trimesh.creation.box(extents=(0.04, 0.04, 0.04)))
+    X_WO = RigidTransform([0.5, 0.2, 0.02])
+    down = RotationMatrix.MakeXRotation(np.pi)        # H's z (the fingers) along -W's z
+    open_hand = GraspParams().open_posture
+    heights = np.arange(0.20, 0.115, -0.01)          # the fingertips from above the top to 6 cm into it
+    depths = []
+    for z in heights:
+        depth, what = checker.penetration(RigidTransform(down, [0.0, 0.2, z]), X_WO, open_hand)
+        depths.append(depth)
+        assert what in ("table", "")
+    depths = np.array(depths)
+    touching = depths > 0.002
+    assert touching.sum() >= 4 and depths.max() < 0.1
+    # Each centimetre lower is a centimetre deeper.
+    np.testing.assert_allclose(np.diff(depths[touching]), 0.01, atol=1e-6)

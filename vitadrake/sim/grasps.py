@@ -107,7 +107,8 @@ from pathlib import Path
 from typing import List, Optional, Sequence
 
 import numpy as np
-from pydrake.geometry import Box, CollisionFilterDeclaration, Convex, GeometrySet, ProximityProperties
+from pydrake.geometry import (Box, Capsule, CollisionFilterDeclaration, Convex, Cylinder, Ellipsoid, GeometrySet,
+                             ProximityProperties, Sphere)
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
@@ -489,6 +490,25 @@ def rank_key(candidate: GraspCandidate, narrowest: dict) -> tuple:
     return (GRASP_FAMILIES.index(candidate.family), 0.0 if tied else width, candidate.shift_m, -candidate.alignment)
 
 
+def lowest_along(shape, X_WG: RigidTransform, n_W: np.ndarray) -> Optional[float]:
+    """The least ``n_W . p_W`` over the points p of ``shape`` posed at ``X_WG`` (``n_W`` a unit vector):
+    how far the shape reaches against ``n_W``, for a Box, Cylinder, Capsule, Sphere or Ellipsoid (Drake's
+    shapes, centred on their frame; a cylinder's and a capsule's axis its z). None for other shapes."""
+    n_G = X_WG.rotation().inverse().multiply(np.asarray(n_W, dtype=float))
+    centre = float(np.asarray(n_W, dtype=float) @ X_WG.translation())
+    if isinstance(shape, Box):
+        return centre - 0.5 * float(np.abs(n_G) @ np.array([shape.width(), shape.depth(), shape.height()]))
+    if isinstance(shape, (Cylinder, Capsule)):
+        along = 0.5 * shape.length() * abs(n_G[2])
+        across = shape.radius() * (np.sqrt(max(0.0, 1.0 - n_G[2] ** 2)) if isinstance(shape, Cylinder) else 1.0)
+        return centre - along - across
+    if isinstance(shape, Sphere):
+        return centre - shape.radius()
+    if isinstance(shape, Ellipsoid):
+        return centre - float(np.linalg.norm(np.array([shape.a(), shape.b(), shape.c()]) * n_G))
+    return None
+
+
 class GraspChecker:
     """The open hand against the object and the table: a plant holding the hand (base welded at W's
     origin), the object's convex pieces and the table's box on free bodies, posed relative to the hand
@@ -568,13 +588,23 @@ class GraspChecker:
             self._other.set_base_pose(ctx, X_HW @ X_WH_other)
         query = self.scene_graph.get_query_output_port().Eval(self.scene_graph.GetMyContextFromRoot(self._context))
         inspector = query.inspector()
+        # The table's top face (its upward normal and height) in this query's frame, the hand's.
+        up_H = X_HW.rotation().multiply([0.0, 0.0, 1.0])
+        top_H = float(up_H @ X_HW.multiply([0.0, 0.0, self.table_top_z]))
         out = []
         # The filter leaves only pairs of the hand with an obstacle.
         for pair in query.ComputePointPairPenetration():
             mine, theirs = (pair.id_B, pair.id_A) if pair.id_A in self._names else (pair.id_A, pair.id_B)
             if theirs in self._names:
                 body = self.plant.GetBodyFromFrameId(inspector.GetFrameId(mine)).index()
-                out.append((body, self._names[theirs], float(pair.depth)))
+                depth = float(pair.depth)
+                if self._names[theirs] == "table":
+                    # How far below the table's top the link reaches: Drake's (FCL's) depth of a cylinder
+                    # deep in a box is no depth at all (a fingertip 3 cm in reported 490 mm, the table
+                    # being 100 mm thick).
+                    lowest = lowest_along(inspector.GetShape(mine), query.GetPoseInWorld(mine), up_H)
+                    depth = depth if lowest is None else max(0.0, top_H - lowest)
+                out.append((body, self._names[theirs], depth))
         return out
 
     def approach_penetration(self, candidate: GraspCandidate, X_WO: RigidTransform, posture,
