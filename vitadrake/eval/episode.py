@@ -251,8 +251,8 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
                 record: bool = True, keep_on_interrupt: bool = False, notes: Optional[dict] = None) -> dict:
     """Simulates ``scenario`` and returns the metrics dict (also written to ``output_dir`` with the
     trajectory and the recording, when given), with ``notes`` (entries the caller adds, such as
-    ``vitadrake simulate --object``'s ``object_frame``) in it. ``meshcat``: an existing Meshcat to use; None starts one
-    when ``record`` or ``scenario.meshcat`` asks for it. ``metrics["interrupted"]``: whether a
+    ``vitadrake simulate --object``'s ``object_frame``) in it. ``meshcat``: an existing Meshcat to use;
+    None starts one when ``record`` or ``scenario.meshcat`` asks for it. ``metrics["interrupted"]``: whether a
     KeyboardInterrupt (Ctrl-C) cut the simulation short, which only ``keep_on_interrupt``
     (``vitadrake simulate``) lets happen: the simulation ends where it is, and the episode is reported
     and written up to then, its task failed saying so. Otherwise the interrupt propagates and nothing is
@@ -558,7 +558,8 @@ def print_summary(metrics: dict, stream=None) -> None:
         stream.write(f"{metrics['frames']} frames, {metrics['refined_frames']} refined\n")
         return
     stream.write(f"task {task['task']}: {'succeeded' if task['success'] else 'FAILED'} {task['checks']}, lift "
-                 f"{_cm(task['lift_m'])} cm, deepest hand-object penetration {1000 * task['max_penetration_m']:.2f} mm\n")
+                 f"{_cm(task['lift_m'])} cm, deepest hand-object penetration "
+                 f"{1000 * task['max_penetration_m']:.2f} mm\n")
     if task.get("reason"):
         stream.write(f"why: {_listed(task['reason'])}\n")
     stream.write(f"{metrics['frames']} frames, {metrics['refined_frames']} refined; real-time factor "
