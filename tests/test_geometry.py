@@ -348,3 +348,40 @@ def test_a_body_stands_when_its_centre_of_mass_is_over_its_footprint():
     assert overhang_m(box.vertices, box.center_mass) > 0.01
     upright = trimesh.creation.box(extents=(0.05, 0.05, 0.08))
     assert overhang_m(upright.vertices, upright.center_mass) == 0.0
+
+
+def test_two_writers_of_one_obj_at_once_both_finish(tmp_path, monkeypatch):
+    # Two `vitadrake simulate` runs converting one new mesh into the cache at once: both wrote
+    # "NAME.obj.tmp", the first moved it into place, and the second failed with "No such file or
+    # directory: '...obj.tmp' -> '...obj'". Here two threads both write their temporary file before
+    # either moves it.
+    import pathlib
+    import threading
+
+    barrier = threading.Barrier(2, timeout=10)
+    original = pathlib.Path.write_text
+
+    def write_then_wait(self, *args, **kwargs):
+        result = original(self, *args, **kwargs)
+        if self.name.endswith(".tmp"):
+            barrier.wait()
+        return result
+
+    monkeypatch.setattr(pathlib.Path, "write_text", write_then_wait)
+    mesh = trimesh.creation.box(extents=(0.02, 0.03, 0.04))
+    errors = []
+
+    def write():
+        try:
+            write_obj_with_normals(mesh, tmp_path / "cache" / "box.obj")
+        except Exception as error:  # noqa: BLE001 - recorded for the assertion
+            errors.append(error)
+
+    threads = [threading.Thread(target=write) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(20)
+    assert errors == []
+    assert trimesh.load(tmp_path / "cache" / "box.obj").extents == pytest.approx([0.02, 0.03, 0.04])
+    assert [p.name for p in (tmp_path / "cache").iterdir()] == ["box.obj"]      # no temporary file left

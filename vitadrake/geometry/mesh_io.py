@@ -69,13 +69,20 @@ def check_watertight(mesh: trimesh.Trimesh, name: str) -> None:
 
 
 def write_obj_with_normals(mesh: trimesh.Trimesh, path: str | Path) -> Path:
-    """Write ``mesh`` as OBJ with vertex normals (what Drake's renderer needs), atomically."""
+    """Write ``mesh`` as OBJ with vertex normals (what Drake's renderer needs), atomically: through a
+    temporary file of this writer's own, so that writers of the same file at once (two runs converting
+    one new mesh into the cache) each replace it whole."""
+    import uuid
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = trimesh.exchange.obj.export_obj(mesh, include_normals=True, include_texture=False)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        tmp.write_text(text)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 
