@@ -76,7 +76,7 @@ def test_robot_position_selection_matches_robot_model_order():
                 RobotConfig(name="left", arm="", hand="models/hands/ability_hand_left.yaml",
                             X_WB=Transform(RigidTransform(RollPitchYaw(0.2, 0.1, 0.3), [0.6, 0.5, 0.4])))],
         objects=[ObjectConfig(name="box", description="models/objects/box/box.yaml",
-                              X_WO_initial=Transform(RigidTransform([0.5, 0.0, 0.1])))])
+                              X_WO_initial=Transform(RigidTransform([0.5, 0.0, 0.0251])))])   # on the table
     scene, _, context = _build(scenario)
     specs = [RobotSpec.from_files(resolve_path(scenario, r.hand), resolve_path(scenario, r.arm) if r.arm else None,
                                   X_WB=r.X_WB.GetDeterministicValue(), X_FH=r.X_FH.GetDeterministicValue(),
@@ -296,3 +296,19 @@ def test_empty_or_repeated_names_raise():
     with pytest.raises(ValueError, match=r"objects\[0\]\.name"):
         build_scene(Scenario(objects=[ObjectConfig(name="", description="models/objects/box/box.yaml")]),
                     DiagramBuilder())
+
+
+def test_convex_pieces_another_run_wrote_meanwhile_are_kept_not_deleted(tmp_path, monkeypatch):
+    # Two runs decomposing one new mesh at once: the later one deleted the earlier one's pieces (which that
+    # run may be reading) to put its own, identical ones in their place.
+    from vitadrake.sim import scene
+
+    monkeypatch.setenv("VITADRAKE_CACHE", str(tmp_path / "cache"))
+    box = trimesh.creation.box(extents=(0.03, 0.04, 0.05))
+    first = convex_decomposition(box)
+    inode = first[0].stat().st_ino
+    root = first[0].parent.parent
+    again = scene._write_pieces(root, first[0].parent, first[0].parent.name, [box.convex_hull],
+                                scene.DecompositionParams())
+    assert again == first and first[0].stat().st_ino == inode
+    assert sorted(p.name for p in root.iterdir()) == [first[0].parent.name]    # its temporary folder removed

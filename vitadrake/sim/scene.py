@@ -205,7 +205,11 @@ def _write_pieces(root: Path, folder: Path, key: str, hulls, params: Decompositi
         write_obj_with_normals(hull, tmp / name)
     (tmp / "pieces.json").write_text(json.dumps({"pieces": names, "params": dataclasses.asdict(params)}))
     try:
-        if folder.exists():
+        if (folder / "pieces.json").is_file():
+            # Another run wrote the same pieces meanwhile (the key is their content's), and may be reading
+            # them: keep theirs rather than delete them under it.
+            raise FileExistsError(folder)
+        if folder.exists():      # a folder left incomplete
             shutil.rmtree(folder, ignore_errors=True)
         tmp.rename(folder)
     except OSError:  # another process put it there first: use theirs
