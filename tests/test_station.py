@@ -120,11 +120,10 @@ def test_any_mesh_replaces_the_object_and_the_grasp_adapts_to_its_size(tmp_path)
     for name, extents in (("short", (0.05, 0.05, 0.075)), ("tall", (0.05, 0.05, 0.105))):
         scenario = with_object(base, _box_stl(tmp_path / f"{name}.stl", extents))
         obj = scenario.objects[0]
-        # Used through a copy whose frame is its bottom centre (the box's own is its middle).
-        assert obj.name == name and Path(obj.mesh).stem == name
-        assert trimesh.load(obj.mesh).bounds[0] == pytest.approx([-extents[0] / 2, -extents[1] / 2, 0.0])
+        # Its frame is its box's centre, as the file has it already.
+        assert obj.name == name and obj.mesh.endswith(f"{name}.stl")
         X = drawn_object_poses(scenario)[0]
-        assert X.translation()[2] == pytest.approx(RESTING_HEIGHT_M)     # standing on the table
+        assert X.translation()[2] == pytest.approx(extents[2] / 2 + RESTING_HEIGHT_M)     # standing on the table
         station = build_station(scenario)
         grasp = station.plan.waypoints[2]                                # the hand at the grasp
         heights[name] = grasp.X_WH["right"].translation()[2]
@@ -138,7 +137,8 @@ def test_object_scale_turns_a_millimetre_mesh_into_metres(tmp_path):
                            _box_stl(tmp_path / "mm.stl", (50.0, 50.0, 70.0)), mesh_scale=0.001)
     obj = scenario.objects[0]
     assert obj.mesh_scale == 1.0
-    assert trimesh.load(obj.mesh).bounds == pytest.approx(np.array([[-0.025, -0.025, 0.0], [0.025, 0.025, 0.07]]))
+    assert trimesh.load(obj.mesh).bounds == pytest.approx(np.array([[-0.025, -0.025, -0.035], [0.025, 0.025, 0.035]]))
+    assert drawn_object_poses(scenario)[0].translation()[2] == pytest.approx(0.035 + RESTING_HEIGHT_M)
 
 
 def test_an_object_option_mesh_stands_where_each_seed_draws_the_object(tmp_path):
@@ -155,7 +155,7 @@ def test_an_object_option_mesh_stands_where_each_seed_draws_the_object(tmp_path)
         X_evaluate = drawn_object_poses(with_mesh_object(base, "prism", mesh))[0]
         X_shipped = drawn_object_poses(base)[0]
         assert X.IsExactlyEqualTo(X_evaluate)
-        # The shipped camera's place and turn, on the mesh's bottom centre.
+        # The shipped camera's place and turn, on the mesh's box centre.
         assert X.translation()[:2] == pytest.approx(X_shipped.translation()[:2])
         assert X.rotation().matrix() == pytest.approx(X_shipped.rotation().matrix(), abs=1e-12)
         drawn.append(X)
@@ -165,13 +165,17 @@ def test_an_object_option_mesh_stands_where_each_seed_draws_the_object(tmp_path)
 def test_a_mesh_whose_origin_is_metres_away_is_picked_and_judged_on_itself(tmp_path):
     # A hexagonal prism whose file puts it 10 m from its origin. Its pick was reported failed ("it rose
     # -9.5 cm ... it fell off the table", PE 12 m) while the body itself was lifted and carried: a turn of
-    # a fraction of a degree moves an origin 10 m away by centimetres. Its poses are now of its bottom centre.
+    # a fraction of a degree moves an origin 10 m away by centimetres. Its poses are now of its box centre.
     prism = trimesh.creation.cylinder(radius=0.025, height=0.10, sections=6)
     prism.apply_translation([10.0, -7.0, 3.0])
     prism.export(tmp_path / "far.obj")
     scenario = with_object(load_scenario(diagrams_dir() / "sim_pick.yaml",
                                          scenario_text="{cameras: [], backbone: {name: synthetic}}"),
                            tmp_path / "far.obj")
+    # Its frame is its box's centre, which the prism's turns onto itself (turned over, or a sixth of a
+    # turn about its axis) leave in place: a tracker's pose so turned is no position error (at its bottom
+    # centre a turned-over prism counted its height, 99 mm).
+    assert trimesh.load(scenario.objects[0].mesh).bounds.mean(axis=0) == pytest.approx(np.zeros(3), abs=1e-9)
     metrics = run_episode(scenario, None, progress=False, record=False)
     outcome = metrics["task_success"]
     assert outcome["success"], outcome["reason"]
@@ -287,7 +291,7 @@ def test_an_unplannable_object_is_a_failed_task_with_every_file_written(tmp_path
     from vitadrake.cli import main
 
     ring = washer_mesh()
-    ring.apply_translation([0.01, -0.02, 0.005])     # its file's origin off its bottom centre
+    ring.apply_translation([0.01, -0.02, 0.005])     # its file's origin off its box centre (now 0.0125 up)
     washer = _write_obj(ring, tmp_path / "washer.obj")
     out = tmp_path / "out"
     assert main(["simulate", "--scenario", str(diagrams_dir() / "sim_grasp.yaml"), "--object", str(washer),
@@ -305,11 +309,11 @@ def test_an_unplannable_object_is_a_failed_task_with_every_file_written(tmp_path
     assert task["reason"].startswith("no arm motion could be planned for the grasp task")
     assert "no feasible grasp: " in task["reason"] and "outside the tilted_pinch's opening (15-90 mm)" in task["reason"]
     assert abs(task["lift_m"]) < 0.002 and task["motion_m"] < 0.002         # left standing
-    # The poses are of the washer's bottom centre; metrics.json says where that is in its file.
+    # The poses are of the washer's box centre; metrics.json says where that is in its file.
     frame = metrics["object_frame"]
     assert frame["mesh"] == str(washer.resolve()) and frame["mesh_scale"] == 1.0
-    assert frame["p_MO_m"] == pytest.approx([0.01, -0.02, 0.005], abs=1e-9)
-    assert "the object's poses are of its bounding box's bottom centre, at [0.01, -0.02, 0.005] m" in printed.err
+    assert frame["p_MO_m"] == pytest.approx([0.01, -0.02, 0.0125], abs=1e-9)
+    assert "the object's poses are of its bounding box's centre, at [0.01, -0.02, 0.0125] m" in printed.err
     trajectory = np.load(out / "trajectory.npz")
     assert len(trajectory["time"]) == metrics["frames"] == 36
     assert "meshcat" in (out / "recording.html").read_text().lower()
@@ -361,6 +365,11 @@ def test_failed_checks_are_given_in_words():
     moved = _failure_reason(station, {"object_still": False}, {"task": "static", "robot": "right",
                                                                "max_motion_m": 0.005}, None, 0.0, 0.012, np.inf)
     assert moved == "moved: it moved 12.0 mm, at most 5.0 mm allowed"
+    # Started 5 cm above the table and fell onto it: not off the table.
+    onto = _failure_reason(station, {"lifted": False}, expectation, None, -0.05, 0.05, np.inf, None, False)
+    assert onto == "not lifted: it rose -5.0 cm, the task needs 15.0 cm"
+    assert _failure_reason(station, {"lifted": False}, expectation, None, -0.05, 0.05, np.inf, None, True).endswith(
+        "; it fell off the table")
     # A few tenths of a millimetre down is 0.0 cm, not "-0.0".
     assert "it rose 0.0 cm" in _failure_reason(station, {"lifted": False}, expectation, None, -0.0004, 0.001, np.inf)
 

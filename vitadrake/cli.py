@@ -17,22 +17,22 @@ def _simulate(args) -> int:
 
     from vitadrake.eval.episode import print_profile, print_summary, run_episode
     from vitadrake.paths import diagrams_dir
-    from vitadrake.scenario import load_scenario, mesh_on_its_bottom_centre, validate_scenario, with_object
+    from vitadrake.scenario import load_scenario, mesh_on_its_box_centre, validate_scenario, with_object
 
     filename = args.scenario if args.scenario else diagrams_dir() / "sim_pick.yaml"
     scenario = load_scenario(filename, args.scenario_name, args.scenario_text)
     notes = {}
     if args.object:
         scenario = with_object(scenario, args.object, args.object_scale)
-        # The poses are of the mesh's bounding-box bottom centre (with_object): where that is in the file.
-        _, _, p_MO = mesh_on_its_bottom_centre(args.object, args.object_scale)
+        # The poses are of the mesh's bounding-box centre (with_object): where that is in the file.
+        _, _, p_MO, _ = mesh_on_its_box_centre(args.object, args.object_scale)
         notes["object_frame"] = {"mesh": str(Path(args.object).resolve()), "mesh_scale": float(args.object_scale),
                                  "p_MO_m": [float(v) for v in p_MO],
-                                 "about": "the object's frame O is the centre of the bottom of the mesh's bounding "
-                                          "box; p_MO_m is where it lies in the mesh file's frame M (its axes, "
+                                 "about": "the object's frame O is the centre of the mesh's bounding box; p_MO_m "
+                                          "is where it lies in the mesh file's frame M (its axes, "
                                           "scaled to metres), so X_WM = X_WO * [I, -p_MO_m]"}
         if np.any(np.abs(p_MO) > 1e-9):
-            print(f"vitadrake simulate: the object's poses are of its bounding box's bottom centre, at "
+            print(f"vitadrake simulate: the object's poses are of its bounding box's centre, at "
                   f"{np.round(p_MO, 4).tolist()} m in {args.object}'s frame", file=sys.stderr)
     validate_scenario(scenario)   # before anything reads the scenario: errors name the field
     if args.meshcat:

@@ -645,8 +645,8 @@ def check_object_size(extents, field: str, name: str, grasped: bool = True) -> N
         raise ValueError(f"scenario field '{field}': {error}") from None
 
 
-# Where a mesh's frame is put on the table by ``with_object`` and ``vitadrake evaluate``'s suite meshes
-# (its bottom centre): a tenth of a millimetre above the table top, so it starts touching nothing.
+# How far above the table top ``with_object`` and ``vitadrake evaluate``'s suite meshes put their lowest
+# point: a tenth of a millimetre, so that they start touching nothing.
 RESTING_HEIGHT_M = 0.0001
 # Where ``with_object`` stands a mesh in a scenario without objects: where the shipped ones draw theirs.
 DEFAULT_OBJECT_XY = (0.5, 0.2)
@@ -677,14 +677,16 @@ def at_height(X: Transform, z: float) -> Transform:
     return X
 
 
-def mesh_on_its_bottom_centre(mesh_path, mesh_scale: float = 1.0) -> tuple:
-    """(path, scale, p_MO): ``mesh_path`` (``mesh_scale`` to metres) as a mesh in metres whose frame O is
-    the centre of its bounding box's bottom face, and where that lies in the file's own frame M (its
-    axes, in metres).
-    A mesh already so is returned as it is; any other is written once, scaled and moved, to the cache
-    (``cache_dir()/"suite_objects"``, by the file's content and the scale). Poses of the object are then
-    poses of O: wherever a file puts its origin (a CAD export's corner, metres away), the object's pose,
-    its position error and the task's checks are taken on the object itself."""
+def mesh_on_its_box_centre(mesh_path, mesh_scale: float = 1.0) -> tuple:
+    """(path, scale, p_MO, half_height_m): ``mesh_path`` (``mesh_scale`` to metres) as a mesh in metres
+    whose frame O is the centre of its bounding box, where that lies in the file's own frame M (its axes,
+    in metres), and half the box's height (O's height above the table when the mesh stands as its file
+    has it). A mesh already so is returned as it is; any other is written once, scaled and moved, to the
+    cache (``cache_dir()/"suite_objects"``, by the file's content and the scale). Poses of the object are
+    then poses of O: wherever a file puts its origin (a CAD export's corner, metres away), the object's
+    pose, its position error and the task's checks are taken on the object itself; and a symmetric
+    object's turns that its shape cannot tell (a prism turned over) keep O where it is, as they keep its
+    surface, so they do not count in its position error."""
     import hashlib
     import os
 
@@ -694,10 +696,11 @@ def mesh_on_its_bottom_centre(mesh_path, mesh_scale: float = 1.0) -> tuple:
     path = Path(mesh_path)
     mesh = load_mesh(path, scale=mesh_scale)
     lo, hi = mesh.bounds
-    p_MO = np.array([0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), lo[2]])
+    p_MO = 0.5 * (lo + hi)
+    half_height = 0.5 * float(hi[2] - lo[2])
     if mesh_scale == 1.0 and not np.any(np.abs(p_MO) > 1e-9):
-        return path, 1.0, p_MO
-    key = hashlib.sha256(f"{file_sha256(path)}:{mesh_scale!r}".encode()).hexdigest()[:16]
+        return path, 1.0, p_MO, half_height
+    key = hashlib.sha256(f"box centre:{file_sha256(path)}:{mesh_scale!r}".encode()).hexdigest()[:16]
     target = cache_dir() / "suite_objects" / key / f"{path.stem}.obj"
     if not target.is_file():
         mesh.apply_translation(-p_MO)
@@ -705,7 +708,7 @@ def mesh_on_its_bottom_centre(mesh_path, mesh_scale: float = 1.0) -> tuple:
         tmp = target.with_name(f".{target.stem}-{os.getpid()}.obj")
         write_obj_with_normals(mesh, tmp)
         os.replace(tmp, target)   # atomic: evaluation workers may write the same copy at once
-    return target, 1.0, p_MO
+    return target, 1.0, p_MO, half_height
 
 
 def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scenario:
@@ -713,8 +716,7 @@ def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scena
     ``mesh_scale`` to metres), drawn where the scenario draws its object, as ``vitadrake evaluate`` does a
     suite's mesh: the centre of its bounding box at the drawn x, y (each ``random_seed`` its own, in the
     shipped scenarios), turned by the drawn rotation about it, its bottom on the table. Its frame is the
-    centre of the bottom of its bounding box (``mesh_on_its_bottom_centre``; the object's poses are of
-    that frame). The task's grasp adapts to the new object's size. A scenario without objects gets the
+    centre of its bounding box (``mesh_on_its_box_centre``; the object's poses are of that frame). The task's grasp adapts to the new object's size. A scenario without objects gets the
     mesh at ``DEFAULT_OBJECT_XY``. Raises FileNotFoundError / ValueError naming ``--object`` or
     ``--object-scale`` (a size the hand cannot hold or whose grids cannot be baked: ``check_object_size``)."""
     import copy
@@ -737,13 +739,13 @@ def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scena
     except ValueError as error:
         where = "--object-scale" if mesh_scale != 1.0 else "--object"
         raise ValueError(f"{where}: {str(error).split(': ', 1)[1]}") from None
-    on_bottom, scale, _ = mesh_on_its_bottom_centre(path, mesh_scale)   # once the size is known to be sound
+    centred, scale, _, half_height = mesh_on_its_box_centre(path, mesh_scale)   # once the size is known sound
     out = copy.deepcopy(scenario)
     out.source_file = scenario.source_file
     X = (out.objects[0].X_WO_initial if out.objects
          else Transform(translation=[DEFAULT_OBJECT_XY[0], DEFAULT_OBJECT_XY[1], 0.0]))
-    config = ObjectConfig(name=path.stem or "object", mesh=str(Path(on_bottom).resolve()), mesh_scale=float(scale),
-                          X_WO_initial=at_height(X, RESTING_HEIGHT_M))
+    config = ObjectConfig(name=path.stem or "object", mesh=str(Path(centred).resolve()), mesh_scale=float(scale),
+                          X_WO_initial=at_height(X, half_height + RESTING_HEIGHT_M))
     if out.objects:
         out.objects[0] = config
     else:

@@ -57,7 +57,7 @@ TACTILE_FIELD = {name: i for i, name in enumerate(TactileRateMonitor.FIELDS)}
 # The issue's bar for physical contacts: robot-object penetration under 2 mm at every (sampled) step.
 MAX_PENETRATION_M = 0.002
 HELD_MAX_DISTANCE_M = 0.005     # the object counts as held when it touches (or is within this of) the hand
-FELL_OFF_TABLE_M = 0.05         # ending this far below its start, the object has fallen off the table
+FELL_OFF_TABLE_M = 0.05         # its lowest point this far below the table's top: it has fallen off the table
 DROP_M = 0.03                   # raised this far, then this far below the highest: it fell (``fall``)
 
 
@@ -136,6 +136,9 @@ def task_outcome(station, context, rows: np.ndarray, penetration_rows: np.ndarra
     lift = float(X_last.translation()[2] - X_initial.translation()[2])
     fell = (fall(rows, times, float(X_initial.translation()[2]), station.plan.phases)
             if times is not None and len(times) == len(rows) else None)
+    # Off the table: its lowest point ended below the table's top (the simulated world has no floor).
+    lowest = float(np.min(X_last.multiply(np.asarray(station.object_model.mesh.vertices).T)[2]))
+    off_table = bool(lowest < station.scene.table_top_z - FELL_OFF_TABLE_M)
     motion = float(np.linalg.norm(X_last.translation() - X_initial.translation()))
     distance = _hand_distance(station, context, expectation["robot"])
     held = bool(distance <= HELD_MAX_DISTANCE_M)
@@ -169,10 +172,11 @@ def task_outcome(station, context, rows: np.ndarray, penetration_rows: np.ndarra
             # have brought the object to the arm, what was given up for this one; None for other tasks).
             "carry": expectation.get("carry"),
             "reason": None if success else _failure_reason(station, checks, expectation, stopped, lift, motion,
-                                                           distance, fell),
+                                                           distance, fell, off_table),
             "checks": checks,
             # A raised object that came down again (``fall``): how high, and when and in which phase it fell.
             "fell": fell,
+            "fell_off_table": off_table,
             "lift_m": lift, "motion_m": motion, "hand_distance_m": distance if np.isfinite(distance) else None,
             "max_penetration_m": max_pen, "max_penetration_time_s": when,
             "penetration_ok": max_pen < MAX_PENETRATION_M}
@@ -183,19 +187,20 @@ def _cm(length_m: float) -> str:
 
 
 def _failure_reason(station, checks: dict, expectation: dict, stopped, lift: float, motion: float,
-                    distance: float, fell: Optional[dict] = None) -> str:
+                    distance: float, fell: Optional[dict] = None, off_table: Optional[bool] = None) -> str:
     """The failed checks of ``task_outcome`` in words. A plan that could not be made, or a simulation
     that stopped, is the reason on its own: the other checks fail because of it. ``fell`` (``fall``):
     a raised object that came down is said to, so that a drop during the carry does not read as a lift
-    that never happened."""
+    that never happened. ``off_table``: its lowest point ended more than ``FELL_OFF_TABLE_M`` below the
+    table's top (None: judged by ``lift`` alone, as far below where it started)."""
     if station.plan.failure is not None:
         return (f"no arm motion could be planned for the {expectation['task']} task (the robots stayed home and "
                 f"the object where it stood): {station.plan.failure}")
     if stopped is not None:
         return stopped
-    # An object that ends this far below where it stood on the table has fallen off it (the simulated
-    # world has no floor, so "it rose -250 cm" alone reads as a bug).
-    off = "; it fell off the table" if lift < -FELL_OFF_TABLE_M else ""
+    # An object that ends below the table's top has fallen off it (the simulated world has no floor, so
+    # "it rose -250 cm" alone reads as a bug); one that started above the table and fell onto it has not.
+    off = "; it fell off the table" if (lift < -FELL_OFF_TABLE_M if off_table is None else off_table) else ""
     words = {
         "held": f"not held: the object ended {'more than 5 mm' if not np.isfinite(distance) else f'{1000 * distance:.1f} mm'} "
                 f"from the hand of robot {expectation['robot']!r} (held: within {1000 * HELD_MAX_DISTANCE_M:.0f} mm)",

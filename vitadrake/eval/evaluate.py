@@ -505,15 +505,15 @@ def with_mesh_object(scenario, name: str, mesh_path, scale: float = 1.0):
     """``scenario`` with its first object replaced by the mesh at ``mesh_path`` (``scale`` to metres),
     named ``name``, drawn where the scenario draws its object (as ``with_shipped_object``): the centre of
     its bounding box at the drawn x, y, turned by the drawn rotation about it, its bottom on the table.
-    The object's frame is its bounding box's bottom centre (``vitadrake.scenario.mesh_on_its_bottom_centre``,
-    as ``vitadrake simulate --object`` has it), so the trajectories' poses are of that frame: the file's
-    own shifted by the box's bottom centre."""
+    The object's frame is its bounding box's centre (``vitadrake.scenario.mesh_on_its_box_centre``, as
+    ``vitadrake simulate --object`` has it), so the trajectories' poses are of that frame: the file's own
+    shifted by the box's centre."""
     import copy
 
-    from vitadrake.scenario import RESTING_HEIGHT_M, ObjectConfig, mesh_on_its_bottom_centre
+    from vitadrake.scenario import RESTING_HEIGHT_M, ObjectConfig, mesh_on_its_box_centre
 
-    path, scale, _ = mesh_on_its_bottom_centre(mesh_path, scale)
-    out = with_shipped_object(scenario, name, resting_height=RESTING_HEIGHT_M)
+    path, scale, _, half_height = mesh_on_its_box_centre(mesh_path, scale)
+    out = with_shipped_object(scenario, name, resting_height=half_height + RESTING_HEIGHT_M)
     out.objects[0] = ObjectConfig(name=name, mesh=str(path), mesh_scale=float(scale),
                                   X_WO_initial=copy.deepcopy(out.objects[0].X_WO_initial))
     return out
