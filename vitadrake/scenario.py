@@ -716,8 +716,9 @@ def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scena
     ``mesh_scale`` to metres), drawn where the scenario draws its object, as ``vitadrake evaluate`` does a
     suite's mesh: the centre of its bounding box at the drawn x, y (each ``random_seed`` its own, in the
     shipped scenarios), turned by the drawn rotation about it, its bottom on the table. Its frame is the
-    centre of its bounding box (``mesh_on_its_box_centre``; the object's poses are of that frame). The task's grasp adapts to the new object's size. A scenario without objects gets the
-    mesh at ``DEFAULT_OBJECT_XY``. Raises FileNotFoundError / ValueError naming ``--object`` or
+    centre of its bounding box (``mesh_on_its_box_centre``; the object's poses are of that frame). The
+    task's grasp adapts to the new object's size. A scenario without objects gets the mesh at
+    ``DEFAULT_OBJECT_XY``. Raises FileNotFoundError / ValueError naming ``--object`` or
     ``--object-scale`` (a size the hand cannot hold or whose grids cannot be baked: ``check_object_size``)."""
     import copy
 
