@@ -312,3 +312,24 @@ def test_convex_pieces_another_run_wrote_meanwhile_are_kept_not_deleted(tmp_path
                                 scene.DecompositionParams())
     assert again == first and first[0].stat().st_ino == inode
     assert sorted(p.name for p in root.iterdir()) == [first[0].parent.name]    # its temporary folder removed
+
+
+def test_the_hull_of_a_fine_mesh_is_thinned_to_a_few_thousand_vertices(tmp_path, monkeypatch):
+    # A scanned or CAD mesh: an ellipsoid of 81 920 faces simulated at 0.01 of real time, its collision
+    # piece being its hull of all 40 962 vertices; thinned, its pick ran at 0.43.
+    from vitadrake.sim.scene import MAX_HULL_VERTICES
+
+    monkeypatch.setenv("VITADRAKE_CACHE", str(tmp_path / "cache"))
+    fine = trimesh.creation.icosphere(subdivisions=5, radius=0.03)          # 10 242 vertices
+    (piece,) = convex_decomposition(fine)
+    thinned = trimesh.load(piece)
+    assert len(thinned.vertices) <= MAX_HULL_VERTICES < len(fine.vertices)
+    radii = np.linalg.norm(thinned.vertices, axis=1)
+    assert np.all(radii <= 0.03 + 1e-6)                                       # its vertices are the sphere's
+    # Its faces lie within a few tenths of a millimetre of the sphere.
+    assert 0.03 - np.min(np.abs(thinned.face_normals @ np.zeros(3) - np.einsum(
+        "ij,ij->i", thinned.face_normals, thinned.triangles_center))) < 0.0005
+    # A coarser mesh's hull keeps every vertex.
+    coarse = trimesh.creation.icosphere(subdivisions=3, radius=0.03)         # 642 vertices
+    (piece,) = convex_decomposition(coarse)
+    assert len(trimesh.load(piece).vertices) == len(coarse.vertices)

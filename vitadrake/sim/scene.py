@@ -105,6 +105,9 @@ OBJECT_HYDROELASTIC_RESOLUTION_M = 0.01
 OBJECT_CONTACT_MODES = ("auto", "point", "hydroelastic")
 # A mesh whose volume is at least this share of its convex hull's is treated as convex: one piece.
 CONVEX_VOLUME_RATIO = 0.98
+# A convex collision piece keeps at most this many vertices (``thinned_hull``); the shipped objects' hulls
+# have at most 1 248 (the tin), and are not thinned.
+MAX_HULL_VERTICES = 2000
 ARM_FULL_EFFORT_ERROR_RAD = 0.01
 HAND_FULL_EFFORT_ERROR_RAD = 0.02
 # The simulated hand's joints press with at most this torque: the grip force (see the module docstring).
@@ -158,6 +161,8 @@ def convex_decomposition(mesh: trimesh.Trimesh, params: DecompositionParams = De
     h.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
     h.update(json.dumps(dataclasses.asdict(params), sort_keys=True).encode())
+    if len(mesh.vertices) > MAX_HULL_VERTICES:   # only such a mesh's hull can be thinned (the key of others stands)
+        h.update(f"hull of at most {MAX_HULL_VERTICES} vertices".encode())
     key = h.hexdigest()[:24]
     root = cache_dir() / "convex"
     folder = root / key
@@ -169,7 +174,8 @@ def convex_decomposition(mesh: trimesh.Trimesh, params: DecompositionParams = De
             return paths
     hull = mesh.convex_hull
     if mesh.volume >= CONVEX_VOLUME_RATIO * hull.volume:
-        hulls = [hull]  # (nearly) convex already: its exact hull beats V-HACD's voxel-sized approximation
+        # (Nearly) convex already: its hull beats V-HACD's voxel-sized approximation.
+        hulls = [thinned_hull(hull, MAX_HULL_VERTICES)]
     else:
         hulls = _vhacd_pieces(mesh, params)
     root.mkdir(parents=True, exist_ok=True)
@@ -192,8 +198,26 @@ def _vhacd_pieces(mesh: trimesh.Trimesh, params: DecompositionParams) -> List[tr
         if hull.volume > 0:
             hulls.append(hull)
     if not hulls:  # V-HACD found nothing usable: fall back to the convex hull
-        hulls = [mesh.convex_hull]
+        hulls = [thinned_hull(mesh.convex_hull, MAX_HULL_VERTICES)]
     return hulls
+
+
+def thinned_hull(hull: trimesh.Trimesh, max_vertices: int) -> trimesh.Trimesh:
+    """``hull`` (convex), or when it has more than ``max_vertices`` vertices the hull of that many of them,
+    each the farthest from those taken before (spread over the surface: the thinned hull lies inside
+    the original, within about the spacing's sagitta, a few tenths of a millimetre for a scanned 7 cm
+    body). Contact with a hull of every vertex of a fine mesh is what slows the plant: an ellipsoid of
+    81 920 faces ran at 0.01 of real time."""
+    v = np.asarray(hull.vertices)
+    if len(v) <= max_vertices:
+        return hull
+    chosen = [int(np.argmax(np.linalg.norm(v - v.mean(axis=0), axis=1)))]
+    d = np.linalg.norm(v - v[chosen[0]], axis=1)
+    for _ in range(max_vertices - 1):
+        i = int(np.argmax(d))
+        chosen.append(i)
+        d = np.minimum(d, np.linalg.norm(v - v[i], axis=1))
+    return trimesh.Trimesh(vertices=v[chosen]).convex_hull
 
 
 def _write_pieces(root: Path, folder: Path, key: str, hulls, params: DecompositionParams) -> List[Path]:
