@@ -451,6 +451,7 @@ def _mesh_files(folder):
     leaning = trimesh.creation.box(extents=(0.05, 0.05, 0.08))    # on one edge, turned 60 degrees: it falls
     leaning.apply_transform(trimesh.transformations.rotation_matrix(np.radians(60), [1, 0, 0]))
     write_obj_with_normals(leaning, folder / "leaning.obj")
+    (folder / "folder.obj").mkdir(exist_ok=True)
     return folder
 
 
@@ -497,6 +498,7 @@ def test_suite_objects_may_be_your_own_meshes(tmp_path):
 
 @pytest.mark.parametrize("objects, match", [
     ("[camera, nowhere.obj]", r"groups\[0\]\.objects\[1\]: mesh file .*nowhere\.obj' does not exist"),
+    ("[folder.obj]", r"groups\[0\]\.objects\[0\]: '.*folder\.obj' is a folder; expected a mesh file"),
     ("[camra]", r"groups\[0\]\.objects\[0\]: 'camra' is neither a shipped object .* nor a mesh file"),
     ("[{mesh: mine.obj, scael: 2}]", r"groups\[0\]\.objects\[0\]: a mesh object is"),
     ("[{mesh: mine.obj, scale: 0}]", r"groups\[0\]\.objects\[0\]\.scale: must be a positive number"),

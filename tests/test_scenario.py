@@ -146,7 +146,16 @@ def test_typo_is_an_error_naming_the_field(text, field):
     with pytest.raises(ScenarioError) as info:
         load_scenario(scenario_text=text)
     message = str(info.value)
-    assert f"'{field}'" in message and "unknown to the schema" in message, message
+    assert f"field '{field}' is not a scenario field" in message and "Error" not in message, message
+    # A misspelt top-level field is named with the one meant.
+    if field == "random_sed":
+        assert message.endswith("did you mean 'random_seed'?"), message
+
+
+def test_a_value_that_does_not_parse_is_named_without_pythons_exception_name():
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(scenario_text="{random_seed: abc}")
+    assert str(info.value) == "scenario_text: field 'random_seed': invalid literal for int() with base 10: 'abc'"
 
 
 @pytest.mark.parametrize("text, field", [

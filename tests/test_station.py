@@ -241,6 +241,9 @@ def test_a_mesh_that_would_tip_over_where_it_stands_is_refused_before_simulating
 def test_object_option_names_a_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="--object"):
         with_object(load_scenario(diagrams_dir() / "sim_grasp.yaml"), tmp_path / "missing.obj")
+    # A folder is not said not to exist.
+    with pytest.raises(ValueError, match=r"--object: '.*' is a folder; expected a mesh file \(\.obj, \.stl\)"):
+        with_object(load_scenario(diagrams_dir() / "sim_grasp.yaml"), tmp_path)
 
 
 def test_the_onnx_backbone_runs_in_the_station_and_is_reported(tmp_path):

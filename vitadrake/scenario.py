@@ -372,7 +372,20 @@ def _merge(scenario: Scenario, data: dict, where: str) -> Scenario:
         except Exception:  # the locator is a courtesy; never hide Drake's message behind its failure
             path = None
         field = f" field '{path}'" if path else ""
-        raise ScenarioError(f"{where}:{field}: {type(error).__name__}: {error}") from error
+        if path and "were unknown to the schema" in str(error):
+            raise ScenarioError(f"{where}: field '{path}' is not a scenario field{_did_you_mean(path)}") from error
+        # Drake's message, without the Python exception's class name (e.g. "invalid literal for int()").
+        raise ScenarioError(f"{where}:{field}: {error}") from error
+
+
+def _did_you_mean(path: str) -> str:
+    """'; did you mean ...?' for a misspelt top-level scenario field (e.g. random_sed), else ''."""
+    import difflib
+
+    if "." in path or "[" in path:
+        return ""
+    close = difflib.get_close_matches(path, list(_field_types(Scenario) or {}), n=1)
+    return f"; did you mean '{close[0]}'?" if close else ""
 
 
 def _parse(where: str, *, data=None, filename=None):
@@ -723,6 +736,8 @@ def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scena
     import copy
 
     path = Path(mesh_path)
+    if path.is_dir():
+        raise ValueError(f"--object: {str(path)!r} is a folder; expected a mesh file ({', '.join(MESH_SUFFIXES)})")
     if not path.is_file():
         raise FileNotFoundError(f"--object: {str(path)!r} does not exist")
     if path.suffix.lower() not in MESH_SUFFIXES:

@@ -273,6 +273,8 @@ def suite_object(entry, field: str, base_dir: Optional[Path] = None, grasped: bo
     path = Path(entry.mesh).expanduser()
     if not path.is_absolute():
         path = (base_dir or Path.cwd()) / path
+    if path.is_dir():
+        raise ValueError(f"{field}: {str(path)!r} is a folder; expected a mesh file ({', '.join(MESH_SUFFIXES)})")
     if not path.is_file():
         raise FileNotFoundError(f"{field}: mesh file {str(path)!r} does not exist")
     from vitadrake.geometry.mesh_io import check_watertight, load_mesh
