@@ -219,13 +219,12 @@ def _failure_reason(station, checks: dict, expectation: dict, stopped, lift: flo
     return reason
 
 
-# The reasons that list every grasp tried, and why each was rejected (vitadrake.sim.tasks).
-_REJECTION_LISTS = ("no feasible grasp: ", "no feasible grasp could be planned: ", "no feasible grasp for the taker: ")
-
-
 def _listed(reason: str) -> str:
-    """``reason`` as printed: a list of rejected grasps (a dozen, some 2 kB on one line) one to a line."""
-    for marker in _REJECTION_LISTS:
+    """``reason`` as printed: a list of rejected grasps (vitadrake.sim.tasks' ``REJECTION_LISTS``: a
+    dozen, some 2 kB on one line) one to a line."""
+    from vitadrake.sim.tasks import REJECTION_LISTS
+
+    for marker in REJECTION_LISTS:
         if marker in reason:
             head, rest = reason.split(marker, 1)
             return head + marker.rstrip() + "".join(f"\n  - {item}" for item in rest.split("; "))

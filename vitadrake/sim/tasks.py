@@ -65,6 +65,13 @@ from vitadrake.sim.grasps import (GraspCandidate, GraspChecker, GraspParams, clo
                                   plan_grasps, plan_takes, propose_grasps, propose_takes, take_closed_posture)
 from vitadrake.sim.task_vocabulary import GRASP_FAMILIES, check_families, task_parameters
 
+# How a failure that lists every grasp tried (each "<grasp>: <why it was rejected>", joined by "; ")
+# begins; vitadrake.eval.episode prints such a list one grasp to a line.
+NO_GRASP = "no feasible grasp: "
+NO_GRASP_PLANNED = "no feasible grasp could be planned: "
+NO_TAKE = "no feasible grasp for the taker: "
+REJECTION_LISTS = (NO_GRASP, NO_GRASP_PLANNED, NO_TAKE)
+
 # UR5e home: elbow up, wrist pointing the tool down and forward (joint order of ur_rtde).
 UR5E_HOME = np.array([np.pi, -1.75, 1.85, -1.7, -1.5708, 0.0])
 
@@ -248,7 +255,7 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
         # is always horizontal), so that an object out of reach is still refused up front (ValueError);
         # anything else fails with the rejections as the reason.
         plan = _plan_with(task, params, duration_s, robots, X_WO, vertices_O, grasp, candidates[0],
-                          failure="no feasible grasp: " + "; ".join(rejections))
+                          failure=NO_GRASP + "; ".join(rejections))
         plan.grasp_rejections = rejections
         return plan
     for candidate in feasible[:MAX_GRASP_TRIES]:
@@ -258,7 +265,7 @@ def plan_task(task, duration_s: float, robots: List[RobotTaskInput], X_WO: Rigid
             break
         rejections.append(f"{candidate.describe()}: {plan.failure}")
     if plan.failure is not None:
-        plan.failure = "no feasible grasp could be planned: " + "; ".join(rejections)
+        plan.failure = NO_GRASP_PLANNED + "; ".join(rejections)
     plan.grasp_rejections = rejections
     return plan
 
@@ -460,7 +467,7 @@ def _plan_handover(params, grasp, timeline, phases, expectation, robots, X_WO, v
                            (X_give, giver_holding))
         rejections = [f"the taker's {t.describe()}: {t.rejected}" for t in takes if t.rejected is not None]
         if takes[0].rejected is not None:
-            failure = "no feasible grasp for the taker: " + "; ".join(rejections)
+            failure = NO_TAKE + "; ".join(rejections)
     take = takes[0]
     taker_closed = take_closed_posture(take, taker_closed)
     expectation["take"] = take.describe()
