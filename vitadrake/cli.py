@@ -17,15 +17,14 @@ def _simulate(args) -> int:
 
     from vitadrake.eval.episode import print_profile, print_summary, run_episode
     from vitadrake.paths import diagrams_dir
-    from vitadrake.scenario import load_scenario, mesh_on_its_box_centre, validate_scenario, with_object
+    from vitadrake.scenario import load_scenario, validate_scenario, with_object_in_frame
 
     filename = args.scenario if args.scenario else diagrams_dir() / "sim_pick.yaml"
     scenario = load_scenario(filename, args.scenario_name, args.scenario_text)
     notes = {}
     if args.object:
-        scenario = with_object(scenario, args.object, args.object_scale)
-        # The poses are of the mesh's bounding-box centre (with_object): where that is in the file.
-        _, _, p_MO, _ = mesh_on_its_box_centre(args.object, args.object_scale)
+        # The poses are of the mesh's bounding-box centre: p_MO, where that is in the file.
+        scenario, p_MO = with_object_in_frame(scenario, args.object, args.object_scale)
         notes["object_frame"] = {"mesh": str(Path(args.object).resolve()), "mesh_scale": float(args.object_scale),
                                  "p_MO_m": [float(v) for v in p_MO],
                                  "about": "the object's frame O is the centre of the mesh's bounding box; p_MO_m "

@@ -690,7 +690,7 @@ def at_height(X: Transform, z: float) -> Transform:
     return X
 
 
-def mesh_on_its_box_centre(mesh_path, mesh_scale: float = 1.0) -> tuple:
+def mesh_on_its_box_centre(mesh_path, mesh_scale: float = 1.0, mesh=None) -> tuple:
     """(path, scale, p_MO, half_height_m): ``mesh_path`` (``mesh_scale`` to metres) as a mesh in metres
     whose frame O is the centre of its bounding box, where that lies in the file's own frame M (its axes,
     in metres), and half the box's height (O's height above the table when the mesh stands as its file
@@ -699,15 +699,15 @@ def mesh_on_its_box_centre(mesh_path, mesh_scale: float = 1.0) -> tuple:
     then poses of O: wherever a file puts its origin (a CAD export's corner, metres away), the object's
     pose, its position error and the task's checks are taken on the object itself; and a symmetric
     object's turns that its shape cannot tell (a prism turned over) keep O where it is, as they keep its
-    surface, so they do not count in its position error."""
+    surface, so they do not count in its position error. ``mesh``: the file already loaded
+    (``load_mesh(mesh_path, scale=mesh_scale)``), not to load it again."""
     import hashlib
-    import os
 
     from vitadrake.geometry.mesh_io import file_sha256, load_mesh, write_obj_with_normals
     from vitadrake.paths import cache_dir
 
     path = Path(mesh_path)
-    mesh = load_mesh(path, scale=mesh_scale)
+    mesh = load_mesh(path, scale=mesh_scale) if mesh is None else mesh
     lo, hi = mesh.bounds
     p_MO = 0.5 * (lo + hi)
     half_height = 0.5 * float(hi[2] - lo[2])
@@ -716,23 +716,26 @@ def mesh_on_its_box_centre(mesh_path, mesh_scale: float = 1.0) -> tuple:
     key = hashlib.sha256(f"box centre:{file_sha256(path)}:{mesh_scale!r}".encode()).hexdigest()[:16]
     target = cache_dir() / "suite_objects" / key / f"{path.stem}.obj"
     if not target.is_file():
-        mesh.apply_translation(-p_MO)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_name(f".{target.stem}-{os.getpid()}.obj")
-        write_obj_with_normals(mesh, tmp)
-        os.replace(tmp, target)   # atomic: evaluation workers may write the same copy at once
+        # Atomic for each writer: evaluation workers may write the same copy at once.
+        write_obj_with_normals(mesh.copy().apply_translation(-p_MO), target)
     return target, 1.0, p_MO, half_height
 
 
 def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scenario:
+    """``with_object_in_frame``'s scenario."""
+    return with_object_in_frame(scenario, mesh_path, mesh_scale)[0]
+
+
+def with_object_in_frame(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> tuple:
     """``scenario`` with its first (tracked) object replaced by the mesh at ``mesh_path`` (OBJ or STL,
     ``mesh_scale`` to metres), drawn where the scenario draws its object, as ``vitadrake evaluate`` does a
     suite's mesh: the centre of its bounding box at the drawn x, y (each ``random_seed`` its own, in the
     shipped scenarios), turned by the drawn rotation about it, its bottom on the table. Its frame is the
     centre of its bounding box (``mesh_on_its_box_centre``; the object's poses are of that frame). The
     task's grasp adapts to the new object's size. A scenario without objects gets the mesh at
-    ``DEFAULT_OBJECT_XY``. Raises FileNotFoundError / ValueError naming ``--object`` or
-    ``--object-scale`` (a size the hand cannot hold or whose grids cannot be baked: ``check_object_size``)."""
+    ``DEFAULT_OBJECT_XY``. Returns (the scenario, p_MO: where that frame lies in the file, in metres).
+    Raises FileNotFoundError / ValueError naming ``--object`` or ``--object-scale`` (a size the hand
+    cannot hold or whose grids cannot be baked: ``check_object_size``)."""
     import copy
 
     path = Path(mesh_path)
@@ -747,15 +750,17 @@ def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scena
     from vitadrake.geometry.mesh_io import load_mesh
 
     try:
-        lo, hi = np.asarray(load_mesh(path, scale=mesh_scale).bounds)
+        mesh = load_mesh(path, scale=mesh_scale)
     except ValueError as error:
         raise ValueError(f"--object: {error}") from None
+    lo, hi = np.asarray(mesh.bounds)
     try:
         check_object_size(hi - lo, "objects[0]", path.name, grasped=scenario.task.name != "static")
     except ValueError as error:
         where = "--object-scale" if mesh_scale != 1.0 else "--object"
         raise ValueError(f"{where}: {str(error).split(': ', 1)[1]}") from None
-    centred, scale, _, half_height = mesh_on_its_box_centre(path, mesh_scale)   # once the size is known sound
+    # Once the size is known to be sound.
+    centred, scale, p_MO, half_height = mesh_on_its_box_centre(path, mesh_scale, mesh)
     out = copy.deepcopy(scenario)
     out.source_file = scenario.source_file
     X = (out.objects[0].X_WO_initial if out.objects
@@ -766,7 +771,7 @@ def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scena
         out.objects[0] = config
     else:
         out.objects = [config]
-    return out
+    return out, p_MO
 
 
 def drawn_object_poses(scenario: Scenario) -> list:
