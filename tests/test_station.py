@@ -8,7 +8,6 @@ the suite's two workers (pytest-xdist, one file each) share the long episodes.
 
 import json
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
