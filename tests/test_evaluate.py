@@ -519,9 +519,11 @@ def test_suite_mesh_objects_are_checked_naming_the_entry(tmp_path, objects, matc
         ev.load_suite(suite_file)
 
 
-def test_a_users_mesh_is_baked_once_before_the_pool_not_by_every_worker(tmp_path, capfd):
+@pytest.mark.parametrize("progress", [True, False])
+def test_a_users_mesh_is_baked_once_before_the_pool_not_by_every_worker(tmp_path, capfd, progress):
     """Two workers, two episodes of a mesh no one has baked yet (its size drawn for this run, so no cache
-    holds it): its signed-distance grid is baked once, by the suite, and both episodes use it."""
+    holds it): its signed-distance grid is baked once, by the suite, and both episodes use it. Without
+    progress (``evaluate --quiet``) the bake is silent too."""
     import trimesh
 
     from vitadrake.geometry.mesh_io import write_obj_with_normals
@@ -530,10 +532,12 @@ def test_a_users_mesh_is_baked_once_before_the_pool_not_by_every_worker(tmp_path
     write_obj_with_normals(trimesh.creation.box(extents=(size, 0.04, 0.06)), tmp_path / "fresh.obj")
     suite = ev.Suite("fresh", (ev.Group((str(tmp_path / "fresh.obj"),), ("static",), ("synthetic",), (0, 1), ("ours",),
                                         duration_s=0.5),), timeout_s=300.0)
-    summary = ev.run_suite(suite, tmp_path / "out", workers=2, progress=False, report=False)
+    summary = ev.run_suite(suite, tmp_path / "out", workers=2, progress=progress, report=False)
     assert [r["status"] for r in summary["records"]] == ["ok", "ok"], [r.get("traceback") for r in summary["records"]]
     err = capfd.readouterr().err
-    assert err.count("baking signed distance of fresh: 100%") == 1, err
+    assert err.count("baking signed distance of fresh: 100%") == (1 if progress else 0), err
+    if not progress:
+        assert "baking" not in err, err
 
 
 def test_an_unplannable_mesh_is_recorded_as_a_failed_task_not_a_failed_episode(tmp_path):

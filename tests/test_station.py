@@ -105,6 +105,25 @@ def test_simulate_command_writes_its_files_and_the_recording_renders(tmp_path):
     assert coloured_share(pixels) > 0.03, coloured_share(pixels)
 
 
+def test_simulate_quiet_bakes_a_new_mesh_without_printing_its_progress(tmp_path, capfd):
+    # `--quiet` promises no progress bar; the bake of a new object's signed-distance grid printed its own.
+    # The box's size is drawn for this run, so no cache holds its grid and it is baked here.
+    from vitadrake.cli import main
+    from vitadrake.geometry.mesh_io import write_obj_with_normals
+    from vitadrake.paths import cache_dir
+
+    size = 0.04 + 0.01 * np.random.default_rng().random()
+    write_obj_with_normals(trimesh.creation.box(extents=(size, 0.04, 0.06)), tmp_path / "quiet_box.obj")
+    baked_before = set((cache_dir() / "sdf").glob("*.npz"))
+    capfd.readouterr()
+    assert main(["simulate", "--scenario", str(diagrams_dir() / "sim_static.yaml"), "--object",
+                 str(tmp_path / "quiet_box.obj"), "--scenario-text", "{duration_s: 0.2}",
+                 "--output", str(tmp_path / "run"), "--quiet"]) == 0
+    assert set((cache_dir() / "sdf").glob("*.npz")) - baked_before, "the new mesh's grid was not baked"
+    err = capfd.readouterr().err
+    assert "baking" not in err, err
+
+
 # --- the grasp adapts to the object ------------------------------------------------------------------
 
 

@@ -371,15 +371,16 @@ class Station:
         self.front_end.initialize_context(context)
 
 
-def build_station(scenario: Scenario, meshcat=None) -> Station:
+def build_station(scenario: Scenario, meshcat=None, progress: bool = True) -> Station:
     """The simulated station of ``scenario`` (see the module docstring). ``meshcat``: a
-    ``pydrake.geometry.Meshcat`` to draw the scene and the estimate in (None: no visualization)."""
+    ``pydrake.geometry.Meshcat`` to draw the scene and the estimate in (None: no visualization);
+    ``progress``: show the progress of baking a new object's signed-distance grid."""
     from vitadrake.sim.front_end import add_sim_front_end
 
     validate_scenario(scenario)
     builder = DiagramBuilder()
     robot_model = robot_model_of(scenario)
-    sim = add_sim_front_end(builder, scenario, robot_model)
+    sim = add_sim_front_end(builder, scenario, robot_model, progress=progress)
     plant = sim.scene.plant
     robot_bodies = [plant.get_body(b) for instance in sim.scene.robot_instances() for b in plant.GetBodyIndices(instance)]
     estimation = add_estimation(builder, scenario, sim.ports, sim.object_models[0], robot_model, meshcat, plant,

@@ -268,7 +268,7 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
         if scenario.meshcat:
             print(f"Meshcat: {meshcat.web_url()}", file=sys.stderr)
     built = time.perf_counter()
-    station = build_station(scenario, meshcat=meshcat)
+    station = build_station(scenario, meshcat=meshcat, progress=progress)
     build_s = time.perf_counter() - built
     simulator = Simulator(station.diagram)
     context = simulator.get_mutable_context()

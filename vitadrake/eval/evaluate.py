@@ -905,7 +905,7 @@ def run_inline(specs: Sequence[EpisodeSpec], on_done: Callable[[dict], None]) ->
 # The suite
 
 
-def _prepare_objects(specs: Sequence[EpisodeSpec]) -> None:
+def _prepare_objects(specs: Sequence[EpisodeSpec], progress: bool = True) -> None:
     """Bakes each distinct object's cached files (convex pieces, signed-distance grid) once, here, before
     the pool starts: otherwise every worker that meets an object first bakes it too, at once. An object
     that cannot be read is left to its episodes, which record the error."""
@@ -918,7 +918,7 @@ def _prepare_objects(specs: Sequence[EpisodeSpec]) -> None:
             continue
         seen.add(key)
         try:
-            prepare_object_files(load_episode_scenario(spec))
+            prepare_object_files(load_episode_scenario(spec), progress=progress)
         except Exception:   # noqa: BLE001 -- the episode reports it, with its traceback
             continue
 
@@ -952,7 +952,7 @@ def run_suite(suite: Suite | str, output, workers: Optional[int] = None, ray_add
 
     started = time.perf_counter()
     if todo and workers != 0 and not ray_address:
-        _prepare_objects(todo)
+        _prepare_objects(todo, progress)
     if todo:
         if ray_address:
             run_ray(todo, ray_address, on_done)

@@ -193,8 +193,9 @@ class SimFrontEnd:
         self.scene.set_initial_object_poses(plant_context)
 
 
-def add_sim_front_end(builder, scenario: Scenario, robot_model) -> SimFrontEnd:
-    """Adds the simulated front end of ``scenario`` to ``builder`` (see the module docstring)."""
+def add_sim_front_end(builder, scenario: Scenario, robot_model, progress: bool = True) -> SimFrontEnd:
+    """Adds the simulated front end of ``scenario`` to ``builder`` (see the module docstring).
+    ``progress``: show the progress of baking a new object's signed-distance grid."""
     scene = build_scene(scenario, builder)
     plant = scene.plant
     period = scenario.estimator.period_s
@@ -206,7 +207,7 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model) -> SimFrontEnd:
         arm = load_arm_description(resolve_path(scenario, robot.arm, f"robots[{i}].arm"))
         X_WB, X_FH = robot.X_WB.GetDeterministicValue(), robot.X_FH.GetDeterministicValue()
         iks.append((robot.name, hand, arm, ArmIk(hand, arm, X_WB, X_FH), X_WB))
-    object_models = [load_object_model(o.mesh_path) for o in scene.objects]
+    object_models = [load_object_model(o.mesh_path, progress=progress) for o in scene.objects]
 
     # The task plan: arm and hand trajectories into the PD controllers.
     first = scene.objects[0]

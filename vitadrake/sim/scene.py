@@ -340,17 +340,18 @@ class SimScene:
 
 
 def prepare_object_files(scenario: Scenario, table_top_z: float = 0.0,
-                         decomposition: DecompositionParams = DecompositionParams()) -> None:
+                         decomposition: DecompositionParams = DecompositionParams(), progress: bool = True) -> None:
     """Makes the cached files the simulator derives from the scenario's objects -- each mesh's convex
     pieces (``convex_decomposition``) and its object model's signed-distance grid -- as ``build_scene``
     and the front end would, so that the processes started after it (an evaluation's workers) find them
-    instead of each making its own. Raises as ``build_scene`` does for an object it cannot read."""
+    instead of each making its own. Raises as ``build_scene`` does for an object it cannot read.
+    ``progress``: show the progress of baking a signed-distance grid."""
     from vitadrake.geometry.object_model import load_object_model
 
     for i, (obj, X_WO) in enumerate(zip(scenario.objects, drawn_object_poses(scenario))):
         data = _read_object(scenario, i, obj, X_WO, table_top_z)
         convex_decomposition(data.mesh, decomposition)
-        load_object_model(data.visual_path)
+        load_object_model(data.visual_path, progress=progress)
 
 
 def _zero_spatial_velocity():
