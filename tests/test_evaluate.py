@@ -629,3 +629,55 @@ def test_a_suite_file_names_a_shipped_backbone_with_parameters_of_its_own(tmp_pa
                         "backbones: [depth_tracker], seeds: [0], variants: [ours]}\n")
         with pytest.raises(ValueError, match=match):
             ev.load_suite(path)
+
+
+@pytest.mark.parametrize("how", ["SIGTERM to evaluate", "Ctrl-C to its process group"])
+def test_evaluate_stopped_keeps_its_finished_episodes_and_stops_its_workers(tmp_path, how):
+    """A real signal to a real `vitadrake evaluate` while its two workers run long episodes, one short one
+    finished. SIGTERM (as `timeout` sends it) killed the parent alone, silently (exit code -15), and left its
+    workers running their episodes; Ctrl-C printed a worker's KeyboardInterrupt traceback."""
+    import os
+    import select
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    suite_file = tmp_path / "suite.json"
+    group = {"objects": ["camera"], "tasks": ["static"], "backbones": ["synthetic"], "variants": ["ours"]}
+    suite_file.write_text(json.dumps({"name": "stopped", "groups": [{**group, "seeds": [0], "duration_s": 0.3},
+                                                                    {**group, "seeds": [1, 2], "duration_s": 60.0}]}))
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "vitadrake.cli", "evaluate", "--suite", str(suite_file),
+                             "--output", str(out), "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    err = b""
+    try:
+        deadline = time.monotonic() + 300
+        while b"1/3 episodes" not in err and time.monotonic() < deadline and proc.poll() is None:
+            ready, _, _ = select.select([proc.stderr], [], [], 1.0)
+            if ready:
+                err += os.read(proc.stderr.fileno(), 4096)
+        assert b"1/3 episodes" in err, err[-2000:]
+        children = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()]
+        workers = [pid for pid in children if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+        if how == "SIGTERM to evaluate":
+            proc.send_signal(signal.SIGTERM)
+        else:
+            os.killpg(proc.pid, signal.SIGINT)
+        _, rest = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    err = (err + rest).decode()
+    assert proc.returncode == (143 if how == "SIGTERM to evaluate" else 130), err[-3000:]
+    assert "Traceback" not in err, err
+    said = "terminated (SIGTERM)" if how == "SIGTERM to evaluate" else "interrupted"
+    assert f"vitadrake evaluate: {said}; the finished episodes are kept in {out / 'episodes'}" in err, err
+    records = [json.loads(p.read_text()) for p in (out / "episodes").glob("*.json")]
+    assert [(r["spec"]["seed"], r["status"]) for r in records] == [(0, "ok")]
+    time.sleep(1.0)
+    running = [pid for pid in workers if Path(f"/proc/{pid}").exists()
+               and Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"]
+    assert len(workers) >= 2 and not running, (workers, running)

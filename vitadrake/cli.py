@@ -8,10 +8,6 @@ import sys
 from pathlib import Path
 
 
-def _terminated(signum, frame):
-    raise KeyboardInterrupt("SIGTERM")
-
-
 def _simulate(args) -> int:
     import numpy as np
 
@@ -138,17 +134,12 @@ def main(argv: list[str] | None = None) -> int:
         return run_bench(output=args.output, n_cases=args.cases, seed=args.seed, starts=args.starts,
                          as_json=args.json)
     if args.command == "simulate":
-        import signal
-
-        from vitadrake.user_errors import run_reporting_errors
+        from vitadrake.user_errors import run_reporting_errors, terminating_as_interrupt
 
         # A termination request (a scheduler's or `timeout`'s SIGTERM) ends the simulation as Ctrl-C does:
         # what was simulated is kept and written, and the reason names the signal.
-        previous = signal.signal(signal.SIGTERM, _terminated)
-        try:
+        with terminating_as_interrupt():
             return run_reporting_errors("vitadrake simulate", lambda: _simulate(args))
-        finally:
-            signal.signal(signal.SIGTERM, previous)
     return 2
 
 

@@ -3,8 +3,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import sys
+import threading
 from typing import Callable, Tuple, Type
 
 # What bad input raises: a value or a scenario field (ValueError), a missing or unreadable file (OSError),
@@ -12,15 +15,44 @@ from typing import Callable, Tuple, Type
 INPUT_ERRORS: Tuple[Type[BaseException], ...] = (ValueError, OSError, MemoryError)
 
 
-def run_reporting_errors(prog: str, run: Callable[[], int], input_errors=INPUT_ERRORS) -> int:
+# The KeyboardInterrupt that a termination request (SIGTERM) raises under ``terminating_as_interrupt``.
+SIGTERM_INTERRUPT = ("SIGTERM",)
+
+
+def _terminated(signum, frame):
+    raise KeyboardInterrupt(*SIGTERM_INTERRUPT)
+
+
+@contextlib.contextmanager
+def terminating_as_interrupt():
+    """Within it, a termination request (a scheduler's or ``timeout``'s SIGTERM) raises
+    ``KeyboardInterrupt("SIGTERM")``, so that it ends the work as Ctrl-C does: what is finished is kept,
+    worker processes are stopped, and the message names the signal. Outside the main thread (where
+    Python cannot set a handler) it changes nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def run_reporting_errors(prog: str, run: Callable[[], int], input_errors=INPUT_ERRORS,
+                         interrupted_note: str = "") -> int:
     """``run()``, with ``input_errors`` as one line on stderr and exit code 2, anything else (a bug) as
     one line and exit code 1, the traceback only with VITADRAKE_TRACEBACK=1; Ctrl-C as one line and exit
-    code 130 (the shell's for an interrupted command)."""
+    code 130 (the shell's for an interrupted command), SIGTERM under ``terminating_as_interrupt`` as one
+    line and exit code 143 (the shell's for a terminated one). ``interrupted_note``: what the user should
+    know after an interruption (what was kept), added to its line."""
     try:
         return run()
-    except KeyboardInterrupt:
-        print(f"\n{prog}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as error:
+        terminated = error.args == SIGTERM_INTERRUPT
+        note = f"; {interrupted_note}" if interrupted_note else ""
+        print(f"\n{prog}: {'terminated (SIGTERM)' if terminated else 'interrupted'}{note}", file=sys.stderr)
+        return 143 if terminated else 130
     except input_errors as error:
         if os.environ.get("VITADRAKE_TRACEBACK"):
             raise

@@ -50,6 +50,7 @@ from vitadrake.eval.metrics import add_error, adds_errors, auc, position_error
 from vitadrake.profiling import Profile
 from vitadrake.estimation.tactile_rate import TICK_SOURCES
 from vitadrake.station import EpisodeMonitor, STAGES, TactileRateMonitor, build_station, pose_from_vector
+from vitadrake.user_errors import SIGTERM_INTERRUPT
 from vitadrake.viz.recording import finish_recording, frame_workspace, start_recording, workspace_points
 
 FIELD = {name: i for i, name in enumerate(EpisodeMonitor.FIELDS)}
@@ -298,7 +299,7 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
                 raise
             interrupted = True
             # vitadrake simulate raises KeyboardInterrupt("SIGTERM") on a termination request.
-            how = "SIGTERM" if error.args == ("SIGTERM",) else "Ctrl-C"
+            how = "SIGTERM" if error.args == SIGTERM_INTERRUPT else "Ctrl-C"
             stopped = f"the simulation was interrupted ({how}) at t = {context.get_time():.2f} s of {duration:g} s"
             break
         except Exception as error:  # noqa: BLE001 - a System that raises ends the episode, which is still reported

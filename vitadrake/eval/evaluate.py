@@ -58,6 +58,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import signal
 import socket
 import sys
 import tempfile
@@ -69,7 +70,7 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from vitadrake.user_errors import INPUT_ERRORS, run_reporting_errors
+from vitadrake.user_errors import INPUT_ERRORS, run_reporting_errors, terminating_as_interrupt
 
 RECORD_VERSION = 1
 
@@ -755,6 +756,9 @@ class Progress:
 
 def _worker_main(conn) -> None:
     os.environ.setdefault("PYTHONHASHSEED", "0")
+    # Ctrl-C reaches the whole process group; the parent stops the workers (run_pool's finally), so a
+    # worker leaves it to the parent instead of printing its own KeyboardInterrupt traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     while True:
         try:
             spec = conn.recv()
@@ -1012,7 +1016,13 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 0
 
     # RuntimeError too: a Ray cluster that cannot be reached or is not installed is the user's setting.
-    code = run_reporting_errors("vitadrake evaluate", run, INPUT_ERRORS + (RuntimeError,))
+    # Ctrl-C or SIGTERM stops the workers; each finished episode is already in the output folder, and the
+    # same command goes on from them.
+    with terminating_as_interrupt():
+        code = run_reporting_errors("vitadrake evaluate", run, INPUT_ERRORS + (RuntimeError,),
+                                    interrupted_note=f"the finished episodes are kept in "
+                                                     f"{Path(args.output) / 'episodes'}; the same command goes on "
+                                                     "from them")
     if code:
         return code
     summary = outcome["summary"]
