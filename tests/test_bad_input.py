@@ -123,6 +123,22 @@ def test_the_two_tracebacks_of_issue_12_are_one_line_errors(tmp_path, capsys):
     assert not list(tmp_path.iterdir())   # refused before anything was written
 
 
+@pytest.mark.parametrize("flaw", ["one face turned", "every face turned"])
+def test_simulate_object_wound_the_wrong_way_names_the_users_file(tmp_path, capsys, flaw):
+    # One face turned was refused naming the converted copy in the cache ('.../cache/obj/flip-<hash>.obj').
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.05, 0.05, 0.06))
+    faces = box.faces[:, ::-1] if flaw == "every face turned" else np.vstack([box.faces[:1, ::-1], box.faces[1:]])
+    path = tmp_path / "flip.obj"
+    trimesh.Trimesh(box.vertices, faces, process=False).export(path)
+    code, err = _simulate(capsys, "--object", str(path), "--output", str(tmp_path / "run"))
+    said = "has inconsistent face winding" if flaw == "one face turned" else "has its triangles facing inwards"
+    assert code == 2, err
+    assert err.strip().splitlines()[-1].startswith(f"vitadrake simulate: --object: mesh '{path}' {said}"), err
+    assert not (tmp_path / "run").exists()
+
+
 @pytest.mark.parametrize("args, match", [
     (("--object-scale", "nan"), r"--object-scale: must be a positive number, got nan"),
     (("--object-scale", "inf"), r"--object-scale: must be a positive number, got inf"),

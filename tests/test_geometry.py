@@ -152,6 +152,21 @@ def test_non_watertight_mesh_is_refused_naming_the_file(tmp_path):
     assert str(path) in str(info.value)
 
 
+@pytest.mark.parametrize("flaw,match", [
+    ("one face turned", r"mesh '.*one_face_turned\.obj' has inconsistent face winding"),
+    # Every face turned is a consistent winding round a negative volume: said so, with the remedy.
+    ("every face turned", r"mesh '.*every_face_turned\.obj' has its triangles facing inwards \(signed volume "
+                          r"-0\.00024 m\^3\); expected outward-facing triangles: flip them"),
+])
+def test_a_mesh_wound_the_wrong_way_is_refused_saying_how(tmp_path, flaw, match):
+    box = trimesh.creation.box(extents=BOX_EXTENTS)
+    faces = box.faces[:, ::-1] if flaw == "every face turned" else np.vstack([box.faces[:1, ::-1], box.faces[1:]])
+    path = tmp_path / f"{flaw.replace(' ', '_')}.obj"
+    trimesh.Trimesh(box.vertices, faces, process=False).export(path)
+    with pytest.raises(ValueError, match=match):
+        ObjectModel.from_mesh(path, progress=False)
+
+
 def test_missing_mesh_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="no_such_mesh.obj"):
         ObjectModel.from_mesh(tmp_path / "no_such_mesh.obj", progress=False)

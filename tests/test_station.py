@@ -236,9 +236,9 @@ def test_bad_scenarios_fail_before_simulating(text, error, match):
 def test_a_mesh_without_volume_is_refused(tmp_path):
     sheet = trimesh.Trimesh(vertices=[[0, 0, 0], [0.05, 0, 0], [0, 0.05, 0]], faces=[[0, 1, 2]])
     sheet.export(tmp_path / "sheet.stl")
-    scenario = with_object(load_scenario(diagrams_dir() / "sim_grasp.yaml"), tmp_path / "sheet.stl")
-    with pytest.raises(ValueError, match="encloses no volume"):
-        build_station(scenario)
+    # Refused up front, naming the user's file (not a recentred copy in the cache).
+    with pytest.raises(ValueError, match=r"--object: mesh '.*sheet\.stl' is not watertight"):
+        with_object(load_scenario(diagrams_dir() / "sim_grasp.yaml"), tmp_path / "sheet.stl")
 
 
 def test_a_mesh_that_would_tip_over_where_it_stands_is_refused_before_simulating(tmp_path):

@@ -63,8 +63,13 @@ def check_watertight(mesh: trimesh.Trimesh, name: str) -> None:
         )
     if not mesh.is_winding_consistent:
         raise ValueError(f"mesh {name!r} has inconsistent face winding; expected outward-facing triangles")
-    if mesh.volume <= 0:
-        raise ValueError(f"mesh {name!r} encloses no positive volume (volume {mesh.volume:.3g} m^3); "
+    with np.errstate(invalid="ignore", divide="ignore"):   # trimesh divides by a zero volume
+        volume = float(mesh.volume)
+    if volume < 0:
+        raise ValueError(f"mesh {name!r} has its triangles facing inwards (signed volume {volume:.3g} m^3); "
+                         "expected outward-facing triangles: flip them (for instance trimesh's Trimesh.invert())")
+    if not volume > 0:
+        raise ValueError(f"mesh {name!r} encloses no positive volume (volume {volume:.3g} m^3); "
                          "expected outward-facing triangles around a solid")
 
 

@@ -494,6 +494,10 @@ def _read_object(scenario: Scenario, i: int, obj, X_WO: RigidTransform, table_to
         raise ValueError(f"scenario field '{mesh_field}': mesh {str(path)!r} encloses no volume "
                          f"(watertight: {mesh.is_watertight}, volume {volume:.3g} m^3); a simulated "
                          "object needs a closed surface for its mass properties")
+    if not mesh.is_winding_consistent:
+        # Caught here, not later by the object model, which would name the converted copy in the cache.
+        raise ValueError(f"scenario field '{mesh_field}': mesh {str(path)!r} has inconsistent face winding (some "
+                         "triangles face inward, others outward); expected outward-facing triangles")
     size_field = f"{field}.mesh_scale" if obj.mesh and scale != 1.0 else mesh_field
     # The first object is the one the task grasps (the static control grasps nothing).
     check_object_size(mesh.extents, size_field, path.name, grasped=i == 0 and scenario.task.name != "static")
