@@ -554,6 +554,7 @@ def validate_scenario(scenario: Scenario, check_files: bool = True) -> Scenario:
             raise ValueError(f"scenario field 'estimator.feasibility.{name}': must be positive, got "
                              f"{getattr(s.estimator.feasibility, name)}")
     s.estimator.validate_tactile_period()
+    s.estimator.tactile.validate()
     try:
         s.estimator.refiner.validate()
     except ValueError as error:

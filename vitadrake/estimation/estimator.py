@@ -38,7 +38,7 @@ from vitadrake.estimation.refinement import RefinerParams
 from vitadrake.estimation.robot_cloud import RobotPointCloud
 from vitadrake.estimation.tactile_refiner import TactileRefiner
 from vitadrake.estimation.tactile_rate import TactileRateStep
-from vitadrake.estimation.tactile_sensor import TactileSensor
+from vitadrake.estimation.tactile_sensor import TactileParams, TactileSensor
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.robot_model import RobotModel
 
@@ -46,6 +46,7 @@ from vitadrake.geometry.robot_model import RobotModel
 @dataclasses.dataclass
 class EstimatorParams:
     period_s: float = 1.0 / 30.0        # the camera frame period
+    tactile: TactileParams = dataclasses.field(default_factory=TactileParams)
     feasibility: FeasibilityParams = dataclasses.field(default_factory=FeasibilityParams)
     refiner: RefinerParams = dataclasses.field(default_factory=RefinerParams)
     # The tactile-rate pose between camera frames (tactile_rate.py), s: None (off) or a period shorter
@@ -75,7 +76,7 @@ class VitaZeroEstimator(Diagram):
         params.refiner.validate()
         params.validate_tactile_period()
         builder = DiagramBuilder()
-        tactile = builder.AddNamedSystem("tactile_sensor", TactileSensor(robot_model))
+        tactile = builder.AddNamedSystem("tactile_sensor", TactileSensor(robot_model, params.tactile))
         cloud = builder.AddNamedSystem("robot_point_cloud", RobotPointCloud(robot_model))
         checker = builder.AddNamedSystem("feasibility_checker", FeasibilityChecker(object_model, params.feasibility))
         refiner = builder.AddNamedSystem("tactile_refiner",
