@@ -11,7 +11,7 @@ from vitadrake.estimation.estimator import EstimatorParams, VitaZeroEstimator
 from vitadrake.estimation.feasibility import FeasibilityParams
 from vitadrake.estimation.pose_source import PoseSource
 from vitadrake.estimation.refinement import RefinerParams, touch_determination
-from vitadrake.eval.cases import make_grasp_case, perturb_pose, write_case_robot
+from vitadrake.eval.cases import CASE_TACTILE, make_grasp_case, perturb_pose, write_case_robot
 from vitadrake.geometry.pose import pose_error
 from vitadrake.geometry.robot_model import RobotModel, RobotSpec
 
@@ -25,7 +25,10 @@ def grasp(mug_model, tmp_path_factory):
     return case, robot
 
 
-def run(mug_model, robot, case, poses, params=EstimatorParams(period_s=PERIOD), taxel_values=None, states=None):
+# The cases' readings are made at their contacts (no skin spreading them): every taxel over its threshold
+# is a contact (CASE_TACTILE).
+def run(mug_model, robot, case, poses, params=EstimatorParams(period_s=PERIOD, tactile=CASE_TACTILE), taxel_values=None,
+        states=None):
     """Feed one visual pose per frame (and, given ``states``, one backbone status state per frame on
     ``visual_status``); return the latched FrameResult of every frame."""
     builder = DiagramBuilder()
@@ -67,7 +70,7 @@ def test_infeasible_pose_is_refined_and_reseeds(mug_model, grasp):
     case, robot = grasp
     X_off = perturb_pose(case.X_WO_true, np.random.default_rng(3), 0.008, np.radians(3), mug_model.center_O)
     # Tight thresholds make an 8 mm offset infeasible (the paper's 5 cm contact threshold would not).
-    params = EstimatorParams(period_s=PERIOD, feasibility=FeasibilityParams(contact_threshold_m=0.003))
+    params = EstimatorParams(period_s=PERIOD, tactile=CASE_TACTILE, feasibility=FeasibilityParams(contact_threshold_m=0.003))
     estimator, ctx, results = run(mug_model, robot, case, [X_off], params)
     r = results[0]
     assert not r.feasibility.contact_ok and r.refined and r.pose_source == "repaired_by_touch"

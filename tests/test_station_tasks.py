@@ -112,3 +112,31 @@ def test_out_of_view_the_pose_is_held_by_touch_within_a_centimetre_and_the_track
     back = t > 8.7                                                   # back at the lifted pose from 8.5 s
     assert np.all(state[back] == BACKBONE_STATES.index("tracking")), state[back]
     assert pe[back].max() < 0.01, pe[back].max()
+
+
+def test_a_correct_pose_of_a_bracket_grasped_by_its_edge_is_left_as_vision_saw_it(tmp_path):
+    """An L-shaped bracket (8 x 4 x 6 cm, made for checking, never tuned on), grasped at seed 1 with the
+    DepthTracker, which tracks it within 0.3-2 mm. The index fingertip presses the bracket into the table
+    (46 N): its taxel beside the saturated one read the spread load, 12 mm from the object, and the
+    springs to it 'repaired' 43 frames 5-9 mm off (ADD AUC 98.63 -> 96.90, PE 0.63 -> 2.16 mm)."""
+    import trimesh
+
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.geometry.mesh_io import write_obj_with_normals
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import load_scenario, with_object
+
+    base = trimesh.creation.box([0.08, 0.04, 0.01])
+    base.apply_translation([0, 0, 0.005])
+    upright = trimesh.creation.box([0.01, 0.04, 0.06])
+    upright.apply_translation([-0.035, 0, 0.03])
+    bracket = trimesh.boolean.union([base, upright], engine="manifold")
+    bracket.merge_vertices()
+    write_obj_with_normals(bracket, tmp_path / "l_bracket.obj")
+    scenario = with_object(load_scenario(diagrams_dir() / "sim_grasp.yaml", scenario_text="{random_seed: 1, duration_s: 4.0}"),
+                           tmp_path / "l_bracket.obj")
+    metrics = run_episode(scenario, str(tmp_path / "run"), progress=False, record=False)
+    assert metrics["task_success"]["success"], metrics["task_success"]
+    visual, refined = metrics["visual"], metrics["refined"]
+    assert refined["add_auc"] >= visual["add_auc"] - 0.3 and refined["add_s_auc"] >= visual["add_s_auc"] - 0.3, metrics
+    assert refined["pe_mean_m"] <= visual["pe_mean_m"] + 0.0003, metrics

@@ -1,15 +1,18 @@
 """TactileSensor: raw taxel readings + joint angles -> active taxel points p_WS and normals.
 
-A taxel is active when its reading is over its threshold and, by default, the strongest on its link
-(``TactileParams.spill_share`` of it: 1). Why the second test: a fingertip's skin spreads a contact's
-load over the link's other taxels, so a firm contact makes taxels a centimetre and more away read over
-their thresholds too, and such a taxel says nothing about where the object is near it; the strongest
-is the one nearest the contact, whatever the spreading. Measured at the ground-truth pose over four
-grasps and picks (the camera, the mug, the stapler and an L-shaped bracket nobody tuned on; 3353 active
-taxel readings): of the taxels that are not their link's strongest, 8-33% (by their share of it) have
-no point of their pad (``taxel_patch_radius_m``) within 3 mm of the object, against none of the
-strongest. On the bracket a taxel 12.8 mm from a 46 N contact read 1256 counts beside the saturated
-4095 of the one 8.9 mm from it, and the springs to it pulled a correct pose 5-9 mm off.
+A taxel is active when its reading is over its threshold and no taxel of the same link within
+``TactileParams.spill_radius_m`` (25 mm) of it reads more: the peaks of the readings. Why the second
+test: a fingertip's skin spreads a contact's load over the link's other taxels, so a firm contact makes
+taxels a centimetre and more away read over their thresholds too, and such a taxel says nothing about
+where the object is near it; the strongest is the one nearest the contact, whatever the spreading.
+Measured at the ground-truth pose over four grasps and picks (the camera, the mug, the stapler and an
+L-shaped bracket nobody tuned on; 3353 active taxel readings): of the taxels that are not their
+fingertip's strongest, 8-33% (by their share of it) have no point of their pad
+(``taxel_patch_radius_m``) within 3 mm of the object, against none of the strongest. On the bracket a
+taxel 12.8 mm from a 46 N contact read 1256 counts beside the saturated 4095 of the one 8.9 mm from
+it, and the springs to it pulled a correct pose 5-9 mm off. On an Ability Hand fingertip (taxels 9.5
+to 27 mm apart) the radius leaves the strongest taxel, or two at its two ends; on a link with a wider
+array (a palm, a rigid gripper's pad) contacts farther apart than the radius stay separate.
 """
 
 import dataclasses
@@ -25,33 +28,38 @@ from vitadrake.geometry.robot_model import RobotModel
 
 @dataclasses.dataclass
 class TactileParams:
-    # A taxel over its threshold that reads less than this share of the strongest reading on the same
-    # link is that contact's load spread through the skin, not a contact of its own (see the module
-    # docstring): 1 keeps the strongest of each link (and any reading as much), 0 every taxel over its
-    # threshold (the paper's model).
-    spill_share: float = 1.0
+    # A taxel over its threshold with a taxel of the same link within this distance that reads more is
+    # reading that one's contact, its load spread through the skin (see the module docstring), m; 0
+    # keeps every taxel over its threshold (the paper's model).
+    spill_radius_m: float = 0.025
 
     def validate(self) -> None:
-        if not (isinstance(self.spill_share, (int, float)) and 0.0 <= self.spill_share <= 1.0):
-            raise ValueError("scenario field 'estimator.tactile.spill_share': expected a share of the strongest "
-                             f"reading on a link, from 0 (off) to 1, got {self.spill_share!r}")
+        r = self.spill_radius_m
+        if not (isinstance(r, (int, float)) and np.isfinite(r) and r >= 0):
+            raise ValueError("scenario field 'estimator.tactile.spill_radius_m': expected a distance in metres, "
+                             f"0 (off) or more, e.g. 0.025; got {r!r}")
 
 
-def strongest_on_their_links(values: np.ndarray, body_index: np.ndarray, indices: np.ndarray,
-                             share: float) -> np.ndarray:
-    """The ``indices`` (taxels over their thresholds) whose reading ``values`` is at least ``share`` of
-    the strongest reading on the same link (``body_index``: each taxel's link)."""
-    if share <= 0 or len(indices) == 0:
+def reading_peaks(values: np.ndarray, body_index: np.ndarray, p_BT: np.ndarray, indices: np.ndarray,
+                  radius: float) -> np.ndarray:
+    """The peaks of the readings ``values`` among ``indices`` (taxels over their thresholds), strongest
+    first: a taxel is kept unless a kept taxel of the same link (``body_index``) within ``radius`` of it
+    (``p_BT``: the taxels in their links) reads more. So a taxel reading a spill of a spill is not
+    dropped for it, and equal readings (two saturated taxels) are both kept. In ``indices``' order."""
+    if radius <= 0 or len(indices) < 2:
         return indices
-    strongest = np.zeros(int(body_index.max()) + 1)
-    np.maximum.at(strongest, body_index[indices], values[indices])
-    return indices[values[indices] >= share * strongest[body_index[indices]]]
+    v, b, p = values[indices], body_index[indices], p_BT[indices]
+    near = (b[:, None] == b[None, :]) & (np.linalg.norm(p[:, None] - p[None, :], axis=2) <= radius)
+    kept = np.zeros(len(indices), dtype=bool)
+    for k in np.argsort(-v, kind="stable"):     # a few dozen active taxels at most
+        kept[k] = not np.any(kept & near[k] & (v > v[k]))
+    return indices[kept]
 
 
 def active_taxels(robot: RobotModel, taxel_values: np.ndarray, q: np.ndarray,
                   params: TactileParams = TactileParams()) -> ActiveTaxels:
-    """Threshold the readings (per-taxel thresholds from the layouts, and ``params.spill_share`` of the
-    strongest on each link) and place the active taxels in W by forward kinematics. Bad input gives
+    """Threshold the readings (per-taxel thresholds from the layouts; of the taxels over them, the peaks
+    within ``params.spill_radius_m`` on each link) and place the active taxels in W by forward kinematics. Bad input gives
     ``valid=False`` with the problem named, never an exception."""
     values = np.asarray(taxel_values, dtype=float).reshape(-1)
     problems = []
@@ -66,8 +74,8 @@ def active_taxels(robot: RobotModel, taxel_values: np.ndarray, q: np.ndarray,
         problems.append(str(e))
     if problems:
         return ActiveTaxels(valid=False, problems=problems)
-    idx = strongest_on_their_links(values, robot.taxels.body_index, np.flatnonzero(values > robot.taxels.thresholds),
-                                   params.spill_share)
+    idx = reading_peaks(values, robot.taxels.body_index, robot.taxels.p_BT,
+                        np.flatnonzero(values > robot.taxels.thresholds), params.spill_radius_m)
     poses = robot.body_poses(q)
     p_WS, n_WS = robot.taxels_W(q, poses)
     return ActiveTaxels(indices=idx, p_WS=p_WS[idx], n_WS=n_WS[idx], hands=robot.taxels.hand[idx],

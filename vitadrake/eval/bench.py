@@ -290,7 +290,7 @@ def time_tactile_rate_step(model, cases, period_s: float = 1.0 / 30.0,
     from vitadrake.estimation.tactile_rate import TactileTick, step_cloud_W, tactile_step
     from vitadrake.estimation.tactile_sensor import active_taxels
     from vitadrake.estimation.types import ActiveTaxels, FrameMemory, FrameResult, RobotCloud
-    from vitadrake.eval.cases import write_case_robot
+    from vitadrake.eval.cases import CASE_TACTILE, write_case_robot
     from vitadrake.geometry.pose import transform_points
     from vitadrake.geometry.robot_model import RobotModel, RobotSpec
 
@@ -302,7 +302,7 @@ def time_tactile_rate_step(model, cases, period_s: float = 1.0 / 30.0,
         for k, (case, _) in enumerate(cases):
             robot = RobotModel([RobotSpec(hand=write_case_robot(case, Path(folder) / f"case{k}"))])
             q = robot.default_positions()
-            frame_taxels = active_taxels(robot, case.taxel_values, q)
+            frame_taxels = active_taxels(robot, case.taxel_values, q, CASE_TACTILE)
             camera = remember(model, FrameResult(X_WO_refined=case.X_WO_true, pose_valid=True,
                                                  active_taxels=frame_taxels, pose_source="repaired_by_touch"),
                               FrameMemory())
@@ -315,7 +315,7 @@ def time_tactile_rate_step(model, cases, period_s: float = 1.0 / 30.0,
                 t = j * tactile_period_s
                 motion = RigidTransform(RollPitchYaw(*(w * t)), v * t)   # the hand since the camera frame
                 start, start_cpu = time.perf_counter(), time.thread_time()
-                taxels = active_taxels(robot, case.taxel_values, q)
+                taxels = active_taxels(robot, case.taxel_values, q, CASE_TACTILE)
                 # The step's own cloud (about the object, which the hand carries: in the hand's
                 # unmoved frame it stays at the true pose), then moved with the hand.
                 p_WR = step_cloud_W(robot, model, q, case.X_WO_true)
@@ -337,14 +337,14 @@ def time_estimator_frames(model, cases, period_s: float = 1.0 / 30.0, progress: 
     from pydrake.systems.analysis import Simulator
 
     from vitadrake.estimation.estimator import EstimatorParams, VitaZeroEstimator
-    from vitadrake.eval.cases import write_case_robot
+    from vitadrake.eval.cases import CASE_TACTILE, write_case_robot
     from vitadrake.geometry.robot_model import RobotModel, RobotSpec
 
     totals, stages, refined = [], {s: [] for s in FRAME_STAGES}, 0
     with tempfile.TemporaryDirectory(prefix="vitadrake_bench_") as folder:
         for k, (case, X0) in enumerate(cases):
             robot = RobotModel([RobotSpec(hand=write_case_robot(case, Path(folder) / f"case{k}"))])
-            estimator = VitaZeroEstimator(model, robot, EstimatorParams(period_s=period_s))
+            estimator = VitaZeroEstimator(model, robot, EstimatorParams(period_s=period_s, tactile=CASE_TACTILE))
             context = estimator.CreateDefaultContext()
             estimator.fix_robot_inputs(context, case.taxel_values)
             pose = estimator.GetInputPort("X_WO_visual")

@@ -19,8 +19,14 @@ import numpy as np
 import trimesh
 from pydrake.math import RigidTransform, RotationMatrix
 
+from vitadrake.estimation.tactile_sensor import TactileParams
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.pose import perturb_about, rotation_exp, transform_points
+
+# The tactile sensing of a case: its readings are made at the contacts, each active taxel touching the
+# object, with no skin spreading a load onto the taxels around it (and ``write_case_robot`` puts every
+# taxel on one link), so every taxel over its threshold is a contact: no reading peaks are picked.
+CASE_TACTILE = TactileParams(spill_radius_m=0.0)
 
 
 @dataclasses.dataclass
