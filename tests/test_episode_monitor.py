@@ -100,3 +100,67 @@ def test_tactile_rows_pair_each_step_with_the_truth_it_was_computed_for():
     field = {name: i for i, name in enumerate(TactileRateMonitor.FIELDS)}
     np.testing.assert_allclose(rows[:, field["X_tactile_9"]], rows[:, field["X_true_9"]], atol=1e-12)
     np.testing.assert_allclose(rows[:, field["X_true_9"]], SPEED * (times - period), atol=1e-12)
+
+
+class ScriptedBackbone(LeafSystem):
+    """Latches a status every period: lost on frames LOST_FRAMES, tracking otherwise (confidence = frame / 100)."""
+
+    def __init__(self, period_s):
+        super().__init__()
+        index = self.DeclareAbstractState(AbstractValue.Make(BackboneStatus()))
+
+        def update(context, state):
+            frame = context.get_abstract_state(index).get_value().frame + 1
+            state.get_mutable_abstract_state(index).set_value(BackboneStatus(
+                state="lost" if frame in LOST_FRAMES else "tracking", confidence=frame / 100, frame=frame))
+
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, update)
+        self.DeclareStateOutputPort("status", index)
+
+
+class SelectingEstimator(LeafSystem):
+    """Latches, every period, a FrameResult as the pose selector would from the status it reads:
+    held by touch while the backbone says lost, vision otherwise (``frame`` = the status's frame)."""
+
+    def __init__(self, period_s):
+        super().__init__()
+        self.DeclareAbstractInputPort("visual_status", AbstractValue.Make(BackboneStatus()))
+        index = self.DeclareAbstractState(AbstractValue.Make(FrameResult()))
+
+        def update(context, state):
+            status = self.get_input_port(0).Eval(context)
+            state.get_mutable_abstract_state(index).set_value(FrameResult(
+                pose_valid=True, frame=status.frame,
+                pose_source="held_by_touch" if status.state == "lost" else "vision"))
+
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, update)
+        self.DeclareStateOutputPort("frame_result", index)
+
+
+LOST_FRAMES = range(5, 9)
+
+
+def test_frame_rows_show_the_backbone_status_the_rows_estimate_was_selected_with():
+    # Read live, the status was the next frame's: rows said lost beside pose_source vision (and
+    # tracking beside held_by_touch one frame after), which the pose selector cannot produce.
+    from vitadrake.backbones.contract import BACKBONE_STATES
+    from vitadrake.estimation.types import POSE_SOURCES
+
+    period = 1 / 30
+    monitor = EpisodeMonitor(period)
+
+    def connect(builder, truth, estimator):
+        backbone = builder.AddSystem(ScriptedBackbone(period))
+        selecting = builder.AddSystem(SelectingEstimator(period))
+        builder.Connect(backbone.GetOutputPort("status"), selecting.GetInputPort("visual_status"))
+        builder.Connect(selecting.GetOutputPort("frame_result"), monitor.GetInputPort("frame_result"))
+        builder.Connect(backbone.GetOutputPort("status"), monitor.GetInputPort("backbone_status"))
+
+    rows, _ = _run(monitor, period, connect)
+    field = {name: i for i, name in enumerate(EpisodeMonitor.FIELDS)}
+    state = np.array(BACKBONE_STATES)[rows[:, field["backbone_state"]].astype(int)]
+    source = np.array(POSE_SOURCES)[rows[:, field["pose_source"]].astype(int)]
+    assert np.sum(state == "lost") == len(LOST_FRAMES)
+    np.testing.assert_array_equal(state == "lost", source == "held_by_touch")
+    # The confidence comes from the same status as the state.
+    np.testing.assert_allclose(rows[state == "lost", field["backbone_confidence"]], np.array(LOST_FRAMES) / 100)

@@ -27,6 +27,9 @@ def test_occluded_pick_the_pose_is_held_by_touch_while_the_tracker_is_lost(tmp_p
     start = (t > 0.1) & (t < 0.8)
     assert np.all(source[start] == "vision") and np.all(state[start] == BACKBONE_STATES.index("tracking"))
     assert np.mean(state[carry] == BACKBONE_STATES.index("lost")) > 0.8, state[carry]
+    # A row's backbone state is the one its estimate was selected with: never lost beside vision.
+    lost = state == BACKBONE_STATES.index("lost")
+    assert not np.any(lost & (source == "vision")), np.flatnonzero(lost & (source == "vision"))
     # Touch holds the pose through the carry, and says how well it determines it: every frame in which
     # the tracker has said lost for two frames running is held by touch (the frames around a loss can be
     # a repair of the tracker's last pose instead: 8 or 9 of the 44, measured).

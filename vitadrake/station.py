@@ -70,6 +70,19 @@ def _declare_truth_latch(system: LeafSystem, period_s: float, truth_port) -> Non
     system.DeclarePeriodicDiscreteUpdateEvent(period_s, 0.0, latch)
 
 
+def _declare_status_latch(system: LeafSystem, period_s: float, status_port) -> int:
+    """Gives ``system`` an abstract state (index returned): the backbone's status latched every
+    ``period_s``, so a row shows the status its estimate was selected with (read live, it was the next
+    frame's: ``lost`` beside ``vision``). An unrestricted update, as the backbone's and FrameMemory's:
+    Drake applies those before discrete updates, so a discrete latch would see the new status."""
+    def latch(context, state):
+        state.get_mutable_abstract_state(index).set_value(status_port.Eval(context))
+
+    index = system.DeclareAbstractState(AbstractValue.Make(BackboneStatus()))
+    system.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, latch)
+    return index
+
+
 class EpisodeMonitor(LeafSystem):
     """One flat vector a frame for the episode log (``FIELDS`` names its entries), from the
     estimator's ``frame_result``, the backbone's ``status``, the ground truth and the plant's contact
@@ -79,7 +92,8 @@ class EpisodeMonitor(LeafSystem):
     row sampled at a frame instant t holds the estimator's result latched at the previous frame t - T
     (computed from the inputs at t - T). The truth it is scored against is latched the same way, by this
     system's own update every ``period_s``: otherwise a moving object's pose error would include its
-    motion over one frame (at 0.5 m/s, 17 mm at 30 Hz)."""
+    motion over one frame (at 0.5 m/s, 17 mm at 30 Hz). So is the backbone's status (state, confidence,
+    update time): the row's is the one the row's estimate was selected with."""
 
     FIELDS = (tuple(f"X_true_{i}" for i in range(12)) + tuple(f"X_visual_{i}" for i in range(12))
               + tuple(f"X_refined_{i}" for i in range(12))
@@ -98,6 +112,7 @@ class EpisodeMonitor(LeafSystem):
         self.DeclareAbstractInputPort("backbone_status", AbstractValue.Make(BackboneStatus()))
         self.DeclareAbstractInputPort("X_WO_true", AbstractValue.Make(RigidTransform()))
         _declare_truth_latch(self, period_s, self.get_input_port(2))
+        self._status_index = _declare_status_latch(self, period_s, self.get_input_port(1))
         if plant is not None:
             self.DeclareAbstractInputPort("contact_results", plant.get_contact_results_output_port().Allocate())
         self.DeclareVectorOutputPort("row", len(self.FIELDS), self._calc)
@@ -128,7 +143,7 @@ class EpisodeMonitor(LeafSystem):
 
     def _calc_row(self, context, output: BasicVector):
         result: FrameResult = self.get_input_port(0).Eval(context)
-        status: BackboneStatus = self.get_input_port(1).Eval(context)
+        status: BackboneStatus = context.get_abstract_state(self._status_index).get_value()
         X_true_vector = context.get_discrete_state(0).value()
         report = result.feasibility
         flags = [report is not None and report.valid and getattr(report, name) for name in
