@@ -181,6 +181,30 @@ def test_write_results_writes_every_table_results_and_report(tmp_path):
     assert "Table I" in text and "Table V" in text and "Static control" in text and "pick-camera-fp-no_init-s0" in text
     assert "Per object, task and backbone" in text
     assert on_disk["tables"]["per_object"]["rows"][0]["ADD-S diff"] == pytest.approx(40.68 - 26.30)
+    assert "worse at seeds" in on_disk["tables"]["per_object"]["columns"] and "| worse at seeds |" in text
+
+
+def test_per_object_table_names_a_seed_made_worse_when_the_mean_is_better():
+    # An L-bracket grasp: seed 1 worse by -0.72 ADD-S, -1.73 ADD and +1.53 mm PE, the 2-seed mean better,
+    # and "worse in" empty: the seed's harm was averaged away.
+    records = [
+        record("visual_only", obj="l_bracket", task="grasp", seed=0, visual=(80.0, 60.0, 0.0100)),
+        record("ours", obj="l_bracket", task="grasp", seed=0, refined=(85.0, 66.0, 0.0050)),
+        record("visual_only", obj="l_bracket", task="grasp", seed=1, visual=(90.0, 70.0, 0.0040)),
+        record("ours", obj="l_bracket", task="grasp", seed=1, refined=(89.28, 68.27, 0.00553)),
+        # Seed 2 worse in PE alone; seed 3 has no pair and is left out.
+        record("visual_only", obj="l_bracket", task="grasp", seed=2, visual=(80.0, 60.0, 0.0040)),
+        record("ours", obj="l_bracket", task="grasp", seed=2, refined=(85.0, 66.0, 0.0045)),
+        record("ours", obj="l_bracket", task="grasp", seed=3, refined=(0.0, 0.0, 1.0)),
+    ]
+    row = tb.per_object(records).rows[0]
+    assert row["episodes"] == 3 and row["worse in"] is None
+    assert row["ADD-S diff"] > 0 and row["ADD diff"] > 0 and row["PE diff (mm)"] < 0
+    assert row["worse at seeds"] == "s1: ADD-S -0.72, ADD -1.73, PE +1.53 mm; s2: PE +0.50 mm"
+    md = tb.per_object(records).to_markdown()
+    assert "| 3 |  | s1: ADD-S -0.72, ADD -1.73, PE +1.53 mm; s2: PE +0.50 mm |" in md
+    assert tb.per_object(records).to_csv().splitlines()[1].endswith(
+        ',3,,"s1: ADD-S -0.72, ADD -1.73, PE +1.53 mm; s2: PE +0.50 mm"')
 
 
 def test_per_object_table_shows_each_objects_difference_and_harm():
@@ -211,7 +235,9 @@ def test_per_object_table_shows_each_objects_difference_and_harm():
     assert mug["PE diff (mm)"] == pytest.approx(3.0) and mug["worse in"] == "ADD-S AUC, PE (mm)"
     assert rows[("camera", "pick_occluded", "fp")]["ADD-S diff"] == pytest.approx(10.0)
     md = t.to_markdown()
-    assert "| mug | pick | fp | 50.00 | 45.00 | -5.00 | 40.00 | 41.00 | +1.00 | 5.0 | 8.0 | +3.00 | 1 | ADD-S AUC, PE (mm) |" in md
+    assert ("| mug | pick | fp | 50.00 | 45.00 | -5.00 | 40.00 | 41.00 | +1.00 | 5.0 | 8.0 | +3.00 | 1 | ADD-S AUC, PE (mm) "
+            "| s0: ADD-S -5.00, PE +3.00 mm |") in md
+    assert cam["worse at seeds"] is None      # better at each seed: no seed listed
     assert t.to_csv().splitlines()[0] == ",".join(tb.PER_OBJECT_COLUMNS)
 
 

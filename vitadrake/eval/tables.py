@@ -19,10 +19,10 @@ Tables I-IV use the manipulation tasks (every task but ``static`` and the vision
 static control uses ``static`` only; ``table1_vision_loss`` is Table I on the vision-loss tasks
 (``VISION_LOSS_TASKS``: the camera loses the object while the hand carries it), and ``goal_figures``
 gives their changes under ``vision_loss``. ``per_object`` splits Table I by object, task and backbone
-(every task but ``static``), with the differences (+ vitadrake minus alone), so harm on one object is
-not averaged away. Table I compares the backbone alone (the ``visual`` pose of the ``visual_only`` variant, which
-never refines and so never reseeds the tracker) with the estimator's output (the ``refined`` pose of
-``ours``). Tables II-IV compare the ``refined`` pose of each variant. A backbone made from ground truth
+(every task but ``static``), with the differences (+ vitadrake minus alone) and the seeds at which
+vitadrake is worse, so harm on one object, or at one seed, is not averaged away. Table I compares the
+backbone alone (the ``visual`` pose of the ``visual_only`` variant, which never refines and so never
+reseeds the tracker) with the estimator's output (the ``refined`` pose of ``ours``). Tables II-IV compare the ``refined`` pose of each variant. A backbone made from ground truth
 (``synthetic``) is labelled so in every row that uses it.
 """
 
@@ -257,13 +257,46 @@ def table1(records: Sequence[dict], vision_loss: bool = False) -> Table:
 
 PER_OBJECT_COLUMNS = ["Object", "Task", "Backbone", "ADD-S alone", "ADD-S + vitadrake", "ADD-S diff", "ADD alone",
                       "ADD + vitadrake", "ADD diff", "PE alone (mm)", "PE + vitadrake (mm)", "PE diff (mm)",
-                      "episodes", "worse in"]
+                      "episodes", "worse in", "worse at seeds"]
+# Per metric: its short name in "worse at seeds", and whether a difference (+ vitadrake minus alone) is
+# harm: a lower AUC or a larger position error with vitadrake than without.
+_HARM = {"add_s_auc": ("ADD-S", lambda d: d < 0), "add_auc": ("ADD", lambda d: d < 0),
+         "pe_mm": ("PE", lambda d: d > 0)}
+
+
+def _differences(alone: dict, ours: dict) -> dict:
+    return {m: (None if alone[m] is None or ours[m] is None else ours[m] - alone[m]) for m, _ in METRICS}
+
+
+def _worse(diff: dict) -> List[str]:
+    """The metrics (keys of METRICS) whose difference is harm."""
+    return [m for m, _ in METRICS if diff[m] is not None and _HARM[m][1](diff[m])]
+
+
+def _signed(d: float) -> str:
+    # Two decimals, as the diff columns; a smaller harm keeps a digit rather than reading "-0.00".
+    return f"{d:+.2f}" if abs(d) >= 0.005 else f"{d:+.1g}"
+
+
+def _worse_at_seeds(alone: dict, ours: dict, keys) -> Optional[str]:
+    """Each seed (of ``keys``) at which vitadrake is worse in any metric, with its differences:
+    "s1: ADD-S -0.72, ADD -1.73, PE +1.53 mm; s3: ..."; None when there is none."""
+    parts = []
+    for key in keys:
+        diff = _differences(summarize([alone[key]], "visual"), summarize([ours[key]], "refined"))
+        worse = _worse(diff)
+        if worse:
+            figures = [f"{_HARM[m][0]} {_signed(diff[m])}" + (" mm" if m == "pe_mm" else "") for m in worse]
+            parts.append(f"s{key[3]}: " + ", ".join(figures))
+    return "; ".join(parts) or None
 
 
 def per_object(records: Sequence[dict]) -> Table:
     """Table I split by (object, task, backbone): the backbone alone vs + vitadrake and the difference
     (+ vitadrake minus alone; AUC points, mm), over the seeds both have, so that harm on any one object
-    or task is visible rather than averaged away. Every task but ``static`` (vision-loss tasks too)."""
+    or task is visible rather than averaged away: ``worse in`` names the metrics whose mean is worse,
+    ``worse at seeds`` each seed whose own pair (alone, + vitadrake) is worse in any metric, with its
+    differences. Every task but ``static`` (vision-loss tasks too)."""
     alone, ours = {}, {}
     for backbone in backbones_of(records):
         for store, variant in ((alone, "visual_only"), (ours, "ours")):
@@ -276,20 +309,21 @@ def per_object(records: Sequence[dict]) -> Table:
             continue
         a = summarize([alone[group][k] for k in keys], "visual")
         o = summarize([ours[group][k] for k in keys], "refined")
-        diff = {m: (None if a[m] is None or o[m] is None else o[m] - a[m]) for m, _ in METRICS}
-        # Worse: a lower AUC or a larger position error with vitadrake than without.
-        worse = [label for (m, label), bad in zip(METRICS, (lambda d: d < 0, lambda d: d < 0, lambda d: d > 0))
-                 if diff[m] is not None and bad(diff[m])]
+        diff = _differences(a, o)
+        worse = [label for m, label in METRICS if m in _worse(diff)]
         obj, task, backbone = group
         rows.append({"Object": obj, "Task": task, "Backbone": backbone_label(records, backbone),
                      "ADD-S alone": a["add_s_auc"], "ADD-S + vitadrake": o["add_s_auc"], "ADD-S diff": diff["add_s_auc"],
                      "ADD alone": a["add_auc"], "ADD + vitadrake": o["add_auc"], "ADD diff": diff["add_auc"],
                      "PE alone (mm)": a["pe_mm"], "PE + vitadrake (mm)": o["pe_mm"], "PE diff (mm)": diff["pe_mm"],
-                     "episodes": len(keys), "worse in": ", ".join(worse) or None})
+                     "episodes": len(keys), "worse in": ", ".join(worse) or None,
+                     # The mean can hide a seed's harm: each (alone, ours) pair of one seed on its own.
+                     "worse at seeds": _worse_at_seeds(alone[group], ours[group], keys)})
     return Table("per_object", "Per object, task and backbone: alone vs + vitadrake", list(PER_OBJECT_COLUMNS), rows,
                  ["Backbone alone: the visual pose of the visual_only run; + vitadrake: the estimator's output of the "
                   "ours run, over the seeds both have. diff = + vitadrake minus alone (AUC points; PE in mm): a "
-                  "negative AUC diff or a positive PE diff is harm, listed under 'worse in'."],
+                  "negative AUC diff or a positive PE diff is harm, listed under 'worse in' (of the means) and, "
+                  "with each seed's own differences, under 'worse at seeds' (s1: seed 1)."],
                  _empty(records, ("visual_only", "ours")))
 
 
