@@ -15,8 +15,8 @@ from vitadrake.paths import models_dir
 from vitadrake.scenario import TaskConfig, load_scenario
 from vitadrake.sim import tasks
 from vitadrake.sim.arm_ik import ArmIk, IkError
-from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspChecker, GraspParams, approach_direction, plan_grasps,
-                                  propose_grasps)
+from vitadrake.sim.grasps import (GRASP_FAMILIES, GraspChecker, GraspParams, approach_direction, closed_posture_of,
+                                  plan_grasps, propose_grasps)
 from vitadrake.sim.scene import convex_decomposition
 from vitadrake.sim.tasks import UR5E_HOME, RobotTaskInput, plan_task
 
@@ -638,3 +638,28 @@ def test_how_far_the_hand_goes_into_the_table_is_its_depth_below_the_top():
     assert touching.sum() >= 4 and depths.max() < 0.1
     # Each centimetre lower is a centimetre deeper.
     np.testing.assert_allclose(np.diff(depths[touching]), 0.01, atol=1e-6)
+
+
+def l_bracket():
+    """An L-shaped bracket, 8 x 4 x 6 cm (a base 1 cm thick, an upright at one end): its bounding box's
+    centre, where the pinches aim, is in the L's empty corner."""
+    base = trimesh.creation.box([0.08, 0.04, 0.01])
+    base.apply_translation([0, 0, 0.005])
+    upright = trimesh.creation.box([0.01, 0.04, 0.06])
+    upright.apply_translation([-0.035, 0, 0.03])
+    bracket = trimesh.boolean.union([base, upright], engine="manifold")
+    bracket.merge_vertices()
+    return bracket
+
+
+def test_the_pick_refuses_a_hand_that_closes_on_air(ik):
+    # The pick took a tilted pinch across the bracket's 4 cm whose digits all closed touching nothing
+    # (['none', 'none', 'none', 'none', 'none', 'fixed']): the task failed, lift 0.0 cm.
+    bracket, p = l_bracket(), GraspParams()
+    plan = plan_of(ik, bracket)
+    assert plan.failure is None, plan.grasp_rejections
+    assert any("the closing fingers would touch neither the object nor the table" in r for r in plan.grasp_rejections), \
+        plan.grasp_rejections
+    rest = checker_for(bracket).closing_contacts(plan.grasp.X_WH, standing(bracket), p.open_posture,
+                                                 closed_posture_of(plan.grasp, p))
+    assert {"object", "table"} & set(rest), (plan.grasp.describe(), rest)

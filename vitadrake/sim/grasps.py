@@ -75,7 +75,8 @@ thumb does not reach the object; no IK solution at the grasp or the pregrasp pos
 penetrating the object or the table by more than ``GraspChecker.tolerance_m`` anywhere on its straight
 approach (Drake's SceneGraph penetration query on the object's convex pieces, the ones the simulator
 collides with); with ``hold_standing`` (the grasp task, which holds the hand where it closed), a scoop:
-no closing digit touches the object before the table. The rest are ranked (``rank_key``): the family's
+no closing digit touches the object before the table; without it, a hand that closes on air (no closing
+digit touches the object or the table). The rest are ranked (``rank_key``): the family's
 order in ``GRASP_FAMILIES`` (the power wrap, the hole pinch and the side pinch last: taken only when no
 other family is feasible, or when named), then the narrowest width across the pinch (widths within
 ``WIDTH_TIE_M`` tie), an edge pinch's shift (least first), then the approach best aligned with the
@@ -711,7 +712,7 @@ def plan_grasps(candidates: List[GraspCandidate], X_WO: RigidTransform, params: 
                 hold_standing: bool = False) -> List[GraspCandidate]:
     """``candidates`` checked in order (an edge pinch placed first, ``place_edge_pinch``; opening range,
     reach, IK, approach collisions; with ``hold_standing``, a closing hand that touches the object where
-    it stands; ``rejected`` set on those ruled out), feasible ones first in rank order (``rank_key``),
+    it stands, without it one that touches the object or the table; ``rejected`` set on those ruled out), feasible ones first in rank order (``rank_key``),
     then the rejected ones. Without a ``checker`` collisions are not checked, and an edge pinch, placed
     by them, is rejected."""
     for c in candidates:
@@ -785,6 +786,14 @@ def _rejection(c: GraspCandidate, X_WO: RigidTransform, params: GraspParams, ik:
             if "object" not in closing:
                 return ("the closing fingers would stop on the table before any touches the object (a scoop: "
                         "caught only when the hand lifts)")
+        elif c.family not in ("edge_pinch", "hole_pinch"):
+            # A scoop may do for a pick (the lift catches the object), but not a hand that closes on air:
+            # an L-shaped bracket's pinch, centred on its bounding box, closed in the L's empty corner.
+            if closing is None:
+                closing = checker.closing_contacts(c.X_WH, X_WO, params.open_posture, closed_posture_of(c, params))
+            if not {"object", "table"} & set(closing):
+                return ("the closing fingers would touch neither the object nor the table: the hand closes where "
+                        "the object is not")
     return None
 
 
