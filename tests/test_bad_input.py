@@ -183,5 +183,5 @@ def test_object_option_on_a_scenario_without_objects_gives_it_one(tmp_path):
     trimesh.creation.box(extents=(0.05, 0.05, 0.08)).export(path)
     scenario = with_object(load_scenario(scenario_text="{objects: []}"), path)
     (obj,) = validate_scenario(scenario, check_files=False).objects
-    assert obj.name == "mine" and obj.mesh == str(path.resolve())     # its frame its box centre already
+    assert obj.name == "mine" and obj.mesh == str(path.resolve())     # its frame its centre of mass already
     np.testing.assert_allclose(obj.X_WO_initial.GetDeterministicValue().translation(), [0.5, 0.2, 0.0401])

@@ -511,9 +511,9 @@ def test_suite_objects_may_be_your_own_meshes(tmp_path):
         np.testing.assert_allclose(np.asarray(t.min)[:2], np.asarray(t_base.min)[:2])
         import trimesh
 
-        bounds = trimesh.load(obj.mesh, force="mesh").bounds
-        np.testing.assert_allclose(bounds.mean(axis=0), 0.0, atol=1e-9)          # its frame: its box's centre
-        assert np.asarray(t.min)[2] == pytest.approx(0.5 * np.ptp(bounds[:, 2]) + 0.0001)
+        recentred = trimesh.load(obj.mesh, force="mesh")
+        np.testing.assert_allclose(recentred.center_mass, 0.0, atol=1e-9)        # its frame: its centre of mass
+        assert np.asarray(t.min)[2] == pytest.approx(-recentred.bounds[0, 2] + 0.0001)
     assert np.ptp(trimesh.load(ev.load_episode_scenario(specs[4]).objects[0].mesh, force="mesh").bounds[:, 2]) \
         == pytest.approx(0.07)                                                   # millimetres became metres
     # A Python suite may name meshes too.

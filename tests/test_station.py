@@ -12,6 +12,7 @@ import re
 import numpy as np
 import pytest
 import trimesh
+from pydrake.math import RotationMatrix
 
 from conftest import assert_not_blank, coloured_share, run_shipped_scenario, screenshot_of
 from vitadrake.eval.episode import MAX_PENETRATION_M, run_episode
@@ -138,7 +139,7 @@ def test_any_mesh_replaces_the_object_and_the_grasp_adapts_to_its_size(tmp_path)
     for name, extents in (("short", (0.05, 0.05, 0.075)), ("tall", (0.05, 0.05, 0.105))):
         scenario = with_object(base, _box_stl(tmp_path / f"{name}.stl", extents))
         obj = scenario.objects[0]
-        # Its frame is its box's centre, as the file has it already.
+        # Its frame is its centre of mass, as the file has it already.
         assert obj.name == name and obj.mesh.endswith(f"{name}.stl")
         X = drawn_object_poses(scenario)[0]
         assert X.translation()[2] == pytest.approx(extents[2] / 2 + RESTING_HEIGHT_M)     # standing on the table
@@ -173,27 +174,61 @@ def test_an_object_option_mesh_stands_where_each_seed_draws_the_object(tmp_path)
         X_evaluate = drawn_object_poses(with_mesh_object(base, "prism", mesh))[0]
         X_shipped = drawn_object_poses(base)[0]
         assert X.IsExactlyEqualTo(X_evaluate)
-        # The shipped camera's place and turn, on the mesh's box centre.
+        # The shipped camera's place and turn, on the mesh's centre of mass.
         assert X.translation()[:2] == pytest.approx(X_shipped.translation()[:2])
         assert X.rotation().matrix() == pytest.approx(X_shipped.rotation().matrix(), abs=1e-12)
         drawn.append(X)
     assert np.linalg.norm(drawn[0].translation() - drawn[1].translation()) > 1e-3
 
 
+def star_prism(points=5, outer=0.035, inner=0.015, height=0.03):
+    """A star prism of ``points`` points, its file's origin at the centre of its foot."""
+    angles = np.arange(2 * points) * np.pi / points + np.pi / 2
+    radii = np.where(np.arange(2 * points) % 2 == 0, outer, inner)
+    outline = np.column_stack([radii * np.cos(angles), radii * np.sin(angles)])
+    n = len(outline)
+    vertices = np.vstack([[0, 0, 0], [0, 0, height], np.column_stack([outline, np.zeros(n)]),
+                          np.column_stack([outline, np.full(n, height)])])
+    faces = []
+    for i in range(n):
+        j = (i + 1) % n
+        faces += [[0, 2 + j, 2 + i], [1, 2 + n + i, 2 + n + j], [2 + i, 2 + j, 2 + n + j], [2 + i, 2 + n + j, 2 + n + i]]
+    return trimesh.Trimesh(vertices, faces)
+
+
+def test_a_five_pointed_stars_turn_it_cannot_show_keeps_its_frame(tmp_path):
+    # The frame was the bounding box's centre, 3.3 mm off a five-pointed star's axis: the DepthTracker's
+    # pose turned two points round (-144 degrees, which the shape cannot show) counted 6.1 mm of PE. Its
+    # centre of mass is on the axis, where every turn the shape cannot show leaves it.
+    star = star_prism()
+    assert star.is_watertight and star.volume > 0
+    star.export(tmp_path / "star.obj")
+    scenario = with_object(load_scenario(diagrams_dir() / "sim_pick.yaml"), tmp_path / "star.obj")
+    recentred = trimesh.load(scenario.objects[0].mesh, force="mesh")
+    assert np.linalg.norm(recentred.bounds.mean(axis=0)[:2]) > 0.003          # the box's centre is off the axis
+    turned = recentred.vertices @ RotationMatrix.MakeZRotation(np.radians(-144)).matrix().T
+    # The turned star is the star, about its frame: every turned vertex is one of its vertices.
+    gaps = np.min(np.linalg.norm(turned[:, None] - recentred.vertices[None], axis=2), axis=1)
+    assert gaps.max() < 1e-6, gaps.max()     # the OBJ file's digits
+    # Standing on its foot, where the scenario draws its object.
+    X = drawn_object_poses(scenario)[0]
+    assert X.translation()[2] == pytest.approx(-recentred.bounds[0, 2] + RESTING_HEIGHT_M)
+
+
 def test_a_mesh_whose_origin_is_metres_away_is_picked_and_judged_on_itself(tmp_path):
     # A hexagonal prism whose file puts it 10 m from its origin. Its pick was reported failed ("it rose
     # -9.5 cm ... it fell off the table", PE 12 m) while the body itself was lifted and carried: a turn of
-    # a fraction of a degree moves an origin 10 m away by centimetres. Its poses are now of its box centre.
+    # a fraction of a degree moves an origin 10 m away by centimetres. Its poses are now of its centre of mass.
     prism = trimesh.creation.cylinder(radius=0.025, height=0.10, sections=6)
     prism.apply_translation([10.0, -7.0, 3.0])
     prism.export(tmp_path / "far.obj")
     scenario = with_object(load_scenario(diagrams_dir() / "sim_pick.yaml",
                                          scenario_text="{cameras: [], backbone: {name: synthetic}}"),
                            tmp_path / "far.obj")
-    # Its frame is its box's centre, which the prism's turns onto itself (turned over, or a sixth of a
+    # Its frame is its centre of mass, which the prism's turns onto itself (turned over, or a sixth of a
     # turn about its axis) leave in place: a tracker's pose so turned is no position error (at its bottom
     # centre a turned-over prism counted its height, 99 mm).
-    assert trimesh.load(scenario.objects[0].mesh).bounds.mean(axis=0) == pytest.approx(np.zeros(3), abs=1e-9)
+    assert trimesh.load(scenario.objects[0].mesh).center_mass == pytest.approx(np.zeros(3), abs=1e-9)
     metrics = run_episode(scenario, None, progress=False, record=False)
     outcome = metrics["task_success"]
     assert outcome["success"], outcome["reason"]
@@ -330,11 +365,11 @@ def test_an_unplannable_object_is_a_failed_task_with_every_file_written(tmp_path
     assert task["reason"].startswith("no arm motion could be planned for the grasp task")
     assert "no feasible grasp: " in task["reason"] and "outside the tilted_pinch's opening (15-90 mm)" in task["reason"]
     assert abs(task["lift_m"]) < 0.002 and task["motion_m"] < 0.002         # left standing
-    # The poses are of the washer's box centre; metrics.json says where that is in its file.
+    # The poses are of the washer's centre of mass; metrics.json says where that is in its file.
     frame = metrics["object_frame"]
     assert frame["mesh"] == str(washer.resolve()) and frame["mesh_scale"] == 1.0
     assert frame["p_MO_m"] == pytest.approx([0.01, -0.02, 0.0125], abs=1e-9)
-    assert "the object's poses are of its bounding box's centre, at [0.01, -0.02, 0.0125] m" in printed.err
+    assert "the object's poses are of its centre of mass, at [0.01, -0.02, 0.0125] m" in printed.err
     trajectory = np.load(out / "trajectory.npz")
     assert len(trajectory["time"]) == metrics["frames"] == 36
     assert "meshcat" in (out / "recording.html").read_text().lower()

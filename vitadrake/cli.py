@@ -19,16 +19,17 @@ def _simulate(args) -> int:
     scenario = load_scenario(filename, args.scenario_name, args.scenario_text)
     notes = {}
     if args.object:
-        # The poses are of the mesh's bounding-box centre: p_MO, where that is in the file.
+        # The poses are of the mesh's centre of mass: p_MO, where that is in the file.
         scenario, p_MO = with_object_in_frame(scenario, args.object, args.object_scale)
         notes["object_frame"] = {"mesh": str(Path(args.object).resolve()), "mesh_scale": float(args.object_scale),
                                  "p_MO_m": [float(v) for v in p_MO],
-                                 "about": "the object's frame O is the centre of the mesh's bounding box; p_MO_m "
+                                 "about": "the object's frame O is the mesh's centre of mass (of the solid); p_MO_m "
                                           "is where it lies in the mesh file's frame M (its axes, "
                                           "scaled to metres), so X_WM = X_WO * [I, -p_MO_m]"}
         if np.any(np.abs(p_MO) > 1e-9):
-            print(f"vitadrake simulate: the object's poses are of its bounding box's centre, at "
-                  f"{np.round(p_MO, 4).tolist()} m in {args.object}'s frame", file=sys.stderr)
+            shown = (np.round(p_MO, 4) + 0.0).tolist()      # + 0.0: no "-0.0"
+            print(f"vitadrake simulate: the object's poses are of its centre of mass, at {shown} m in "
+                  f"{args.object}'s frame", file=sys.stderr)
     validate_scenario(scenario)   # before anything reads the scenario: errors name the field
     if args.meshcat:
         scenario.meshcat = True

@@ -691,17 +691,19 @@ def at_height(X: Transform, z: float) -> Transform:
     return X
 
 
-def mesh_on_its_box_centre(mesh_path, mesh_scale: float = 1.0, mesh=None) -> tuple:
-    """(path, scale, p_MO, half_height_m): ``mesh_path`` (``mesh_scale`` to metres) as a mesh in metres
-    whose frame O is the centre of its bounding box, where that lies in the file's own frame M (its axes,
-    in metres), and half the box's height (O's height above the table when the mesh stands as its file
-    has it). A mesh already so is returned as it is; any other is written once, scaled and moved, to the
-    cache (``cache_dir()/"suite_objects"``, by the file's content and the scale). Poses of the object are
-    then poses of O: wherever a file puts its origin (a CAD export's corner, metres away), the object's
-    pose, its position error and the task's checks are taken on the object itself; and a symmetric
-    object's turns that its shape cannot tell (a prism turned over) keep O where it is, as they keep its
-    surface, so they do not count in its position error. ``mesh``: the file already loaded
-    (``load_mesh(mesh_path, scale=mesh_scale)``), not to load it again."""
+def mesh_on_its_centre_of_mass(mesh_path, mesh_scale: float = 1.0, mesh=None) -> tuple:
+    """(path, scale, p_MO, height_m): ``mesh_path`` (``mesh_scale`` to metres) as a mesh in metres whose
+    frame O is its centre of mass (of the solid, uniformly dense), where that lies in the file's own
+    frame M (its axes, in metres), and O's height above the table when the mesh stands as its file has it
+    (above its lowest vertex). A mesh already so is returned as it is; any other is written once, scaled
+    and moved, to the cache (``cache_dir()/"suite_objects"``, by the file's content and the scale). Poses
+    of the object are then poses of O: wherever a file puts its origin (a CAD export's corner, metres
+    away), the object's pose, its position error and the task's checks are taken on the object itself;
+    and a symmetric object's turns that its shape cannot tell keep O where it is (every symmetry of a
+    solid keeps its centre of mass), so they do not count in its position error. The bounding box's
+    centre, the frame before, is not kept by a five-pointed star prism's fifth of a turn: a tracker's
+    turn of two points counted 6.1 mm of PE. ``mesh``: the file already loaded (``load_mesh(mesh_path,
+    scale=mesh_scale)``), not to load it again."""
     import hashlib
 
     from vitadrake.geometry.mesh_io import file_sha256, load_mesh, write_obj_with_normals
@@ -709,17 +711,16 @@ def mesh_on_its_box_centre(mesh_path, mesh_scale: float = 1.0, mesh=None) -> tup
 
     path = Path(mesh_path)
     mesh = load_mesh(path, scale=mesh_scale) if mesh is None else mesh
-    lo, hi = mesh.bounds
-    p_MO = 0.5 * (lo + hi)
-    half_height = 0.5 * float(hi[2] - lo[2])
+    p_MO = np.asarray(mesh.center_mass, dtype=float)
+    height = float(p_MO[2] - mesh.bounds[0][2])
     if mesh_scale == 1.0 and not np.any(np.abs(p_MO) > 1e-9):
-        return path, 1.0, p_MO, half_height
-    key = hashlib.sha256(f"box centre:{file_sha256(path)}:{mesh_scale!r}".encode()).hexdigest()[:16]
+        return path, 1.0, p_MO, height
+    key = hashlib.sha256(f"centre of mass:{file_sha256(path)}:{mesh_scale!r}".encode()).hexdigest()[:16]
     target = cache_dir() / "suite_objects" / key / f"{path.stem}.obj"
     if not target.is_file():
         # Atomic for each writer: evaluation workers may write the same copy at once.
         write_obj_with_normals(mesh.copy().apply_translation(-p_MO), target)
-    return target, 1.0, p_MO, half_height
+    return target, 1.0, p_MO, height
 
 
 def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scenario:
@@ -730,9 +731,9 @@ def with_object(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> Scena
 def with_object_in_frame(scenario: Scenario, mesh_path, mesh_scale: float = 1.0) -> tuple:
     """``scenario`` with its first (tracked) object replaced by the mesh at ``mesh_path`` (OBJ or STL,
     ``mesh_scale`` to metres), drawn where the scenario draws its object, as ``vitadrake evaluate`` does a
-    suite's mesh: the centre of its bounding box at the drawn x, y (each ``random_seed`` its own, in the
-    shipped scenarios), turned by the drawn rotation about it, its bottom on the table. Its frame is the
-    centre of its bounding box (``mesh_on_its_box_centre``; the object's poses are of that frame). The
+    suite's mesh: its centre of mass at the drawn x, y (each ``random_seed`` its own, in the shipped
+    scenarios), turned by the drawn rotation about it, its bottom on the table. Its frame is its centre of
+    mass (``mesh_on_its_centre_of_mass``; the object's poses are of that frame). The
     task's grasp adapts to the new object's size. A scenario without objects gets the mesh at
     ``DEFAULT_OBJECT_XY``. Returns (the scenario, p_MO: where that frame lies in the file, in metres).
     Raises FileNotFoundError / ValueError naming ``--object`` or ``--object-scale`` (a size the hand
@@ -763,13 +764,13 @@ def with_object_in_frame(scenario: Scenario, mesh_path, mesh_scale: float = 1.0)
         where = "--object-scale" if mesh_scale != 1.0 else "--object"
         raise ValueError(f"{where}: {str(error).split(': ', 1)[1]}") from None
     # Once the size is known to be sound.
-    centred, scale, p_MO, half_height = mesh_on_its_box_centre(path, mesh_scale, mesh)
+    centred, scale, p_MO, height = mesh_on_its_centre_of_mass(path, mesh_scale, mesh)
     out = copy.deepcopy(scenario)
     out.source_file = scenario.source_file
     X = (out.objects[0].X_WO_initial if out.objects
          else Transform(translation=[DEFAULT_OBJECT_XY[0], DEFAULT_OBJECT_XY[1], 0.0]))
     config = ObjectConfig(name=path.stem or "object", mesh=str(Path(centred).resolve()), mesh_scale=float(scale),
-                          X_WO_initial=at_height(X, half_height + RESTING_HEIGHT_M))
+                          X_WO_initial=at_height(X, height + RESTING_HEIGHT_M))
     if out.objects:
         out.objects[0] = config
     else:

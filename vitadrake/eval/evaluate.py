@@ -506,17 +506,17 @@ def with_shipped_object(scenario, name: str, resting_height: Optional[float] = N
 
 def with_mesh_object(scenario, name: str, mesh_path, scale: float = 1.0):
     """``scenario`` with its first object replaced by the mesh at ``mesh_path`` (``scale`` to metres),
-    named ``name``, drawn where the scenario draws its object (as ``with_shipped_object``): the centre of
-    its bounding box at the drawn x, y, turned by the drawn rotation about it, its bottom on the table.
-    The object's frame is its bounding box's centre (``vitadrake.scenario.mesh_on_its_box_centre``, as
-    ``vitadrake simulate --object`` has it), so the trajectories' poses are of that frame: the file's own
-    shifted by the box's centre."""
+    named ``name``, drawn where the scenario draws its object (as ``with_shipped_object``): its centre of
+    mass at the drawn x, y, turned by the drawn rotation about it, its bottom on the table. The object's
+    frame is its centre of mass (``vitadrake.scenario.mesh_on_its_centre_of_mass``, as ``vitadrake
+    simulate --object`` has it), so the trajectories' poses are of that frame: the file's own shifted to
+    the centre of mass."""
     import copy
 
-    from vitadrake.scenario import RESTING_HEIGHT_M, ObjectConfig, mesh_on_its_box_centre
+    from vitadrake.scenario import RESTING_HEIGHT_M, ObjectConfig, mesh_on_its_centre_of_mass
 
-    path, scale, _, half_height = mesh_on_its_box_centre(mesh_path, scale)
-    out = with_shipped_object(scenario, name, resting_height=half_height + RESTING_HEIGHT_M)
+    path, scale, _, height = mesh_on_its_centre_of_mass(mesh_path, scale)
+    out = with_shipped_object(scenario, name, resting_height=height + RESTING_HEIGHT_M)
     out.objects[0] = ObjectConfig(name=name, mesh=str(path), mesh_scale=float(scale),
                                   X_WO_initial=copy.deepcopy(out.objects[0].X_WO_initial))
     return out
