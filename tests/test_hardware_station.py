@@ -18,6 +18,7 @@ The arms serve on 127.0.0.21-.24 and .41-.42 (other test files use .1, .2, .5, .
 
 import io
 import json
+import os
 import re
 import signal
 import subprocess
@@ -236,7 +237,10 @@ def test_faults_are_counted_and_recovered(tmp_path):
         emitted.check(frame.robot_positions, frame.taxel_values)
 
 
-def test_interrupted_run_keeps_its_log(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupted_run_keeps_its_log(tmp_path, sig):
+    """Ctrl-C, and SIGTERM (a scheduler's, `timeout`'s) the same way: the log closed, the outputs
+    written, the devices' status kept, the virtual devices' temporary folder removed."""
     out = tmp_path / "session"
     text = "{hardware: {arms: [{robot: right, host: 127.0.0.41}, {robot: left, host: 127.0.0.42}]}}"
     proc = subprocess.Popen([sys.executable, "-m", "vitadrake.cli", "run", "--scenario", str(SCENARIO),
@@ -247,17 +251,21 @@ def test_interrupted_run_keeps_its_log(tmp_path):
         for line in proc.stdout:
             lines.append(line)
             if line.startswith("t   2.00 s"):
-                proc.send_signal(signal.SIGINT)   # Ctrl-C, to the station only
+                proc.send_signal(sig)   # to the station only
                 break
         rest, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err[-3000:]
-    assert "interrupted at t =" in rest
+    assert ("interrupted at t =" if sig == signal.SIGINT else "terminated (SIGTERM) at t =") in rest
+    assert "Traceback" not in err
     log = SessionLog(out / "session.mcap")      # closed in the finally: a complete MCAP
     metrics = json.loads((out / "metrics.json").read_text())
-    assert not log.truncated and metrics["interrupted"]
+    assert not log.truncated and metrics["interrupted"] and metrics["interrupted_by"] == sig.name
+    assert set(metrics["devices"]["hands"]) == {"right", "left"}
+    workdir = re.search(r" on (\S+)/hand_right ->", "".join(lines)).group(1)
+    assert not os.path.exists(workdir)
     assert len(log) == metrics["frames_recorded"] and log.end_time_s >= 2.0
     times = np.array([f.time_s for f in log])
     assert np.allclose(np.diff(times), log.period_s)   # every frame up to the interruption

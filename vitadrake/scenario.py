@@ -374,8 +374,44 @@ def _merge(scenario: Scenario, data: dict, where: str) -> Scenario:
         field = f" field '{path}'" if path else ""
         if path and "were unknown to the schema" in str(error):
             raise ScenarioError(f"{where}: field '{path}' is not a scenario field{_did_you_mean(path)}") from error
+        kind = _expected_kind(path) if path and isinstance(error, (AssertionError, TypeError)) else None
+        if kind:   # Drake's loader says only "5" or "'int' object is not iterable" for a scalar given here
+            raise ScenarioError(f"{where}: field '{path}': expected {kind}, got {_value_at(data, path)!r}") from error
         # Drake's message, without the Python exception's class name (e.g. "invalid literal for int()").
         raise ScenarioError(f"{where}:{field}: {error}") from error
+
+
+def _segments(path: str):
+    """``hardware.arms[0].host`` as (name, index or None) pairs."""
+    for part in path.split("."):
+        name, _, rest = part.partition("[")
+        yield name, (int(rest.rstrip("]")) if rest else None)
+
+
+def _expected_kind(path: str) -> Optional[str]:
+    """'a mapping (...)' or 'a list' for the field at ``path`` when that is what it holds, else None."""
+    schema = Scenario
+    for name, index in _segments(path):
+        types = _field_types(_unwrap_optional(schema)) or {}
+        if name not in types:
+            return None
+        schema = _unwrap_optional(types[name])
+        if index is not None and typing.get_origin(schema) in (list, List):
+            (schema,) = typing.get_args(schema)
+    schema = _unwrap_optional(schema)
+    if typing.get_origin(schema) in (list, List):
+        return "a list"
+    fields = _field_types(schema)
+    return f"a mapping of its fields ({', '.join(fields)})" if fields else None
+
+
+def _value_at(data, path: str):
+    try:
+        for name, index in _segments(path):
+            data = data[name] if index is None else data[name][index]
+        return data
+    except (KeyError, IndexError, TypeError):
+        return None
 
 
 def _did_you_mean(path: str) -> str:
@@ -426,6 +462,9 @@ def load_scenario(filename=None, scenario_name: Optional[str] = None, scenario_t
             raise ScenarioError(f"{where}: the top level must be a mapping, not {type(document).__name__}")
         field_names = {f.name for f in dataclasses.fields(Scenario)}
         if scenario_name is not None:
+            if any(key in field_names for key in document):
+                raise ScenarioError(f"{where}: no scenario named {scenario_name!r}: the file is one scenario, not "
+                                    "several named ones; leave out the scenario name")
             if scenario_name not in document:
                 raise ScenarioError(f"{where}: no scenario named {scenario_name!r}; the file has "
                                     f"{_scenario_names(document)}")

@@ -40,17 +40,19 @@ def terminating_as_interrupt():
 
 
 def run_reporting_errors(prog: str, run: Callable[[], int], input_errors=INPUT_ERRORS,
-                         interrupted_note: str = "") -> int:
+                         interrupted_note: str | Callable[[], str] = "") -> int:
     """``run()``, with ``input_errors`` as one line on stderr and exit code 2, anything else (a bug) as
     one line and exit code 1, the traceback only with VITADRAKE_TRACEBACK=1; Ctrl-C as one line and exit
     code 130 (the shell's for an interrupted command), SIGTERM under ``terminating_as_interrupt`` as one
     line and exit code 143 (the shell's for a terminated one). ``interrupted_note``: what the user should
-    know after an interruption (what was kept), added to its line."""
+    know after an interruption (what was kept), added to its line; a callable is asked after the
+    interruption (when what was kept depends on how far the work got)."""
     try:
         return run()
     except KeyboardInterrupt as error:
         terminated = error.args == SIGTERM_INTERRUPT
-        note = f"; {interrupted_note}" if interrupted_note else ""
+        note = interrupted_note() if callable(interrupted_note) else interrupted_note
+        note = f"; {note}" if note else ""
         print(f"\n{prog}: {'terminated (SIGTERM)' if terminated else 'interrupted'}{note}", file=sys.stderr)
         return 143 if terminated else 130
     except input_errors as error:
@@ -68,3 +70,17 @@ def run_reporting_errors(prog: str, run: Callable[[], int], input_errors=INPUT_E
 
 def one_line(error: BaseException) -> str:
     return " ".join(str(error).split()) or type(error).__name__
+
+
+def run_all(*steps: Callable[[], object]) -> None:
+    """Calls every step, even when one raises (a second Ctrl-C during a shutdown, a full disk), then
+    raises the first error: cleanup that stops at its first failure leaves devices open and temporary
+    folders behind."""
+    first = None
+    for step in steps:
+        try:
+            step()
+        except BaseException as error:  # noqa: BLE001 - re-raised below, after the other steps
+            first = first or error
+    if first is not None:
+        raise first

@@ -29,6 +29,7 @@ own task, and points the station at them.
 
 import dataclasses
 import math
+from pathlib import Path
 from typing import List, Optional
 
 from pydrake.common.schema import Transform
@@ -142,11 +143,24 @@ class HardwareConfig:
     meshcat_host: str = "localhost"
 
 
+# The fastest status line `vitadrake run` prints: faster is a flood of lines, not information.
+MIN_STATUS_PERIOD_S = 0.1
+
+
+def _positive(field: str, value, unit: str = "s") -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value > 0 and math.isfinite(value)):
+        raise ValueError(f"scenario field '{field}': expected a positive number ({unit}), got {value!r}")
+
+
 def validate_hardware(scenario) -> HardwareConfig:
     """Checks the hardware section against the scenario's robots: every robot with an arm has exactly
     one arm entry, every robot exactly one hand entry, no entry names an unknown robot, hosts and ports
-    are given, rates are positive. Returns the section; raises ValueError naming the field."""
+    are given, rates and intervals are positive numbers, a recording to play back exists. Returns the
+    section; raises ValueError naming the field (before any device is started)."""
     hw: HardwareConfig = scenario.hardware
+    if not isinstance(hw, HardwareConfig):
+        raise ValueError(f"scenario field 'hardware': expected a mapping of the hardware section (arms, hands, "
+                         f"camera, ...), got {hw!r}")
     names = [r.name for r in scenario.robots]
     for kind, entries in (("arms", hw.arms), ("hands", hw.hands)):
         seen = set()
@@ -158,8 +172,9 @@ def validate_hardware(scenario) -> HardwareConfig:
             if entry.robot in seen:
                 raise ValueError(f"scenario field '{field}.robot': robot {entry.robot!r} has two {kind} entries")
             seen.add(entry.robot)
-            if not (entry.period_s > 0 and math.isfinite(entry.period_s)):
-                raise ValueError(f"scenario field '{field}.period_s': must be a positive number, got {entry.period_s}")
+            _positive(f"{field}.period_s", entry.period_s)
+            interval = "reconnect_interval_s" if kind == "arms" else "reopen_interval_s"
+            _positive(f"{field}.{interval}", getattr(entry, interval))
         for i, robot in enumerate(scenario.robots):
             if kind == "arms" and not robot.arm:
                 if robot.name in seen:
@@ -188,15 +203,22 @@ def validate_hardware(scenario) -> HardwareConfig:
         if c.width <= 0 or c.height <= 0:
             raise ValueError(f"scenario field 'hardware.camera': width and height must be positive, got "
                              f"{c.width} x {c.height}")
-        if not c.fps > 0:
-            raise ValueError(f"scenario field 'hardware.camera.fps': must be positive, got {c.fps}")
+        _positive("hardware.camera.fps", c.fps, "Hz")
+        if c.playback_file and not hw.virtual and not Path(c.playback_file).is_file():
+            raise ValueError(f"scenario field 'hardware.camera.playback_file': {c.playback_file!r} is not a file "
+                             "(expected a .bag or .db3 RealSense recording)")
         if not c.X_WC.IsDeterministic():
             raise ValueError("scenario field 'hardware.camera.X_WC': the calibration must be a fixed pose")
         if not 0 <= c.robot_mask_margin_px <= 50:
             raise ValueError(f"scenario field 'hardware.camera.robot_mask_margin_px': expected a number of pixels "
                              f"from 0 to 50, got {c.robot_mask_margin_px}")
-    if not hw.status_period_s > 0:
-        raise ValueError(f"scenario field 'hardware.status_period_s': must be positive, got {hw.status_period_s}")
+    if not (hw.status_period_s >= MIN_STATUS_PERIOD_S and math.isfinite(hw.status_period_s)):
+        raise ValueError(f"scenario field 'hardware.status_period_s': expected at least {MIN_STATUS_PERIOD_S} s "
+                         f"(one status line per period), got {hw.status_period_s}")
+    if isinstance(hw.log.chunk_size_bytes, bool) or not hw.log.chunk_size_bytes > 0:
+        raise ValueError(f"scenario field 'hardware.log.chunk_size_bytes': expected a positive number of bytes, "
+                         f"got {hw.log.chunk_size_bytes}")
+    _positive("hardware.log.flush_interval_s", hw.log.flush_interval_s)
     if hw.log.compression not in ("zstd", "lz4", "none"):
         raise ValueError(f"scenario field 'hardware.log.compression': one of zstd, lz4, none; got "
                          f"{hw.log.compression!r}")

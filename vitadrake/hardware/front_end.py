@@ -38,6 +38,7 @@ from vitadrake.hardware.realsense_camera import RealSenseCamera, RealSenseFrameS
 from vitadrake.hardware.serial_link import ReconnectingSerial
 from vitadrake.hardware.ur_rtde_receiver import UrRtdeReceiver
 from vitadrake.robot_mask import add_rendered_robot_mask
+from vitadrake.user_errors import run_all
 
 
 @dataclasses.dataclass
@@ -95,15 +96,10 @@ class HardwareHandles:
         return " | ".join(parts)
 
     def close(self) -> None:
-        """Releases every connection (the commanders first: they stop any motion)."""
-        for commander in self.commanders.values():
-            commander.close()
-        for receiver in self.receivers.values():
-            receiver.close()
-        for link in self.links.values():
-            link.close()
-        if self.camera is not None:
-            self.camera.close()
+        """Releases every connection (the commanders first: they stop any motion), each even when an
+        earlier one raised."""
+        devices = [*self.commanders.values(), *self.receivers.values(), *self.links.values()]
+        run_all(*(d.close for d in devices + ([self.camera] if self.camera is not None else [])))
 
 
 def add_hardware_front_end(builder, scenario, robot_model, camera_source=None, serial_opener=None):
@@ -126,8 +122,12 @@ def add_hardware_front_end(builder, scenario, robot_model, camera_source=None, s
                 if hw.allow_motion:   # the one place a system that moves an arm is built
                     from vitadrake.hardware.ur_rtde_commander import UrRtdeCommander
 
-                    commanders[robot.name] = builder.AddNamedSystem(
-                        f"{robot.name}_ur_commander", UrRtdeCommander(a.host, allow_motion=True, frequency=a.frequency_hz))
+                    try:
+                        commander = UrRtdeCommander(a.host, allow_motion=True, frequency=a.frequency_hz)
+                    except RuntimeError as error:   # ur_rtde's "Could not connect": the user's setting
+                        raise OSError(f"scenario field 'hardware.arms[{hw.arms.index(a)}].host': the controller "
+                                      f"{a.host} cannot be reached for motion: {error}") from error
+                    commanders[robot.name] = builder.AddNamedSystem(f"{robot.name}_ur_commander", commander)
             h = hands[robot.name]
             index = hw.hands.index(h)
             try:
@@ -141,7 +141,11 @@ def add_hardware_front_end(builder, scenario, robot_model, camera_source=None, s
         if hw.camera is not None:
             c = hw.camera
             source = camera_source or RealSenseFrameSource(c.width, c.height, c.fps, c.serial_number, c.playback_file)
-            camera = builder.AddNamedSystem("realsense", RealSenseCamera(source))
+            try:
+                camera = builder.AddNamedSystem("realsense", RealSenseCamera(source))
+            except RuntimeError as error:   # no device, a recording librealsense cannot read: the user's setting
+                field = "playback_file" if c.playback_file else "serial_number"
+                raise OSError(f"scenario field 'hardware.camera.{field}': {error}") from error
             camera_info = camera.camera_info
         sampler = builder.AddNamedSystem("frame_sampler", FrameSampler(robot_model, scenario.robots, period, camera_info))
     except BaseException:

@@ -12,7 +12,7 @@ Simulator is paced at real time (``set_target_realtime_rate(1.0)``): the camera 
 ``estimator.period_s``, the arm receivers and hand drivers run at their own periods.
 
 Every ``hardware.status_period_s`` a status line shows frames, dropped and late camera frames, and per
-arm and hand its samples, faults and reconnects. At the end (the duration, or Ctrl-C) the log is closed
+arm and hand its samples, faults and reconnects. At the end (the duration, Ctrl-C or SIGTERM) the log is closed
 in a ``finally`` -- an interrupted run keeps every frame up to the interruption -- and the episode
 outputs are written as ``vitadrake simulate`` writes them (metrics.json without accuracy figures: there
 is no ground truth; trajectory.npz; recording.html, the Meshcat recording of the estimate), with the
@@ -27,6 +27,7 @@ vitadrake.hardware.front_end).
 """
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import sys
@@ -40,6 +41,7 @@ from pydrake.systems.primitives import ConstantValueSource
 from vitadrake.hardware.config import validate_hardware
 from vitadrake.hardware.front_end import HardwareHandles, add_hardware_front_end
 from vitadrake.replay.front_end import connect_initial_pose, tracked_object_model
+from vitadrake.user_errors import INPUT_ERRORS, SIGTERM_INTERRUPT, run_all, run_reporting_errors, terminating_as_interrupt
 from vitadrake.viz.recording import finish_recording, frame_where_the_object_starts, start_recording
 
 LOG_NAME = "session.mcap"
@@ -72,12 +74,21 @@ class HardwareStation:
     meshcat: object = None
 
     def close(self) -> None:
-        """Closes the log first (so it is complete whatever the devices do), then the devices."""
-        try:
-            if self.recorder is not None:
-                self.recorder.close()
-        finally:
-            self.handles.close()
+        """Closes the log first (so it is complete whatever the devices do), then the devices (even when
+        closing the log failed)."""
+        run_all(*([self.recorder.close] if self.recorder is not None else []), self.handles.close)
+
+
+@contextlib.contextmanager
+def naming_the_file(path):
+    """An OSError raised without a file name (a write on a full disk: "[Errno 28] No space left on
+    device") re-raised naming ``path``, so the user knows which output failed."""
+    try:
+        yield
+    except OSError as error:
+        if error.filename is not None:
+            raise
+        raise OSError(error.errno, f"{error.strerror or error}: {path}") from error
 
 
 def build_hardware_station(scenario, output_dir=None, camera_source=None, meshcat=None, serial_opener=None,
@@ -149,19 +160,24 @@ def run_session(scenario, output_dir, duration_s: float | None = None, devices=N
 
     hw = validate_hardware(scenario)
     duration = float(scenario.duration_s if duration_s is None else duration_s)
-    if not duration > 0:
-        raise ValueError(f"--duration: must be positive, got {duration}")
+    if not (duration > 0 and duration < float("inf")):
+        raise ValueError(f"--duration: expected a positive number of seconds, got {duration}")
+    log_path = Path(output_dir) / LOG_NAME
+    if hw.log.enabled and log_path.exists():   # before any device starts; a recorded session is never replaced
+        raise FileExistsError(f"--output: {log_path} already exists (a recorded session is never overwritten); "
+                              "choose another output folder")
     own_devices = devices is None and hw.virtual
     live = scenario
-    if own_devices:
-        from vitadrake.hardware.virtual.devices import VirtualDevices
-
-        print("starting the virtual devices (simulating the scenario's task first when it is not cached)",
-              file=sys.stderr, flush=True)
-        devices = VirtualDevices(scenario, progress=True)
-        devices.start()
     station = None
+    started_devices = None   # the VirtualDevices to close here (started here)
     try:
+        if own_devices:
+            from vitadrake.hardware.virtual.devices import VirtualDevices
+
+            print("starting the virtual devices (simulating the scenario's task first when it is not cached)",
+                  file=sys.stderr, flush=True)
+            devices = started_devices = VirtualDevices(scenario, progress=True)
+            devices.start()
         if devices is not None:
             live = copy.deepcopy(scenario)
             live.source_file = scenario.source_file
@@ -198,13 +214,15 @@ def run_session(scenario, output_dir, duration_s: float | None = None, devices=N
                     print(f"t {t:6.2f} s | {station.handles.status_line(context)}", file=stream, flush=True)
                     if on_status is not None:
                         on_status(t, station, context)
-        except KeyboardInterrupt:
-            interrupted = True
-            print(f"interrupted at t = {context.get_time():.2f} s; closing the log", file=stream, flush=True)
+        except KeyboardInterrupt as error:   # Ctrl-C, or SIGTERM under terminating_as_interrupt
+            interrupted = "SIGTERM" if error.args == SIGTERM_INTERRUPT else "SIGINT"
+            what = "terminated (SIGTERM)" if interrupted == "SIGTERM" else "interrupted"
+            print(f"{what} at t = {context.get_time():.2f} s; closing the log", file=stream, flush=True)
         wall = time.perf_counter() - started
         frames = station.recorder.writer.frames_written if station.recorder is not None else 0
         if station.recorder is not None:
-            station.recorder.close()   # before anything else can fail: the log is complete
+            with naming_the_file(log_path):
+                station.recorder.close()   # before anything else can fail: the log is complete
         rows, times = frame_rows(station.estimation, context, period)
         reached = float(context.get_time())
         metrics = {
@@ -216,21 +234,31 @@ def run_session(scenario, output_dir, duration_s: float | None = None, devices=N
             "duration_s": reached,
             "wall_time_s": wall,
             "real_time_factor": reached / wall if wall > 0 else None,
-            "interrupted": interrupted,
-            "session_log": str(Path(output_dir) / LOG_NAME) if station.recorder is not None else None,
+            "interrupted": bool(interrupted),
+            "interrupted_by": interrupted or None,
+            "session_log": str(log_path) if station.recorder is not None else None,
             "frames_recorded": frames,
             "devices": station.handles.status(context),
         }
         recording = None
         if meshcat is not None:
             recording = finish_recording(meshcat)
-        write_episode_files(output_dir, metrics, rows, times, recording)
-        return metrics
-    finally:
-        if station is not None:
-            station.close()
-        if own_devices:
-            devices.close()
+        with naming_the_file(output_dir):
+            write_episode_files(output_dir, metrics, rows, times, recording)
+    except BaseException:
+        # The error that stopped the run is the one reported; cleanup still runs to its end (a second
+        # Ctrl-C in it stops one step, not the rest).
+        with contextlib.suppress(BaseException):
+            _close(station, started_devices)
+        raise
+    _close(station, started_devices)
+    return metrics
+
+
+def _close(station, devices) -> None:
+    """The log, then the devices, then the virtual devices and their temporary folder: each even when
+    an earlier one raised."""
+    run_all(*([station.close] if station is not None else []), *([devices.close] if devices is not None else []))
 
 
 def main(argv=None) -> int:
@@ -247,21 +275,34 @@ def main(argv=None) -> int:
                         help="output folder (default ./vitadrake_session_<date>-<time>); session.mcap must not exist in it")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     output = Path(args.output or time.strftime("vitadrake_session_%Y%m%d-%H%M%S"))
-    try:
+
+    def run() -> int:
         scenario = load_scenario(args.scenario, args.scenario_name, args.scenario_text)
         hw = validate_hardware(scenario)
         print(f"vitadrake run: {args.scenario} ({len(hw.arms)} arms, {len(hw.hands)} hands, "
               f"{'a virtual camera' if hw.virtual else 'a camera' if hw.camera else 'no camera'}, allow_motion={hw.allow_motion}, "
               f"virtual={hw.virtual}) -> {output}/", file=sys.stderr)
         metrics = run_session(scenario, output, args.duration)
-    except (ValueError, FileNotFoundError, FileExistsError, OSError, ImportError) as error:
-        print(f"vitadrake run: {error}", file=sys.stderr)
-        return 2
-    print_summary(metrics, sys.stdout)
-    print(f"{metrics['duration_s']:.2f} s in {metrics['wall_time_s']:.2f} s wall (x{metrics['real_time_factor']:.2f} "
-          f"real time){', interrupted' if metrics['interrupted'] else ''}; {metrics['frames_recorded']} frames recorded")
-    print(f"wrote {output / LOG_NAME}, {output / 'metrics.json'}, {output / 'trajectory.npz'}, {output / 'recording.html'}")
-    return 0
+        print_summary(metrics, sys.stdout)
+        print(f"{metrics['duration_s']:.2f} s in {metrics['wall_time_s']:.2f} s wall (x{metrics['real_time_factor']:.2f} "
+              f"real time){', interrupted' if metrics['interrupted'] else ''}; {metrics['frames_recorded']} frames recorded")
+        written = ([metrics["session_log"]] if metrics["session_log"] else []) + [
+            str(output / name) for name in ("metrics.json", "trajectory.npz", "recording.html")]
+        print(f"wrote {', '.join(written)}")
+        return 0
+
+    def kept() -> str:
+        # An interruption outside the station's loop (while the virtual devices' task is simulated, or a
+        # second Ctrl-C while the run shuts down): the devices are closed by then.
+        log = output / LOG_NAME
+        return (f"the session log up to the interruption is kept in {log}" if log.is_file()
+                else "nothing was recorded")
+
+    # A device that cannot be reached (ur_rtde's, librealsense's RuntimeError, raised as OSError naming
+    # the scenario field) and a missing pyrealsense2 (ImportError) are the user's setting, not a bug.
+    # SIGTERM (a scheduler's, `timeout`'s) ends the run as Ctrl-C does: the log closed, the outputs written.
+    with terminating_as_interrupt():
+        return run_reporting_errors("vitadrake run", run, INPUT_ERRORS + (ImportError,), interrupted_note=kept)
 
 
 if __name__ == "__main__":

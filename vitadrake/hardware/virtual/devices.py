@@ -31,6 +31,7 @@ station sent would show in ``refused_motion_commands``.
 
 import copy
 import os
+import shutil
 import tempfile
 import threading
 import time
@@ -52,6 +53,7 @@ from vitadrake.hardware.virtual.drive import (
     sample_index,
 )
 from vitadrake.hardware.virtual.ur import VirtualUrProcess
+from vitadrake.user_errors import run_all
 
 FAULT_KINDS = ("garbage", "truncated", "bad_checksum")
 
@@ -142,11 +144,16 @@ class VirtualDevices:
         """Starts every device; returns the resolved hardware section (see the module docstring)."""
         hw = copy.deepcopy(self.scenario.hardware)
         try:
-            for arm in hw.arms:
+            for i, arm in enumerate(hw.arms):
                 if arm.robot not in self.drive.arm_q:
                     raise ValueError(f"scenario field 'hardware.arms': robot {arm.robot!r} has no arm in the drive")
                 trajectory = SampledArmTrajectory(self.drive_file, arm.robot, self.clock)
-                self.arms[arm.robot] = VirtualUrProcess(host=arm.host, joint_trajectory=trajectory).start()
+                process = VirtualUrProcess(host=arm.host, joint_trajectory=trajectory)
+                self.arms[arm.robot] = process   # closed below if it fails to start
+                try:
+                    process.start()
+                except RuntimeError as error:   # its ports are taken (another run on that address): the setting's
+                    raise OSError(f"scenario field 'hardware.arms[{i}].host': {error}") from error
             for hand in hw.hands:
                 virtual = ScriptedAbilityHand(self.drive.times, self.drive.hand_q[hand.robot], self.drive.fsr[hand.robot],
                                               self.clock).start()
@@ -179,21 +186,14 @@ class VirtualDevices:
         return self.clock.start()
 
     def close(self) -> None:
-        for ur in self.arms.values():
-            ur.close()
-        for hand in self.hands.values():
-            hand.stop()
+        """Stops every device and removes the temporary folder, each step even when an earlier one raised
+        (a second Ctrl-C during a shutdown)."""
+        arms, hands = list(self.arms.values()), list(self.hands.values())
         self.arms, self.hands = {}, {}
+        steps = [ur.close for ur in arms] + [hand.stop for hand in hands]
         if self._own_workdir:
-            for p in self.workdir.glob("*"):
-                try:
-                    p.unlink()
-                except OSError:
-                    pass
-            try:
-                self.workdir.rmdir()
-            except OSError:
-                pass
+            steps.append(lambda: shutil.rmtree(self.workdir, ignore_errors=True))
+        run_all(*steps)
 
     def __enter__(self):
         self.start()
