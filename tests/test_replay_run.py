@@ -88,3 +88,57 @@ def test_errors_name_the_file(tmp_path, capsys):
     assert cli_main(["replay", str(tmp_path / "missing.mcap")]) == 2
     assert "missing.mcap" in capsys.readouterr().err
     shutil.rmtree(tmp_path)
+
+
+def test_a_bad_output_is_refused_before_the_replay(session, tmp_path, capsys, monkeypatch):
+    """A file, a folder that cannot be made, and the live run's own folder (its metrics.json holds the
+    devices' status, which no replay gives back) are one line, exit code 2, before anything is replayed."""
+    import vitadrake.replay.run as replay_run
+
+    monkeypatch.setattr(replay_run, "replay_session", lambda *a, **k: pytest.fail("replayed before checking --output"))
+    a_file = tmp_path / "afile"
+    a_file.write_text("kept")
+    assert cli_main(["replay", str(session), "--output", str(a_file)]) == 2
+    assert f"--output: {a_file} is a file" in capsys.readouterr().err and a_file.read_text() == "kept"
+    assert cli_main(["replay", str(session), "--output", "/sys/vitadrake-replay"]) == 2
+    err = capsys.readouterr().err
+    assert "--output: cannot make the folder /sys/vitadrake-replay" in err and "Traceback" not in err
+    live = session.parent
+    before = (live / "metrics.json").read_bytes()
+    assert cli_main(["replay", str(session), "--output", str(live)]) == 2
+    assert "holds a recorded session" in capsys.readouterr().err
+    assert (live / "metrics.json").read_bytes() == before
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "metrics.json").write_text('{"front_end": "hardware"}')
+    assert cli_main(["replay", str(session), "--output", str(other)]) == 2
+    assert "another run's outputs" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("how, code, said", [("SIGINT", 130, "interrupted"), ("SIGTERM", 143, "terminated (SIGTERM)")])
+def test_an_interrupted_replay_is_one_line(session, tmp_path, capsys, monkeypatch, how, code, said):
+    import os
+    import signal
+
+    import vitadrake.replay.run as replay_run
+
+    def interrupted(*args, **kwargs):
+        if how == "SIGINT":
+            raise KeyboardInterrupt
+        os.kill(os.getpid(), signal.SIGTERM)
+        pytest.fail("SIGTERM did not interrupt")
+
+    monkeypatch.setattr(replay_run, "replay_session", interrupted)
+    out = tmp_path / "out"
+    assert cli_main(["replay", str(session), "--output", str(out)]) == code
+    err = capsys.readouterr().err
+    assert f"vitadrake replay: {said}; nothing written to {out}/" in err and "Traceback" not in err
+    assert not out.exists()   # the folder made for it is removed again
+
+
+def test_the_replay_shows_its_progress_unless_quiet(session, tmp_path, capsys):
+    assert cli_main(["replay", str(session), "--output", str(tmp_path / "a")]) == 0
+    err = capsys.readouterr().err
+    assert "replaying [" in err and "s of session" in err
+    assert cli_main(["replay", str(session), "--output", str(tmp_path / "b"), "--quiet"]) == 0
+    assert "replaying [" not in capsys.readouterr().err

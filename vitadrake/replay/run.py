@@ -27,12 +27,46 @@ from vitadrake.replay.front_end import (
     tracked_object_model,
 )
 from vitadrake.replay.log_reader import SessionLog, TruncatedLogWarning
+from vitadrake.user_errors import run_reporting_errors, terminating_as_interrupt
 from vitadrake.viz.recording import finish_recording, frame_where_the_object_starts, start_recording
 
+# How much session time the replay advances between progress lines, s.
+PROGRESS_STEP_S = 0.5
 
-def replay_session(log_path, output_dir=None, html: bool = True, stream=sys.stderr) -> dict:
+
+def check_output(output: Path) -> bool:
+    """Refuses an ``--output`` that is a file, that cannot be made, or that holds a recorded session or
+    another run's outputs (a replay there would replace that run's metrics.json, whose device status no
+    replay can give back) -- before the replay, not after it. Makes the folder; returns whether it was
+    made here (so that a failed replay can remove it again)."""
+    import json
+
+    if output.exists() and not output.is_dir():
+        raise ValueError(f"--output: {output} is a file; expected a folder for the replay's outputs")
+    if (output / "session.mcap").exists():
+        raise ValueError(f"--output: {output} holds a recorded session (session.mcap); a replay there would replace "
+                         "its metrics.json, trajectory.npz and recording.html: choose another folder (the default "
+                         "is replay/ beside the log)")
+    metrics = output / "metrics.json"
+    if metrics.is_file():
+        try:
+            front_end = json.loads(metrics.read_text()).get("front_end")
+        except (OSError, ValueError, AttributeError):
+            front_end = None
+        if front_end != "replay":
+            raise ValueError(f"--output: {output} holds another run's outputs ({metrics} is not a replay's); "
+                             "choose another folder")
+    made = not output.exists()
+    try:
+        output.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise OSError(f"--output: cannot make the folder {output}: {error.strerror or error}") from error
+    return made
+
+
+def replay_session(log_path, output_dir=None, html: bool = True, stream=None, progress: bool = False) -> dict:
     """Replays the session log at ``log_path``; writes the episode outputs into ``output_dir`` (when given)
-    and returns the metrics."""
+    and returns the metrics. ``progress``: a progress line on ``stream`` as the replay goes."""
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder
 
@@ -40,6 +74,7 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=sys.stde
     from vitadrake.hardware.config import RealSenseConfig
     from vitadrake.station import add_estimation, robot_model_of
 
+    stream = sys.stderr if stream is None else stream   # looked up now: a default would pin import time's
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", TruncatedLogWarning)
         log = SessionLog(log_path)
@@ -80,8 +115,19 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=sys.stde
         start_recording(meshcat, period)
     started = time.perf_counter()
     simulator.Initialize()
-    simulator.AdvanceTo(player.end_time_s)
+    end = float(player.end_time_s)
+    t = 0.0
+    # In steps, for the progress line; events fall at the recorded frame times whatever the steps.
+    while t < end:
+        t = min(end, t + PROGRESS_STEP_S)
+        simulator.AdvanceTo(t)
+        if progress:
+            stream.write(f"\rreplaying [{'#' * int(30 * t / end) if end > 0 else '':<30}] {t:6.2f}/{end:.2f} s of "
+                         f"session, {time.perf_counter() - started:6.1f} s wall")
+            stream.flush()
     simulator.AdvancePendingEvents()
+    if progress:
+        stream.write("\n")
     wall = time.perf_counter() - started
     rows, times = frame_rows(estimation, context, period)
     metrics = {
@@ -108,19 +154,36 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(prog="vitadrake replay", description=__doc__.splitlines()[0])
     parser.add_argument("log", help="a session log (session.mcap) written by vitadrake run")
-    parser.add_argument("--output", default=None, help="output folder (default: replay/ beside the log)")
+    parser.add_argument("--output", default=None, help="output folder (default: replay/ beside the log); not a "
+                                                           "recorded session's folder")
+    parser.add_argument("--quiet", action="store_true", help="no progress line")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     output = Path(args.output) if args.output else Path(args.log).resolve().parent / "replay"
-    try:
-        metrics = replay_session(args.log, output)
-    except (ValueError, FileNotFoundError) as error:
-        print(f"vitadrake replay: {error}", file=sys.stderr)
-        return 2
-    print_summary(metrics, sys.stdout)
-    print(f"replayed {metrics['duration_s']:.2f} s of session in {metrics['wall_time_s']:.2f} s "
-          f"(x{metrics['real_time_factor']:.1f} real time)")
-    print(f"wrote {output / 'metrics.json'}, {output / 'trajectory.npz'}, {output / 'recording.html'}")
-    return 0
+    made = []
+
+    def run() -> int:
+        if not Path(args.log).is_file():   # before the output folder is made for it
+            raise FileNotFoundError(f"session log {args.log} does not exist")
+        made.append(check_output(output))
+        metrics = replay_session(args.log, output, progress=not args.quiet)
+        made.clear()   # written: kept
+        print_summary(metrics, sys.stdout)
+        print(f"replayed {metrics['duration_s']:.2f} s of session in {metrics['wall_time_s']:.2f} s "
+              f"(x{metrics['real_time_factor']:.1f} real time)")
+        print(f"wrote {output / 'metrics.json'}, {output / 'trajectory.npz'}, {output / 'recording.html'}")
+        return 0
+
+    # SIGTERM ends a replay as Ctrl-C does. The outputs are written only at the end: an interrupted
+    # replay writes none (the log is only read, so nothing of the session is lost).
+    with terminating_as_interrupt():
+        code = run_reporting_errors("vitadrake replay", run,
+                                    interrupted_note=f"nothing written to {output}/ (the log is unchanged)")
+    if made and made[0]:
+        try:
+            output.rmdir()   # made for a replay that did not finish, and empty
+        except OSError:
+            pass
+    return code
 
 
 if __name__ == "__main__":
