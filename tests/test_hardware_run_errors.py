@@ -217,3 +217,61 @@ def test_a_scenario_name_on_a_one_scenario_file_says_so(tmp_path, capsys):
     assert run_cli(tmp_path, "--scenario-name", "foo") == 2
     line = one_line_error(capsys, "no scenario named 'foo'", "one scenario")
     assert "robots" not in line   # not the file's top-level keys listed as if they were names
+
+
+def test_a_device_that_never_measured_or_dropped_gives_nan_not_zeros():
+    """An arm whose controller never answered and a hand that stopped replying: their joints (and the
+    hand's FSR values) are NaN in the sampled frame, so the estimator's taxel input is invalid (no
+    touch-based pose) and the log marks the frame; a device measured just now passes unchanged."""
+    import time
+
+    import numpy as np
+    from pydrake.systems.analysis import Simulator
+
+    from vitadrake.estimation.tactile_sensor import active_taxels
+    from vitadrake.hardware.ability_hand_driver import HandStatus
+    from vitadrake.hardware.frame_sampler import FrameSampler, position_map
+    from vitadrake.hardware.ur_rtde_receiver import UrRtdeStatus
+    from vitadrake.station import robot_model_of
+
+    scenario = load_scenario(HARDWARE)
+    robot_model = robot_model_of(scenario)
+    sampler = FrameSampler(robot_model, scenario.robots, 0.1)
+    arms, hands = (dict(m) for m in position_map(robot_model, scenario.robots))
+
+    def latch(right_arm_time, left_hand_time):
+        context = sampler.CreateDefaultContext()
+        for name in ("right", "left"):
+            sampler.GetInputPort(f"{name}_arm_q").FixValue(context, np.full(6, 0.5))
+            sampler.GetInputPort(f"{name}_hand_q").FixValue(context, np.full(10, 0.25))
+            sampler.GetInputPort(f"{name}_fsr").FixValue(context, np.full(30, 100.0))
+            arm_time = right_arm_time if name == "right" else time.monotonic()
+            sampler.GetInputPort(f"{name}_arm_status").FixValue(context, UrRtdeStatus(last_sample_host_time_s=arm_time))
+            hand_time = left_hand_time if name == "left" else time.time()
+            sampler.GetInputPort(f"{name}_hand_status").FixValue(context, HandStatus(last_reply_host_time_s=hand_time))
+        Simulator(sampler, context).Initialize()   # the initialization latch
+        status = sampler.GetOutputPort("status").Eval(context)
+        return (np.array(sampler.GetOutputPort("robot_positions").Eval(context)),
+                np.array(sampler.GetOutputPort("taxel_values").Eval(context)), status)
+
+    q, taxels, status = latch(float("nan"), time.time() - 5.0)   # never sampled; dropped 5 s ago
+    assert np.all(np.isnan(q[arms["right"]])) and np.all(np.isnan(q[hands["left"]]))
+    assert np.all(q[arms["left"]] == 0.5) and np.all(q[hands["right"]] == 0.25)
+    assert np.isnan(taxels).sum() == 30 and np.all(taxels[~np.isnan(taxels)] == 100.0)
+    assert status.unmeasured_arm_frames == {"right": 1} and status.unmeasured_hand_frames == {"left": 1}
+    assert not active_taxels(robot_model, taxels, q).valid   # the estimator's bad-input path
+    q, taxels, status = latch(time.monotonic(), time.time())
+    assert np.all(np.isfinite(q)) and np.all(np.isfinite(taxels)) and not status.unmeasured_arm_frames
+
+
+def test_a_device_that_never_connects_or_drops_is_named_on_the_console():
+    arm = {"host": "127.0.0.5", "connections": 0, "disconnects": 0, "last_error": "ConnectionRefusedError: refused"}
+    hand = {"port": "/dev/hand", "replies": 10, "disconnects": 0, "reconnects": 0, "last_error": ""}
+    first = {"arms": {"right": arm}, "hands": {"right": hand}}
+    lines = HardwareHandles.events(None, first)
+    assert len(lines) == 1 and "arm right: no connection to 127.0.0.5:30004: ConnectionRefusedError" in lines[0]
+    dropped = {"arms": {"right": dict(arm, connections=1)},
+               "hands": {"right": dict(hand, disconnects=1, last_error="OSError: [Errno 5] Input/output error")}}
+    lines = HardwareHandles.events(first, dropped)
+    assert lines[0] == "arm right: connected to 127.0.0.5:30004"
+    assert lines[1].startswith("hand right: /dev/hand disconnected: OSError: [Errno 5]")

@@ -233,8 +233,17 @@ def test_faults_are_counted_and_recovered(tmp_path):
     times = np.array([f.time_s for f in log])
     period = scenario.estimator.period_s
     assert np.allclose(np.diff(times), period) and times[-1] == pytest.approx(5.0, abs=period)
+    # While the right arm's RTDE server was down (1 s, longer than the sampler's unmeasured_after_s),
+    # its joints are NaN, never its last sample passed off as a measurement; every other value was emitted.
+    right = emitted.arm_idx["right"]
+    # (Frame 0 too: the sampler's initialization latch comes before the arms' first sample.)
+    unmeasured = [f for f in log if np.isnan(f.robot_positions[right]).all()]
+    assert len(unmeasured) > 1 and all(f.time_s == 0 or 1.0 < f.time_s < 3.0 for f in unmeasured)
+    assert len(unmeasured) == end["frames"]["unmeasured_arm_frames"]["right"]
+    skipped = {f.index for f in unmeasured}
     for frame in list(log)[1:]:
-        emitted.check(frame.robot_positions, frame.taxel_values)
+        if frame.index not in skipped:
+            emitted.check(frame.robot_positions, frame.taxel_values)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])

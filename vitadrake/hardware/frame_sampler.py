@@ -20,6 +20,15 @@ order), ``color_image``, ``depth_image``, and ``status`` (:class:`SamplerStatus`
 per device, frames in which its reading was stale -- the camera's frame number did not advance, an
 arm's sample was stale, a hand's last reply is older than ``hand_stale_after_s``). State: the latched
 frame and the counters (abstract state).
+
+A device that has never given a sample (an arm whose controller cannot be reached, a hand that never
+replied) or whose last one is older than ``unmeasured_after_s`` (it dropped) has no measured joint
+angles: the device's outputs hold zeros or an old reading, which the estimator would take as the
+robot's pose and from which it would place the taxels. So its joints in ``robot_positions`` (and a
+hand's FSR values in ``taxel_values``) are NaN in that frame -- the estimator's bad-input path
+(``ActiveTaxels.valid`` false, the feasibility report invalid: no touch-based pose), an empty robot mask,
+and NaN in the session log, which marks the frame -- and ``status`` counts the frames
+(``unmeasured_arm_frames``, ``unmeasured_hand_frames``). A shorter outage holds the last reading.
 """
 
 import dataclasses
@@ -52,6 +61,9 @@ class SamplerStatus:
     late_camera_frames: int = 0                      # the camera had no new frame since the last latch
     stale_arm_frames: dict[str, int] = dataclasses.field(default_factory=dict)
     stale_hand_frames: dict[str, int] = dataclasses.field(default_factory=dict)
+    # frames in which the device's joints (and a hand's FSR values) were NaN: never measured, or dropped
+    unmeasured_arm_frames: dict[str, int] = dataclasses.field(default_factory=dict)
+    unmeasured_hand_frames: dict[str, int] = dataclasses.field(default_factory=dict)
 
 
 def position_map(robot_model, robots) -> tuple:
@@ -100,7 +112,7 @@ def taxel_permutation(robot_model, robots) -> np.ndarray:
 
 class FrameSampler(LeafSystem):
     def __init__(self, robot_model, robots, period_s: float, camera_info: CameraInfo | None = None,
-                 lead_s: float | None = None, hand_stale_after_s: float = 0.05):
+                 lead_s: float | None = None, hand_stale_after_s: float = 0.05, unmeasured_after_s: float = 0.5):
         super().__init__()
         if not period_s > 0:
             raise ValueError(f"FrameSampler: period_s must be positive, got {period_s}")
@@ -111,6 +123,7 @@ class FrameSampler(LeafSystem):
         self._perm = taxel_permutation(robot_model, robots)
         self._nq = robot_model.num_positions()
         self._hand_stale_after_s = float(hand_stale_after_s)
+        self._unmeasured_after_s = float(unmeasured_after_s)
         self._inputs = {}
         for name, _ in self._arms:
             self._inputs[f"{name}_arm_q"] = self.DeclareVectorInputPort(f"{name}_arm_q", 6)
@@ -156,18 +169,28 @@ class FrameSampler(LeafSystem):
         previous = self._sample(context)
         status = copy_status(context.get_abstract_state(self._status_index).get_value())
         q = np.zeros(self._nq)
+        monotonic = time.monotonic()   # the receivers' sample times
         for name, idx in self._arms:
+            arm = self._inputs[f"{name}_arm_status"].Eval(context)
             q[idx] = self._inputs[f"{name}_arm_q"].Eval(context)
-            if self._inputs[f"{name}_arm_status"].Eval(context).stale:
+            if arm.stale:
                 status.stale_arm_frames[name] = status.stale_arm_frames.get(name, 0) + 1
+            if not monotonic - arm.last_sample_host_time_s <= self._unmeasured_after_s:   # NaN: never sampled
+                q[idx] = np.nan
+                status.unmeasured_arm_frames[name] = status.unmeasured_arm_frames.get(name, 0) + 1
         fsr: list[np.ndarray] = []
-        now = time.time()
+        now = time.time()   # the drivers' reply times
         for name, idx in self._hands:
             q[idx] = self._inputs[f"{name}_hand_q"].Eval(context)
-            fsr.append(np.asarray(self._inputs[f"{name}_fsr"].Eval(context), dtype=float))
+            values = np.array(self._inputs[f"{name}_fsr"].Eval(context), dtype=float)
             last = self._inputs[f"{name}_hand_status"].Eval(context).last_reply_host_time_s
             if not (math.isfinite(last) and now - last <= self._hand_stale_after_s):
                 status.stale_hand_frames[name] = status.stale_hand_frames.get(name, 0) + 1
+            if not now - last <= self._unmeasured_after_s:   # NaN: never replied
+                q[idx] = np.nan
+                values[:] = np.nan
+                status.unmeasured_hand_frames[name] = status.unmeasured_hand_frames.get(name, 0) + 1
+            fsr.append(values)
         taxels = np.concatenate(fsr)[self._perm] if fsr else np.zeros(0)
         frame = SampledFrame(q, taxels)
         if self._camera:
@@ -187,4 +210,6 @@ def _fill(output, pixels: np.ndarray) -> None:
 
 def copy_status(status: SamplerStatus) -> SamplerStatus:
     return dataclasses.replace(status, stale_arm_frames=dict(status.stale_arm_frames),
-                               stale_hand_frames=dict(status.stale_hand_frames))
+                               stale_hand_frames=dict(status.stale_hand_frames),
+                               unmeasured_arm_frames=dict(status.unmeasured_arm_frames),
+                               unmeasured_hand_frames=dict(status.unmeasured_hand_frames))

@@ -31,6 +31,7 @@ errors and dropped frames, and the sampler counts frames in which a device's rea
 import dataclasses
 
 from vitadrake.front_end_ports import FrontEndPorts
+from vitadrake.hardware import rtde_protocol
 from vitadrake.hardware.ability_hand_driver import AbilityHandDriver
 from vitadrake.hardware.config import validate_hardware
 from vitadrake.hardware.frame_sampler import FrameSampler
@@ -60,7 +61,8 @@ class HardwareHandles:
             out["arms"][name] = {"host": receiver.host, "connected": s.connected, "stale": s.stale,
                                  "samples": s.samples, "late_samples": s.late_samples,
                                  "repeated_samples": s.repeated_samples, "disconnects": s.disconnects,
-                                 "reconnects": s.reconnects, "failed_attempts": s.failed_attempts,
+                                 "reconnects": s.reconnects, "connections": s.connections,
+                                 "failed_attempts": s.failed_attempts,
                                  "last_error": s.last_error}
         for name, driver in self.drivers.items():
             s = driver.GetOutputPort("status").Eval(driver.GetMyContextFromRoot(context))
@@ -75,8 +77,41 @@ class HardwareHandles:
                              "unpaired_frames": s.unpaired_frames, "last_error": s.last_error}
         s = self.sampler.GetOutputPort("status").Eval(self.sampler.GetMyContextFromRoot(context))
         out["frames"] = {"latched": s.frames, "late_camera_frames": s.late_camera_frames,
-                         "stale_arm_frames": dict(s.stale_arm_frames), "stale_hand_frames": dict(s.stale_hand_frames)}
+                         "stale_arm_frames": dict(s.stale_arm_frames), "stale_hand_frames": dict(s.stale_hand_frames),
+                         "unmeasured_arm_frames": dict(s.unmeasured_arm_frames),
+                         "unmeasured_hand_frames": dict(s.unmeasured_hand_frames)}
         return out
+
+    @staticmethod
+    def events(before: dict | None, now: dict) -> list[str]:
+        """One line per device that has not connected yet (at the first status, ``before`` None), that
+        dropped or that came back since ``before`` (two ``status`` results), naming its address and the
+        error: the status line's counters alone do not say why a device gives no data."""
+        lines = []
+        unmeasured = "its joints are unmeasured (NaN in the log): no touch-based pose until it"
+        for name, a in now["arms"].items():
+            b = before["arms"][name] if before else None
+            where = f"{a['host']}:{rtde_protocol.PORT}"
+            if b is None and a["connections"] == 0:
+                lines.append(f"arm {name}: no connection to {where}: {a['last_error'] or 'no data yet'}; "
+                             f"{unmeasured} connects")
+            elif b is not None and a["disconnects"] > b["disconnects"]:
+                lines.append(f"arm {name}: lost {where}: {a['last_error'] or 'no data'}; {unmeasured} reconnects")
+            elif b is not None and a["connections"] > b["connections"]:
+                lines.append(f"arm {name}: {'re' if b['connections'] else ''}connected to {where}")
+        for name, h in now["hands"].items():
+            b = before["hands"][name] if before else None
+            if b is None and h["replies"] == 0:
+                lines.append(f"hand {name}: no reply on {h['port']}"
+                             f"{': ' + h['last_error'] if h['last_error'] else ''}; {unmeasured} replies")
+            elif b is not None and h["disconnects"] > b["disconnects"]:
+                lines.append(f"hand {name}: {h['port']} disconnected: {h['last_error'] or 'no reply'}; "
+                             f"{unmeasured} is reopened")
+            elif b is not None and h["reconnects"] > b["reconnects"]:
+                lines.append(f"hand {name}: {h['port']} reopened")
+            elif b is not None and b["replies"] == 0 and h["replies"] > 0:
+                lines.append(f"hand {name}: replies on {h['port']}")
+        return lines
 
     def status_line(self, context) -> str:
         """One line: frames, late/dropped camera frames, and per device its faults and reconnects."""
@@ -87,12 +122,16 @@ class HardwareHandles:
             parts.append(f"camera: {c['frames']} frames, {c['dropped_frames']} dropped, "
                          f"{s['frames']['late_camera_frames']} late" + (f", {c['errors']} errors" if c["errors"] else "")
                          + (f", {c['unpaired_frames']} unpaired" if c["unpaired_frames"] else ""))
+        unmeasured = s["frames"]["unmeasured_arm_frames"], s["frames"]["unmeasured_hand_frames"]
         for name, a in s["arms"].items():
             parts.append(f"arm {name}: {'ok' if a['connected'] and not a['stale'] else 'STALE'} {a['samples']} samples, "
-                         f"{a['late_samples']} late, {a['disconnects']} disconnects, {a['reconnects']} reconnects")
+                         f"{a['late_samples']} late, {a['disconnects']} disconnects, {a['reconnects']} reconnects"
+                         + (f", {unmeasured[0][name]} frames unmeasured" if unmeasured[0].get(name) else ""))
         for name, h in s["hands"].items():
             parts.append(f"hand {name}: {'ok' if h['connected'] else 'DISCONNECTED'} {h['replies']} replies, "
-                         f"{h['missed_replies']} missed, {h['bad_frames']} bad frames, {h['reconnects']} reconnects")
+                         f"{h['missed_replies']} missed, {h['bad_frames']} bad frames, {h['disconnects']} disconnects, "
+                         f"{h['reconnects']} reconnects"
+                         + (f", {unmeasured[1][name]} frames unmeasured" if unmeasured[1].get(name) else ""))
         return " | ".join(parts)
 
     def close(self) -> None:

@@ -205,12 +205,17 @@ def run_session(scenario, output_dir, duration_s: float | None = None, devices=N
         interrupted = False
         started = time.perf_counter()
         t, next_status = 0.0, hw.status_period_s
+        seen = None   # the devices' status at the last status line
         try:
             while t < duration - 1e-9:
                 t = min(duration, t + min(0.1, hw.status_period_s))
                 simulator.AdvanceTo(t)
                 if t + 1e-9 >= next_status or t >= duration - 1e-9:
                     next_status += hw.status_period_s
+                    now = station.handles.status(context)
+                    for line in station.handles.events(seen, now):
+                        print(f"t {t:6.2f} s | {line}", file=stream, flush=True)
+                    seen = now
                     print(f"t {t:6.2f} s | {station.handles.status_line(context)}", file=stream, flush=True)
                     if on_status is not None:
                         on_status(t, station, context)
