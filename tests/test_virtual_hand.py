@@ -218,3 +218,34 @@ def test_main_names_a_bad_initial_position(capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["--initial-positions", "0.1", "0.2"])
     assert exit_info.value.code == 2 and "--initial-positions: expected 6 arguments" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, said", [
+    (["--initial-positions", "nan", "0", "0", "0", "0", "0"], "--initial-positions: the index must be in"),
+    (["--initial-positions", "0", "0", "0", "0", "0", "0.5"], "--initial-positions: the thumb rotator must be in"),
+    (["--duration", "-1"], "--duration: expected a positive number"),
+    (["--duration", "nan"], "--duration: expected a positive number"),
+    (["--max-speed", "inf"], "--max-speed: expected a positive number"),
+])
+def test_the_command_refuses_bad_values_in_one_line(argv, said, capsys):
+    from vitadrake.hardware.virtual.ability_hand import main
+
+    assert main(argv) == 2   # before any pty is opened or served
+    err = capsys.readouterr().err
+    assert err.startswith(f"vitadrake virtual-hand: {said}") and err.count("\n") == 1
+
+
+def test_a_nan_initial_position_is_refused_by_the_hand():
+    from vitadrake.hardware.virtual.ability_hand import VirtualAbilityHand
+
+    with pytest.raises(ValueError, match="initial_positions: must be finite"):
+        VirtualAbilityHand(initial_positions=[0.0, float("nan"), 0.0, 0.0, 0.0, 0.0])
+
+
+def test_the_commands_help_is_its_whole_first_paragraph(capsys):
+    from vitadrake.hardware.virtual.ability_hand import main
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "speaking the UART protocol of :mod:`vitadrake.hardware.ability_hand_protocol`." in \
+        " ".join(capsys.readouterr().out.split())

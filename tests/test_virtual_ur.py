@@ -260,3 +260,17 @@ def test_main_prints_the_address_on_its_first_line():
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+@pytest.mark.parametrize("argv, said", [
+    (["--port-offset", "70000"], "--port-offset: expected -29998 to 35531"),
+    (["--port-offset", "-40000"], "--port-offset: expected"),
+    (["--duration", "nan"], "--duration: expected a positive number"),
+    (["--duration", "-1"], "--duration: expected a positive number"),
+])
+def test_the_command_refuses_bad_values_in_one_line(argv, said, capsys):
+    from vitadrake.hardware.virtual.ur import main
+
+    assert main(["--host", "127.0.0.1", *argv]) == 2   # before anything is served
+    err = capsys.readouterr().err
+    assert err.startswith(f"vitadrake virtual-ur: {said}") and err.count("\n") == 1

@@ -82,6 +82,8 @@ class VirtualAbilityHand:
         if initial_positions is None:
             initial_positions = [0.0] * ahp.NUM_JOINTS
         initial_positions = ahp._six(initial_positions, "initial_positions")
+        if not all(math.isfinite(float(p)) for p in initial_positions):   # NaN cannot be encoded: no reply ever
+            raise ValueError(f"initial_positions: must be finite numbers, got {list(initial_positions)}")
         self._positions = [self._clamp(j, float(p)) for j, p in enumerate(initial_positions)]
         self._velocities = [0.0] * ahp.NUM_JOINTS
         self._target: list[float] | None = None
@@ -264,9 +266,26 @@ class VirtualAbilityHand:
             self.replies_sent += 1
 
 
+_WIRE_NAMES = ("index", "middle", "ring", "pinky", "thumb flexor", "thumb rotator")
+
+
+def _bad_argument(args) -> str:
+    """Why the command line cannot be served ('' if it can): the hand class clamps positions to the
+    joint limits, which on the command line would hide a typo."""
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        return f"--duration: expected a positive number of seconds, got {args.duration}"
+    if not (args.max_speed > 0 and math.isfinite(args.max_speed)):
+        return f"--max-speed: expected a positive number (rad/s), got {args.max_speed}"
+    for name, q, (lo, hi) in zip(_WIRE_NAMES, args.initial_positions or (), JOINT_LIMITS):
+        if not lo <= q <= hi:   # NaN too
+            return f"--initial-positions: the {name} must be in [{lo:.4g}, {hi:.4g}] rad, got {q}"
+    return ""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Serve a virtual Ability Hand; print the pty path on the first line; serve until interrupted."""
-    parser = argparse.ArgumentParser(prog="vitadrake virtual-hand", description=__doc__.splitlines()[0])
+    # The docstring's first paragraph: its first line stops mid-sentence.
+    parser = argparse.ArgumentParser(prog="vitadrake virtual-hand", description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--allow-motion", action="store_true",
                         help="let position / velocity commands move the virtual joints (default: they don't)")
     parser.add_argument("--max-speed", type=float, default=DEFAULT_MAX_SPEED, help="joint speed limit, rad/s")
@@ -276,11 +295,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=None,
                         help="stop after this many seconds (default: serve until interrupted)")
     args = parser.parse_args(list(argv) if argv is not None else None)
+    error = _bad_argument(args)
+    if error:
+        print(f"vitadrake virtual-hand: {error}", file=sys.stderr)
+        return 2
     try:
         hand = VirtualAbilityHand(allow_motion=args.allow_motion, max_speed=args.max_speed,
                                   initial_positions=args.initial_positions)
     except ValueError as error:
-        parser.error(str(error))
+        print(f"vitadrake virtual-hand: {error}", file=sys.stderr)
+        return 2
     hand.start()
     print(hand.port_path, flush=True)
     print(f"virtual Ability Hand: allow_motion={hand.allow_motion}, max_speed={hand.max_speed} rad/s, "

@@ -958,6 +958,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="take JSON requests on stdin, one a line (used by VirtualUrProcess); stop at end of input")
     parser.add_argument("--trajectory-pickle", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(list(argv) if argv is not None else None)
+    lo, hi = 1 - min(PORTS.values()), 65535 - max(PORTS.values())
+    if not lo <= args.port_offset <= hi:   # socket.bind raises OverflowError beyond 65535
+        print(f"vitadrake virtual-ur: --port-offset: expected {lo} to {hi} (every port, {min(PORTS.values())} to "
+              f"{max(PORTS.values())}, must stay in 1..65535), got {args.port_offset}", file=sys.stderr)
+        return 2
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        print(f"vitadrake virtual-ur: --duration: expected a positive number of seconds, got {args.duration}",
+              file=sys.stderr)
+        return 2
     trajectory = None
     if args.trajectory_pickle:
         trajectory = pickle.loads(base64.b64decode(args.trajectory_pickle))  # from our own parent process
