@@ -280,6 +280,37 @@ def test_a_log_cut_at_any_byte_keeps_every_flushed_frame(tmp_path):
             assert_frame_is(frame, k)
 
 
+def test_a_corrupt_chunk_in_a_complete_log_is_skipped_and_later_chunks_are_read(tmp_path):
+    """One byte flipped inside a middle chunk (a bad disk sector): that chunk's frames are dropped,
+    named by the chunk's byte offset, and every frame of the later chunks is kept, bit for bit. A corrupt
+    first chunk (which holds the session's header) is said to be that, not a recording cut short."""
+    from vitadrake.replay import CorruptLogWarning
+
+    path = tmp_path / "full.mcap"
+    frame_bytes = W * H * 10 * 4 // 3
+    record(path, 10, chunk_size_bytes=3 * frame_bytes)
+    chunks = SessionLog(path)._chunks   # (body offset, length) of every chunk, the static one first
+    assert len(chunks) >= 4
+    data = bytearray(path.read_bytes())
+    offset, length = chunks[1]
+    data[offset + length // 2] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.warns(CorruptLogWarning, match=rf"1 corrupt chunk at byte {offset - 9} skipped"):
+        log = SessionLog(bad)
+    assert not log.truncated and log.corrupt_chunks == [offset - 9]
+    kept = [frame.index for frame in log]
+    assert 0 < len(kept) < 10 and kept[-1] == 9   # the frames after the corrupt chunk are there
+    for frame in log:
+        assert_frame_is(frame, frame.index)
+    data = bytearray(path.read_bytes())
+    offset, length = chunks[0]
+    data[offset + length // 2] ^= 0xFF
+    bad.write_bytes(bytes(data))
+    with pytest.raises(SessionLogError, match=rf"its first chunk \(at byte {offset - 9}\) is corrupt"):
+        SessionLog(bad, warn=False)
+
+
 CHILD = textwrap.dedent("""
     import sys
     sys.path.insert(0, {tests!r})

@@ -11,6 +11,7 @@
 from vitadrake.replay.log_format import FrameEstimate
 from vitadrake.replay.log_player import LogPlayer
 from vitadrake.replay.log_reader import (
+    CorruptLogWarning,
     LogFrame,
     SessionLog,
     SessionLogError,
@@ -19,5 +20,5 @@ from vitadrake.replay.log_reader import (
 from vitadrake.replay.log_recorder import SessionRecorder
 from vitadrake.replay.log_writer import SessionLogWriter
 
-__all__ = ["FrameEstimate", "LogFrame", "LogPlayer", "SessionLog", "SessionLogError", "SessionLogWriter", "SessionRecorder",
+__all__ = ["CorruptLogWarning", "FrameEstimate", "LogFrame", "LogPlayer", "SessionLog", "SessionLogError", "SessionLogWriter", "SessionRecorder",
            "TruncatedLogWarning"]

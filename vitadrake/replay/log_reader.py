@@ -2,9 +2,12 @@
 
 The file is scanned once, record by record, from the start: no summary or index is needed, so a log
 whose recording was interrupted (no summary, no footer, a chunk cut in half) opens too. Every chunk
-that is whole and passes its CRC is kept; the scan stops at the first one that is not, with a
-:class:`TruncatedLogWarning` saying how many frames were recovered. A frame counts only when its
-``/vitadrake/frame`` marker and every message the marker lists were read.
+that is whole and passes its CRC is kept. A log cut short (a record that ends past the end of the file,
+no footer) stops the scan there, with a :class:`TruncatedLogWarning` saying how many frames were
+recovered. A whole chunk that fails its CRC or does not decompress (a corrupt byte on the disk) is
+skipped, with a :class:`CorruptLogWarning` naming its byte offset, and the scan reads on: the frames in
+later good chunks are kept. A frame counts only when its ``/vitadrake/frame`` marker and every message
+the marker lists were read.
 
 The scan keeps the small messages (timing, poses, joint positions, taxels) decoded in memory and only
 the location of the images; :meth:`SessionLog.frame` reads a frame's chunk again when asked (the last
@@ -38,8 +41,17 @@ class SessionLogError(ValueError):
     """A file that is not a readable vitadrake session log (the message names the file)."""
 
 
-class TruncatedLogWarning(UserWarning):
+class SessionLogWarning(UserWarning):
+    """Frames of the log could not be read (see the subclasses); the others were recovered."""
+
+
+class TruncatedLogWarning(SessionLogWarning):
     """The log ends before its footer: the recording was interrupted; complete frames were recovered."""
+
+
+class CorruptLogWarning(SessionLogWarning):
+    """Whole chunks of the log are corrupt (CRC or decompression fails): they were skipped, the frames
+    of the other chunks were recovered."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,11 +113,14 @@ class SessionLog:
         self._static = {}            # static topic -> message bytes
         self.truncated = False
         self.truncation_reason = ""
+        self.corrupt_chunks: list[int] = []   # byte offsets of the chunks skipped as corrupt
+        self._corrupt_before_good = False     # the first chunk of the file was corrupt
         entries = self._scan()
         if lf.TOPIC_SESSION not in self._static:
+            why = (f": its first chunk (at byte {self.corrupt_chunks[0]}) is corrupt" if self._corrupt_before_good
+                   else ": the recording was cut before its first chunk" if self.truncated else "")
             raise SessionLogError(
-                f"{self.path} is an MCAP file but has no vitadrake channels (no {lf.TOPIC_SESSION} message"
-                f"{': the recording was cut before its first chunk' if self.truncated else ''})")
+                f"{self.path} is an MCAP file but has no vitadrake channels (no {lf.TOPIC_SESSION} message{why})")
         session = lf.loads(self._static[lf.TOPIC_SESSION])
         if session.get("format_version", 0) > lf.FORMAT_VERSION:
             raise SessionLogError(f"{self.path} has log format version {session['format_version']}; this "
@@ -138,6 +153,13 @@ class SessionLog:
                           f"interrupted; recovered {len(self)} complete frames{span}"
                           f"{f', dropped {self.incomplete_frames} incomplete' if self.incomplete_frames else ''}",
                           TruncatedLogWarning, stacklevel=2)
+        if self.corrupt_chunks and warn:
+            where = ", ".join(str(b) for b in self.corrupt_chunks[:5]) + (", ..." if len(self.corrupt_chunks) > 5 else "")
+            warnings.warn(f"session log {self.path}: {len(self.corrupt_chunks)} corrupt chunk"
+                          f"{'s' if len(self.corrupt_chunks) > 1 else ''} at byte {where} skipped (CRC or "
+                          f"decompression fails); recovered {len(self)} complete frames from the other chunks"
+                          f"{f', dropped {self.incomplete_frames} incomplete' if self.incomplete_frames else ''}",
+                          CorruptLogWarning, stacklevel=2)
 
     # -- frames ----------------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -235,13 +257,14 @@ class SessionLog:
                 if data_ended:
                     continue
                 if opcode == Opcode.CHUNK:
-                    # Any zstd, lz4, CRC or parse error means the chunk is cut short or corrupt: keep
-                    # every chunk before it.
+                    # The record is whole (its length fits the file), so a zstd, lz4, CRC or parse
+                    # error is corruption inside it: skip it, the records after it are framed anyway.
                     try:
                         records = _read_chunk(body)
-                    except Exception as e:  # noqa: BLE001
-                        self._truncate(f"the chunk at byte {offset - 9} is unreadable: {type(e).__name__}")
-                        break
+                    except Exception:  # noqa: BLE001
+                        self._corrupt_before_good = self._corrupt_before_good or not self._chunks
+                        self.corrupt_chunks.append(offset - 9)
+                        continue
                     self._chunks.append((offset, len(body)))
                     chunk_id = len(self._chunks) - 1
                 elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):

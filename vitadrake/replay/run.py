@@ -26,7 +26,7 @@ from vitadrake.replay.front_end import (
     scenario_from_log,
     tracked_object_model,
 )
-from vitadrake.replay.log_reader import SessionLog, TruncatedLogWarning
+from vitadrake.replay.log_reader import SessionLog, SessionLogWarning
 from vitadrake.user_errors import run_reporting_errors, terminating_as_interrupt
 from vitadrake.viz.recording import finish_recording, frame_where_the_object_starts, start_recording
 
@@ -76,7 +76,7 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=None, pr
 
     stream = sys.stderr if stream is None else stream   # looked up now: a default would pin import time's
     with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", TruncatedLogWarning)
+        warnings.simplefilter("always", SessionLogWarning)
         log = SessionLog(log_path)
     for w in caught:
         print(f"vitadrake replay: {w.message}", file=stream)
@@ -135,6 +135,7 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=None, pr
         "front_end": "replay",
         "session_log": str(log.path),
         "log_truncated": bool(log.truncated),
+        "log_corrupt_chunks": list(log.corrupt_chunks),
         "object": scenario.objects[0].name,
         **estimate_metrics(rows, object_model, estimation.backbone_name),
         "duration_s": float(player.end_time_s),
