@@ -142,3 +142,30 @@ def test_the_replay_shows_its_progress_unless_quiet(session, tmp_path, capsys):
     assert "replaying [" in err and "s of session" in err
     assert cli_main(["replay", str(session), "--output", str(tmp_path / "b"), "--quiet"]) == 0
     assert "replaying [" not in capsys.readouterr().err
+
+
+def test_a_replay_warns_when_the_object_model_changed_since_the_recording(session, tmp_path, capsys, monkeypatch):
+    import types
+
+    from vitadrake.replay import SessionLog
+    from vitadrake.replay import front_end
+    from vitadrake.scenario import Scenario
+
+    recorded = SessionLog(session).metadata["object_model"]
+    assert recorded["mesh"].endswith(".obj") and len(recorded["sha256"]) == 64 and recorded["scale"] == 1.0
+    replay_session(session, tmp_path / "same", html=False)
+    assert "model changed" not in capsys.readouterr().err
+    # A bare mesh of a scenario, changed after the recording: named, with the hashes.
+    mesh = tmp_path / "thing.obj"
+    mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    scenario = Scenario()
+    scenario.objects[0].description, scenario.objects[0].mesh = "", str(mesh)
+    log = types.SimpleNamespace(metadata={"object_model": front_end.object_model_fingerprint(scenario)})
+    assert front_end.object_model_change(log, scenario) == ""
+    mesh.write_text("v 0 0 0\nv 2 0 0\nv 0 1 0\nf 1 2 3\n")
+    assert f"the mesh {mesh} is not the one recorded" in front_end.object_model_change(log, scenario)
+    monkeypatch.setattr(front_end, "object_model_fingerprint", lambda s: dict(recorded, sha256="0" * 64))
+    metrics = replay_session(session, tmp_path / "changed", html=False)
+    err = capsys.readouterr().err
+    assert "vitadrake replay: the tracked object's model changed since the recording" in err
+    assert metrics["object_model_changed"] is True

@@ -40,7 +40,7 @@ from pydrake.systems.primitives import ConstantValueSource
 
 from vitadrake.hardware.config import validate_hardware
 from vitadrake.hardware.front_end import HardwareHandles, add_hardware_front_end
-from vitadrake.replay.front_end import connect_initial_pose, tracked_object_model
+from vitadrake.replay.front_end import connect_initial_pose, object_model_fingerprint, tracked_object_model
 from vitadrake.user_errors import INPUT_ERRORS, SIGTERM_INTERRUPT, run_all, run_reporting_errors, terminating_as_interrupt
 from vitadrake.viz.recording import finish_recording, frame_where_the_object_starts, start_recording
 
@@ -129,7 +129,9 @@ def build_hardware_station(scenario, output_dir=None, camera_source=None, meshca
             recorder = builder.AddSystem(SessionRecorder(
                 writer, scenario.estimator.period_s, ports.camera_info, robot_model.position_names(),
                 robot_model.num_taxels(), scenario_yaml(log_scenario or scenario),
-                metadata={"front_end": "hardware", "virtual": bool(hw.virtual), "scenario_file": source or ""},
+                metadata={"front_end": "hardware", "virtual": bool(hw.virtual), "scenario_file": source or "",
+                          # replay warns when the model it tracks is not this one (its poses then differ)
+                          "object_model": object_model_fingerprint(scenario)},
                 estimate=True))
             for name in ("color_image", "depth_image", "robot_positions", "taxel_values"):
                 builder.Connect(getattr(ports, name), recorder.GetInputPort(name))

@@ -13,7 +13,12 @@ frame starts from the object's scenario pose ``objects[0].X_WO_initial``: on har
 is put before the session; there is no label image to segment it from).
 
 ``scenario_from_log(log)`` is the scenario the session ran, as recorded in the log.
+``object_model_fingerprint(scenario)`` (the tracked object's mesh file, the SHA-256 of its bytes and its
+scale) goes into the log's metadata at record time, so that a replay can tell when the model changed
+since (then it cannot reproduce the live poses).
 """
+
+import hashlib
 
 from pathlib import Path
 
@@ -43,20 +48,48 @@ def scenario_from_log(log: SessionLog):
     return scenario
 
 
-def tracked_object_model(scenario):
-    """The ObjectModel of ``scenario.objects[0]`` (descriptor or bare mesh, scaled to metres)."""
+def _tracked_mesh(scenario):
+    """(mesh file, scale to metres) of ``scenario.objects[0]`` (descriptor or bare mesh)."""
     from vitadrake.geometry.descriptions import load_object_description
-    from vitadrake.geometry.mesh_io import drake_obj_path
-    from vitadrake.geometry.object_model import load_object_model
     from vitadrake.scenario import resolve_path
 
     obj = scenario.objects[0]
     if obj.description:
         desc = load_object_description(resolve_path(scenario, obj.description, "objects[0].description"))
-        path, scale = desc.mesh_path(), desc.scale
-    else:
-        path, scale = resolve_path(scenario, obj.mesh, "objects[0].mesh"), obj.mesh_scale
+        return desc.mesh_path(), desc.scale
+    return resolve_path(scenario, obj.mesh, "objects[0].mesh"), obj.mesh_scale
+
+
+def tracked_object_model(scenario):
+    """The ObjectModel of ``scenario.objects[0]`` (descriptor or bare mesh, scaled to metres)."""
+    from vitadrake.geometry.mesh_io import drake_obj_path
+    from vitadrake.geometry.object_model import load_object_model
+
+    path, scale = _tracked_mesh(scenario)
     return load_object_model(drake_obj_path(path, scale=scale))
+
+
+def object_model_fingerprint(scenario) -> dict:
+    """``{"mesh", "sha256", "scale"}`` of the tracked object's mesh (see the module docstring)."""
+    path, scale = _tracked_mesh(scenario)
+    scale = [float(v) for v in scale] if isinstance(scale, (list, tuple)) else float(scale)
+    return {"mesh": str(path), "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(), "scale": scale}
+
+
+def object_model_change(log: SessionLog, scenario) -> str:
+    """'' when the tracked object's mesh and scale are the ones recorded in ``log`` (or the log predates
+    the record), else what changed, in words."""
+    recorded = log.metadata.get("object_model")
+    if not isinstance(recorded, dict):
+        return ""
+    now = object_model_fingerprint(scenario)
+    changes = []
+    if recorded.get("sha256") != now["sha256"]:
+        changes.append(f"the mesh {now['mesh']} is not the one recorded (sha256 {str(recorded.get('sha256'))[:12]} "
+                       f"recorded, {now['sha256'][:12]} now)")
+    if recorded.get("scale") != now["scale"]:
+        changes.append(f"its scale is {now['scale']}, recorded {recorded.get('scale')}")
+    return "; ".join(changes)
 
 
 def connect_initial_pose(builder, scenario, backbone) -> None:

@@ -23,6 +23,7 @@ from pathlib import Path
 from vitadrake.replay.front_end import (
     add_replay_front_end,
     connect_initial_pose,
+    object_model_change,
     scenario_from_log,
     tracked_object_model,
 )
@@ -88,6 +89,10 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=None, pr
         raise ValueError(f"session log {log.path}: its joints {list(log.joint_names)} are not the recorded scenario's "
                          f"robots' {robot_model.position_names()}")
     object_model = tracked_object_model(scenario)
+    changed = object_model_change(log, scenario)
+    if changed:
+        print(f"vitadrake replay: the tracked object's model changed since the recording ({changed}): the poses "
+              "will differ from the live run's", file=stream)
     meshcat = None
     if html:
         from vitadrake.hardware.run import start_meshcat
@@ -136,6 +141,7 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=None, pr
         "session_log": str(log.path),
         "log_truncated": bool(log.truncated),
         "log_corrupt_chunks": list(log.corrupt_chunks),
+        "object_model_changed": bool(changed),
         "object": scenario.objects[0].name,
         **estimate_metrics(rows, object_model, estimation.backbone_name),
         "duration_s": float(player.end_time_s),
