@@ -275,3 +275,30 @@ def test_a_device_that_never_connects_or_drops_is_named_on_the_console():
     lines = HardwareHandles.events(first, dropped)
     assert lines[0] == "arm right: connected to 127.0.0.5:30004"
     assert lines[1].startswith("hand right: /dev/hand disconnected: OSError: [Errno 5]")
+
+
+def test_a_recordings_own_size_and_rate_are_said_to_replace_the_configured_ones(tmp_path, capsys, fake_serial):
+    from pydrake.systems.framework import DiagramBuilder
+
+    from vitadrake.hardware.front_end import add_hardware_front_end
+    from vitadrake.hardware.realsense_camera import StreamInfo
+    from vitadrake.station import robot_model_of
+
+    class Recording:
+        def start(self):
+            return StreamInfo(80, 60, 70.0, 70.0, 40.0, 30.0, fps=10.0)
+
+        def poll(self):
+            return None
+
+        def stop(self):
+            pass
+
+    rec = tmp_path / "rec.db3"
+    rec.write_bytes(b"")
+    scenario = load_scenario(HARDWARE, None, f"{{hardware: {{camera: {{playback_file: {rec}}}}}}}")
+    _, handles = add_hardware_front_end(DiagramBuilder(), scenario, robot_model_of(scenario), Recording())
+    handles.close()
+    err = capsys.readouterr().err
+    assert "width, height and fps (640 x 480 at 30 Hz) do not apply to a playback_file" in err
+    assert f"{rec} plays 80 x 60 at 10 Hz" in err

@@ -79,8 +79,9 @@ class RealSenseConfig:
     serial_number: the device to open ("" = the first one found). Ignored with ``playback_file``.
     playback_file: a recording to play instead of a live device ("" = live): a ``.bag`` (ROS1), or a
         ``.db3`` (ROS2) where the installed librealsense plays those; played once, in real time.
-    width, height: the color and (aligned) depth resolution, pixels.
-    fps: the stream rate, Hz.
+    width, height: the color and (aligned) depth resolution, pixels (a live device; a recording plays
+        the size it holds, and ``vitadrake run`` says so when these differ).
+    fps: the stream rate, Hz (likewise: a recording plays at its own rate).
     X_WC: the calibrated pose of the color camera's optical frame C (+z forward, +x right, +y down) in
         the world W (m).
     robot_mask_margin_px: how far the robots' mask (their model rendered at the measured joints from

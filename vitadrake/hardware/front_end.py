@@ -29,6 +29,7 @@ errors and dropped frames, and the sampler counts frames in which a device's rea
 """
 
 import dataclasses
+import sys
 
 from vitadrake.front_end_ports import FrontEndPorts
 from vitadrake.hardware import rtde_protocol
@@ -185,6 +186,12 @@ def add_hardware_front_end(builder, scenario, robot_model, camera_source=None, s
             except RuntimeError as error:   # no device, a recording librealsense cannot read: the user's setting
                 field = "playback_file" if c.playback_file else "serial_number"
                 raise OSError(f"scenario field 'hardware.camera.{field}': {error}") from error
+            info = camera.stream_info
+            if c.playback_file and (info.width, info.height, info.fps) != (c.width, c.height, c.fps):
+                # A recording plays the streams it holds: the configured ones would silently not apply.
+                print(f"scenario field 'hardware.camera': width, height and fps ({c.width} x {c.height} at {c.fps:g} Hz) "
+                      f"do not apply to a playback_file; {c.playback_file} plays {info.width} x {info.height} at "
+                      f"{info.fps:g} Hz", file=sys.stderr)
             camera_info = camera.camera_info
         sampler = builder.AddNamedSystem("frame_sampler", FrameSampler(robot_model, scenario.robots, period, camera_info))
     except BaseException:
