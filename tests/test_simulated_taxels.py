@@ -17,11 +17,7 @@ from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
 from pydrake.common.value import AbstractValue
 
 from conftest import BOX_EXTENTS
-from vitadrake.estimation.tactile_sensor import TactileParams, active_taxels
-
-# The thresholds alone: these taxels sit side by side on one body, each at its own contact depth, so
-# the reading peaks (TactileParams.spill_radius_m) would keep only the strongest.
-THRESHOLDS_ONLY = TactileParams(spill_radius_m=0.0)
+from vitadrake.estimation.tactile_sensor import active_taxels
 from vitadrake.hardware.ability_hand_protocol import fsr_counts_from_contact_force
 from vitadrake.geometry.descriptions import HandDescription
 from vitadrake.geometry.robot_model import RobotModel, RobotSpec
@@ -139,7 +135,7 @@ def test_noisy_readings_and_active_set(robot, box_model):
         v = dict(zip(NAMES, values))
         assert v["saturated"] >= v["pressed"] > v["touching"] > v["light"] > v["near"]
         assert v["near"] < 5 * 15 and v["away"] < 5 * 15, "no contact reads the noise floor, near 0"
-        result = active_taxels(robot, values, Q0, THRESHOLDS_ONLY)
+        result = active_taxels(robot, values, Q0)
         assert result.valid
         assert {NAMES[i] for i in result.indices} == ACTIVE
         np.testing.assert_allclose(result.p_WS[:, 0], [STEPS[n] for n in NAMES if n in ACTIVE])
@@ -242,7 +238,7 @@ def test_in_a_diagram(robot, box_model):
     context = simulator.get_context()
     values = diagram.GetOutputPort("taxel_values").Eval(context)
     np.testing.assert_array_equal(values, _read(taxels, t=context.get_time()))
-    assert {NAMES[i] for i in active_taxels(robot, values, Q0, THRESHOLDS_ONLY).indices} == ACTIVE
+    assert {NAMES[i] for i in active_taxels(robot, values, Q0).indices} == ACTIVE
     # The params are a copy: changing the caller's object does not change the system.
     p = SimulatedTaxelParams()
     s = SimulatedTaxels(robot, [box_model], p)

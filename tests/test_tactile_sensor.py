@@ -33,8 +33,12 @@ def test_the_ability_hands_taxels_on_one_fingertip_and_on_two_fingers():
     q = robot.default_positions()
     values = np.zeros(robot.num_taxels())
     values[[2, 5, 11]] = [1256.0, 4095.0, 3000.0]   # index fsr2 and fsr5 (13.2 mm apart), middle fsr11
-    assert active_taxels(robot, values, q).indices.tolist() == [5, 11]
-    assert active_taxels(robot, values, q, TactileParams(spill_radius_m=0.0)).indices.tolist() == [2, 5, 11]
+    taxels = active_taxels(robot, values, q)
+    # Every taxel over its threshold is active; fsr2 is not a peak: fsr5 beside it reads more.
+    assert taxels.indices.tolist() == [2, 5, 11] and taxels.peak.tolist() == [False, True, True]
+    assert taxels.peaks().tolist() == [False, True, True]
+    off = active_taxels(robot, values, q, TactileParams(spill_radius_m=0.0))
+    assert off.indices.tolist() == [2, 5, 11] and off.peak.tolist() == [True, True, True]
 
 
 @pytest.mark.parametrize("value", ["-0.01", ".nan"])
@@ -43,3 +47,4 @@ def test_a_bad_spill_radius_is_refused_naming_the_field(value):
                              scenario_text=f"{{estimator: {{tactile: {{spill_radius_m: {value}}}}}}}")
     with pytest.raises(ValueError, match=r"'estimator\.tactile\.spill_radius_m': expected a distance in metres"):
         validate_scenario(scenario)
+

@@ -83,6 +83,20 @@ def carried_result(X_WO: RigidTransform, report: FeasibilityReport, **fields) ->
                             exact_contact_max_m=report.contact_distance_m, **fields)
 
 
+def sure_touch(taxels: ActiveTaxels) -> tuple:
+    """(p_WS, n_WS) of the taxels on which a repair must explain the touch better than the visual pose
+    to replace it (``acceptance``): the peaks of their links' readings (``ActiveTaxels.peak``). Why: a
+    repair overrules vision, so what justifies it must be sure. Beside a firm contact's taxel, one
+    reading the load spread through the skin can have no point of its pad near the object at the true
+    pose (an L-shaped bracket's fingertip pressed into the table at 46 N: 5 mm off); its spring made a
+    pose 5-9 mm off explain the touch better than the correct visual one, and the repair was taken. The
+    repair itself is solved on every active taxel, as is the pose held while vision is lost: there
+    the others help more than they harm (measured: on the camera's occluded and out-of-view picks,
+    solving on the peaks alone held the pose 0.3-5 mm worse)."""
+    peaks = taxels.peaks()
+    return taxels.p_WS[peaks], taxels.n_WS[peaks]
+
+
 def hold_by_touch(model: ObjectModel, taxels: ActiveTaxels, cloud: RobotCloud, memory: FrameMemory,
                   params: RefinerParams, feasibility_params: FeasibilityParams) -> Refinement:
     """The backbone has lost the object: its frozen pose says nothing, so the last output pose is
@@ -127,9 +141,10 @@ def refine_frame(model: ObjectModel, X_WO_visual, taxels: ActiveTaxels, cloud: R
         X_carried = memory.X_WO
     result = refine_pose(model, X_WO_visual, taxels.p_WS, taxels.n_WS, cloud.p_WR, params,
                          extra_starts=motion_starts(memory, taxels, X_WO_visual))
-    # The refined pose replaces the visual one only when it explains the touch better without
+    # The refined pose replaces the visual one only when it explains the sure touch better without
     # leaving the visual estimate's uncertainty (otherwise PoseSelector keeps the visual pose).
-    acceptance(model, X_WO_visual, result, taxels.p_WS, taxels.n_WS, cloud.p_WR, params, X_prior=X_carried)
+    p_WS, n_WS = sure_touch(taxels)
+    acceptance(model, X_WO_visual, result, p_WS, n_WS, cloud.p_WR, params, X_prior=X_carried)
     prev_idx = memory.contact_indices if memory.has_pose else None
     prev_pts = memory.contact_points_O if memory.has_pose else None
     after = check_feasibility(model, result.X_WO, taxels.p_WS, taxels.indices, cloud.p_WR, prev_idx, prev_pts,

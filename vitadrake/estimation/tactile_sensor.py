@@ -1,18 +1,19 @@
 """TactileSensor: raw taxel readings + joint angles -> active taxel points p_WS and normals.
 
-A taxel is active when its reading is over its threshold and no taxel of the same link within
-``TactileParams.spill_radius_m`` (25 mm) of it reads more: the peaks of the readings. Why the second
-test: a fingertip's skin spreads a contact's load over the link's other taxels, so a firm contact makes
-taxels a centimetre and more away read over their thresholds too, and such a taxel says nothing about
-where the object is near it; the strongest is the one nearest the contact, whatever the spreading.
-Measured at the ground-truth pose over four grasps and picks (the camera, the mug, the stapler and an
-L-shaped bracket nobody tuned on; 3353 active taxel readings): of the taxels that are not their
-fingertip's strongest, 8-33% (by their share of it) have no point of their pad
-(``taxel_patch_radius_m``) within 3 mm of the object, against none of the strongest. On the bracket a
-taxel 12.8 mm from a 46 N contact read 1256 counts beside the saturated 4095 of the one 8.9 mm from
-it, and the springs to it pulled a correct pose 5-9 mm off. On an Ability Hand fingertip (taxels 9.5
-to 27 mm apart) the radius leaves the strongest taxel, or two at its two ends; on a link with a wider
-array (a palm, a rigid gripper's pad) contacts farther apart than the radius stay separate.
+A taxel is active when its reading is over its threshold. Each active taxel is also marked whether it
+is a peak of the readings (``ActiveTaxels.peak``): no taxel of the same link within
+``TactileParams.spill_radius_m`` (25 mm) of it reads more. Why: a fingertip's skin spreads a contact's
+load over the link's other taxels, so a firm contact makes taxels a centimetre and more away read over
+their thresholds too, and such a taxel is less sure of where the object is near it; the strongest is
+the one nearest the contact, whatever the spreading. Measured at the ground-truth pose over four grasps
+and picks (the camera, the mug, the stapler and an L-shaped bracket nobody tuned on; 3353 active taxel
+readings): of the taxels that are not their fingertip's strongest, 8-33% (by their share of it) have no
+point of their pad (``taxel_patch_radius_m``) within 3 mm of the object, against none of the strongest.
+On the bracket a taxel 12.8 mm from a 46 N contact read 1256 counts beside the saturated 4095 of the
+one 8.9 mm from it. A repair of the visual pose must explain the peaks' touch better to replace it
+(tactile_refiner.sure_touch). On an Ability Hand fingertip (taxels 9.5 to 27 mm apart) the radius
+leaves its strongest taxel a peak, or one at each end; on a link with a wider array (a palm, a rigid
+gripper's pad) contacts farther apart than the radius are separate peaks.
 """
 
 import dataclasses
@@ -29,8 +30,8 @@ from vitadrake.geometry.robot_model import RobotModel
 @dataclasses.dataclass
 class TactileParams:
     # A taxel over its threshold with a taxel of the same link within this distance that reads more is
-    # reading that one's contact, its load spread through the skin (see the module docstring), m; 0
-    # keeps every taxel over its threshold (the paper's model).
+    # not a peak: it may be reading that one's contact, its load spread through the skin (see the module
+    # docstring), m; 0 makes every taxel a peak (the paper's model).
     spill_radius_m: float = 0.025
 
     def validate(self) -> None:
@@ -58,9 +59,9 @@ def reading_peaks(values: np.ndarray, body_index: np.ndarray, p_BT: np.ndarray, 
 
 def active_taxels(robot: RobotModel, taxel_values: np.ndarray, q: np.ndarray,
                   params: TactileParams = TactileParams()) -> ActiveTaxels:
-    """Threshold the readings (per-taxel thresholds from the layouts; of the taxels over them, the peaks
-    within ``params.spill_radius_m`` on each link) and place the active taxels in W by forward kinematics. Bad input gives
-    ``valid=False`` with the problem named, never an exception."""
+    """Threshold the readings (per-taxel thresholds from the layouts), mark the peaks among them
+    (``reading_peaks`` within ``params.spill_radius_m`` on each link) and place the active taxels in W by
+    forward kinematics. Bad input gives ``valid=False`` with the problem named, never an exception."""
     values = np.asarray(taxel_values, dtype=float).reshape(-1)
     problems = []
     if values.shape != (robot.num_taxels(),):
@@ -74,12 +75,12 @@ def active_taxels(robot: RobotModel, taxel_values: np.ndarray, q: np.ndarray,
         problems.append(str(e))
     if problems:
         return ActiveTaxels(valid=False, problems=problems)
-    idx = reading_peaks(values, robot.taxels.body_index, robot.taxels.p_BT,
-                        np.flatnonzero(values > robot.taxels.thresholds), params.spill_radius_m)
+    idx = np.flatnonzero(values > robot.taxels.thresholds)
+    peak = np.isin(idx, reading_peaks(values, robot.taxels.body_index, robot.taxels.p_BT, idx, params.spill_radius_m))
     poses = robot.body_poses(q)
     p_WS, n_WS = robot.taxels_W(q, poses)
     return ActiveTaxels(indices=idx, p_WS=p_WS[idx], n_WS=n_WS[idx], hands=robot.taxels.hand[idx],
-                        X_WH=robot.palm_poses_W(q, poses))
+                        X_WH=robot.palm_poses_W(q, poses), peak=peak)
 
 
 class TactileSensor(LeafSystem):

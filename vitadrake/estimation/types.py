@@ -21,9 +21,17 @@ class ActiveTaxels:
     # (H, 4, 4): a held object moves with its hand's palm, not with fingers that close on it.
     hands: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))
     X_WH: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4, 4)))
+    # Whether each active taxel is a peak of the readings on its link (tactile_sensor.reading_peaks),
+    # the taxel nearest its contact; the others may read a neighbour's load spread through the skin.
+    # Empty: every taxel is taken as a peak.
+    peak: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     def __len__(self) -> int:
         return len(self.indices)
+
+    def peaks(self) -> np.ndarray:
+        """``peak``, or all True when it was not given."""
+        return self.peak if len(self.peak) == len(self.indices) else np.ones(len(self.indices), dtype=bool)
 
 
 @dataclasses.dataclass

@@ -25,7 +25,7 @@ from vitadrake.geometry.pose import perturb_about, rotation_exp, transform_point
 
 # The tactile sensing of a case: its readings are made at the contacts, each active taxel touching the
 # object, with no skin spreading a load onto the taxels around it (and ``write_case_robot`` puts every
-# taxel on one link), so every taxel over its threshold is a contact: no reading peaks are picked.
+# taxel on one link), so every taxel over its threshold is a peak of the readings.
 CASE_TACTILE = TactileParams(spill_radius_m=0.0)
 
 
