@@ -126,9 +126,10 @@ def test_an_interruption_while_the_task_is_simulated_is_one_line(tmp_path, capsy
         raise AssertionError("SIGTERM did not interrupt")
 
     fake_drive(monkeypatch, interrupted)
+    before = signal.getsignal(signal.SIGTERM)     # pytest-xdist's worker has one of its own
     assert run_cli(tmp_path, scenario=VIRTUAL) == code
     one_line_error(capsys, said, "nothing was recorded")
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL   # the handler is put back
+    assert signal.getsignal(signal.SIGTERM) is before   # the handler is put back
 
 
 def test_cleanup_runs_to_its_end_whatever_fails_in_it(monkeypatch):
