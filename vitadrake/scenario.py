@@ -741,8 +741,8 @@ def mesh_on_its_centre_of_mass(mesh_path, mesh_scale: float = 1.0, mesh=None) ->
     and a symmetric object's turns that its shape cannot tell keep O where it is (every symmetry of a
     solid keeps its centre of mass), so they do not count in its position error. The bounding box's
     centre, the frame before, is not kept by a five-pointed star prism's fifth of a turn: a tracker's
-    turn of two points counted 6.1 mm of PE. ``mesh``: the file already loaded (``load_mesh(mesh_path,
-    scale=mesh_scale)``), not to load it again."""
+    turn of two points counted 7.1-7.2 mm of PE (1.7 mm at its centre of mass). ``mesh``: the file
+    already loaded (``load_mesh(mesh_path, scale=mesh_scale)``), not to load it again."""
     import hashlib
 
     from vitadrake.geometry.mesh_io import file_sha256, load_mesh, write_obj_with_normals

@@ -712,9 +712,9 @@ def plan_grasps(candidates: List[GraspCandidate], X_WO: RigidTransform, params: 
                 hold_standing: bool = False) -> List[GraspCandidate]:
     """``candidates`` checked in order (an edge pinch placed first, ``place_edge_pinch``; opening range,
     reach, IK, approach collisions; with ``hold_standing``, a closing hand that touches the object where
-    it stands, without it one that touches the object or the table; ``rejected`` set on those ruled out), feasible ones first in rank order (``rank_key``),
-    then the rejected ones. Without a ``checker`` collisions are not checked, and an edge pinch, placed
-    by them, is rejected."""
+    it stands, without it one that touches the object or the table; ``rejected`` set on those ruled
+    out), feasible ones first in rank order (``rank_key``), then the rejected ones. Without a
+    ``checker`` collisions are not checked, and an edge pinch, placed by them, is rejected."""
     for c in candidates:
         c.rejected = _rejection(c, X_WO, params, ik, q_home, checker, hold_standing)
     feasible = [c for c in candidates if c.rejected is None]
