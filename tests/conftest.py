@@ -49,6 +49,19 @@ def make_box_mesh(extents=BOX_EXTENTS) -> trimesh.Trimesh:
     return trimesh.creation.box(extents=extents)
 
 
+def make_l_bracket_mesh() -> trimesh.Trimesh:
+    """An L-shaped bracket, 8 x 4 x 6 cm (a base 1 cm thick, an upright at one end), its foot at z = 0: a
+    shape a new user brought, whose bounding box's centre, where the pinches aim, is in the L's empty
+    corner."""
+    base = trimesh.creation.box([0.08, 0.04, 0.01])
+    base.apply_translation([0, 0, 0.005])
+    upright = trimesh.creation.box([0.01, 0.04, 0.06])
+    upright.apply_translation([-0.035, 0, 0.03])
+    bracket = trimesh.boolean.union([base, upright], engine="manifold")
+    bracket.merge_vertices()
+    return bracket
+
+
 def make_mug_mesh() -> trimesh.Trimesh:
     """A watertight mug (frame: cup axis z, bottom centre at the origin), checked by ``check_mug_shape``.
 
@@ -191,3 +204,19 @@ def sigint_default():
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def stderr_until(proc, marker: bytes, timeout_s: float) -> bytes:
+    """What the running subprocess ``proc`` (stderr a pipe) writes to stderr until ``marker`` shows, it
+    exits, or ``timeout_s`` passes: the moment a test sends it a signal."""
+    import os
+    import select
+    import time
+
+    err = b""
+    deadline = time.monotonic() + timeout_s
+    while marker not in err and time.monotonic() < deadline and proc.poll() is None:
+        ready, _, _ = select.select([proc.stderr], [], [], 1.0)
+        if ready:
+            err += os.read(proc.stderr.fileno(), 4096)
+    return err

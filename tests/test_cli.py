@@ -3,6 +3,7 @@ timings are not asserted (speed is what the command measures, not what a test ch
 
 import json
 
+from conftest import stderr_until
 from vitadrake.cli import main
 
 
@@ -149,12 +150,9 @@ def test_an_interrupted_episode_keeps_what_was_simulated_only_when_asked(tmp_pat
 
 def test_simulate_stopped_by_sigterm_writes_what_was_simulated_and_exits_0(tmp_path):
     """A real signal to a real process (as `timeout` sends it), while the simulator runs."""
-    import os
-    import select
     import signal
     import subprocess
     import sys
-    import time
 
     from vitadrake.paths import diagrams_dir
 
@@ -164,11 +162,7 @@ def test_simulate_stopped_by_sigterm_writes_what_was_simulated_and_exits_0(tmp_p
                              "--output", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     err = b""
     try:
-        deadline = time.monotonic() + 240
-        while b" 0.50/" not in err and time.monotonic() < deadline and proc.poll() is None:
-            ready, _, _ = select.select([proc.stderr], [], [], 1.0)
-            if ready:
-                err += os.read(proc.stderr.fileno(), 4096)
+        err = stderr_until(proc, b" 0.50/", 240)
         assert b" 0.50/" in err, err[-2000:]           # the progress bar: half a second simulated
         proc.send_signal(signal.SIGTERM)
         stdout, rest = proc.communicate(timeout=120)

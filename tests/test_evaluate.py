@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 
+from conftest import stderr_until
 from vitadrake.eval import evaluate as ev
 from vitadrake.eval import report
 from vitadrake.eval import tables as tb
@@ -662,12 +663,9 @@ def test_evaluate_stopped_keeps_its_finished_episodes_and_stops_its_workers(tmp_
     """A real signal to a real `vitadrake evaluate` while its two workers run long episodes, one short one
     finished. SIGTERM (as `timeout` sends it) killed the parent alone, silently (exit code -15), and left its
     workers running their episodes; Ctrl-C printed a worker's KeyboardInterrupt traceback."""
-    import os
-    import select
     import signal
     import subprocess
     import sys
-    import time
     from pathlib import Path
 
     suite_file = tmp_path / "suite.json"
@@ -680,11 +678,7 @@ def test_evaluate_stopped_keeps_its_finished_episodes_and_stops_its_workers(tmp_
                             start_new_session=True)
     err = b""
     try:
-        deadline = time.monotonic() + 300
-        while b"1/3 episodes" not in err and time.monotonic() < deadline and proc.poll() is None:
-            ready, _, _ = select.select([proc.stderr], [], [], 1.0)
-            if ready:
-                err += os.read(proc.stderr.fileno(), 4096)
+        err = stderr_until(proc, b"1/3 episodes", 300)
         assert b"1/3 episodes" in err, err[-2000:]
         children = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()]
         workers = [pid for pid in children if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]

@@ -8,6 +8,7 @@ import pytest
 import trimesh
 from pydrake.math import RigidTransform, RotationMatrix
 
+from conftest import make_l_bracket_mesh
 from vitadrake.eval.evaluate import OBJECTS
 from vitadrake.geometry.descriptions import load_arm_description, load_hand_description
 from vitadrake.geometry.mesh_io import write_obj_with_normals
@@ -640,22 +641,10 @@ def test_how_far_the_hand_goes_into_the_table_is_its_depth_below_the_top():
     np.testing.assert_allclose(np.diff(depths[touching]), 0.01, atol=1e-6)
 
 
-def l_bracket():
-    """An L-shaped bracket, 8 x 4 x 6 cm (a base 1 cm thick, an upright at one end): its bounding box's
-    centre, where the pinches aim, is in the L's empty corner."""
-    base = trimesh.creation.box([0.08, 0.04, 0.01])
-    base.apply_translation([0, 0, 0.005])
-    upright = trimesh.creation.box([0.01, 0.04, 0.06])
-    upright.apply_translation([-0.035, 0, 0.03])
-    bracket = trimesh.boolean.union([base, upright], engine="manifold")
-    bracket.merge_vertices()
-    return bracket
-
-
 def test_the_pick_refuses_a_hand_that_closes_on_air(ik):
     # The pick took a tilted pinch across the bracket's 4 cm whose digits all closed touching nothing
     # (['none', 'none', 'none', 'none', 'none', 'fixed']): the task failed, lift 0.0 cm.
-    bracket, p = l_bracket(), GraspParams()
+    bracket, p = make_l_bracket_mesh(), GraspParams()
     plan = plan_of(ik, bracket)
     assert plan.failure is None, plan.grasp_rejections
     assert any("the closing fingers would touch neither the object nor the table" in r for r in plan.grasp_rejections), \

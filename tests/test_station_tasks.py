@@ -4,7 +4,7 @@ is run once; its own file lets pytest-xdist run these long episodes beside test_
 
 import numpy as np
 
-from conftest import run_shipped_scenario
+from conftest import make_l_bracket_mesh, run_shipped_scenario
 from vitadrake.backbones.contract import BACKBONE_STATES
 from vitadrake.estimation.types import POSE_SOURCES
 from vitadrake.eval.episode import MAX_PENETRATION_M
@@ -122,20 +122,12 @@ def test_a_correct_pose_of_a_bracket_grasped_by_its_edge_is_left_as_vision_saw_i
     DepthTracker, which tracks it within 0.3-2 mm. The index fingertip presses the bracket into the table
     (46 N): its taxel beside the saturated one read the spread load, 12 mm from the object, and the
     springs to it 'repaired' 43 frames 5-9 mm off (ADD AUC 98.63 -> 96.90, PE 0.63 -> 2.16 mm)."""
-    import trimesh
-
     from vitadrake.eval.episode import run_episode
     from vitadrake.geometry.mesh_io import write_obj_with_normals
     from vitadrake.paths import diagrams_dir
     from vitadrake.scenario import load_scenario, with_object
 
-    base = trimesh.creation.box([0.08, 0.04, 0.01])
-    base.apply_translation([0, 0, 0.005])
-    upright = trimesh.creation.box([0.01, 0.04, 0.06])
-    upright.apply_translation([-0.035, 0, 0.03])
-    bracket = trimesh.boolean.union([base, upright], engine="manifold")
-    bracket.merge_vertices()
-    write_obj_with_normals(bracket, tmp_path / "l_bracket.obj")
+    write_obj_with_normals(make_l_bracket_mesh(), tmp_path / "l_bracket.obj")
     scenario = with_object(load_scenario(diagrams_dir() / "sim_grasp.yaml", scenario_text="{random_seed: 1, duration_s: 4.0}"),
                            tmp_path / "l_bracket.obj")
     metrics = run_episode(scenario, str(tmp_path / "run"), progress=False, record=False)
