@@ -130,7 +130,7 @@ def test_an_interrupted_episode_keeps_what_was_simulated_only_when_asked(tmp_pat
         if t >= 0.3 - 1e-9:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(episode, "_progress", interrupt_after)
+    monkeypatch.setattr(episode, "print_progress", interrupt_after)
     scenario = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text="{duration_s: 2.0}")
     kept = tmp_path / "kept"
     metrics = episode.run_episode(scenario, str(kept), progress=True, record=False, keep_on_interrupt=True)

@@ -80,12 +80,16 @@ def pose_metrics(points_O: np.ndarray, estimates, truths) -> dict:
             "frames_with_pose": len(finite)}
 
 
-def _progress(t: float, duration: float, started: float, stream=None) -> None:
+def print_progress(t: float, duration: float, started: float, stream=None, doing: str = "simulating",
+                   of: str = "s sim") -> None:
+    """The live progress line of a run ``t`` of ``duration`` s in (``started``: its perf_counter), e.g.
+    ``simulating [###   ]  2.40/8.00 s sim,   3.1 s wall``; ``vitadrake replay`` is ``replaying`` ``s of
+    session``."""
     stream = sys.stderr if stream is None else stream   # looked up now: a default would pin import time's
     done = min(1.0, t / duration) if duration > 0 else 1.0
     bar = "#" * int(30 * done)
     elapsed = time.perf_counter() - started
-    stream.write(f"\rsimulating [{bar:<30}] {t:5.2f}/{duration:.2f} s sim, {elapsed:5.1f} s wall")
+    stream.write(f"\r{doing} [{bar:<30}] {t:5.2f}/{duration:.2f} {of}, {elapsed:5.1f} s wall")
     stream.flush()
 
 
@@ -293,7 +297,7 @@ def run_episode(scenario, output_dir: Optional[str] = None, progress: bool = Tru
         try:
             simulator.AdvanceTo(t)
             if progress:
-                _progress(t, duration, started)
+                print_progress(t, duration, started)
         except KeyboardInterrupt as error:
             if not keep_on_interrupt:
                 raise

@@ -18,8 +18,6 @@ scale) goes into the log's metadata at record time, so that a replay can tell wh
 since (then it cannot reproduce the live poses).
 """
 
-import hashlib
-
 from pathlib import Path
 
 from pydrake.common.value import AbstractValue
@@ -71,9 +69,11 @@ def tracked_object_model(scenario):
 
 def object_model_fingerprint(scenario) -> dict:
     """``{"mesh", "sha256", "scale"}`` of the tracked object's mesh (see the module docstring)."""
+    from vitadrake.geometry.mesh_io import file_sha256
+
     path, scale = _tracked_mesh(scenario)
     scale = [float(v) for v in scale] if isinstance(scale, (list, tuple)) else float(scale)
-    return {"mesh": str(path), "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(), "scale": scale}
+    return {"mesh": str(path), "sha256": file_sha256(path), "scale": scale}
 
 
 def object_model_change(log: SessionLog, scenario) -> str:

@@ -71,7 +71,7 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=None, pr
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder
 
-    from vitadrake.eval.episode import estimate_metrics, frame_rows, write_episode_files
+    from vitadrake.eval.episode import estimate_metrics, frame_rows, print_progress, write_episode_files
     from vitadrake.hardware.config import RealSenseConfig
     from vitadrake.station import add_estimation, robot_model_of
 
@@ -127,9 +127,7 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=None, pr
         t = min(end, t + PROGRESS_STEP_S)
         simulator.AdvanceTo(t)
         if progress:
-            stream.write(f"\rreplaying [{'#' * int(30 * t / end) if end > 0 else '':<30}] {t:6.2f}/{end:.2f} s of "
-                         f"session, {time.perf_counter() - started:6.1f} s wall")
-            stream.flush()
+            print_progress(t, end, started, stream, doing="replaying", of="s of session")
     simulator.AdvancePendingEvents()
     if progress:
         stream.write("\n")
