@@ -139,6 +139,46 @@ def test_simulate_object_wound_the_wrong_way_names_the_users_file(tmp_path, caps
     assert not (tmp_path / "run").exists()
 
 
+def _two_parts(path, gap_m):
+    import trimesh
+
+    a = trimesh.creation.box(extents=(0.03, 0.03, 0.05))
+    b = a.copy()
+    b.apply_translation((0.03 + gap_m, 0.0, 0.0))
+    trimesh.util.concatenate([a, b]).export(path)
+    return path
+
+
+def test_a_mesh_of_two_parts_apart_is_refused_at_each_door_naming_the_users_file(tmp_path, capsys):
+    # Two boxes 2 cm apart in one file were simulated as one rigid body, held together across the gap.
+    from vitadrake.eval.evaluate import suite_object
+
+    path = _two_parts(tmp_path / "two.obj", 0.02)
+    said = f"mesh '{path}' holds 2 separate parts that do not touch (30x30x50 mm, 30x30x50 mm); expected one object"
+    code, err = _simulate(capsys, "--object", str(path), "--output", str(tmp_path / "run"))
+    assert code == 2 and err.strip().splitlines()[-1].startswith(f"vitadrake simulate: --object: {said}"), err
+    assert not (tmp_path / "run").exists()
+    code, err = _simulate(capsys, "--scenario-text", f"{{objects: [{{name: two, mesh: '{path}'}}]}}",
+                          "--output", str(tmp_path / "run"))
+    assert code == 2 and f"scenario field 'objects[0].mesh': {said}" in err, err
+    with pytest.raises(ValueError, match=r"groups\[0\]\.objects\[1\]: mesh '.*two\.obj' holds 2 separate parts"):
+        suite_object(str(path), "groups[0].objects[1]")
+
+
+def test_parts_that_touch_overlap_or_cross_are_one_object(tmp_path):
+    import trimesh
+
+    from vitadrake.geometry.mesh_io import check_one_part, separate_parts
+
+    check_one_part(trimesh.load(_two_parts(tmp_path / "touching.obj", 0.0005), force="mesh"), "touching")
+    check_one_part(trimesh.load(_two_parts(tmp_path / "overlapping.obj", -0.01), force="mesh"), "overlapping")
+    # Two bars crossing: no vertex of one lies inside the other.
+    cross = trimesh.util.concatenate([trimesh.creation.box(extents=(0.08, 0.01, 0.01)),
+                                      trimesh.creation.box(extents=(0.01, 0.08, 0.01))])
+    assert len(cross.split(only_watertight=False)) == 2 and len(separate_parts(cross)) == 1
+    assert len(separate_parts(trimesh.load(_two_parts(tmp_path / "apart.obj", 0.002), force="mesh"))) == 2
+
+
 @pytest.mark.parametrize("args, match", [
     (("--object-scale", "nan"), r"--object-scale: must be a positive number, got nan"),
     (("--object-scale", "inf"), r"--object-scale: must be a positive number, got inf"),

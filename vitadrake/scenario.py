@@ -788,12 +788,13 @@ def with_object_in_frame(scenario: Scenario, mesh_path, mesh_scale: float = 1.0)
         raise ValueError(f"--object: {str(path)!r} is not one of {MESH_SUFFIXES}")
     if not (np.isfinite(mesh_scale) and mesh_scale > 0):
         raise ValueError(f"--object-scale: must be a positive number, got {mesh_scale}")
-    from vitadrake.geometry.mesh_io import check_watertight, load_mesh
+    from vitadrake.geometry.mesh_io import check_one_part, check_watertight, load_mesh
 
     try:
         mesh = load_mesh(path, scale=mesh_scale)
         # Here, naming the user's file: later checks see the recentred copy in the cache.
         check_watertight(mesh, str(path))
+        check_one_part(mesh, str(path))
     except ValueError as error:
         raise ValueError(f"--object: {error}") from None
     lo, hi = np.asarray(mesh.bounds)

@@ -278,7 +278,7 @@ def suite_object(entry, field: str, base_dir: Optional[Path] = None, grasped: bo
         raise ValueError(f"{field}: {str(path)!r} is a folder; expected a mesh file ({', '.join(MESH_SUFFIXES)})")
     if not path.is_file():
         raise FileNotFoundError(f"{field}: mesh file {str(path)!r} does not exist")
-    from vitadrake.geometry.mesh_io import check_watertight, load_mesh
+    from vitadrake.geometry.mesh_io import check_one_part, check_watertight, load_mesh
 
     try:
         mesh = load_mesh(path, scale=entry.scale)
@@ -286,6 +286,7 @@ def suite_object(entry, field: str, base_dir: Optional[Path] = None, grasped: bo
         raise ValueError(f"{field}: {error}") from None
     try:
         check_watertight(mesh, str(path))   # what ObjectModel.from_mesh would refuse later
+        check_one_part(mesh, str(path))
     except ValueError as error:
         raise ValueError(f"{field}: {error}") from None
     try:

@@ -73,6 +73,55 @@ def check_watertight(mesh: trimesh.Trimesh, name: str) -> None:
                          "expected outward-facing triangles around a solid")
 
 
+def separate_parts(mesh: trimesh.Trimesh, touch_m: float = 1e-3, max_parts: int = 64) -> list:
+    """The mesh's parts that neither touch nor overlap each other: a list of groups of its connected
+    pieces (each group a ``trimesh.Trimesh``), one group when the mesh is one object. Pieces within
+    ``touch_m`` of each other, or one inside another (a cavity, a shell a CAD export left overlapping its
+    body), are one part. Past ``max_parts`` pieces (a soup of triangles) they are not sorted: one group."""
+    pieces = mesh.split(only_watertight=False)
+    if len(pieces) <= 1 or len(pieces) > max_parts:
+        return [mesh]
+    # Two pieces join when a point of one's surface lies within touch_m of the other or inside it
+    # (trimesh's proximity query on its vertices, at most 256 evenly chosen, and 256 points sampled on
+    # its faces: two bars crossing have no vertex inside each other).
+    group = list(range(len(pieces)))
+
+    def root(i):
+        while group[i] != i:
+            i = group[i]
+        return i
+
+    def probe(piece):
+        v = np.asarray(piece.vertices)
+        sampled, _ = trimesh.sample.sample_surface(piece, 256, seed=0)
+        return np.concatenate([v[np.linspace(0, len(v) - 1, min(len(v), 256)).astype(int)], sampled])
+
+    lo = np.array([piece.bounds[0] for piece in pieces]) - touch_m
+    hi = np.array([piece.bounds[1] for piece in pieces]) + touch_m
+    for i in range(len(pieces)):
+        for j in range(i + 1, len(pieces)):
+            if root(i) == root(j) or np.any(lo[i] > hi[j]) or np.any(lo[j] > hi[i]):
+                continue
+            for a, b in ((i, j), (j, i)):
+                signed = trimesh.proximity.signed_distance(pieces[b], probe(pieces[a]))  # > 0 inside
+                if np.any(signed > -touch_m):
+                    group[root(a)] = root(b)
+                    break
+    roots = sorted({root(i) for i in range(len(pieces))})
+    return [trimesh.util.concatenate([pieces[i] for i in range(len(pieces)) if root(i) == r]) for r in roots]
+
+
+def check_one_part(mesh: trimesh.Trimesh, name: str) -> None:
+    """Raise ValueError when the mesh holds parts that do not touch (``separate_parts``): one rigid body
+    would hold them together across the gap, and a hand would lift them all by one."""
+    parts = separate_parts(mesh)
+    if len(parts) > 1:
+        sizes = ", ".join("x".join(f"{1000 * e:.0f}" for e in part.extents) + " mm" for part in parts[:4])
+        raise ValueError(f"mesh {name!r} holds {len(parts)} separate parts that do not touch ({sizes}"
+                         f"{', ...' if len(parts) > 4 else ''}); expected one object: a rigid body would hold them "
+                         "together across the gap. Give each part its own file, or join them")
+
+
 def write_obj_with_normals(mesh: trimesh.Trimesh, path: str | Path) -> Path:
     """Write ``mesh`` as OBJ with vertex normals (what Drake's renderer needs), atomically: through a
     temporary file of this writer's own, so that writers of the same file at once (two runs converting

@@ -87,7 +87,7 @@ from pydrake.multibody.tree import (JointActuatorIndex, JointIndex, ModelInstanc
 
 from vitadrake.geometry.descriptions import (load_arm_description, load_hand_description,
                                              load_object_description)
-from vitadrake.geometry.mesh_io import drake_obj_path, load_mesh, write_obj_with_normals
+from vitadrake.geometry.mesh_io import check_one_part, drake_obj_path, load_mesh, write_obj_with_normals
 from vitadrake.geometry.robot_model import add_robot
 from vitadrake.geometry.resting import not_standing
 from vitadrake.paths import cache_dir
@@ -498,6 +498,10 @@ def _read_object(scenario: Scenario, i: int, obj, X_WO: RigidTransform, table_to
         # Caught here, not later by the object model, which would name the converted copy in the cache.
         raise ValueError(f"scenario field '{mesh_field}': mesh {str(path)!r} has inconsistent face winding (some "
                          "triangles face inward, others outward); expected outward-facing triangles")
+    try:
+        check_one_part(mesh, str(path))
+    except ValueError as error:
+        raise ValueError(f"scenario field '{mesh_field}': {error}") from None
     size_field = f"{field}.mesh_scale" if obj.mesh and scale != 1.0 else mesh_field
     # The first object is the one the task grasps (the static control grasps nothing).
     check_object_size(mesh.extents, size_field, path.name, grasped=i == 0 and scenario.task.name != "static")
