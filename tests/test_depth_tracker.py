@@ -18,6 +18,7 @@ from vitadrake.backbones.contract import BackboneStatus
 from vitadrake.backbones.depth_tracker import (
     DepthTracker,
     DepthTrackerParams,
+    axis_turns,
     fibonacci_sphere,
     rotation_hypotheses,
 )
@@ -297,6 +298,11 @@ def test_bad_params_and_model_are_rejected(box_stand_in):
     for bad in (-0.01, float("nan")):
         with pytest.raises(ValueError, match="registration_support_tolerance_m must be non-negative"):
             DepthTracker(box_stand_in, INFO, params=DepthTrackerParams(registration_support_tolerance_m=bad))
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match=r"registration_tie must be within \[0, 1\]"):
+            DepthTracker(box_stand_in, INFO, params=DepthTrackerParams(registration_tie=bad))
+    with pytest.raises(ValueError, match="registration_turns must be true or false, got 'yes'"):
+        DepthTracker(box_stand_in, INFO, params=DepthTrackerParams(registration_turns="yes"))
     with pytest.raises(ValueError, match="points_O and normals_O"):
         DepthTracker(types.SimpleNamespace(points_O=np.zeros((5, 3)), normals_O=np.zeros((5, 3))), INFO)
     with pytest.raises(ValueError, match="all one point"):
@@ -673,3 +679,63 @@ def test_exclude_robot_is_on_by_default_and_the_option_is_read_from_the_scenario
         step(tracker, ctx, depth, initial_pose=X_WO0, robot_mask=wrong)
     tracker, ctx = make(box_stand_in, exclude_robot=False)
     assert step(tracker, ctx, depth, initial_pose=X_WO0, robot_mask=wrong).status.state == "tracking"
+
+
+def test_axis_turns_are_the_23_turns_of_the_cube_but_the_identity():
+    S = axis_turns()
+    assert S.shape == (23, 3, 3)
+    assert np.allclose(S @ np.swapaxes(S, 1, 2), np.eye(3)) and np.allclose(np.linalg.det(S), 1.0)
+    assert len({tuple(np.rint(M).astype(int).ravel()) for M in S}) == 23
+    assert not any(np.allclose(M, np.eye(3)) for M in S)
+    # Closed with the identity under composition: a group (the cube's 24 rotations).
+    group = {tuple(np.rint(M).astype(int).ravel()) for M in np.concatenate([S, np.eye(3)[None]])}
+    assert all(tuple(np.rint(A @ B).astype(int).ravel()) in group for A in S for B in S)
+
+
+@pytest.fixture(scope="module")
+def studded_block():
+    """A 36 x 32 x 34 mm block with one stud 10 mm across and 4 mm proud, off the centre of its top: all
+    but symmetric under a half turn about its vertical axis (the shipped toy block's shape)."""
+    body = trimesh.creation.box(extents=(0.036, 0.032, 0.034))
+    stud = trimesh.creation.cylinder(radius=0.005, height=0.006, sections=32)
+    stud.apply_translation((0.008, 0.006, 0.017 + 0.001))
+    mesh = trimesh.boolean.union([body, stud], engine="manifold")
+    points, faces = trimesh.sample.sample_surface_even(mesh, 2048, seed=0)
+    return mesh, types.SimpleNamespace(points_O=np.asarray(points), normals_O=mesh.face_normals[faces])
+
+
+def test_a_registration_turned_half_round_by_a_stud_the_score_cannot_see_is_turned_back(studded_block):
+    # The stud is about 5 x 2 pixels of depth here; the registration's score counts points within
+    # inlier_distance_m (4 mm) and scores the block turned half round about as well as the truth. Of
+    # the turns that score within registration_tie of the best, the closest fit (the ICP's own cost)
+    # wins: best_turn takes the half turn back to the truth.
+    mesh, model = studded_block
+    # As the simulated scenes see it: 320 x 240, 75 cm away, 2 mm depth noise quantized to 1 mm.
+    info = CameraInfo(320, 240, 240.0, 240.0, 159.5, 119.5)
+    X_WC = look_at(np.array([0.53, -0.53, 0.2]), [0.0, 0.0, 0.0])
+    tracker = DepthTracker(model, info, 1 / 30, DepthTrackerParams())
+    X_true = RigidTransform(RollPitchYaw(0.0, 0.0, 0.4), [0.0, 0.0, 0.0])
+    depth, label = render([(X_true, mesh)], X_WC=X_WC, info=info)
+    z, mask = depth.astype(float), label == 1
+    z = np.round(z + np.random.default_rng(1).normal(0.0, 0.002, z.shape), 3)
+    P = tracker.mask_points(z, mask)
+    unmeasured = mask & ~np.isfinite(z)
+    plane = tracker.plane_around(z, mask)
+    X_CO = X_WC.inverse() @ X_true
+    centre = tracker._center_O
+    half = RigidTransform(RotationMatrix.MakeZRotation(np.pi), centre - RotationMatrix.MakeZRotation(np.pi) @ centre)
+    X_CO_turned = X_CO @ half
+    fits = [tracker._refine_and_score(z, X.rotation().matrix()[None], X.translation()[None], P, "mask", unmeasured)
+            for X in (X_CO, X_CO_turned)]
+    assert np.rad2deg(pose_error(RigidTransform(RotationMatrix(fits[1].R), fits[1].t), X_CO)[1]) > 170
+    scores = tracker._registration_scores(fits, P, mask, plane)
+    assert abs(scores[0] - scores[1]) < tracker.params.registration_tie, scores   # the score cannot tell
+    costs = tracker.icp_cost(np.array([f.R for f in fits]), np.array([f.t for f in fits]), P)
+    assert costs[0] < costs[1]
+    chosen = tracker.best_turn(fits[1], z, mask, P, unmeasured, plane)
+    dt, dr = pose_error(RigidTransform(RotationMatrix(chosen.R), chosen.t), X_CO)
+    assert dt < 0.002 and np.rad2deg(dr) < 3.0, (dt, np.rad2deg(dr))
+    # And the whole registration from the mask lands there, with the turns on.
+    registered = tracker.register_from_mask(z, mask)
+    dt, dr = pose_error(RigidTransform(RotationMatrix(registered.R), registered.t), X_CO)
+    assert dt < 0.002 and np.rad2deg(dr) < 3.0, (dt, np.rad2deg(dr))

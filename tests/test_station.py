@@ -519,15 +519,13 @@ def test_the_mask_recall_turns_the_mugs_handle_back_into_view(seed, tmp_path):
 # mask recall's disks shrank to one point spacing (each change alone: 30 and 58 degrees). Now 0.4.
 # The toy block's only asymmetry is its stud, 10 mm across and 4 mm proud: about 3 pixels of the 320 x
 # 240 depth image. Its body (36 x 32 x 34 mm) is all but symmetric under quarter turns, and the
-# registration lands turned a half turn at 3 of seeds 0-4 (ADD-S 1.2 mm): for a depth-only
-# tracker it is a symmetric object, and only the ADD-S goal holds.
-_FEATURE_UNSEEN = {"block"}
-
-
+# registration's score cannot see the stud: it landed turned a half turn at seeds 1, 3 and 4 until the
+# best pose's turns competed by the closest fit (DepthTracker.best_turn; registration_turns: false
+# turns it off, and seeds 1, 3 and 4 fail).
 @pytest.mark.parametrize("name,seed", [("mug", 0), ("mug", 1), ("mug", 2), ("mug", 3), ("mug", 4), ("camera", 3),
                                        ("spray_nozzle", 3), ("box", 3), ("eyedrop", 3), ("stapler", 3), ("tin", 3),
                                        ("tape_roll", 3), ("bottle", 3), ("can", 3), ("soap_bar", 3),
-                                       ("block", 3)])
+                                       ("block", 1), ("block", 3), ("block", 4)])
 def test_the_depth_trackers_first_registration_finds_each_shipped_object(name, seed, tmp_path):
     # Each object where `vitadrake evaluate` puts it: the seed draws its place and turn on the table.
     from vitadrake.eval.evaluate import with_shipped_object
@@ -537,11 +535,9 @@ def test_the_depth_trackers_first_registration_finds_each_shipped_object(name, s
     report = report["first_registration"]
     assert report is not None and report["frame"] <= 1
     assert report["translation_error_m"] < 0.01
-    if name in _SYMMETRIC or name in _FEATURE_UNSEEN:
+    if name in _SYMMETRIC:
         assert report["add_s_m"] < 0.01
-    if name in _FEATURE_UNSEEN and report["rotation_error_deg"] >= 10.0:
-        pytest.xfail(f"the block's stud is a few depth pixels: {report['rotation_error_deg']:.0f} degrees")
-    if name not in _SYMMETRIC:
+    else:
         assert report["rotation_error_deg"] < 10.0, report
 
 

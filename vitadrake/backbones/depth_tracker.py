@@ -67,7 +67,13 @@ recall* (share of the mask's pixels the model's projected silhouette covers: cov
 part turned out of sight, such as a mug's handle turned behind the cup, whose surface still passes
 within millimetres of the handle's depth points); the best ``registration_refine`` are refined by the
 full tracking ICP on the mask points and ranked again by full fitness x coverage x mask recall. An
-occluder only removes pixels from the mask, so the recall costs no pose under occlusion. In these
+occluder only removes pixels from the mask, so the recall costs no pose under occlusion. With
+``registration_turns`` the best is then tried turned by each of the 23 quarter and half turns of the
+model's principal axes about its centre, each refined by the tracking ICP; of the turns that score within
+``registration_tie`` of the best of them, the one with the lowest ICP cost (``icp_cost``: the mean Cauchy
+cost of the point-to-plane residuals) wins. The score counts points within ``inlier_distance_m`` and
+cannot tell a body all but symmetric under such turns from itself turned (the toy block, whose stud
+stands 4 mm proud: turned a half turn at 3 of 5 seeds), while the closest fit does. In these
 fitnesses a model point that falls on a mask pixel without depth is not expected: the camera loses
 thin parts (a mug's handle is all edge, ``DepthNoise``), and counting them unmatched favoured a pose
 that turns them out of sight. Both scores are also multiplied by one minus the share of the model's
@@ -98,6 +104,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import itertools
 from typing import Optional
 
 import numpy as np
@@ -144,6 +151,11 @@ class DepthTrackerParams:
     registration_gate_start_m: float = 0.04
     registration_refine: int = 5
     registration_model_points: int = 512  # model points used for the coarse hypothesis scores
+    # The best registration is also tried turned by the quarter and half turns of the model's principal
+    # axes, and of the turns that score as well (within registration_tie) the closest fit wins (best_turn):
+    # a toy block whose only asymmetry is a stud of a few depth pixels scores the same turned.
+    registration_turns: bool = True
+    registration_tie: float = 0.02
     # A registration hypothesis is scored down by the share of its model points farther than this behind
     # the plane the depth round the mask lies on (the table it stands on; 0: off): seen from above, a mug
     # turned upside down with its closed bottom on the depth of its inside bottom, the rest of it under
@@ -185,8 +197,12 @@ class DepthTrackerParams:
         if self.max_depth_m <= self.min_depth_m:
             raise ValueError(f"DepthTrackerParams.max_depth_m ({self.max_depth_m}) must exceed min_depth_m "
                              f"({self.min_depth_m})")
-        if not isinstance(self.exclude_robot, (bool, np.bool_)):
-            raise ValueError(f"DepthTrackerParams.exclude_robot must be true or false, got {self.exclude_robot!r}")
+        if not (np.isfinite(self.registration_tie) and 0.0 <= self.registration_tie <= 1.0):
+            raise ValueError(f"DepthTrackerParams.registration_tie must be within [0, 1] (a share of the registration "
+                             f"score), got {self.registration_tie}")
+        for name in ("exclude_robot", "registration_turns"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"DepthTrackerParams.{name} must be true or false, got {getattr(self, name)!r}")
         if not -32768 <= int(self.object_label) <= 32767:
             raise ValueError(f"DepthTrackerParams.object_label must fit an int16 label image, got {self.object_label}")
 
@@ -248,6 +264,19 @@ def rotation_hypotheses(d_C: np.ndarray, n_directions: int, n_inplane: int) -> n
     G = np.stack([g1, g2, np.broadcast_to(G0[:, 2], g1.shape)], axis=2)  # (n_inplane, 3, 3)
     R = np.einsum("aij,dkj->daik", G, F)                                # G F^T
     return R.reshape(-1, 3, 3)
+
+
+def axis_turns() -> np.ndarray:
+    """The 23 rotations (23, 3, 3) other than the identity that map the coordinate axes onto themselves
+    (the quarter and half turns about them and the turns about the cube's diagonals)."""
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            M = np.zeros((3, 3))
+            M[np.arange(3), perm] = signs
+            if np.linalg.det(M) > 0 and not np.array_equal(M, np.eye(3)):
+                out.append(M)
+    return np.array(out)
 
 
 def backproject(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -323,6 +352,9 @@ class DepthTracker(BackboneBase):
         self._diagonal_O = float(np.linalg.norm(p_O.max(axis=0) - p_O.min(axis=0)))
         if not self._diagonal_O > 0.0:
             raise ValueError("DepthTracker: the object model's points_O are all one point; expected surface samples")
+        # Turns of the model about its principal axes, through its centre (registration_turns): S_O (23, 3, 3).
+        _, axes_O = np.linalg.eigh(np.cov((p_O - p_O.mean(axis=0)).T))
+        self._turns_O = axes_O @ axis_turns() @ axes_O.T
         coarse = _even_subsample(len(p_O), params.registration_model_points)
         self._p_O_coarse, self._n_O_coarse = p_O[coarse], self._n_O[coarse]
         self._K = np.array(camera_info.intrinsic_matrix(), dtype=float)
@@ -581,6 +613,15 @@ class DepthTracker(BackboneBase):
         fit, matched, expected, in_view = self.fitness(R, t, z, tree, unmeasured=unmeasured)
         return _Fit(R[0], t[0], float(fit[0]), int(matched[0]), int(expected[0]), len(P), source, float(in_view[0]))
 
+    def icp_cost(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """The ICP's own cost at each pose (h,): the mean Cauchy cost ``log(1 + (r / robust_scale_m)^2)`` of
+        the depth points P's (m, 3) point-to-plane residuals to their nearest model points."""
+        q = np.einsum("hji,hmj->hmi", R, P[None] - t[:, None])
+        _, idx = self._tree_O.query(q.reshape(-1, 3), workers=-1 if len(R) > 1 else 1)
+        idx = idx.reshape(len(R), len(P))
+        r = np.einsum("hmi,hmi->hm", self._n_O[idx], q - self._p_O[idx])
+        return np.log1p((r / self.params.robust_scale_m) ** 2).mean(axis=1)
+
     def coverage(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
         """Share of the depth points P (m, 3) within ``inlier_distance_m`` of the model at each pose (h,)."""
         q = np.einsum("hji,hmj->hmi", R, P[None] - t[:, None])
@@ -661,6 +702,31 @@ class DepthTracker(BackboneBase):
         tolerance = np.maximum(p.occlusion_tolerance_m, across_m * np.sqrt(1.0 - capped ** 2) / capped)
         return np.where(facing & (zc <= nearest[key] + tolerance), cos / zc ** 2, 0.0)
 
+    def _registration_scores(self, fits: list, P: np.ndarray, mask: np.ndarray, plane: Optional[tuple]) -> np.ndarray:
+        """A registration's ranking of refined poses (len(fits),): fitness x coverage x mask recall x the
+        share in front of the supporting plane."""
+        R, t = np.array([f.R for f in fits]), np.array([f.t for f in fits])
+        return (np.array([f.fitness for f in fits]) * self.coverage(R, t, P) * self.mask_recall(R, t, mask)
+                * (1.0 - self.share_behind(R, t, plane)))
+
+    def best_turn(self, best: _Fit, z: np.ndarray, mask: np.ndarray, P: np.ndarray, unmeasured: np.ndarray,
+                  plane: Optional[tuple]) -> _Fit:
+        """``best`` or one of its 23 turns about the model's centre c by the quarter and half turns of the
+        model's principal axes (R' = R S, t' = t + R c - R' c), each refined by the tracking ICP on the
+        mask's points P. Of those that explain the depth as well as the best of them does (scores within
+        ``registration_tie``), the one the depth points fit closest (``icp_cost``) wins: the score counts
+        points within ``inlier_distance_m`` and cannot see a stud that stands about that far proud. Only
+        turns compete so: among the registration's other hypotheses the closest fit was the shipped mug
+        turned 55 degrees, its handle out of sight (sim_static, seed 1)."""
+        R_turned = best.R @ self._turns_O
+        t_turned = best.t + best.R @ self._center_O - R_turned @ self._center_O
+        turns = [best] + [self._refine_and_score(z, R_turned[i:i + 1], t_turned[i:i + 1], P, "mask", unmeasured)
+                          for i in range(len(R_turned))]
+        scores = self._registration_scores(turns, P, mask, plane)
+        tied = np.flatnonzero(scores >= scores.max() - self.params.registration_tie)
+        costs = self.icp_cost(np.array([turns[i].R for i in tied]), np.array([turns[i].t for i in tied]), P)
+        return turns[int(tied[np.argmin(costs)])]
+
     def register_from_mask(self, z: np.ndarray, mask: np.ndarray) -> Optional[_Fit]:
         """Global registration from a mask: rotation hypotheses around the mask's 3-D centroid, ranked by
         fitness x coverage (the share of mask points the model explains: fitness alone cannot tell a
@@ -699,10 +765,9 @@ class DepthTracker(BackboneBase):
                  * (1.0 - self.share_behind(R, t, plane)))
         best = np.argsort(-score, kind="stable")[:p.registration_refine]
         fits = [self._refine_and_score(z, R[i:i + 1], t[i:i + 1], P, "mask", unmeasured) for i in best]
-        scores = [f.fitness * self.coverage(f.R[None], f.t[None], P)[0]
-                  * self.mask_recall(f.R[None], f.t[None], mask)[0]
-                  * (1.0 - self.share_behind(f.R[None], f.t[None], plane)[0]) for f in fits]
-        best = fits[int(np.argmax(scores))]
+        best = fits[int(np.argmax(self._registration_scores(fits, P, mask, plane)))]
+        if p.registration_turns:
+            best = self.best_turn(best, z, mask, P, unmeasured, plane)
         # Chosen with the depthless pixels left out, the pose still vouches for itself (lost_fitness, the
         # status's confidence) by the fitness every tracked pose is held to: left out there too, a bottle
         # seen from above (30 of its 119 mask pixels with depth) rose from 0.34 to 0.53 and passed 14 cm off.
