@@ -730,8 +730,9 @@ def test_a_registration_turned_half_round_by_a_stud_the_score_cannot_see_is_turn
     assert np.rad2deg(pose_error(RigidTransform(RotationMatrix(fits[1].R), fits[1].t), X_CO)[1]) > 170
     scores = tracker._registration_scores(fits, P, mask, plane)
     assert abs(scores[0] - scores[1]) < tracker.params.registration_tie, scores   # the score cannot tell
-    costs = tracker.icp_cost(np.array([f.R for f in fits]), np.array([f.t for f in fits]), P)
-    assert costs[0] < costs[1]
+    costs = tracker.icp_costs(np.array([f.R for f in fits]), np.array([f.t for f in fits]), P)
+    gain = costs[1] - costs[0]
+    assert gain.mean() > 2.0 * gain.std(ddof=1) / np.sqrt(len(P))   # closer, past the noise
     chosen = tracker.best_turn(fits[1], z, mask, P, unmeasured, plane)
     dt, dr = pose_error(RigidTransform(RotationMatrix(chosen.R), chosen.t), X_CO)
     assert dt < 0.002 and np.rad2deg(dr) < 3.0, (dt, np.rad2deg(dr))
@@ -739,3 +740,23 @@ def test_a_registration_turned_half_round_by_a_stud_the_score_cannot_see_is_turn
     registered = tracker.register_from_mask(z, mask)
     dt, dr = pose_error(RigidTransform(RotationMatrix(registered.R), registered.t), X_CO)
     assert dt < 0.002 and np.rad2deg(dr) < 3.0, (dt, np.rad2deg(dr))
+    # A fit closer by less than registration_turn_z standard errors is noise: the turn is not taken.
+    strict = DepthTracker(model, info, 1 / 30, DepthTrackerParams(registration_turn_z=1e3))
+    kept = strict.best_turn(fits[1], z, mask, P, unmeasured, plane)
+    assert kept is fits[1]
+
+
+def test_a_turn_that_fits_a_symmetric_box_as_well_by_chance_is_not_taken(box_stand_in):
+    # The box is symmetric under its half turns: the turns fit the depth as the pose does, but for the
+    # noise. The closest of them by chance was taken (registration_turn_z tiny: this test fails).
+    tracker = DepthTracker(box_stand_in, INFO, 1 / 30, DepthTrackerParams())
+    depth, label = render([(X_WO0, BOX)])
+    z, mask = depth.astype(float), label == 1
+    z = np.round(z + np.random.default_rng(0).normal(0.0, 0.002, z.shape), 3)
+    P = tracker.mask_points(z, mask)
+    unmeasured = mask & ~np.isfinite(z)
+    plane = tracker.plane_around(z, mask)
+    X_CO = X_WC.inverse() @ X_WO0
+    fit = tracker._refine_and_score(z, X_CO.rotation().matrix()[None], X_CO.translation()[None], P, "mask",
+                                    unmeasured)
+    assert tracker.best_turn(fit, z, mask, P, unmeasured, plane) is fit

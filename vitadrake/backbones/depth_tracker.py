@@ -70,10 +70,12 @@ full tracking ICP on the mask points and ranked again by full fitness x coverage
 occluder only removes pixels from the mask, so the recall costs no pose under occlusion. With
 ``registration_turns`` the best is then tried turned by each of the 23 quarter and half turns of the
 model's principal axes about its centre, each refined by the tracking ICP; of the turns that score within
-``registration_tie`` of the best of them, the one with the lowest ICP cost (``icp_cost``: the mean Cauchy
-cost of the point-to-plane residuals) wins. The score counts points within ``inlier_distance_m`` and
-cannot tell a body all but symmetric under such turns from itself turned (the toy block, whose stud
-stands 4 mm proud: turned a half turn at 3 of 5 seeds), while the closest fit does. In these
+``registration_tie`` of the best of them, the one with the lowest ICP cost (``icp_costs``: the Cauchy
+cost of each depth point's point-to-plane residual) replaces it when its cost is lower by more than
+``registration_turn_z`` standard errors of the points' paired differences. The score counts points
+within ``inlier_distance_m`` and cannot tell a body all but symmetric under such turns from itself
+turned (the toy block, whose stud stands 4 mm proud, was turned a half turn at 3 of 5 seeds); the fit
+of the few points that differ can, when they are enough to stand out of the noise. In these
 fitnesses a model point that falls on a mask pixel without depth is not expected: the camera loses
 thin parts (a mug's handle is all edge, ``DepthNoise``), and counting them unmatched favoured a pose
 that turns them out of sight. Both scores are also multiplied by one minus the share of the model's
@@ -152,10 +154,12 @@ class DepthTrackerParams:
     registration_refine: int = 5
     registration_model_points: int = 512  # model points used for the coarse hypothesis scores
     # The best registration is also tried turned by the quarter and half turns of the model's principal
-    # axes, and of the turns that score as well (within registration_tie) the closest fit wins (best_turn):
-    # a toy block whose only asymmetry is a stud of a few depth pixels scores the same turned.
+    # axes; of the turns that score as well (within registration_tie), the closest fit replaces it when
+    # it fits the depth points closer by more than registration_turn_z standard errors (best_turn): a toy
+    # block whose only asymmetry is a stud of a few depth pixels scores the same turned.
     registration_turns: bool = True
     registration_tie: float = 0.02
+    registration_turn_z: float = 2.0
     # A registration hypothesis is scored down by the share of its model points farther than this behind
     # the plane the depth round the mask lies on (the table it stands on; 0: off): seen from above, a mug
     # turned upside down with its closed bottom on the depth of its inside bottom, the rest of it under
@@ -182,7 +186,7 @@ class DepthTrackerParams:
                                  f"integer, got {v!r}")
         for name in ("depth_margin_m", "gate_start_m", "gate_end_m", "robust_scale_m", "inlier_distance_m",
                      "occlusion_tolerance_m", "min_depth_m", "max_depth_m", "registration_gate_start_m",
-                     "support_plane_tolerance_m"):
+                     "support_plane_tolerance_m", "registration_turn_z"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"DepthTrackerParams.{name} must be positive and finite, got {v}")
@@ -613,14 +617,15 @@ class DepthTracker(BackboneBase):
         fit, matched, expected, in_view = self.fitness(R, t, z, tree, unmeasured=unmeasured)
         return _Fit(R[0], t[0], float(fit[0]), int(matched[0]), int(expected[0]), len(P), source, float(in_view[0]))
 
-    def icp_cost(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
-        """The ICP's own cost at each pose (h,): the mean Cauchy cost ``log(1 + (r / robust_scale_m)^2)`` of
-        the depth points P's (m, 3) point-to-plane residuals to their nearest model points."""
+    def icp_costs(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """The ICP's own cost of each depth point at each pose (h, m): the Cauchy cost
+        ``log(1 + (r / robust_scale_m)^2)`` of the point-to-plane residual r of each of the depth points P
+        (m, 3) to its nearest model point."""
         q = np.einsum("hji,hmj->hmi", R, P[None] - t[:, None])
         _, idx = self._tree_O.query(q.reshape(-1, 3), workers=-1 if len(R) > 1 else 1)
         idx = idx.reshape(len(R), len(P))
         r = np.einsum("hmi,hmi->hm", self._n_O[idx], q - self._p_O[idx])
-        return np.log1p((r / self.params.robust_scale_m) ** 2).mean(axis=1)
+        return np.log1p((r / self.params.robust_scale_m) ** 2)
 
     def coverage(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
         """Share of the depth points P (m, 3) within ``inlier_distance_m`` of the model at each pose (h,)."""
@@ -713,19 +718,33 @@ class DepthTracker(BackboneBase):
                   plane: Optional[tuple]) -> _Fit:
         """``best`` or one of its 23 turns about the model's centre c by the quarter and half turns of the
         model's principal axes (R' = R S, t' = t + R c - R' c), each refined by the tracking ICP on the
-        mask's points P. Of those that explain the depth as well as the best of them does (scores within
-        ``registration_tie``), the one the depth points fit closest (``icp_cost``) wins: the score counts
-        points within ``inlier_distance_m`` and cannot see a stud that stands about that far proud. Only
-        turns compete so: among the registration's other hypotheses the closest fit was the shipped mug
-        turned 55 degrees, its handle out of sight (sim_static, seed 1)."""
+        mask's points P. The score counts points within ``inlier_distance_m`` and cannot see a stud that
+        stands about that far proud, so of the turns that score within ``registration_tie`` of the best of
+        them, the one the depth points fit closest (``icp_costs``) replaces ``best`` (or the best-scoring
+        turn, when that one scores higher by more than the tie) if it fits them closer by more than
+        ``registration_turn_z`` standard errors of the points' paired differences. Without that margin
+        the closest fit was noise as often as not: on meshes made for checking it turned a D-shaped shaft
+        whose flat is 4 mm deep at 4 of 5 views, and a notched brick at one. Only turns compete: among the
+        registration's other hypotheses the closest fit was the shipped mug turned 55 degrees, its
+        handle out of sight (sim_static, seed 1)."""
+        p = self.params
         R_turned = best.R @ self._turns_O
         t_turned = best.t + best.R @ self._center_O - R_turned @ self._center_O
         turns = [best] + [self._refine_and_score(z, R_turned[i:i + 1], t_turned[i:i + 1], P, "mask", unmeasured)
                           for i in range(len(R_turned))]
         scores = self._registration_scores(turns, P, mask, plane)
-        tied = np.flatnonzero(scores >= scores.max() - self.params.registration_tie)
-        costs = self.icp_cost(np.array([turns[i].R for i in tied]), np.array([turns[i].t for i in tied]), P)
-        return turns[int(tied[np.argmin(costs)])]
+        tied = np.flatnonzero(scores >= scores.max() - p.registration_tie)
+        default = 0 if scores[0] >= scores.max() - p.registration_tie else int(tied[np.argmax(scores[tied])])
+        if len(tied) < 2 or len(P) < 2:
+            return turns[default]
+        costs = self.icp_costs(np.array([turns[i].R for i in tied]), np.array([turns[i].t for i in tied]), P)
+        gain = costs[int(np.flatnonzero(tied == default)[0])] - costs      # (len(tied), m): > 0 fits closer
+        mean = gain.mean(axis=1)
+        clear = mean > p.registration_turn_z * gain.std(axis=1, ddof=1) / np.sqrt(len(P))
+        clear &= mean > 0.0
+        if not clear.any():
+            return turns[default]
+        return turns[int(tied[np.flatnonzero(clear)[np.argmax(mean[clear])]])]
 
     def register_from_mask(self, z: np.ndarray, mask: np.ndarray) -> Optional[_Fit]:
         """Global registration from a mask: rotation hypotheses around the mask's 3-D centroid, ranked by
