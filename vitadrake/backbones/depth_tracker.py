@@ -70,7 +70,7 @@ full tracking ICP on the mask points and ranked again by full fitness x coverage
 occluder only removes pixels from the mask, so the recall costs no pose under occlusion. With
 ``registration_turns`` the best is then tried turned by each of the 23 quarter and half turns of the
 model's principal axes about its centre, each refined by the tracking ICP; of the turns that score within
-``registration_tie`` of the best of them, the one with the lowest ICP cost (``icp_costs``: the Cauchy
+``registration_tie`` of it or better, the one with the lowest ICP cost (``icp_costs``: the Cauchy
 cost of each depth point's point-to-plane residual) replaces it when its cost is lower by more than
 ``registration_turn_z`` standard errors of the points' paired differences. The score counts points
 within ``inlier_distance_m`` and cannot tell a body all but symmetric under such turns from itself
@@ -719,31 +719,30 @@ class DepthTracker(BackboneBase):
         """``best`` or one of its 23 turns about the model's centre c by the quarter and half turns of the
         model's principal axes (R' = R S, t' = t + R c - R' c), each refined by the tracking ICP on the
         mask's points P. The score counts points within ``inlier_distance_m`` and cannot see a stud that
-        stands about that far proud, so of the turns that score within ``registration_tie`` of the best of
-        them, the one the depth points fit closest (``icp_costs``) replaces ``best`` (or the best-scoring
-        turn, when that one scores higher by more than the tie) if it fits them closer by more than
-        ``registration_turn_z`` standard errors of the points' paired differences. Without that margin
-        the closest fit was noise as often as not: on meshes made for checking it turned a D-shaped shaft
-        whose flat is 4 mm deep at 4 of 5 views, and a notched brick at one. Only turns compete: among the
-        registration's other hypotheses the closest fit was the shipped mug turned 55 degrees, its
-        handle out of sight (sim_static, seed 1)."""
+        stands about that far proud, so of the turns that score at least as well as ``best`` less
+        ``registration_tie``, the one the depth points fit closest (``icp_costs``) replaces ``best`` if it
+        fits them closer than ``best`` does by more than ``registration_turn_z`` standard errors of the
+        points' paired differences; else ``best`` stays. Without that margin the closest fit was noise as
+        often as not: on meshes made for checking it turned a D-shaped shaft whose flat is 4 mm deep at 4
+        of 5 views, and a notched brick at one. A turn that only scores higher is not taken either: a
+        cube with one dimple was turned 119 degrees so, fitting its points worse. Only turns compete:
+        among the registration's other hypotheses the closest fit was the shipped mug turned 55 degrees,
+        its handle out of sight (sim_static, seed 1)."""
         p = self.params
         R_turned = best.R @ self._turns_O
         t_turned = best.t + best.R @ self._center_O - R_turned @ self._center_O
         turns = [best] + [self._refine_and_score(z, R_turned[i:i + 1], t_turned[i:i + 1], P, "mask", unmeasured)
                           for i in range(len(R_turned))]
         scores = self._registration_scores(turns, P, mask, plane)
-        tied = np.flatnonzero(scores >= scores.max() - p.registration_tie)
-        default = 0 if scores[0] >= scores.max() - p.registration_tie else int(tied[np.argmax(scores[tied])])
+        tied = np.flatnonzero(scores >= scores[0] - p.registration_tie)   # best itself is the first
         if len(tied) < 2 or len(P) < 2:
-            return turns[default]
+            return best
         costs = self.icp_costs(np.array([turns[i].R for i in tied]), np.array([turns[i].t for i in tied]), P)
-        gain = costs[int(np.flatnonzero(tied == default)[0])] - costs      # (len(tied), m): > 0 fits closer
+        gain = costs[0] - costs                                            # (len(tied), m): > 0 fits closer
         mean = gain.mean(axis=1)
-        clear = mean > p.registration_turn_z * gain.std(axis=1, ddof=1) / np.sqrt(len(P))
-        clear &= mean > 0.0
+        clear = (mean > 0.0) & (mean > p.registration_turn_z * gain.std(axis=1, ddof=1) / np.sqrt(len(P)))
         if not clear.any():
-            return turns[default]
+            return best
         return turns[int(tied[np.flatnonzero(clear)[np.argmax(mean[clear])]])]
 
     def register_from_mask(self, z: np.ndarray, mask: np.ndarray) -> Optional[_Fit]:
