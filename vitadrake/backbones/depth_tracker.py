@@ -99,7 +99,8 @@ of the inputs and the state (no randomness), so clones of a Context replay exact
 Cost: one tracking step at 320x240 with a 2048-point model is a few ms to ~20 ms (see the issue's
 report); a mask registration is ~1.1-1.4 s on a 2-core 2 GHz Xeon (the mask recall is ~0.25 s of
 it; the visible-surface placement ~0.05 s, 0.7-0.8 s in all on a 2-core AMD EPYC), run only on the
-first frame and while lost with a mask.
+first frame and while lost with a mask. The turns (``registration_turns``) make it 1.1-1.5 times as long
+(23 more poses refined one by one).
 """
 
 from __future__ import annotations
