@@ -303,6 +303,9 @@ def test_bad_params_and_model_are_rejected(box_stand_in):
             DepthTracker(box_stand_in, INFO, params=DepthTrackerParams(registration_tie=bad))
     with pytest.raises(ValueError, match="registration_turns must be true or false, got 'yes'"):
         DepthTracker(box_stand_in, INFO, params=DepthTrackerParams(registration_turns="yes"))
+    for bad in (0.0, -2.0, float("inf")):
+        with pytest.raises(ValueError, match="registration_turn_z must be positive and finite"):
+            DepthTracker(box_stand_in, INFO, params=DepthTrackerParams(registration_turn_z=bad))
     with pytest.raises(ValueError, match="points_O and normals_O"):
         DepthTracker(types.SimpleNamespace(points_O=np.zeros((5, 3)), normals_O=np.zeros((5, 3))), INFO)
     with pytest.raises(ValueError, match="all one point"):
@@ -705,10 +708,11 @@ def studded_block():
 
 
 def test_a_registration_turned_half_round_by_a_stud_the_score_cannot_see_is_turned_back(studded_block):
-    # The stud is about 5 x 2 pixels of depth here; the registration's score counts points within
-    # inlier_distance_m (4 mm) and scores the block turned half round about as well as the truth. Of
-    # the turns that score within registration_tie of the best, the closest fit (the ICP's own cost)
-    # wins: best_turn takes the half turn back to the truth.
+    # The stud is about 3 depth pixels across here; the registration's score counts points within
+    # inlier_distance_m (4 mm) and scores the block turned half round about as well as the truth. A turn
+    # that scores within registration_tie replaces the pose when the depth points fit it closer (the
+    # ICP's own cost) by more than registration_turn_z standard errors: best_turn takes the half turn
+    # back to the truth.
     mesh, model = studded_block
     # As the simulated scenes see it: 320 x 240, 75 cm away, 2 mm depth noise quantized to 1 mm.
     info = CameraInfo(320, 240, 240.0, 240.0, 159.5, 119.5)
