@@ -695,6 +695,15 @@ def test_axis_turns_are_the_23_turns_of_the_cube_but_the_identity():
     assert all(tuple(np.rint(A @ B).astype(int).ravel()) in group for A in S for B in S)
 
 
+def registration_inputs(tracker, X_WO, mesh, seed, X_WC=X_WC, info=INFO):
+    """What a registration from the mask works on, for ``mesh`` at ``X_WO`` ray cast with 2 mm depth
+    noise quantized to 1 mm (the simulated cameras'): (z, mask, mask points P, unmeasured, plane)."""
+    depth, label = render([(X_WO, mesh)], X_WC=X_WC, info=info)
+    z, mask = depth.astype(float), label == 1
+    z = np.round(z + np.random.default_rng(seed).normal(0.0, 0.002, z.shape), 3)
+    return z, mask, tracker.mask_points(z, mask), mask & ~np.isfinite(z), tracker.plane_around(z, mask)
+
+
 @pytest.fixture(scope="module")
 def studded_block():
     """A 36 x 32 x 34 mm block with one stud 10 mm across and 4 mm proud, off the centre of its top: all
@@ -714,17 +723,12 @@ def test_a_registration_turned_half_round_by_a_stud_the_score_cannot_see_is_turn
     # ICP's own cost) by more than registration_turn_z standard errors: best_turn takes the half turn
     # back to the truth.
     mesh, model = studded_block
-    # As the simulated scenes see it: 320 x 240, 75 cm away, 2 mm depth noise quantized to 1 mm.
+    # As the simulated scenes see it: 320 x 240, 75 cm away.
     info = CameraInfo(320, 240, 240.0, 240.0, 159.5, 119.5)
     X_WC = look_at(np.array([0.53, -0.53, 0.2]), [0.0, 0.0, 0.0])
     tracker = DepthTracker(model, info, 1 / 30, DepthTrackerParams())
     X_true = RigidTransform(RollPitchYaw(0.0, 0.0, 0.4), [0.0, 0.0, 0.0])
-    depth, label = render([(X_true, mesh)], X_WC=X_WC, info=info)
-    z, mask = depth.astype(float), label == 1
-    z = np.round(z + np.random.default_rng(1).normal(0.0, 0.002, z.shape), 3)
-    P = tracker.mask_points(z, mask)
-    unmeasured = mask & ~np.isfinite(z)
-    plane = tracker.plane_around(z, mask)
+    z, mask, P, unmeasured, plane = registration_inputs(tracker, X_true, mesh, 1, X_WC=X_WC, info=info)
     X_CO = X_WC.inverse() @ X_true
     centre = tracker._center_O
     half = RigidTransform(RotationMatrix.MakeZRotation(np.pi), centre - RotationMatrix.MakeZRotation(np.pi) @ centre)
@@ -754,12 +758,7 @@ def test_a_turn_that_fits_a_symmetric_box_as_well_by_chance_is_not_taken(box_sta
     # The box is symmetric under its half turns: the turns fit the depth as the pose does, but for the
     # noise. The closest of them by chance was taken (registration_turn_z tiny: this test fails).
     tracker = DepthTracker(box_stand_in, INFO, 1 / 30, DepthTrackerParams())
-    depth, label = render([(X_WO0, BOX)])
-    z, mask = depth.astype(float), label == 1
-    z = np.round(z + np.random.default_rng(0).normal(0.0, 0.002, z.shape), 3)
-    P = tracker.mask_points(z, mask)
-    unmeasured = mask & ~np.isfinite(z)
-    plane = tracker.plane_around(z, mask)
+    z, mask, P, unmeasured, plane = registration_inputs(tracker, X_WO0, BOX, 0)
     X_CO = X_WC.inverse() @ X_WO0
     fit = tracker._refine_and_score(z, X_CO.rotation().matrix()[None], X_CO.translation()[None], P, "mask",
                                     unmeasured)
