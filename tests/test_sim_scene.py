@@ -229,7 +229,8 @@ def test_missing_and_volumeless_meshes_raise_naming_the_field(tmp_path):
     inside_out.invert()
     # One face turned: watertight, a positive volume, but the winding is not consistent.
     one_turned = trimesh.Trimesh(box.vertices, np.vstack([box.faces[:1, ::-1], box.faces[1:]]), process=False)
-    cases = [("open", open_box, r"no volume"), ("inside_out", inside_out, r"inside out.*face inward"),
+    cases = [("open", open_box, r"'.*open\.obj' is not watertight"),
+             ("inside_out", inside_out, r"'.*inside_out\.obj' has its triangles facing inwards"),
              ("one_turned", one_turned, r"'.*one_turned\.obj' has inconsistent face winding")]
     for name, mesh, message in cases:
         path = tmp_path / f"{name}.obj"

@@ -87,7 +87,7 @@ from pydrake.multibody.tree import (JointActuatorIndex, JointIndex, ModelInstanc
 
 from vitadrake.geometry.descriptions import (load_arm_description, load_hand_description,
                                              load_object_description)
-from vitadrake.geometry.mesh_io import check_one_part, drake_obj_path, load_mesh, write_obj_with_normals
+from vitadrake.geometry.mesh_io import check_one_part, check_watertight, drake_obj_path, load_mesh, write_obj_with_normals
 from vitadrake.geometry.robot_model import add_robot
 from vitadrake.geometry.resting import not_standing
 from vitadrake.paths import cache_dir
@@ -484,21 +484,9 @@ def _read_object(scenario: Scenario, i: int, obj, X_WO: RigidTransform, table_to
         mesh = load_mesh(path, scale=scale)
     except (ValueError, FileNotFoundError) as error:
         raise type(error)(f"scenario field '{mesh_field}': {error}") from None
-    with np.errstate(invalid="ignore", divide="ignore"):   # trimesh divides by a zero volume
-        volume = float(mesh.volume)
-    if mesh.is_watertight and volume < -1e-12:
-        raise ValueError(f"scenario field '{mesh_field}': mesh {str(path)!r} is inside out (volume {volume:.3g} "
-                         "m^3: its triangles face inward); expected outward-facing triangles, e.g. with the "
-                         "winding of every face reversed")
-    if not mesh.is_watertight or not volume > 1e-12:
-        raise ValueError(f"scenario field '{mesh_field}': mesh {str(path)!r} encloses no volume "
-                         f"(watertight: {mesh.is_watertight}, volume {volume:.3g} m^3); a simulated "
-                         "object needs a closed surface for its mass properties")
-    if not mesh.is_winding_consistent:
-        # Caught here, not later by the object model, which would name the converted copy in the cache.
-        raise ValueError(f"scenario field '{mesh_field}': mesh {str(path)!r} has inconsistent face winding (some "
-                         "triangles face inward, others outward); expected outward-facing triangles")
     try:
+        # Here, naming the user's file: the object model is built from a converted copy in the cache.
+        check_watertight(mesh, str(path))
         check_one_part(mesh, str(path))
     except ValueError as error:
         raise ValueError(f"scenario field '{mesh_field}': {error}") from None
