@@ -12,12 +12,13 @@ import re
 import numpy as np
 import pytest
 import trimesh
-from pydrake.math import RotationMatrix
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.sensors import CameraConfig
 
 from conftest import assert_not_blank, coloured_share, run_shipped_scenario, screenshot_of
 from vitadrake.eval.episode import MAX_PENETRATION_M, run_episode
 from vitadrake.paths import diagrams_dir
-from vitadrake.scenario import RESTING_HEIGHT_M, drawn_object_poses, load_scenario, with_object
+from vitadrake.scenario import RESTING_HEIGHT_M, ObjectConfig, Scenario, drawn_object_poses, load_scenario, with_object
 from vitadrake.station import build_station
 
 
@@ -266,6 +267,40 @@ CAMERA = ("{{cameras: [{{name: away, width: 320, height: 240, fps: 30.0, depth: 
 def test_bad_scenarios_fail_before_simulating(text, error, match):
     with pytest.raises(error, match=match):
         _build(text)
+
+
+def test_the_out_of_view_camera_takes_every_shipped_object_the_paper_suite_runs_under_it():
+    """Judged by the mesh's vertices, which crowd at its rounded bottom (below that narrow camera's
+    image), the mug at seed 1 was refused at 33% and the box at 38%, so `evaluate --suite paper`'s
+    out-of-view picks of both failed; judged by the surface that faces the camera, they are at 75-76%."""
+    from vitadrake.eval.evaluate import with_shipped_object
+
+    for name in ("mug", "box"):
+        base = load_scenario(diagrams_dir() / "sim_pick_out_of_view.yaml", scenario_text="{random_seed: 1}")
+        assert build_station(with_shipped_object(base, name)).diagram is not None
+
+
+def test_the_camera_check_counts_the_surface_facing_the_camera_not_vertices_or_the_back():
+    """A 6 cm cube 60 cm in front of a level camera whose image ends 1 cm above the cube's bottom: of the
+    surface facing the camera (its front) 5/6 is in view, so it passes; the same camera 8 cm to the
+    side sees none of the front nor of the side now facing it, and fails, naming the field."""
+    from pydrake.systems.sensors import CameraInfo
+    from vitadrake.sim.front_end import _check_camera_sees
+
+    cube = trimesh.creation.box(extents=(0.06, 0.06, 0.06))
+    points, faces = trimesh.sample.sample_surface_even(cube, 4000, seed=0)
+    normals = cube.face_normals[faces]
+    # Camera at z = 0.02 m looking along +y (C: x right, y down, z forward), 0.6 m from the cube's front.
+    R_WC = RotationMatrix(np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]))
+    f = 600.0
+    # The image's bottom edge at z = -0.02 at the front face (y = -0.03): 0.04 m below the axis over 0.6 m.
+    info = CameraInfo(width=64, height=80, focal_x=f, focal_y=f, center_x=31.5, center_y=39.5)
+    scenario = Scenario(cameras=[CameraConfig(name="level")], objects=[ObjectConfig(name="cube")])
+    X_WC = RigidTransform(R_WC, [0.0, -0.63, 0.02])
+    _check_camera_sees(scenario, 0, X_WC, info, points, normals)
+    with pytest.raises(ValueError, match=r"cameras\[0\]\.X_PB.*'level' sees \d+% of the surface of object 'cube' "
+                                         r"that faces it"):
+        _check_camera_sees(scenario, 0, RigidTransform(R_WC, [0.08, -0.63, 0.02]), info, points, normals)
 
 
 def test_a_mesh_without_volume_is_refused(tmp_path):

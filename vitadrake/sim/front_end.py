@@ -133,18 +133,27 @@ def _desired_state_source(builder, trajectory: PiecewisePolynomial, permutation:
 
 
 def _check_camera_sees(scenario: Scenario, index: int, X_WC: RigidTransform, info: CameraInfo,
-                       points_W: np.ndarray) -> None:
-    p_C = X_WC.inverse().multiply(points_W.T)
+                       points_W: np.ndarray, normals_W: np.ndarray) -> None:
+    """Raise ValueError naming ``cameras[index].X_PB`` when less than half of the first object's surface
+    that faces the camera at its initial pose projects into the camera's image: ``points_W`` (N, 3) and
+    ``normals_W`` (N, 3), surface samples even by area and their outward normals. (The share the
+    DepthTracker's ``min_in_view_share`` judges by. Counted over the mesh's vertices, which crowd where it
+    is finely tessellated, the shipped mug under sim_pick_out_of_view's camera was refused at 33-46%,
+    its rounded bottom below the image; over its whole surface, the soap bar's underside and back
+    counted against it.)"""
+    facing = np.einsum("ij,ij->i", normals_W, X_WC.translation() - points_W) > 0
+    p_C = X_WC.inverse().multiply(points_W[facing].T)
     K = np.array(info.intrinsic_matrix())
     z = p_C[2]
     in_front = z > 0.01
     u = K[0, 0] * p_C[0] / np.where(in_front, z, 1) + K[0, 2]
     v = K[1, 1] * p_C[1] / np.where(in_front, z, 1) + K[1, 2]
     inside = in_front & (u >= 0) & (u < info.width()) & (v >= 0) & (v < info.height())
-    if inside.mean() < 0.5:
+    share = float(inside.mean()) if len(inside) else 0.0
+    if share < 0.5:
         raise ValueError(f"scenario field 'cameras[{index}].X_PB': camera {scenario.cameras[index].name!r} sees "
-                         f"{100 * inside.mean():.0f}% of object {scenario.objects[0].name!r} at its initial pose "
-                         "(at least 50% must be in view); point the camera at the object")
+                         f"{100 * share:.0f}% of the surface of object {scenario.objects[0].name!r} that faces it "
+                         "at its initial pose (at least 50% must be in view); point the camera at the object")
 
 
 def sensor_params(params_class, config, **derived):
@@ -291,7 +300,9 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model, progress: bool =
             continue
         info = color_camera.core().intrinsics()
         X_WC = X_WB_cam @ color_camera.core().sensor_pose_in_camera_body()
-        _check_camera_sees(scenario, i, X_WC, info, first.X_WO_initial.multiply(vertices_O.T).T)
+        X_WO = first.X_WO_initial
+        _check_camera_sees(scenario, i, X_WC, info, X_WO.multiply(object_models[0].points_O.T).T,
+                           object_models[0].normals_O @ X_WO.rotation().matrix().T)
         # The backbones measure the images with pixel centres at integers, as on hardware (pinhole).
         ports.camera_info, ports.X_WC = centred_from_rendered(info), X_WC
         ports.color_image, ports.label_image = camera.color_image_output_port(), camera.label_image_output_port()
