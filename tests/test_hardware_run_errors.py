@@ -192,6 +192,10 @@ def test_a_full_disk_names_the_file(tmp_path):
      "hardware.hands[1].reopen_interval_s"),
     ("{hardware: {status_period_s: 1.0e-6}}", "hardware.status_period_s"),
     ("{hardware: {camera: {fps: .inf}}}", "hardware.camera.fps"),
+    ("{hardware: {unmeasured_after_s: -0.5}}", "hardware.unmeasured_after_s"),
+    ("{hardware: {unmeasured_after_s: 0}}", "hardware.unmeasured_after_s"),
+    ("{hardware: {unmeasured_after_s: .nan}}", "hardware.unmeasured_after_s"),
+    ("{hardware: {unmeasured_after_s: .inf}}", "hardware.unmeasured_after_s"),
 ])
 def test_hardware_fields_are_checked_before_anything_starts(tmp_path, capsys, text, field):
     with pytest.raises(ValueError, match=re.escape(f"scenario field '{field}': expected")):
@@ -199,6 +203,57 @@ def test_hardware_fields_are_checked_before_anything_starts(tmp_path, capsys, te
     assert run_cli(tmp_path, text=text) == 2   # no device is opened: the serial ports do not exist
     one_line_error(capsys, f"'{field}'")
     assert not (tmp_path / "out").exists()
+
+
+def test_unmeasured_after_s_must_outlast_every_devices_period(tmp_path, capsys):
+    """A threshold shorter than a device's period would mark a healthy device unmeasured between two of
+    its samples; a text value is refused when the scenario loads, naming the field."""
+    text = ("{hardware: {unmeasured_after_s: 0.05, hands: [{robot: right, serial_port: a, period_s: 0.1}, "
+            "{robot: left, serial_port: b}]}}")
+    with pytest.raises(ValueError, match=re.escape("scenario field 'hardware.unmeasured_after_s': must be longer "
+                                                   "than every device's period") + r".*hardware\.hands\[0\]\.period_s is 0\.1 s"):
+        validate_hardware(load_scenario(HARDWARE, None, text))
+    assert run_cli(tmp_path, text=text) == 2
+    one_line_error(capsys, "'hardware.unmeasured_after_s'")
+    assert run_cli(tmp_path, text="{hardware: {unmeasured_after_s: soon}}") == 2
+    one_line_error(capsys, "field 'hardware.unmeasured_after_s'")
+    assert validate_hardware(load_scenario(HARDWARE)).unmeasured_after_s == 0.5   # the default
+
+
+def test_unmeasured_after_s_reaches_the_frame_sampler(fake_serial):
+    """The scenario's hardware.unmeasured_after_s is the sampler's threshold: a hand whose last reply is
+    0.3 s old is measured with the default 0.5 s and unmeasured (NaN) with 0.2 s."""
+    import time
+
+    import numpy as np
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+
+    from vitadrake.hardware.ability_hand_driver import HandStatus
+    from vitadrake.hardware.front_end import add_hardware_front_end
+    from vitadrake.hardware.ur_rtde_receiver import UrRtdeStatus
+    from vitadrake.station import robot_model_of
+
+    def latched(text):
+        scenario = load_scenario(HARDWARE, None, f"{{hardware: {{camera: null{text}}}}}")
+        _, handles = add_hardware_front_end(DiagramBuilder(), scenario, robot_model_of(scenario))
+        handles.close()
+        sampler = handles.sampler
+        context = sampler.CreateDefaultContext()
+        for name in ("right", "left"):
+            sampler.GetInputPort(f"{name}_arm_q").FixValue(context, np.zeros(6))
+            sampler.GetInputPort(f"{name}_arm_status").FixValue(
+                context, UrRtdeStatus(last_sample_host_time_s=time.monotonic()))
+            sampler.GetInputPort(f"{name}_hand_q").FixValue(context, np.zeros(10))
+            sampler.GetInputPort(f"{name}_fsr").FixValue(context, np.zeros(30))
+            sampler.GetInputPort(f"{name}_hand_status").FixValue(
+                context, HandStatus(last_reply_host_time_s=time.time() - 0.3))
+        Simulator(sampler, context).Initialize()   # the initialization latch
+        taxels = np.array(sampler.GetOutputPort("taxel_values").Eval(context))
+        return sampler.unmeasured_after_s, bool(np.isnan(taxels).all())
+
+    assert latched("") == (0.5, False)
+    assert latched(", unmeasured_after_s: 0.2") == (0.2, True)
 
 
 def test_a_scalar_hardware_section_says_what_was_expected(tmp_path, capsys):

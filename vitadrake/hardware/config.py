@@ -129,6 +129,10 @@ class HardwareConfig:
         them (hosts must then be loopback addresses, one per arm; serial ports and the camera are
         the virtual ones).
     status_period_s: how often ``vitadrake run`` prints the devices' status line, s.
+    unmeasured_after_s: an arm or hand whose last sample is older than this (or that has given none)
+        has no measured joint angles: its joints (and a hand's FSR values) are NaN in the frame, not
+        its last reading (vitadrake.hardware.frame_sampler); a shorter outage holds the last reading, s
+        (positive, and longer than every arm's and hand's ``period_s``).
     log: the session recording.
     meshcat_host: the address Meshcat binds to when the scenario asks for Meshcat ("localhost"
         unless the scenario asks otherwise).
@@ -140,6 +144,7 @@ class HardwareConfig:
     allow_motion: bool = False
     virtual: bool = False
     status_period_s: float = 1.0
+    unmeasured_after_s: float = 0.5
     log: SessionLogConfig = dataclasses.field(default_factory=SessionLogConfig)
     meshcat_host: str = "localhost"
 
@@ -216,6 +221,14 @@ def validate_hardware(scenario) -> HardwareConfig:
     if not (hw.status_period_s >= MIN_STATUS_PERIOD_S and math.isfinite(hw.status_period_s)):
         raise ValueError(f"scenario field 'hardware.status_period_s': expected at least {MIN_STATUS_PERIOD_S} s "
                          f"(one status line per period), got {hw.status_period_s}")
+    _positive("hardware.unmeasured_after_s", hw.unmeasured_after_s)
+    periods = [(f"hardware.{kind}[{i}].period_s", e.period_s) for kind, entries in (("arms", hw.arms), ("hands", hw.hands))
+               for i, e in enumerate(entries)]
+    for field, period in periods:
+        if not hw.unmeasured_after_s > period:
+            raise ValueError(f"scenario field 'hardware.unmeasured_after_s': must be longer than every device's period "
+                             f"(else a device reads as unmeasured between its samples); {field} is {period} s, got "
+                             f"{hw.unmeasured_after_s}")
     if isinstance(hw.log.chunk_size_bytes, bool) or not hw.log.chunk_size_bytes > 0:
         raise ValueError(f"scenario field 'hardware.log.chunk_size_bytes': expected a positive number of bytes, "
                          f"got {hw.log.chunk_size_bytes}")

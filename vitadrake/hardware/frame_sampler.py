@@ -22,7 +22,8 @@ arm's sample was stale, a hand's last reply is older than ``hand_stale_after_s``
 frame and the counters (abstract state).
 
 A device that has never given a sample (an arm whose controller cannot be reached, a hand that never
-replied) or whose last one is older than ``unmeasured_after_s`` (it dropped) has no measured joint
+replied) or whose last one is older than ``unmeasured_after_s`` (it dropped; the scenario's
+``hardware.unmeasured_after_s``, 0.5 s by default) has no measured joint
 angles: the device's outputs hold zeros or an old reading, which the estimator would take as the
 robot's pose and from which it would place the taxels. So its joints in ``robot_positions`` (and a
 hand's FSR values in ``taxel_values``) are NaN in that frame -- the estimator's bad-input path
@@ -122,8 +123,11 @@ class FrameSampler(LeafSystem):
         self._arms, self._hands = position_map(robot_model, robots)
         self._perm = taxel_permutation(robot_model, robots)
         self._nq = robot_model.num_positions()
+        if not (unmeasured_after_s > 0 and math.isfinite(unmeasured_after_s)):
+            raise ValueError(f"FrameSampler: unmeasured_after_s must be a positive number of seconds, got "
+                             f"{unmeasured_after_s!r}")
         self._hand_stale_after_s = float(hand_stale_after_s)
-        self._unmeasured_after_s = float(unmeasured_after_s)
+        self.unmeasured_after_s = float(unmeasured_after_s)
         self._inputs = {}
         for name, _ in self._arms:
             self._inputs[f"{name}_arm_q"] = self.DeclareVectorInputPort(f"{name}_arm_q", 6)
@@ -175,7 +179,7 @@ class FrameSampler(LeafSystem):
             q[idx] = self._inputs[f"{name}_arm_q"].Eval(context)
             if arm.stale:
                 status.stale_arm_frames[name] = status.stale_arm_frames.get(name, 0) + 1
-            if not monotonic - arm.last_sample_host_time_s <= self._unmeasured_after_s:   # NaN: never sampled
+            if not monotonic - arm.last_sample_host_time_s <= self.unmeasured_after_s:   # NaN: never sampled
                 q[idx] = np.nan
                 status.unmeasured_arm_frames[name] = status.unmeasured_arm_frames.get(name, 0) + 1
         fsr: list[np.ndarray] = []
@@ -186,7 +190,7 @@ class FrameSampler(LeafSystem):
             last = self._inputs[f"{name}_hand_status"].Eval(context).last_reply_host_time_s
             if not (math.isfinite(last) and now - last <= self._hand_stale_after_s):
                 status.stale_hand_frames[name] = status.stale_hand_frames.get(name, 0) + 1
-            if not now - last <= self._unmeasured_after_s:   # NaN: never replied
+            if not now - last <= self.unmeasured_after_s:   # NaN: never replied
                 q[idx] = np.nan
                 values[:] = np.nan
                 status.unmeasured_hand_frames[name] = status.unmeasured_hand_frames.get(name, 0) + 1

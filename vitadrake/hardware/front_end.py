@@ -193,7 +193,8 @@ def add_hardware_front_end(builder, scenario, robot_model, camera_source=None, s
                       f"do not apply to a playback_file; {c.playback_file} plays {info.width} x {info.height} at "
                       f"{info.fps:g} Hz", file=sys.stderr)
             camera_info = camera.camera_info
-        sampler = builder.AddNamedSystem("frame_sampler", FrameSampler(robot_model, scenario.robots, period, camera_info))
+        sampler = builder.AddNamedSystem("frame_sampler", FrameSampler(robot_model, scenario.robots, period, camera_info,
+                                                                          unmeasured_after_s=hw.unmeasured_after_s))
     except BaseException:
         HardwareHandles(receivers, drivers, links, camera, None, commanders).close()
         raise
