@@ -111,7 +111,7 @@ def test_values_arrive_unchanged_at_the_estimator_and_in_the_log(live_run):
     log = SessionLog(live_run["out"] / "session.mcap")
     assert not log.truncated and len(log) == live_run["metrics"]["frames_recorded"] >= 80
     seen = {}
-    for frame in list(log)[1:]:   # frame 0 is latched at initialization, before the first reading
+    for frame in log:   # frame 0 too: the station waits for every device's first sample before it
         emitted.check(frame.robot_positions, frame.taxel_values, seen)
     # The devices played the task: the grasping arm's joints changed from frame to frame. (How many
     # distinct states arrive depends on the CPU the controller's process gets: 10-12 of ~90 frames with
@@ -236,12 +236,12 @@ def test_faults_are_counted_and_recovered(tmp_path):
     # While the right arm's RTDE server was down (1 s, longer than the sampler's unmeasured_after_s),
     # its joints are NaN, never its last sample passed off as a measurement; every other value was emitted.
     right = emitted.arm_idx["right"]
-    # (Frame 0 too: the sampler's initialization latch comes before the arms' first sample.)
+    # (Not frame 0: the station waits for every device's first sample before it.)
     unmeasured = [f for f in log if np.isnan(f.robot_positions[right]).all()]
-    assert len(unmeasured) > 1 and all(f.time_s == 0 or 1.0 < f.time_s < 3.0 for f in unmeasured)
+    assert len(unmeasured) > 1 and all(1.0 < f.time_s < 3.0 for f in unmeasured)
     assert len(unmeasured) == end["frames"]["unmeasured_arm_frames"]["right"]
     skipped = {f.index for f in unmeasured}
-    for frame in list(log)[1:]:
+    for frame in log:
         if frame.index not in skipped:
             emitted.check(frame.robot_positions, frame.taxel_values)
 

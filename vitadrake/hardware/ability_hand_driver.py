@@ -5,6 +5,8 @@ command and reads the reply, both in reply variant 1 (positions, currents and FS
 (header 0xA0, no data: ``[0x50, 0xA0, checksum]``) unless the driver was built with
 ``allow_motion=True`` and its ``position_command`` input is connected, in which case it sends that
 input as a position command (header 0x10). Nothing moves the hand unless motion was allowed explicitly.
+A forced event (``ExecuteForcedEvents``, which the station triggers before its first frame until the
+hand has replied) makes one exchange with a read-only command, whatever ``allow_motion`` says.
 
 The latest good reply is kept in the Context's state (abstract state, updated by a periodic
 unrestricted update), so outputs are what the hand last said:
@@ -89,6 +91,9 @@ class AbilityHandDriver(LeafSystem):
         self._reading_index = self.DeclareAbstractState(AbstractValue.Make(HandReading()))
         self._status_index = self.DeclareAbstractState(AbstractValue.Make(HandStatus()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, self._exchange)
+        # One exchange on demand (``ExecuteForcedEvents``), always read-only: the station reads every
+        # device until each has given a first sample before its first frame, and that never moves a hand.
+        self.DeclareForcedUnrestrictedUpdateEvent(lambda context, state: self._exchange(context, state, read_only=True))
         state = {self.all_state_ticket()}
         self.DeclareVectorOutputPort("actuated_positions", ahp.NUM_JOINTS,
                                      lambda c, o: o.SetFromVector(self._reading(c).positions),
@@ -115,15 +120,15 @@ class AbilityHandDriver(LeafSystem):
     def _reading(self, context) -> HandReading:
         return context.get_abstract_state(self._reading_index).get_value()
 
-    def _request(self, context) -> bytes:
-        if self._allow_motion and self._command.HasValue(context):
+    def _request(self, context, read_only: bool = False) -> bytes:
+        if not read_only and self._allow_motion and self._command.HasValue(context):
             return ahp.encode_command("position", self._command.Eval(context), variant=1)
         return ahp.encode_command("read_only", variant=1)
 
-    def _exchange(self, context, state):
+    def _exchange(self, context, state, read_only: bool = False):
         status = dataclasses.replace(context.get_abstract_state(self._status_index).get_value())
         reading = self._reading(context)
-        self._serial.write(ahp.frame(self._request(context)))
+        self._serial.write(ahp.frame(self._request(context, read_only)))
         reply = None
         deadline = time.monotonic() + self._reply_timeout_s
         while reply is None and time.monotonic() < deadline:

@@ -129,6 +129,10 @@ class HardwareConfig:
         them (hosts must then be loopback addresses, one per arm; serial ports and the camera are
         the virtual ones).
     status_period_s: how often ``vitadrake run`` prints the devices' status line, s.
+    first_sample_timeout_s: before its first frame the station reads every device until each has given
+        a sample (an arm's RTDE sample, a hand's reply, a camera frame), so that the first frame is a
+        measurement; a device that gives none within this time is an error naming it, before anything
+        is recorded, s.
     unmeasured_after_s: an arm or hand whose last sample is older than this (or that has given none)
         has no measured joint angles: its joints (and a hand's FSR values) are NaN in the frame, not
         its last reading (vitadrake.hardware.frame_sampler); a shorter outage holds the last reading, s
@@ -144,6 +148,7 @@ class HardwareConfig:
     allow_motion: bool = False
     virtual: bool = False
     status_period_s: float = 1.0
+    first_sample_timeout_s: float = 10.0
     unmeasured_after_s: float = 0.5
     log: SessionLogConfig = dataclasses.field(default_factory=SessionLogConfig)
     meshcat_host: str = "localhost"
@@ -221,6 +226,7 @@ def validate_hardware(scenario) -> HardwareConfig:
     if not (hw.status_period_s >= MIN_STATUS_PERIOD_S and math.isfinite(hw.status_period_s)):
         raise ValueError(f"scenario field 'hardware.status_period_s': expected at least {MIN_STATUS_PERIOD_S} s "
                          f"(one status line per period), got {hw.status_period_s}")
+    _positive("hardware.first_sample_timeout_s", hw.first_sample_timeout_s)
     _positive("hardware.unmeasured_after_s", hw.unmeasured_after_s)
     periods = [(f"hardware.{kind}[{i}].period_s", e.period_s) for kind, entries in (("arms", hw.arms), ("hands", hw.hands))
                for i, e in enumerate(entries)]

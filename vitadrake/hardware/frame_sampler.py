@@ -7,7 +7,9 @@ the state from before that instant's updates while a publish event (the recorder
 them; if the estimator read the devices directly, the recorder would log the frame the estimator sees
 one tick later. So this system latches everything once per frame period ``period_s``, ``lead_s`` before
 the estimator's tick (offset ``period_s - lead_s``; also at initialization), and the estimator, the
-backbone and the recorder all read the latch, which does not change at their instant.
+backbone and the recorder all read the latch, which does not change at their instant. (``vitadrake run``
+reads every device until each has given a sample before it initializes the Diagram, so the latch at
+initialization, the session's first frame, is a measurement: HardwareHandles.wait_for_first_samples.)
 
 Inputs (named per robot ``r``): ``{r}_arm_q`` (6, ur_rtde order) and ``{r}_arm_status`` (UrRtdeStatus)
 for robots with an arm; ``{r}_hand_q`` (10, AbilityHandDriver.JOINT_ORDER), ``{r}_fsr`` (30) and

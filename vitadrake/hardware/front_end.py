@@ -30,6 +30,7 @@ errors and dropped frames, and the sampler counts frames in which a device's rea
 
 import dataclasses
 import sys
+import time
 
 from vitadrake.front_end_ports import FrontEndPorts
 from vitadrake.hardware import rtde_protocol
@@ -134,6 +135,51 @@ class HardwareHandles:
                          f"{h['reconnects']} reconnects"
                          + (f", {unmeasured[1][name]} frames unmeasured" if unmeasured[1].get(name) else ""))
         return " | ".join(parts)
+
+    def wait_for_first_samples(self, context, hw, timeout_s: float, poll_s: float = 0.01) -> float:
+        """Reads every arm, hand and the camera, outside the Diagram's time (their forced events, on the
+        root ``context``), every ``poll_s`` until each has given a first sample -- an RTDE sample, a reply,
+        a frame --, so that the frame the FrameSampler latches at initialization, the session's first, is
+        a measurement and not the devices' empty defaults. Every device is read in every round, so the
+        samples are fresh when the wait ends. Returns the seconds waited. A device that gives none within
+        ``timeout_s`` is a TimeoutError (an OSError) naming its scenario field (``hw``: the hardware
+        section the station was built from), its address and its last error.
+
+        Nothing here moves a robot: the receivers only read, the hand drivers' forced exchange sends a
+        read-only command whatever ``allow_motion`` says, and the commanders are not touched."""
+        devices = [*self.receivers.values(), *self.drivers.values(), *([self.camera] if self.camera else [])]
+        start = time.monotonic()
+        while True:
+            for device in devices:
+                device.ExecuteForcedEvents(device.GetMyMutableContextFromRoot(context), publish=False)
+            missing = self._without_sample(context, hw)
+            waited = time.monotonic() - start
+            if not missing:
+                return waited
+            if waited >= timeout_s:
+                raise TimeoutError(f"{'; '.join(missing)}: no sample within {timeout_s:g} s of the start "
+                                   "(hardware.first_sample_timeout_s); nothing was recorded")
+            time.sleep(poll_s)
+
+    def _without_sample(self, context, hw) -> list[str]:
+        """One phrase per device that has given no sample yet, naming its scenario field and address."""
+        s = self.status(context)
+        out = []
+        for i, arm in enumerate(hw.arms):
+            a = s["arms"][arm.robot]
+            if a["samples"] == 0:
+                out.append(f"scenario field 'hardware.arms[{i}].host': arm {arm.robot} at {a['host']}:{rtde_protocol.PORT} "
+                           f"({a['last_error'] or 'connected, no data'})")
+        for i, hand in enumerate(hw.hands):
+            h = s["hands"][hand.robot]
+            if h["replies"] == 0:
+                out.append(f"scenario field 'hardware.hands[{i}].serial_port': hand {hand.robot} on {h['port']} "
+                           f"({h['last_error'] or 'no reply'})")
+        if s["camera"] is not None and s["camera"]["frames"] == 0:
+            c = s["camera"]
+            field = "playback_file" if hw.camera is not None and hw.camera.playback_file else "serial_number"
+            out.append(f"scenario field 'hardware.camera.{field}': the camera ({c['last_error'] or 'no frame'})")
+        return out
 
     def close(self) -> None:
         """Releases every connection (the commanders first: they stop any motion), each even when an

@@ -259,6 +259,7 @@ class RealSenseCamera(LeafSystem):
             CameraFrame(np.zeros((h, w, 4), np.uint8), np.zeros((h, w, 1), np.float32))))
         self._status_index = self.DeclareAbstractState(AbstractValue.Make(CameraStatus()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._poll)
+        self.DeclareForcedUnrestrictedUpdateEvent(self._poll)   # a poll on demand (the station's wait for a first frame)
         state = {self.all_state_ticket()}
         self.DeclareAbstractOutputPort("color_image", lambda: AbstractValue.Make(ImageRgba8U(w, h)),
                                        lambda c, o: _fill(o, self._frame(c).color), prerequisites_of_calc=state)

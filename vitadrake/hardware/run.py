@@ -11,6 +11,10 @@ pose, its source, how well touch determines it) to ``OUTPUT/session.mcap``. The
 Simulator is paced at real time (``set_target_realtime_rate(1.0)``): the camera drives the backbone at
 ``estimator.period_s``, the arm receivers and hand drivers run at their own periods.
 
+Before the first frame every device is read until it has given a sample (read-only traffic only), so
+that the first frame is a measurement; a device that gives none within ``hardware.first_sample_timeout_s``
+is an error naming its scenario field, and the empty log is removed again.
+
 Every ``hardware.status_period_s`` a status line shows frames, dropped and late camera frames, and per
 arm and hand its samples, faults and reconnects. At the end (the duration, Ctrl-C or SIGTERM) the log is closed
 in a ``finally`` -- an interrupted run keeps every frame up to the interruption -- and the episode
@@ -201,7 +205,10 @@ def run_session(scenario, output_dir, duration_s: float | None = None, devices=N
         if meshcat is not None:
             frame_where_the_object_starts(meshcat, scenario, station.object_model)
             start_recording(meshcat, period)
-        simulator.Initialize()   # connects the arms
+        # Every device's first sample before the first frame (the one latched at initialization), so that
+        # frame 0 is a measurement; a device that gives none is an error naming it (nothing moves here).
+        station.handles.wait_for_first_samples(context, station.scenario.hardware, hw.first_sample_timeout_s)
+        simulator.Initialize()
         if devices is not None:
             devices.start_clock()
         interrupted = False
@@ -257,9 +264,19 @@ def run_session(scenario, output_dir, duration_s: float | None = None, devices=N
         # Ctrl-C in it stops one step, not the rest).
         with contextlib.suppress(BaseException):
             _close(station, started_devices)
+        with contextlib.suppress(BaseException):
+            _remove_if_no_frame(station, log_path)
         raise
     _close(station, started_devices)
     return metrics
+
+
+def _remove_if_no_frame(station, log_path: Path) -> None:
+    """Removes the log this run made when it holds no frame (the run stopped before its first: a device
+    that gave no sample, an interruption while waiting), so that the output folder can be used again."""
+    recorder = station.recorder if station is not None else None
+    if recorder is not None and recorder.writer.closed and recorder.writer.frames_written == 0:
+        log_path.unlink(missing_ok=True)
 
 
 def _close(station, devices) -> None:

@@ -4,7 +4,8 @@ Read-only: it never sends a command (motion lives in :mod:`vitadrake.hardware.ur
 
 Every ``period_s`` (default 10 ms; the controller streams at ``frequency``, default 500 Hz) a periodic
 unrestricted update copies ur_rtde's latest sample into the Context's abstract state, unchanged, and the
-outputs are computed from that state:
+outputs are computed from that state (the same update runs at initialization and as a forced event, which
+the station triggers before its first frame until a first sample arrives):
 
 * ``joint_positions`` (6, rad) and ``joint_velocities`` (6, rad/s): ``actual_q`` / ``actual_qd``;
 * ``X_BT`` (RigidTransform): the TCP pose in the robot's base frame, from ``actual_TCP_pose`` (x, y, z and
@@ -155,6 +156,9 @@ class UrRtdeReceiver(LeafSystem):
         self._status_index = self.DeclareAbstractState(AbstractValue.Make(UrRtdeStatus()))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
         self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, self._update)
+        # The same read, on demand (``ExecuteForcedEvents``): the station reads every device until each
+        # has given a first sample before its first frame (HardwareHandles.wait_for_first_samples).
+        self.DeclareForcedUnrestrictedUpdateEvent(self._update)
         state = {self.all_state_ticket()}
         self.DeclareVectorOutputPort("joint_positions", NUM_JOINTS,
                                      lambda c, o: o.SetFromVector(self._reading(c).q), prerequisites_of_calc=state)
