@@ -196,6 +196,8 @@ def test_a_full_disk_names_the_file(tmp_path):
     ("{hardware: {unmeasured_after_s: 0}}", "hardware.unmeasured_after_s"),
     ("{hardware: {unmeasured_after_s: .nan}}", "hardware.unmeasured_after_s"),
     ("{hardware: {unmeasured_after_s: .inf}}", "hardware.unmeasured_after_s"),
+    ("{hardware: {first_sample_timeout_s: 0}}", "hardware.first_sample_timeout_s"),
+    ("{hardware: {first_sample_timeout_s: .nan}}", "hardware.first_sample_timeout_s"),
 ])
 def test_hardware_fields_are_checked_before_anything_starts(tmp_path, capsys, text, field):
     with pytest.raises(ValueError, match=re.escape(f"scenario field '{field}': expected")):
