@@ -6,6 +6,11 @@ receive interface, the hands' serial ports and the RealSense replaced by fakes t
   before the frame it latches at t = 0, with read-only traffic only (even with allow_motion and a
   position command connected); a device that never answers is an error naming its field and address,
   within hardware.first_sample_timeout_s, and leaves no log behind;
+* session.mcap, trajectory.npz and the replay's trajectory hold the same frames, frame k's estimate
+  being row k.
+
+The object is diagrams/hardware.yaml's mug: its baked grids come from $VITADRAKE_CACHE (a first bake
+takes ~25 s).
 """
 
 import io
@@ -219,3 +224,37 @@ def test_a_device_that_never_answers_is_an_error_naming_it_and_nothing_is_record
     assert "hands[0]" not in line and "arms[" not in line                     # the others answered
     assert not (out / "session.mcap").exists()                                # the folder can be used again
     assert time.monotonic() - started < 30
+
+
+def replayed(tmp_path, log_path):
+    """The replay of ``log_path``: its metrics and trajectory."""
+    from vitadrake.replay.run import replay_session
+
+    metrics = replay_session(log_path, tmp_path / "replay", html=False)
+    return metrics, dict(np.load(tmp_path / "replay" / "trajectory.npz"))
+
+
+def assert_same_frames(log, live, replay, period):
+    """The log, the live trajectory and the replay's hold the same frames: frame k's estimate is row k of
+    both (sampled one period after the frame, when its tick's result came out), and the replay's rows
+    are the live rows."""
+    assert len(log) == len(live["time"]) == len(replay["time"]) > 0
+    assert np.allclose(live["time"], np.array(log.frame_times_s) + period, rtol=0, atol=1e-12)
+    names = [str(n) for n in live["pose_source_names"]]
+    for k, e in enumerate(log.estimates):
+        assert (names.index(e.pose_source), e.pose_valid, e.constrained_directions) == (
+            live["pose_source"][k], live["pose_valid"][k], live["constrained_directions"][k]), k
+        if e.pose_valid:
+            assert np.array_equal(e.X_WO.GetAsMatrix4(), live["X_refined"][k])
+    for key, values in live.items():
+        assert np.array_equal(values, replay[key], equal_nan=values.dtype.kind == "f"), key
+
+
+def test_the_log_the_trajectory_and_the_replay_hold_the_same_frames(fake_devices, tmp_path):
+    """A 1 s session at 30 Hz: as many frames recorded as rows, and as many replayed, frame for frame."""
+    metrics = run_session(fake_scenario(), tmp_path, duration_s=1.0, stream=io.StringIO(), html=False)
+    log = SessionLog(tmp_path / "session.mcap")
+    live = dict(np.load(tmp_path / "trajectory.npz"))
+    replay_metrics, replay = replayed(tmp_path, tmp_path / "session.mcap")
+    assert metrics["frames_recorded"] == len(log) == metrics["frames"] == replay_metrics["frames"] >= 29
+    assert_same_frames(log, live, replay, log.period_s)

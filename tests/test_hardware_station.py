@@ -124,13 +124,14 @@ def test_values_arrive_unchanged_at_the_estimator_and_in_the_log(live_run):
 
 
 def test_the_log_carries_each_frames_estimate(live_run):
-    """session.mcap records the estimator's output with every frame: at each frame's time, the pose
-    source, constrained directions, touch singular values and pose trajectory.npz holds for it."""
+    """session.mcap and trajectory.npz hold the same frames: frame k records the estimator's output
+    computed from frame k's inputs -- the pose source, constrained directions, touch singular values and
+    pose of row k of trajectory.npz (sampled one period after the frame, when the result came out)."""
     log = SessionLog(live_run["out"] / "session.mcap")
     live = np.load(live_run["out"] / "trajectory.npz")
-    assert log.has_estimate and log.estimates[0].pose_source == "none"   # t = 0: nothing latched yet
-    by_time = dict(zip(log.frame_times_s.tolist(), log.estimates))
-    estimates = [by_time[t] for t in live["time"].tolist()]
+    assert log.has_estimate and len(log) == len(live["time"]) == live_run["metrics"]["frames"]
+    assert np.allclose(live["time"], log.frame_times_s + log.period_s, rtol=0, atol=1e-12)
+    estimates = log.estimates
     names = [str(n) for n in live["pose_source_names"]]
     assert [names.index(e.pose_source) for e in estimates] == live["pose_source"].tolist()
     assert [e.constrained_directions for e in estimates] == live["constrained_directions"].tolist()

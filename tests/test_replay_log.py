@@ -82,10 +82,11 @@ def frame_result(e: FrameEstimate) -> FrameResult:
 
 
 class FrameSource(LeafSystem):
-    """Outputs expected_frame(k) at times in [k PERIOD, (k + 1) PERIOD): a pure function of time."""
+    """Outputs expected_frame(k) at times in [k period, (k + 1) period): a pure function of time."""
 
-    def __init__(self):
+    def __init__(self, period=PERIOD):
         super().__init__()
+        self.period = period
         time_only = {self.time_ticket()}
 
         def image(name, cls, key):
@@ -103,30 +104,53 @@ class FrameSource(LeafSystem):
                                      prerequisites_of_calc=time_only)
         self.DeclareVectorOutputPort("taxel_values", TAXELS, lambda c, o: o.SetFromVector(self._at(c)["taxels"]),
                                      prerequisites_of_calc=time_only)
-        self.DeclareAbstractOutputPort("frame_result", lambda: AbstractValue.Make(FrameResult()),
-                                       lambda c, o: o.set_value(frame_result(self._at(c)["estimate"])),
-                                       prerequisites_of_calc=time_only)
 
-    @staticmethod
-    def _at(context):
-        return expected_frame(int(np.floor(context.get_time() / PERIOD + 1e-6)))
+    def _at(self, context):
+        return expected_frame(int(np.floor(context.get_time() / self.period + 1e-6)))
+
+
+class TickEstimator(LeafSystem):
+    """An estimator as Drake runs the real one (FrameMemory): every PERIOD an unrestricted update computes
+    the estimate from the inputs it reads then -- expected_frame(k)'s estimate for frame k's joint angles
+    -- and ``frame_result`` outputs it from state until the next tick."""
+
+    def __init__(self, period=PERIOD):
+        super().__init__()
+        known = {bits(expected_frame(k)["q"]): k for k in range(130)}
+        q = self.DeclareVectorInputPort("robot_positions", len(JOINTS))
+        index = self.DeclareAbstractState(AbstractValue.Make(FrameResult()))
+
+        def tick(context, state):
+            k = known[bits(np.array(q.Eval(context)))]
+            state.get_mutable_abstract_state(index).set_value(frame_result(expected_frame(k)["estimate"]))
+
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, tick)
+        self.DeclareAbstractOutputPort("frame_result", lambda: AbstractValue.Make(FrameResult()),
+                                       lambda c, o: o.set_value(c.get_abstract_state(index).get_value()),
+                                       prerequisites_of_calc={self.all_state_ticket()})
 
 
 PORTS = ("color_image", "depth_image", "label_image", "X_WC", "robot_positions", "taxel_values")
 
 
 def record(path, frames: int, label_image: bool = True, estimate: bool = True, **writer_args) -> SessionLogWriter:
-    """Records ``frames`` frames from a FrameSource through a SessionRecorder in a Simulator."""
+    """Records ``frames`` frames from a FrameSource (and a TickEstimator of them) through a SessionRecorder
+    in a Simulator. A tick's frame is written one period later, with its estimate: the Simulator runs to
+    ``frames`` periods."""
     builder = DiagramBuilder()
     source = builder.AddSystem(FrameSource())
+    estimator = builder.AddSystem(TickEstimator())
+    builder.Connect(source.GetOutputPort("robot_positions"), estimator.GetInputPort("robot_positions"))
     writer = SessionLogWriter(path, **writer_args)
     recorder = builder.AddSystem(SessionRecorder(writer, PERIOD, CAMERA, JOINTS, TAXELS, SCENARIO,
                                                  label_image=label_image, metadata=METADATA, estimate=estimate))
-    for name in PORTS + (("frame_result",) if estimate else ()):
+    for name in PORTS:
         if name != "label_image" or label_image:
             builder.Connect(source.GetOutputPort(name), recorder.GetInputPort(name))
+    if estimate:
+        builder.Connect(estimator.GetOutputPort("frame_result"), recorder.GetInputPort("frame_result"))
     simulator = Simulator(builder.Build())
-    simulator.AdvanceTo((frames - 1) * PERIOD)
+    simulator.AdvanceTo(frames * PERIOD)
     recorder.close()
     return writer
 
@@ -181,7 +205,7 @@ def test_round_trip_through_the_recorder_is_bit_identical(recorded):
         warnings.simplefilter("error")   # a complete log opens without a truncation warning
         log = SessionLog(recorded)
     assert not log.truncated and log.incomplete_frames == 0
-    assert len(log) == 12
+    assert len(log) == 12 and log.format_version == lf.FORMAT_VERSION == 3
     for k, frame in enumerate(log):
         assert_frame_is(frame, k)
         assert frame.time_s == k * PERIOD   # Drake's periodic event times, exactly
@@ -202,6 +226,48 @@ def test_round_trip_through_the_recorder_is_bit_identical(recorded):
     # The Drake images a front end outputs carry the same pixels.
     assert bits(log.frame(3).depth_image().data) == bits(expected_frame(3)["depth"])
     assert bits(log.frame(3).label_image().data) == bits(expected_frame(3)["label"])
+
+
+@pytest.mark.parametrize("period, ticks", [(PERIOD, 6), (1 / 30, 100)])
+def test_a_frame_carries_the_estimate_of_its_own_inputs_and_the_log_holds_the_published_ticks(tmp_path, period,
+                                                                                               ticks):
+    """Frame k holds tick k's inputs and the estimate computed from them at tick k (Drake publishes an
+    instant before updating at it: a tick's result is seen one period later, when the frame is written).
+    Stopped at any time, the log holds exactly the ticks an episode log sampled at the frame instants
+    has rows for: no frame 0 with a placeholder estimate, no last frame whose tick never ran. (At 30 Hz
+    over 100 frames: period + k period is not always (k + 1) period in floating point.)"""
+
+    class Rows(LeafSystem):   # what an episode log (VectorLogSink at the frame instants) samples
+        def __init__(self):
+            super().__init__()
+            self.rows = []
+            result = self.DeclareAbstractInputPort("frame_result", AbstractValue.Make(FrameResult()))
+            self.DeclarePeriodicPublishEvent(period, 0.0, lambda c: self.rows.append(
+                (c.get_time(), result.Eval(c).pose_source, result.Eval(c).constrained_directions)))
+
+    for n, stop in enumerate((ticks * period, (ticks + 0.5) * period, ticks * period - 1e-4, 0.5 * period)):
+        builder = DiagramBuilder()
+        source = builder.AddSystem(FrameSource(period))
+        estimator = builder.AddSystem(TickEstimator(period))
+        rows = builder.AddSystem(Rows())
+        path = tmp_path / f"stop{n}.mcap"
+        recorder = builder.AddSystem(SessionRecorder(SessionLogWriter(path), period, CAMERA, JOINTS, TAXELS,
+                                                     estimate=True))
+        for name in PORTS:
+            if name != "label_image":
+                builder.Connect(source.GetOutputPort(name), recorder.GetInputPort(name))
+        builder.Connect(source.GetOutputPort("robot_positions"), estimator.GetInputPort("robot_positions"))
+        for system in (recorder, rows):
+            builder.Connect(estimator.GetOutputPort("frame_result"), system.GetInputPort("frame_result"))
+        Simulator(builder.Build()).AdvanceTo(stop)
+        recorder.close()
+        log = SessionLog(path)
+        published = [(source, directions) for time, source, directions in rows.rows if time > 0.5 * period]
+        assert [(e.pose_source, e.constrained_directions) for e in log.estimates] == published, stop
+        assert len(log) == int(stop / period + 1e-9), stop
+        for k, frame in enumerate(log):
+            assert_frame_is(frame, k, label_image=False)   # frame k's inputs and tick k's estimate
+            assert frame.time_s == k * period
 
 
 def test_without_label_images_or_estimates(tmp_path):
@@ -458,6 +524,7 @@ def test_player_outputs_the_last_frame_at_or_before_the_time(player):
     assert {player.get_output_port(i).get_name() for i in range(player.num_output_ports())} == set(PORTS)
     assert player.num_input_ports() == 0
     assert (player.start_time_s, player.end_time_s, player.period_s) == (0.0, 11 * PERIOD, PERIOD)
+    assert player.replay_end_time_s == 12 * PERIOD   # exactly the time Drake gives the tick after the last
     context = player.CreateDefaultContext()
     for t, k in ((0.0, 0), (3 * PERIOD, 3), (3.5 * PERIOD, 3), (4 * PERIOD - 1e-6, 3),
                  (4 * PERIOD - 1e-12, 4),   # within the 1 ns tolerance of frame 4's time
@@ -503,8 +570,7 @@ def replay_into_recorder(player, path):
     for name in ("color_image", "depth_image", "X_WC"):
         builder.Connect(player.GetOutputPort(name), backbone.GetInputPort(name))
     simulator = Simulator(builder.Build())
-    simulator.AdvanceTo(player.end_time_s)
-    simulator.AdvancePendingEvents()   # the backbone's update at the last frame's time
+    simulator.AdvanceTo(player.replay_end_time_s)   # one period past the last frame: its tick is written
     recorder.close()
     return seen
 

@@ -3,11 +3,12 @@
 The devices update at their own rates (RTDE receivers and hand drivers every 10 ms, the camera twice
 per frame period). The estimator, the backbone and the session recorder must all see *the same*
 frame, and a replay must see what the live run saw. In Drake, every update event at one instant reads
-the state from before that instant's updates while a publish event (the recorder) reads the state after
-them; if the estimator read the devices directly, the recorder would log the frame the estimator sees
-one tick later. So this system latches everything once per frame period ``period_s``, ``lead_s`` before
-the estimator's tick (offset ``period_s - lead_s``; also at initialization), and the estimator, the
-backbone and the recorder all read the latch, which does not change at their instant. (``vitadrake run``
+the state from before that instant's updates, and an instant's publish events come before its updates;
+devices read directly would hand each reader whatever their own updates last left, at their own rates.
+So this system latches everything once per frame period ``period_s``, ``lead_s`` before the
+estimator's tick (offset ``period_s - lead_s``; also at initialization), and the estimator, the backbone
+and the recorder (which latches the same inputs at the tick and writes them with the tick's estimate one
+period later: vitadrake.replay.log_recorder) all read the latch, which does not change at their instant. (``vitadrake run``
 reads every device until each has given a sample before it initializes the Diagram, so the latch at
 initialization, the session's first frame, is a measurement: HardwareHandles.wait_for_first_samples.)
 

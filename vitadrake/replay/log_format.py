@@ -38,7 +38,7 @@ topic                  schema                      content
                                                    for display only: a quaternion is not bit-exact
 /robot/positions       vitadrake.JointPositions    joint angles (rad or m), plant order, with names
 /hand/taxels           vitadrake.TaxelValues       raw taxel readings (sensor units), hand order
-/vitadrake/estimate    vitadrake.Estimate          the estimator's output at the frame's time
+/vitadrake/estimate    vitadrake.Estimate          the estimator's output from the frame's inputs
                        (only if recorded)          (``vitadrake run`` records it): the pose
                                                    (X_WO, and the backbone's X_WO_visual) as
                                                    row-major 4x4s, pose_valid, refined, the pose
@@ -53,10 +53,14 @@ topic                  schema                      content
                                                    it lists were read
 =====================  ==========================  ================================================
 
-The estimate is what the estimator outputs at the frame's instant, so it is the row trajectory.npz
-holds for that time. Drake runs an instant's publish events before its updates, so it is the result
-of the estimator's update at the previous frame instant (at the first frame: no pose yet, ``none``);
-a replay of the log reproduces it (``vitadrake replay`` writes it to its own trajectory.npz).
+A frame is one tick of the estimator: its time is the tick's, its inputs are what the estimator read
+at that tick, and its estimate is what the estimator computed from them then (the recorder writes the
+frame one period later, when that result is out: Drake runs an instant's publish events before its
+updates). So frame k's estimate is row k of trajectory.npz -- whose time is one period later, the
+instant the episode log sampled it -- and a log holds as many frames as trajectory.npz rows; a replay
+of the log reproduces them (``vitadrake replay`` writes them to its own trajectory.npz). In format
+version 2 logs the estimate was the one out at the frame's time, the previous frame's (at the first
+frame: ``none``), and the last frame had no row.
 
 MCAP times: a per-frame message's log time is the frame's Drake time (ns, from the start of the run),
 its publish time the host's wall-clock time (ns since the Unix epoch) when it was written; the
@@ -87,7 +91,9 @@ from pydrake.systems.sensors import (
 from vitadrake.estimation.types import POSE_SOURCES
 
 # 2: the optional /vitadrake/estimate topic (a version 1 reader would take its frames for incomplete).
-FORMAT_VERSION = 2
+# 3: a frame's estimate is the one computed from its own inputs (version 2: the previous frame's); the
+#    messages are the same.
+FORMAT_VERSION = 3
 PROFILE = "vitadrake"            # MCAP header profile (free-form: no well-known profile fits JSON logs)
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
@@ -171,7 +177,7 @@ SCHEMAS = {
     "vitadrake.TaxelValues": _object("vitadrake.TaxelValues", "taxel_values of one frame", {
         "timestamp": _TIME, "frame": {"type": "integer"},
         "values": {**_FLOATS, "description": "raw readings, one per taxel, the hand's own order"}}),
-    "vitadrake.Estimate": _object("vitadrake.Estimate", "The estimator's output at one frame's time", {
+    "vitadrake.Estimate": _object("vitadrake.Estimate", "The estimator's output computed from one frame's inputs", {
         "timestamp": _TIME, "frame": {"type": "integer"},
         "pose_source": {"type": "string", "enum": list(POSE_SOURCES),
                         "description": "where X_WO came from: vision agreed with touch, repaired by touch, held "

@@ -17,9 +17,11 @@ separately. The log's memo of recently decoded chunks makes a replay in time ord
 once; it never changes a value.
 
 To replay as fast as possible: advance a Simulator (target real-time rate 0, Drake's default) to
-``player.end_time_s``, then call ``simulator.AdvancePendingEvents()`` (Drake handles the update events
-due at the final time only at the start of the next advance; publish events have fired already).
-Estimator and backbone events at the recorded period (``player.period_s``) then see every frame once.
+``player.replay_end_time_s``, one period after the last frame. Estimator and backbone events at the
+recorded period (``player.period_s``) then see every frame once, and the results of the last frame's
+tick are published at that instant (Drake publishes an instant before it updates at it, so a tick's
+result is seen one period later, as in the live run: the episode log's rows and the recorder's frames
+are written then); the tick due at that instant, which has no frame, is not run.
 """
 
 from pathlib import Path
@@ -78,6 +80,15 @@ class LogPlayer(LeafSystem):
     def end_time_s(self) -> float:
         """Time of the last frame: advance the Simulator to it to replay every frame."""
         return self._log.end_time_s
+
+    @property
+    def replay_end_time_s(self) -> float:
+        """One period after the last frame (the time of the tick after it, exactly as Drake computes
+        periodic event times from t = 0): advance a replay to it, and every frame's tick has run and
+        been published."""
+        period, end = self.period_s, self.end_time_s
+        k = round(end / period)
+        return (k + 1) * period if k * period == end else end + period
 
     @property
     def duration_s(self) -> float:

@@ -58,8 +58,9 @@ class CorruptLogWarning(SessionLogWarning):
 class LogFrame:
     """One recorded frame. The arrays are read-only: ``color`` (H, W, 4) uint8, ``depth`` (H, W, 1)
     float32 metres, ``label`` (H, W, 1) int16 or None, ``robot_positions`` (n,), ``taxel_values`` (m,).
-    ``estimate``: the estimator's output at the frame's time (a log_format.FrameEstimate: pose, pose
-    source, constrained directions, touch singular values), None when the log does not record it."""
+    ``estimate``: the estimator's output computed from this frame's inputs (a log_format.FrameEstimate:
+    pose, pose source, constrained directions, touch singular values; in a format version 2 log, the
+    previous frame's), None when the log does not record it."""
 
     index: int                 # the frame index the recorder gave it (0, 1, ...)
     time_s: float              # Drake time of the frame
@@ -126,6 +127,7 @@ class SessionLog:
             raise SessionLogError(f"{self.path} has log format version {session['format_version']}; this "
                                   f"vitadrake reads up to {lf.FORMAT_VERSION}")
         self.session = session
+        self.format_version: int = int(session.get("format_version", 0))
         self.joint_names: tuple[str, ...] = tuple(session["joint_names"])
         self.taxel_count: int = int(session["taxel_count"])
         self.has_label_image: bool = bool(session["label_image"])

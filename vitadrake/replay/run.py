@@ -4,10 +4,11 @@ The scenario comes from the log (the one ``vitadrake run`` recorded). The Diagra
 estimation half (``vitadrake.station.add_estimation``: the scenario's backbone, the ViTa-Zero
 estimator, the episode log, the Meshcat view) behind the replay front end (a LogPlayer,
 vitadrake.replay.front_end), wired as the live station wires it. The Simulator runs as fast as it can
-(no real-time pacing) to the last recorded frame, then handles the events due at that instant
-(``AdvancePendingEvents``), so the estimator sees every frame once, at its recorded time. Everything in
-that Diagram is a deterministic function of the log, so two replays give identical outputs, and a replay
-gives the live run's poses.
+(no real-time pacing) to one period after the last recorded frame (``LogPlayer.replay_end_time_s``), so
+the estimator sees every frame once, at its recorded time, and the episode log samples each frame's
+result, as the live run's did: a replay has one row per recorded frame. Everything in that Diagram is a
+deterministic function of the log, so two replays give identical outputs, and a replay gives the live
+run's poses, frame for frame.
 
 Writes the outputs ``vitadrake simulate`` writes -- ``metrics.json`` (accuracy None: a hardware session has
 no ground truth), ``trajectory.npz``, ``recording.html`` -- and prints the summary and the replay speed
@@ -120,7 +121,7 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=None, pr
         start_recording(meshcat, period)
     started = time.perf_counter()
     simulator.Initialize()
-    end = float(player.end_time_s)
+    end = float(player.replay_end_time_s)
     t = 0.0
     # In steps, for the progress line; events fall at the recorded frame times whatever the steps.
     while t < end:
@@ -128,7 +129,6 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=None, pr
         simulator.AdvanceTo(t)
         if progress:
             print_progress(t, end, started, stream, doing="replaying", of="s of session")
-    simulator.AdvancePendingEvents()
     if progress:
         stream.write("\n")
     wall = time.perf_counter() - started
@@ -142,9 +142,9 @@ def replay_session(log_path, output_dir=None, html: bool = True, stream=None, pr
         "object_model_changed": bool(changed),
         "object": scenario.objects[0].name,
         **estimate_metrics(rows, object_model, estimation.backbone_name),
-        "duration_s": float(player.end_time_s),
+        "duration_s": end,   # as the live run's: the session time its last frame's result came out
         "wall_time_s": wall,
-        "real_time_factor": float(player.end_time_s) / wall if wall > 0 else None,
+        "real_time_factor": end / wall if wall > 0 else None,
     }
     recording = None
     if meshcat is not None:
