@@ -158,6 +158,26 @@ def test_cleanup_runs_to_its_end_whatever_fails_in_it(monkeypatch):
     assert closed == ["station", "virtual devices"]
 
 
+def test_a_first_signal_asks_the_session_to_stop_and_a_second_stops_it_at_once():
+    """Within stopping_at_a_boundary the first SIGTERM (under terminating_as_interrupt) only asks: the
+    session's loop stops at its next frame instant; a second raises as before; the handler is put back."""
+    from vitadrake.user_errors import stopping_at_a_boundary, terminating_as_interrupt
+
+    with terminating_as_interrupt():
+        handler = signal.getsignal(signal.SIGTERM)
+        with stopping_at_a_boundary() as stop:
+            assert stop.requested is None
+            os.kill(os.getpid(), signal.SIGTERM)
+            assert stop.requested == "SIGTERM"
+            with pytest.raises(KeyboardInterrupt) as second:
+                os.kill(os.getpid(), signal.SIGTERM)
+            assert second.value.args == ("SIGTERM",)
+        assert signal.getsignal(signal.SIGTERM) is handler
+    outside = signal.getsignal(signal.SIGTERM)
+    with stopping_at_a_boundary():   # a SIGTERM nobody turned into an interrupt is left alone
+        assert signal.getsignal(signal.SIGTERM) is outside
+
+
 def test_virtual_devices_close_removes_their_folder_after_a_second_ctrl_c(tmp_path, monkeypatch):
     fake_drive(monkeypatch)
     scenario = load_scenario(VIRTUAL)

@@ -7,7 +7,8 @@ receive interface, the hands' serial ports and the RealSense replaced by fakes t
   position command connected); a device that never answers is an error naming its field and address,
   within hardware.first_sample_timeout_s, and leaves no log behind;
 * session.mcap, trajectory.npz and the replay's trajectory hold the same frames, frame k's estimate
-  being row k.
+  being row k, also when SIGTERM or Ctrl-C comes in the middle of writing a frame (the session stops at
+  its next frame instant, that frame written).
 
 The object is diagrams/hardware.yaml's mug: its baked grids come from $VITADRAKE_CACHE (a first bake
 takes ~25 s).
@@ -251,10 +252,48 @@ def assert_same_frames(log, live, replay, period):
 
 
 def test_the_log_the_trajectory_and_the_replay_hold_the_same_frames(fake_devices, tmp_path):
-    """A 1 s session at 30 Hz: as many frames recorded as rows, and as many replayed, frame for frame."""
+    """A 1 s session at 30 Hz: 30 frames recorded, 30 rows, 30 replayed, frame for frame."""
     metrics = run_session(fake_scenario(), tmp_path, duration_s=1.0, stream=io.StringIO(), html=False)
     log = SessionLog(tmp_path / "session.mcap")
     live = dict(np.load(tmp_path / "trajectory.npz"))
     replay_metrics, replay = replayed(tmp_path, tmp_path / "session.mcap")
-    assert metrics["frames_recorded"] == len(log) == metrics["frames"] == replay_metrics["frames"] >= 29
+    assert metrics["frames_recorded"] == len(log) == metrics["frames"] == replay_metrics["frames"] == 30
+    assert replay_metrics["duration_s"] == metrics["duration_s"] == 30 * log.period_s
+    assert_same_frames(log, live, replay, log.period_s)
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_signal_stops_the_session_at_a_frame_instant(fake_devices, tmp_path, monkeypatch, sig):
+    """SIGTERM (as ``vitadrake run`` takes it) or Ctrl-C arriving while a frame is being written: that
+    frame is written whole, the session stops at its next frame instant, and the log, the trajectory and
+    the replay hold the same frames, the one being written included."""
+    import os
+    import signal
+
+    from vitadrake.replay.log_writer import SessionLogWriter
+    from vitadrake.user_errors import terminating_as_interrupt
+
+    write_frame = SessionLogWriter.write_frame
+
+    def signalled_at_frame_10(self, *args, **kwargs):
+        if self.frames_written == 10:
+            os.kill(os.getpid(), getattr(signal, sig))   # Python runs its handler right here
+        return write_frame(self, *args, **kwargs)
+
+    monkeypatch.setattr(SessionLogWriter, "write_frame", signalled_at_frame_10)
+    stream = io.StringIO()
+    ctrl_c = signal.signal(signal.SIGINT, signal.default_int_handler)   # as in a terminal (not a background job)
+    try:
+        with terminating_as_interrupt():
+            metrics = run_session(fake_scenario(), tmp_path, duration_s=5.0, stream=stream, html=False)
+    finally:
+        signal.signal(signal.SIGINT, ctrl_c)
+    assert metrics["interrupted_by"] == sig and metrics["duration_s"] < 1.0
+    assert ("terminated (SIGTERM) at t = " if sig == "SIGTERM" else "interrupted at t = ") in stream.getvalue()
+    log = SessionLog(tmp_path / "session.mcap")
+    live = dict(np.load(tmp_path / "trajectory.npz"))
+    assert not log.truncated and metrics["frames_recorded"] == len(log) == metrics["frames"]
+    assert len(log) > 10   # the frame being written when the signal came (frame 10) too
+    assert metrics["duration_s"] == pytest.approx(len(log) * log.period_s)   # stopped at a frame instant
+    _, replay = replayed(tmp_path, tmp_path / "session.mcap")
     assert_same_frames(log, live, replay, log.period_s)

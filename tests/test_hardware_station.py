@@ -276,7 +276,9 @@ def test_interrupted_run_keeps_its_log(tmp_path, sig):
     assert set(metrics["devices"]["hands"]) == {"right", "left"}
     workdir = re.search(r" on (\S+)/hand_right ->", "".join(lines)).group(1)
     assert not os.path.exists(workdir)
-    assert len(log) == metrics["frames_recorded"] and log.end_time_s >= 2.0
+    # Stopped at a frame instant at or after the 2 s status line: the last frame is the tick before it.
+    assert len(log) == metrics["frames_recorded"] == metrics["frames"] and metrics["duration_s"] >= 2.0 - 1e-9
+    assert log.end_time_s == pytest.approx(metrics["duration_s"] - log.period_s)
     times = np.array([f.time_s for f in log])
     assert np.allclose(np.diff(times), log.period_s)   # every frame up to the interruption
     assert (out / "trajectory.npz").is_file()

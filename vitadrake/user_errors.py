@@ -39,6 +39,45 @@ def terminating_as_interrupt():
         signal.signal(signal.SIGTERM, previous)
 
 
+class StopRequest:
+    """What :func:`stopping_at_a_boundary` saw: ``requested`` is None, or the first signal's name
+    ("SIGINT", "SIGTERM")."""
+
+    def __init__(self):
+        self.requested: str | None = None
+
+
+@contextlib.contextmanager
+def stopping_at_a_boundary():
+    """Within it, the first Ctrl-C (SIGINT, while Python's default handler has it) and the first SIGTERM
+    that ``terminating_as_interrupt`` turns into an interrupt raise nothing: they set the yielded
+    StopRequest's ``requested``, for a loop to stop at its next clean boundary. (A KeyboardInterrupt raised
+    wherever the main thread happens to be would stop a Drake Simulator in the middle of an instant's
+    events: one system's update done and another's not, one log written and another not.) A second signal
+    raises KeyboardInterrupt as before (``KeyboardInterrupt("SIGTERM")`` for SIGTERM), for a loop that does
+    not come back. Outside the main thread it changes nothing."""
+    request = StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield request
+        return
+    previous = {}
+
+    def asked(signum, frame):
+        if request.requested is None:
+            request.requested = signal.Signals(signum).name
+            return
+        raise KeyboardInterrupt(*(SIGTERM_INTERRUPT if signum == signal.SIGTERM else ()))
+
+    for signum, interrupting in ((signal.SIGINT, signal.default_int_handler), (signal.SIGTERM, _terminated)):
+        if signal.getsignal(signum) is interrupting:
+            previous[signum] = signal.signal(signum, asked)
+    try:
+        yield request
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
 def run_reporting_errors(prog: str, run: Callable[[], int], input_errors=INPUT_ERRORS,
                          interrupted_note: str | Callable[[], str] = "") -> int:
     """``run()``, with ``input_errors`` as one line on stderr and exit code 2, anything else (a bug) as

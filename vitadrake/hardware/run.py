@@ -16,7 +16,11 @@ that the first frame is a measurement; a device that gives none within ``hardwar
 is an error naming its scenario field, and the empty log is removed again.
 
 Every ``hardware.status_period_s`` a status line shows frames, dropped and late camera frames, and per
-arm and hand its samples, faults and reconnects. At the end (the duration, Ctrl-C or SIGTERM) the log is closed
+arm and hand its samples, faults and reconnects. The run advances to frame instants only (the period's
+multiples: there every earlier tick has been recorded with its estimate and sampled into the episode
+log, and the next has not begun), so session.mcap and trajectory.npz hold the same frames: the whole
+frames up to the first frame instant at or after the duration, or, after Ctrl-C or SIGTERM, up to the
+next frame instant (the signal only asks; a second one stops at once). Then the log is closed
 in a ``finally`` -- an interrupted run keeps every frame up to the interruption -- and the episode
 outputs are written as ``vitadrake simulate`` writes them (metrics.json without accuracy figures: there
 is no ground truth; trajectory.npz; recording.html, the Meshcat recording of the estimate), with the
@@ -34,6 +38,7 @@ import argparse
 import contextlib
 import copy
 import dataclasses
+import math
 import sys
 import time
 from pathlib import Path
@@ -45,7 +50,14 @@ from pydrake.systems.primitives import ConstantValueSource
 from vitadrake.hardware.config import validate_hardware
 from vitadrake.hardware.front_end import HardwareHandles, add_hardware_front_end
 from vitadrake.replay.front_end import connect_initial_pose, object_model_fingerprint, tracked_object_model
-from vitadrake.user_errors import INPUT_ERRORS, SIGTERM_INTERRUPT, run_all, run_reporting_errors, terminating_as_interrupt
+from vitadrake.user_errors import (
+    INPUT_ERRORS,
+    SIGTERM_INTERRUPT,
+    run_all,
+    run_reporting_errors,
+    stopping_at_a_boundary,
+    terminating_as_interrupt,
+)
 from vitadrake.viz.recording import finish_recording, frame_where_the_object_starts, start_recording
 
 LOG_NAME = "session.mcap"
@@ -213,23 +225,36 @@ def run_session(scenario, output_dir, duration_s: float | None = None, devices=N
             devices.start_clock()
         interrupted = False
         started = time.perf_counter()
-        t, next_status = 0.0, hw.status_period_s
+        # The loop stops only at frame instants (multiples of the period, as Drake computes its periodic
+        # event times): there every tick before has run and been published -- its row sampled, its frame
+        # recorded -- and the one due then has not started, so the log and trajectory.npz hold the same
+        # frames. The session runs whole frames, to the first frame instant at or after the duration.
+        ticks = max(1, math.ceil(duration / period - 1e-9))
+        per_step = max(1, math.floor(min(0.1, hw.status_period_s) / period + 1e-9))   # frames a step: <= 0.1 s
+        k, next_status = 0, hw.status_period_s
         seen = None   # the devices' status at the last status line
-        try:
-            while t < duration - 1e-9:
-                t = min(duration, t + min(0.1, hw.status_period_s))
-                simulator.AdvanceTo(t)
-                if t + 1e-9 >= next_status or t >= duration - 1e-9:
-                    next_status += hw.status_period_s
-                    now = station.handles.status(context)
-                    for line in station.handles.events(seen, now):
-                        print(f"t {t:6.2f} s | {line}", file=stream, flush=True)
-                    seen = now
-                    print(f"t {t:6.2f} s | {station.handles.status_line(context)}", file=stream, flush=True)
-                    if on_status is not None:
-                        on_status(t, station, context)
-        except KeyboardInterrupt as error:   # Ctrl-C, or SIGTERM under terminating_as_interrupt
-            interrupted = "SIGTERM" if error.args == SIGTERM_INTERRUPT else "SIGINT"
+        with stopping_at_a_boundary() as stop:
+            try:
+                while k < ticks and stop.requested is None:
+                    k = min(ticks, k + per_step)
+                    t = k * period
+                    simulator.AdvanceTo(t)
+                    if t + 1e-9 >= next_status or k == ticks:
+                        while next_status <= t + 1e-9:
+                            next_status += hw.status_period_s
+                        now = station.handles.status(context)
+                        for line in station.handles.events(seen, now):
+                            print(f"t {t:6.2f} s | {line}", file=stream, flush=True)
+                        seen = now
+                        print(f"t {t:6.2f} s | {station.handles.status_line(context)}", file=stream, flush=True)
+                        if on_status is not None:
+                            on_status(t, station, context)
+            except KeyboardInterrupt as error:   # a second Ctrl-C or SIGTERM: at once, wherever the run is
+                interrupted = "SIGTERM" if error.args == SIGTERM_INTERRUPT else "SIGINT"
+            # The first Ctrl-C or SIGTERM (under terminating_as_interrupt) stops the loop at its next frame
+            # instant, within a step (0.1 s of session time).
+            interrupted = interrupted or stop.requested or False
+        if interrupted:
             what = "terminated (SIGTERM)" if interrupted == "SIGTERM" else "interrupted"
             print(f"{what} at t = {context.get_time():.2f} s; closing the log", file=stream, flush=True)
         wall = time.perf_counter() - started
