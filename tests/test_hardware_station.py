@@ -111,7 +111,7 @@ def test_values_arrive_unchanged_at_the_estimator_and_in_the_log(live_run):
     log = SessionLog(live_run["out"] / "session.mcap")
     assert not log.truncated and len(log) == live_run["metrics"]["frames_recorded"] >= 80
     seen = {}
-    for frame in list(log)[1:]:   # frame 0 is latched at initialization, before the first reading
+    for frame in log:   # frame 0 too: the station waits for every device's first sample before it
         emitted.check(frame.robot_positions, frame.taxel_values, seen)
     # The devices played the task: the grasping arm's joints changed from frame to frame. (How many
     # distinct states arrive depends on the CPU the controller's process gets: 10-12 of ~90 frames with
@@ -124,13 +124,14 @@ def test_values_arrive_unchanged_at_the_estimator_and_in_the_log(live_run):
 
 
 def test_the_log_carries_each_frames_estimate(live_run):
-    """session.mcap records the estimator's output with every frame: at each frame's time, the pose
-    source, constrained directions, touch singular values and pose trajectory.npz holds for it."""
+    """session.mcap and trajectory.npz hold the same frames: frame k records the estimator's output
+    computed from frame k's inputs -- the pose source, constrained directions, touch singular values and
+    pose of row k of trajectory.npz (sampled one period after the frame, when the result came out)."""
     log = SessionLog(live_run["out"] / "session.mcap")
     live = np.load(live_run["out"] / "trajectory.npz")
-    assert log.has_estimate and log.estimates[0].pose_source == "none"   # t = 0: nothing latched yet
-    by_time = dict(zip(log.frame_times_s.tolist(), log.estimates))
-    estimates = [by_time[t] for t in live["time"].tolist()]
+    assert log.has_estimate and len(log) == len(live["time"]) == live_run["metrics"]["frames"]
+    assert np.allclose(live["time"], log.frame_times_s + log.period_s, rtol=0, atol=1e-12)
+    estimates = log.estimates
     names = [str(n) for n in live["pose_source_names"]]
     assert [names.index(e.pose_source) for e in estimates] == live["pose_source"].tolist()
     assert [e.constrained_directions for e in estimates] == live["constrained_directions"].tolist()
@@ -236,12 +237,12 @@ def test_faults_are_counted_and_recovered(tmp_path):
     # While the right arm's RTDE server was down (1 s, longer than the sampler's unmeasured_after_s),
     # its joints are NaN, never its last sample passed off as a measurement; every other value was emitted.
     right = emitted.arm_idx["right"]
-    # (Frame 0 too: the sampler's initialization latch comes before the arms' first sample.)
+    # (Not frame 0: the station waits for every device's first sample before it.)
     unmeasured = [f for f in log if np.isnan(f.robot_positions[right]).all()]
-    assert len(unmeasured) > 1 and all(f.time_s == 0 or 1.0 < f.time_s < 3.0 for f in unmeasured)
+    assert len(unmeasured) > 1 and all(1.0 < f.time_s < 3.0 for f in unmeasured)
     assert len(unmeasured) == end["frames"]["unmeasured_arm_frames"]["right"]
     skipped = {f.index for f in unmeasured}
-    for frame in list(log)[1:]:
+    for frame in log:
         if frame.index not in skipped:
             emitted.check(frame.robot_positions, frame.taxel_values)
 
@@ -275,7 +276,9 @@ def test_interrupted_run_keeps_its_log(tmp_path, sig):
     assert set(metrics["devices"]["hands"]) == {"right", "left"}
     workdir = re.search(r" on (\S+)/hand_right ->", "".join(lines)).group(1)
     assert not os.path.exists(workdir)
-    assert len(log) == metrics["frames_recorded"] and log.end_time_s >= 2.0
+    # Stopped at a frame instant at or after the 2 s status line: the last frame is the tick before it.
+    assert len(log) == metrics["frames_recorded"] == metrics["frames"] and metrics["duration_s"] >= 2.0 - 1e-9
+    assert log.end_time_s == pytest.approx(metrics["duration_s"] - log.period_s)
     times = np.array([f.time_s for f in log])
     assert np.allclose(np.diff(times), log.period_s)   # every frame up to the interruption
     assert (out / "trajectory.npz").is_file()
