@@ -78,7 +78,8 @@ class LogPlayer(LeafSystem):
 
     @property
     def end_time_s(self) -> float:
-        """Time of the last frame: advance the Simulator to it to replay every frame."""
+        """Time of the last frame (a replay advances to ``replay_end_time_s``, one period later, for
+        that frame's result to be published)."""
         return self._log.end_time_s
 
     @property
