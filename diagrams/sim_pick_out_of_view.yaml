@@ -1,10 +1,13 @@
 # Pick, out of view and back: sim_pick's grasp and lift, then a carry 30 cm sideways (across the
 # approach, towards the robot's base; at seeds 0, 2 and 4 the planner cuts it to 24-25 cm, where the
-# camera keeps clear of the upper arm) and back to the lifted pose (return_s), watched by a narrow
-# portrait camera (240x320, 30 Hz, 14 x 18 degrees) 80 cm from the object on the fingers' side. The
-# carry takes the object out of the image for over a second; the DepthTracker says lost once less than
-# half of the object is in the image, the estimator holds the pose by touch (held_by_touch) and the
-# tracker takes the object back from the estimator's pose when it comes into view again.
+# camera keeps clear of the upper arm) and back to the lifted pose (return_s), turned a quarter turn
+# about the vertical on the way (return_turn_deg), watched by a narrow portrait camera (240x320, 30 Hz,
+# 14 x 18 degrees) 80 cm from the object on the fingers' side. The carry takes the object out of the
+# image for over a second; the DepthTracker says lost once less than half of the object is in the
+# image, the estimator holds the pose by touch (held_by_touch) and the tracker takes the object back
+# from the estimator's pose when it comes into view again. The turn is why the tracker alone does not
+# come back: brought back as it left, the object came into view again where the lost tracker had frozen,
+# and the tracker alone took it back by itself.
 # Run: vitadrake simulate --scenario diagrams/sim_pick_out_of_view.yaml
 random_seed: 0
 duration_s: 9.5
@@ -23,7 +26,7 @@ objects:
       rotation: !Rpy {deg: !UniformVector {min: [0, 0, -20], max: [0, 0, 20]}}
 task:
   name: pick
-  parameters: {carry_m: 0.30, carry_s: 1.5, return_s: 1.5}
+  parameters: {carry_m: 0.30, carry_s: 1.5, return_s: 1.5, return_turn_deg: 90}
 cameras:
   - name: camera0
     width: 240

@@ -29,7 +29,7 @@ GRASP_PARAMETERS = {"finger_close_rad": 1.2, "thumb_flex_rad": 0.5, "thumb_rotat
 TASK_PARAMETERS = {
     "grasp": {"approach_s": 2.5, "close_s": 1.0, **GRASP_PARAMETERS},
     "pick": {"approach_s": 2.5, "close_s": 1.0, "lift_height_m": 0.18, "lift_s": 1.5, "carry_m": 0.15,
-             "carry_s": 1.5, "return_s": 0.0, "min_lift_m": 0.15, **GRASP_PARAMETERS},
+             "carry_s": 1.5, "return_s": 0.0, "return_turn_deg": 0.0, "min_lift_m": 0.15, **GRASP_PARAMETERS},
     "handover": {"approach_s": 2.5, "close_s": 1.0, "lift_s": 1.5, "meet_height_m": 0.30, "meet_forward_m": 0.45,
                  "taker_clearance_m": 0.01, "stage_back_m": 0.12, "release_s": 0.7, "withdraw_s": 1.0, "withdraw_m": 0.10,
                  "min_height_m": 0.10, **GRASP_PARAMETERS},
@@ -65,5 +65,8 @@ def task_parameters(task) -> dict:
                              f"got {number}")
         if key in NON_NEGATIVE_PARAMETERS and number < 0:
             raise ValueError(f"{field}: must be >= 0 m, got {number}")
+        # A turn beyond a half turn is the same turn the other way round; the return's slerp takes the short way.
+        if key == "return_turn_deg" and not -180.0 < number < 180.0:
+            raise ValueError(f"{field}: must be between -180 and 180 degrees (exclusive), got {number}")
         out[key] = number
     return out

@@ -23,7 +23,8 @@ are errors; defaults in ``vitadrake.sim.task_vocabulary.TASK_PARAMETERS``):
 - ``grasp``: approach (``approach_s``), close (``close_s``), hold for the rest of the duration.
 - ``pick``: grasp, lift by ``lift_height_m`` (0.18) in ``lift_s``, carry sideways (across the approach)
   by ``carry_m`` (0.15) in ``carry_s``, with ``return_s`` > 0 (default 0: off) carry it back to the
-  lifted pose in that time, hold. Success needs a rise of at least ``min_lift_m`` (0.15). A carry that
+  lifted pose in that time, turned by ``return_turn_deg`` (default 0) about the vertical through the
+  object's centre on the way, hold. Success needs a rise of at least ``min_lift_m`` (0.15). A carry that
   would bring the object within ``CARRY_CLEARANCE_M`` of the carrying arm (vitadrake.sim.carry_check)
   goes the other way, else is cut short (``_plan_clear_of_the_arm``).
 - ``handover``: the first robot grasps the object and lifts it to the meeting point (between the two
@@ -56,7 +57,7 @@ import dataclasses
 from typing import Dict, List, Optional
 
 import numpy as np
-from pydrake.math import RigidTransform
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.trajectories import PiecewisePolynomial
 
 from vitadrake.sim.arm_ik import ArmIk, IkError, interpolate_pose
@@ -366,7 +367,11 @@ def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_
                 expectation["carry"] = f"p_WH + {np.round(params['carry_m'] * side[:2], 3).tolist()} m"
             end = t_carried
             if params["return_s"] > 0:   # carried back to the lifted pose (out of a camera's view and back)
-                timeline[giver.name].append((t_carried + params["return_s"], X_lifted, closed_hand, True))
+                X_returned = turned_about_vertical(X_lifted, (X_lifted @ X_grasp.inverse() @ X_WO).translation(),
+                                                   np.radians(params["return_turn_deg"]))
+                timeline[giver.name].append((t_carried + params["return_s"], X_returned, closed_hand, True))
+                if params["return_turn_deg"] != 0 and "carry" in expectation:
+                    expectation["carry"] += f", back turned {params['return_turn_deg']:g} deg about the vertical"
                 phases.append(("return", t_carried, t_carried + params["return_s"]))
                 end = t_carried + params["return_s"]
         if task.name == "handover":
@@ -405,6 +410,12 @@ def _plan_with(task, params, duration_s: float, robots: List[RobotTaskInput], X_
                         take_rejections=take_rejections, carry_hit=carry_hit, carry_share=carry_share)
     return TaskPlan(task.name, duration_s, arm_q, hand_q, phases, expectation, waypoints, grasp=candidate, take=take,
                     take_rejections=take_rejections)
+
+
+def turned_about_vertical(X_WH: RigidTransform, p_WC: np.ndarray, angle_rad: float) -> RigidTransform:
+    """``X_WH`` turned by ``angle_rad`` about the vertical line through the point ``p_WC``."""
+    p_WC = np.asarray(p_WC, dtype=float)
+    return RigidTransform(p_WC) @ RigidTransform(RotationMatrix.MakeZRotation(angle_rad)) @ RigidTransform(-p_WC) @ X_WH
 
 
 def _hold_home(homes: Dict[str, np.ndarray], duration_s: float) -> tuple:
