@@ -499,7 +499,7 @@ def test_suite_objects_may_be_your_own_meshes(tmp_path):
     assert [s.object for s in specs] == ["camera", "camera", "mine", "mine", "part", "part"]   # named by file stem
     assert all(s.id.startswith(f"pick-{s.object}-synthetic-ours-s") for s in specs)
     assert [s.id for s in specs] == [s.id for s in ev.expand_suite(ev.load_suite(suite_file))]   # deterministic
-    # The shipped object's ids are those it always had; editing a mesh makes new episodes.
+    # The shipped object's ids are the same in any suite; editing a mesh makes new episodes.
     shipped = ev.expand_suite(ev.Suite("c", (ev.Group(("camera",), ("pick",), ("synthetic",), (0, 1), ("ours",)),)))
     assert [s.id for s in specs[:2]] == [s.id for s in shipped]
     base = load_scenario(diagrams_dir() / "sim_pick.yaml")
@@ -701,3 +701,25 @@ def test_evaluate_stopped_keeps_its_finished_episodes_and_stops_its_workers(tmp_
     running = [pid for pid in workers if Path(f"/proc/{pid}").exists()
                and Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"]
     assert len(workers) >= 2 and not running, (workers, running)
+
+
+def test_an_episode_recorded_before_its_shipped_scenario_changed_is_not_reused(tmp_path, monkeypatch):
+    """The id covers the shipped scenario file's content: a rerun into the same folder after a scenario
+    changed (sim_pick_out_of_view's return, turned a quarter turn) runs its episodes again."""
+    import shutil
+
+    import vitadrake.paths
+    from vitadrake.paths import diagrams_dir
+
+    suite = ev.Suite("c", (ev.Group(("camera",), ("pick", "grasp"), ("synthetic",), (0,), ("ours",)),))
+    before = [s.id for s in ev.expand_suite(suite)]
+    copy = tmp_path / "diagrams"
+    shutil.copytree(diagrams_dir(), copy)
+    monkeypatch.setattr(vitadrake.paths, "diagrams_dir", lambda: copy)
+    assert [s.id for s in ev.expand_suite(suite)] == before                  # the same files: the same ids
+    text = (copy / "sim_pick.yaml").read_text()
+    (copy / "sim_pick.yaml").write_text(text.replace("duration_s: 8.0", "duration_s: 9.0"))
+    assert "duration_s: 9.0" in (copy / "sim_pick.yaml").read_text()
+    pick, grasp = [s.id for s in ev.expand_suite(suite)]
+    assert pick != before[0] and grasp == before[1]                           # only the changed scenario's
+

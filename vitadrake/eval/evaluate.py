@@ -558,11 +558,13 @@ def episode_overrides(obj: str, task: str, backbone: str, seed: int, variant: st
 
 
 def episode_id(obj: str, task: str, backbone: str, seed: int, variant: str, scenario_file: str, text: str,
-               mesh_key: Optional[list] = None) -> str:
+               mesh_key: Optional[list] = None, scenario_key: Optional[str] = None) -> str:
     """``mesh_key``: for a user's mesh, what tells it apart (its content hash and scale), so an edited
-    mesh is a new episode; shipped objects keep the ids they always had."""
-    digest = hashlib.sha256(json.dumps([RECORD_VERSION, scenario_file, text, backbone, obj] + (mesh_key or []),
-                                       sort_keys=True).encode())
+    mesh is a new episode. ``scenario_key``: the shipped scenario file's content hash, so an episode
+    recorded before its scenario changed (sim_pick_out_of_view's return turned a quarter turn) is run
+    again, not reused."""
+    digest = hashlib.sha256(json.dumps([RECORD_VERSION, scenario_file, text, backbone, obj] + (mesh_key or [])
+                                       + ([scenario_key] if scenario_key else []), sort_keys=True).encode())
     return f"{task}-{obj}-{backbone}-{variant}-s{seed}-{digest.hexdigest()[:8]}"
 
 
@@ -570,6 +572,7 @@ def expand_suite(suite: Suite, backbones: Optional[Dict[str, BackboneFactory]] =
                  timeout_s: Optional[float] = None) -> List[EpisodeSpec]:
     """The suite's episodes, in order, without duplicates. ``backbones``: custom backbones by name."""
     from vitadrake.geometry.mesh_io import file_sha256
+    from vitadrake.paths import diagrams_dir
 
     backbones = {**suite.backbones, **(backbones or {})}
     specs, seen = [], set()
@@ -578,7 +581,7 @@ def expand_suite(suite: Suite, backbones: Optional[Dict[str, BackboneFactory]] =
                                                    for j, o in enumerate(g.objects)))
               for i, g in enumerate(suite.groups)]
     _check_object_names(groups)
-    hashes = {}
+    hashes, scenario_hashes = {}, {}
     for group in groups:
         for entry in group.objects:
             obj = _object_label(entry)
@@ -603,8 +606,11 @@ def expand_suite(suite: Suite, backbones: Optional[Dict[str, BackboneFactory]] =
                                 dict(factory.parameters) if factory else None)
                             text = json.dumps(overrides, sort_keys=True)
                             scenario_file = TASKS[task]["scenario"]
+                            if scenario_file not in scenario_hashes:
+                                scenario_hashes[scenario_file] = file_sha256(diagrams_dir() / scenario_file)
                             specs.append(EpisodeSpec(
-                                episode_id(obj, task, backbone, seed, variant, scenario_file, text, mesh_key), obj,
+                                episode_id(obj, task, backbone, seed, variant, scenario_file, text, mesh_key,
+                                           scenario_hashes[scenario_file]), obj,
                                 task, backbone, int(seed), variant, scenario_file, text,
                                 float(timeout_s or suite.timeout_s), factory,
                                 mesh.mesh if mesh else "", mesh.scale if mesh else 1.0))
