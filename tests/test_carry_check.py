@@ -99,3 +99,28 @@ def test_a_pick_that_cannot_keep_the_object_clear_of_the_arm_is_a_failed_plan_sa
     assert plan.failure is not None
     assert "the arm's own" in plan.failure and "must keep 500 mm clear" in plan.failure, plan.failure
     assert "not the other way" in plan.failure, plan.failure
+
+
+def test_the_return_brings_the_object_back_to_the_lifted_place_turned_about_the_vertical(ik, camera):
+    """sim_pick_out_of_view's return_turn_deg: the arm brings the object back to where it was lifted to,
+    turned by that angle about the vertical through its centre (the lost tracker alone, frozen where the
+    object left the image, then has nothing to take back)."""
+    checker = carry_checker(camera[1])
+    straight, turned = (pick(ik, camera, checker, return_turn_deg=turn) for turn in (0.0, 90.0))
+    assert straight.failure is None and turned.failure is None, (straight.failure, turned.failure)
+    assert "turned" not in straight.expectation["carry"]
+    assert "back turned 90 deg about the vertical" in turned.expectation["carry"], turned.expectation["carry"]
+    (_, _, t_lifted), (_, _, t_back) = (next(p for p in turned.phases if p[0] == name) for name in ("lift", "return"))
+    X_HO = X_HO_of(turned)
+
+    def X_WO(plan, t):
+        return ik.hand_pose(plan.arm_q["right"].value(t).ravel()) @ X_HO
+
+    lifted, back, straight_back = X_WO(turned, t_lifted), X_WO(turned, t_back), X_WO(straight, t_back)
+    # Back at the lifted place (IK is solved to 1 mm), the straight return unturned, the turned one turned
+    # a quarter turn about the vertical, its axis still upright.
+    assert np.linalg.norm(back.translation() - lifted.translation()) < 0.003
+    assert np.linalg.norm(straight_back.translation() - lifted.translation()) < 0.003
+    assert straight_back.rotation().multiply(lifted.rotation().inverse()).ToAngleAxis().angle() < np.deg2rad(1.0)
+    turn = back.rotation().multiply(lifted.rotation().inverse()).ToAngleAxis()
+    assert abs(np.rad2deg(turn.angle()) - 90.0) < 1.0 and abs(turn.axis()[2]) > 0.999, (turn.angle(), turn.axis())

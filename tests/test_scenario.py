@@ -222,6 +222,8 @@ def test_unknown_task_and_backbone_list_the_known_ones():
     ("{task: {name: pick, parameters: {lift_s: -1}}}", "task.parameters.lift_s"),
     ("{task: {name: pick, parameters: {carry_s: .nan}}}", "task.parameters.carry_s"),
     ("{task: {name: pick, parameters: {return_s: -0.5}}}", "task.parameters.return_s"),
+    ("{task: {name: pick, parameters: {return_turn_deg: 180}}}", "task.parameters.return_turn_deg"),
+    ("{task: {name: pick, parameters: {return_turn_deg: -270}}}", "task.parameters.return_turn_deg"),
     ("{task: {name: handover, parameters: {release_s: 0}}}", "task.parameters.release_s"),
     ("{task: {name: pick, parameters: {lift_height_m: -0.1}}}", "task.parameters.lift_height_m"),
     ("{task: {name: grasp, parameters: {lift_s: 1}}}", "task.parameters.lift_s"),   # not the grasp's

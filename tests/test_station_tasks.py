@@ -95,7 +95,7 @@ def test_the_out_of_view_pick_at_seed_2_keeps_the_camera_clear_of_the_arm_and_ho
 
 
 def test_out_of_view_the_pose_is_held_by_touch_within_a_centimetre_and_the_tracker_takes_it_back(tmp_path_factory):
-    """sim_pick_out_of_view at seed 3: the carry takes the camera out of the image and back. The tracker
+    """sim_pick_out_of_view at seed 3: the carry takes the camera out of the image and back, turned. The tracker
     says lost for over a second once less than half of the object is in the image (before, it slid 25 mm
     along the image's edge while still tracking, and the pose held by touch kept that: 32 mm off); the
     pose is held by touch within a centimetre at every lost frame, and the tracker tracks again, reseeded
@@ -115,6 +115,28 @@ def test_out_of_view_the_pose_is_held_by_touch_within_a_centimetre_and_the_track
     back = t > 8.7                                                   # back at the lifted pose from 8.5 s
     assert np.all(state[back] == BACKBONE_STATES.index("tracking")), state[back]
     assert pe[back].max() < 0.01, pe[back].max()
+
+
+def test_out_of_view_the_tracker_alone_does_not_take_the_object_back(tmp_path_factory):
+    """The same episode with the backbone alone (never refined nor reseeded, as ``--compare`` runs it): the
+    object comes back a quarter turn round, away from where the lost tracker froze, and the tracker never
+    finds it again (64.7 mm off at the end, measured), where, reseeded by touch, it tracks it within 1 mm."""
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.eval.evaluate import with_variant
+    from vitadrake.paths import diagrams_dir
+    from vitadrake.scenario import load_scenario
+
+    out = tmp_path_factory.mktemp("out_of_view_alone")
+    scenario = load_scenario(diagrams_dir() / "sim_pick_out_of_view.yaml", scenario_text="{random_seed: 3}")
+    metrics = run_episode(with_variant(scenario, "visual_only"), str(out), progress=False, record=False)
+    assert metrics["task_success"]["success"], metrics["task_success"]
+    trajectory = np.load(out / "trajectory.npz")
+    t, state = trajectory["time"], trajectory["backbone_state"]
+    assert metrics["refined_frames"] == 0 and metrics["pose_sources"]["held_by_touch"] == 0, metrics["pose_sources"]
+    pe = np.linalg.norm(trajectory["X_visual"][:, :3, 3] - trajectory["X_true"][:, :3, 3], axis=1)
+    assert pe[(t > 5.5) & (state == BACKBONE_STATES.index("lost"))].max() > 0.05    # lost: over 5 cm off
+    back = t > 8.7
+    assert pe[back].min() > 0.05, pe[back].min()
 
 
 def test_a_correct_pose_of_a_bracket_grasped_by_its_edge_is_left_as_vision_saw_it(tmp_path):
