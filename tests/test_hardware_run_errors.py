@@ -342,17 +342,22 @@ def test_a_device_that_never_measured_or_dropped_gives_nan_not_zeros():
     assert np.all(np.isfinite(q)) and np.all(np.isfinite(taxels)) and not status.unmeasured_arm_frames
 
 
-def test_a_device_that_never_connects_or_drops_is_named_on_the_console():
-    arm = {"host": "127.0.0.5", "connections": 0, "disconnects": 0, "last_error": "ConnectionRefusedError: refused"}
+def test_a_device_that_drops_or_comes_back_is_named_on_the_console():
+    # At the first status every device has given a sample (wait_for_first_samples): nothing to say yet.
+    arm = {"host": "127.0.0.5", "connections": 1, "disconnects": 0, "last_error": ""}
     hand = {"port": "/dev/hand", "replies": 10, "disconnects": 0, "reconnects": 0, "last_error": ""}
     first = {"arms": {"right": arm}, "hands": {"right": hand}}
-    lines = HardwareHandles.events(None, first)
-    assert len(lines) == 1 and "arm right: no connection to 127.0.0.5:30004: ConnectionRefusedError" in lines[0]
-    dropped = {"arms": {"right": dict(arm, connections=1)},
+    assert HardwareHandles.events(None, first) == []
+    assert HardwareHandles.events(first, first) == []
+    dropped = {"arms": {"right": dict(arm, disconnects=1, last_error="ConnectionResetError: reset")},
                "hands": {"right": dict(hand, disconnects=1, last_error="OSError: [Errno 5] Input/output error")}}
     lines = HardwareHandles.events(first, dropped)
-    assert lines[0] == "arm right: connected to 127.0.0.5:30004"
-    assert lines[1].startswith("hand right: /dev/hand disconnected: OSError: [Errno 5]")
+    assert lines[0].startswith("arm right: lost 127.0.0.5:30004: ConnectionResetError: reset"), lines
+    assert lines[1].startswith("hand right: /dev/hand disconnected: OSError: [Errno 5]"), lines
+    back = {"arms": {"right": dict(dropped["arms"]["right"], connections=2)},
+            "hands": {"right": dict(dropped["hands"]["right"], reconnects=1)}}
+    assert HardwareHandles.events(dropped, back) == ["arm right: reconnected to 127.0.0.5:30004",
+                                                     "hand right: /dev/hand reopened"]
 
 
 def test_a_recordings_own_size_and_rate_are_said_to_replace_the_configured_ones(tmp_path, capsys, fake_serial):

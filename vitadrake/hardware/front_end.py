@@ -86,33 +86,28 @@ class HardwareHandles:
 
     @staticmethod
     def events(before: dict | None, now: dict) -> list[str]:
-        """One line per device that has not connected yet (at the first status, ``before`` None), that
-        dropped or that came back since ``before`` (two ``status`` results), naming its address and the
-        error: the status line's counters alone do not say why a device gives no data."""
+        """One line per device that dropped or came back since ``before`` (two ``status`` results; none
+        at the first status, ``before`` None), naming its address and the error: the status line's
+        counters alone do not say why a device gives no data. A device that never connected does not
+        get here: ``wait_for_first_samples`` stops the run before its first frame, naming it."""
+        if before is None:
+            return []
         lines = []
         unmeasured = "its joints are unmeasured (NaN in the log): no touch-based pose until it"
         for name, a in now["arms"].items():
-            b = before["arms"][name] if before else None
+            b = before["arms"][name]
             where = f"{a['host']}:{rtde_protocol.PORT}"
-            if b is None and a["connections"] == 0:
-                lines.append(f"arm {name}: no connection to {where}: {a['last_error'] or 'no data yet'}; "
-                             f"{unmeasured} connects")
-            elif b is not None and a["disconnects"] > b["disconnects"]:
+            if a["disconnects"] > b["disconnects"]:
                 lines.append(f"arm {name}: lost {where}: {a['last_error'] or 'no data'}; {unmeasured} reconnects")
-            elif b is not None and a["connections"] > b["connections"]:
-                lines.append(f"arm {name}: {'re' if b['connections'] else ''}connected to {where}")
+            elif a["connections"] > b["connections"]:
+                lines.append(f"arm {name}: reconnected to {where}")
         for name, h in now["hands"].items():
-            b = before["hands"][name] if before else None
-            if b is None and h["replies"] == 0:
-                lines.append(f"hand {name}: no reply on {h['port']}"
-                             f"{': ' + h['last_error'] if h['last_error'] else ''}; {unmeasured} replies")
-            elif b is not None and h["disconnects"] > b["disconnects"]:
+            b = before["hands"][name]
+            if h["disconnects"] > b["disconnects"]:
                 lines.append(f"hand {name}: {h['port']} disconnected: {h['last_error'] or 'no reply'}; "
                              f"{unmeasured} is reopened")
-            elif b is not None and h["reconnects"] > b["reconnects"]:
+            elif h["reconnects"] > b["reconnects"]:
                 lines.append(f"hand {name}: {h['port']} reopened")
-            elif b is not None and b["replies"] == 0 and h["replies"] > 0:
-                lines.append(f"hand {name}: replies on {h['port']}")
         return lines
 
     def status_line(self, context) -> str:
