@@ -23,8 +23,8 @@ are errors; defaults in ``vitadrake.sim.task_vocabulary.TASK_PARAMETERS``):
 - ``grasp``: approach (``approach_s``), close (``close_s``), hold for the rest of the duration.
 - ``pick``: grasp, lift by ``lift_height_m`` (0.18) in ``lift_s``, carry sideways (across the approach)
   by ``carry_m`` (0.15) in ``carry_s``, with ``return_s`` > 0 (default 0: off) carry it back to the
-  lifted pose in that time, turned by ``return_turn_deg`` (default 0) about the vertical through the
-  object's centre on the way, hold. Success needs a rise of at least ``min_lift_m`` (0.15). A carry that
+  lifted pose in that time, turned by ``return_turn_deg`` (default 0) on the way about the vertical
+  through the object frame's origin (its centre), hold. Success needs a rise of at least ``min_lift_m`` (0.15). A carry that
   would bring the object within ``CARRY_CLEARANCE_M`` of the carrying arm (vitadrake.sim.carry_check)
   goes the other way, else is cut short (``_plan_clear_of_the_arm``).
 - ``handover``: the first robot grasps the object and lifts it to the meeting point (between the two
