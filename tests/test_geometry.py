@@ -343,6 +343,46 @@ def test_bake_workers_leave_ctrl_c_and_sigterm_to_the_parent(tmp_path, monkeypat
     assert signal.getsignal(signal.SIGTERM) is previous
 
 
+def _fail_on_a_chunk(args):
+    raise RuntimeError("a chunk failed")
+
+
+def test_a_bake_ends_its_workers_by_closing_the_pool_not_by_terminating_it(tmp_path, monkeypatch):
+    # With `with Pool()`, every bake ended in Pool.terminate(): the workers get SIGTERM after the
+    # parent has locked them out of the task queue, and once (a clean-clone run) one was never ended
+    # and the bake waited on it forever. Closed, the pool sends each worker its end.
+    import multiprocessing
+    import multiprocessing.pool
+
+    from vitadrake.geometry import signed_distance
+
+    obj = write_obj_with_normals(trimesh.creation.box(extents=[0.02, 0.02, 0.02]), tmp_path / "cube.obj")
+    terminated, exit_codes = [], []
+    terminate, join = multiprocessing.pool.Pool.terminate, multiprocessing.pool.Pool.join
+
+    def recording_terminate(self):
+        terminated.append(self)
+        terminate(self)
+
+    def recording_join(self):
+        join(self)
+        exit_codes.extend(p.exitcode for p in self._pool)
+
+    monkeypatch.setattr(multiprocessing.pool.Pool, "terminate", recording_terminate)
+    monkeypatch.setattr(multiprocessing.pool.Pool, "join", recording_join)
+    bounds = np.array([[-0.01] * 3, [0.01] * 3])
+    grid = SignedDistanceGrid.bake(obj, bounds, spacing=0.005, margin=0.0, workers=2, progress=False)
+    assert grid.values.shape == (5, 5, 5) and grid.values[2, 2, 2] == pytest.approx(-0.01, abs=1e-6)
+    assert terminated == [] and exit_codes == [0, 0], (terminated, exit_codes)
+    assert multiprocessing.active_children() == []
+    # A chunk that fails still stops the workers at once, and the error reaches the caller.
+    monkeypatch.setattr(signed_distance, "_bake_chunk", _fail_on_a_chunk)
+    with pytest.raises(RuntimeError, match="a chunk failed"):
+        SignedDistanceGrid.bake(obj, bounds, spacing=0.005, margin=0.0, workers=2, progress=False)
+    assert len(terminated) == 1
+    assert multiprocessing.active_children() == []
+
+
 def test_a_body_stands_when_its_centre_of_mass_is_over_its_footprint():
     from vitadrake.geometry.resting import overhang_m
 

@@ -143,10 +143,19 @@ class SignedDistanceGrid:
         if workers > 1:
             import multiprocessing as mp
 
-            with mp.get_context("fork").Pool(workers, initializer=_leave_signals_to_the_parent) as pool:
+            pool = mp.get_context("fork").Pool(workers, initializer=_leave_signals_to_the_parent)
+            try:
                 for i, chunk_values in enumerate(pool.imap(_bake_chunk, [(str(obj_path), c) for c in chunks])):
                     values.append(chunk_values)
                     _report(progress, name, i + 1, len(chunks), start)
+            except BaseException:
+                pool.terminate()   # an error or Ctrl-C: stop the workers at once
+                raise
+            # Done: the workers are sent their end and exit by themselves. The pool's terminate() (what
+            # `with Pool()` does) ends them with SIGTERM instead, and once in a clean-clone run a worker it
+            # had locked out of the task queue was never ended, and the bake waited on it forever.
+            pool.close()
+            pool.join()
         else:
             exact = ExactSignedDistance(obj_path)
             for i, c in enumerate(chunks):
