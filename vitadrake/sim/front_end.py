@@ -52,6 +52,7 @@ from vitadrake.geometry.descriptions import load_arm_description, load_hand_desc
 from vitadrake.front_end_ports import FrontEndPorts
 from vitadrake.geometry.object_model import ObjectModel, load_object_model
 from vitadrake.geometry.pinhole import centred_from_rendered
+from vitadrake.geometry.pose import transform_points
 from vitadrake.profiling import section
 from vitadrake.robot_mask import RobotMask
 from vitadrake.scenario import Scenario, check_fixed_pose, resolve_path
@@ -300,9 +301,9 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model, progress: bool =
             continue
         info = color_camera.core().intrinsics()
         X_WC = X_WB_cam @ color_camera.core().sensor_pose_in_camera_body()
-        X_WO = first.X_WO_initial
-        _check_camera_sees(scenario, i, X_WC, info, X_WO.multiply(object_models[0].points_O.T).T,
-                           object_models[0].normals_O @ X_WO.rotation().matrix().T)
+        X_WO, model = first.X_WO_initial, object_models[0]
+        _check_camera_sees(scenario, i, X_WC, info, transform_points(X_WO, model.points_O),
+                           model.normals_O @ X_WO.rotation().matrix().T)
         # The backbones measure the images with pixel centres at integers, as on hardware (pinhole).
         ports.camera_info, ports.X_WC = centred_from_rendered(info), X_WC
         ports.color_image, ports.label_image = camera.color_image_output_port(), camera.label_image_output_port()
