@@ -26,6 +26,9 @@ backbone:
 estimator:
   period_s: 0.03333333333333333   # the camera's 30 Hz
   feasibility: {contact_threshold_m: 0.01}
+  # The table top's height in W: repaired and held poses are kept above it (remove the line if the
+  # objects do not rest on a horizontal table, or W is not level).
+  refiner: {support_plane_z_m: 0.0}
 hardware:
   allow_motion: false
   virtual: false

@@ -401,3 +401,70 @@ def test_hold_by_touch_keeps_the_carried_pose_when_the_repair_turns_it_over(box_
     assert kept.result.chosen_start == "held: carried" and not kept.result.accepted
     np.testing.assert_allclose(kept.result.X_WO.GetAsMatrix4(), X_carried.GetAsMatrix4(), atol=1e-12)
     assert "carried pose kept" in kept.result.notes[-1]
+
+
+# --- The support plane: the table the object rests on ------------------------------------------------
+
+def test_support_points_lie_under_the_object_on_a_grid_fixed_in_the_world(box_model):
+    from vitadrake.estimation.refinement import support_points
+
+    lo, hi = box_model.mesh.bounds          # the 6 x 4 x 10 cm box about its centre
+    X_resting = RigidTransform([0.0013, -0.0021, -lo[2]])     # its bottom on the plane z = 0
+    p = support_points(box_model, X_resting, 0.0, 0.02)
+    assert len(p) and np.all(p[:, 2] == 0.0)
+    # Under the box's footprint, grown by at most the distance; 5 mm apart on multiples of 5 mm in W.
+    assert np.allclose(np.round(p[:, :2] / 0.005) * 0.005, p[:, :2])
+    x, y = p[:, 0] - 0.0013, p[:, 1] + 0.0021
+    assert x.min() < lo[0] + 0.003 and x.max() > hi[0] - 0.003 and y.min() < lo[1] + 0.003 and y.max() > hi[1] - 0.003
+    assert np.all(np.abs(x) < hi[0] + 0.0201) and np.all(np.abs(y) < hi[1] + 0.0201)
+    # Lifted farther than the distance, none; no plane known, none.
+    assert len(support_points(box_model, RigidTransform([0.0, 0.0, -lo[2] + 0.03]), 0.0, 0.02)) == 0
+    assert len(support_points(box_model, X_resting, None, 0.02)) == 0
+
+
+def _one_side_pad(box_model, z, radius=0.009):
+    """One flat pad on the +x face of the box at the identity, at height ``z``: it determines x only."""
+    lo, hi = box_model.mesh.bounds
+    p_WR, n = _pad(np.array([hi[0], 0.0, z]), [-1.0, 0.0, 0.0], radius)
+    return np.array([[hi[0], 0.0, z]]), n[None], p_WR
+
+
+def test_a_repair_is_lifted_out_of_the_table_it_was_pushed_into(box_model):
+    """The box on a table (its bottom at the plane), touched on one side face, its visual pose 8 mm into
+    the table: with the table known, the repair lifts it out (its bottom within the penetration
+    tolerance of the plane) and acceptance takes it; without, the touch leaves the height to vision."""
+    from vitadrake.estimation.refinement import acceptance
+
+    lo, hi = box_model.mesh.bounds
+    p_WS, n_WS, p_WR = _one_side_pad(box_model, 0.0)
+    table = RefinerParams(support_plane_z_m=float(lo[2]))
+    X_visual = RigidTransform([0.0, 0.0, -0.008])
+    lifted = acceptance(box_model, X_visual, refine_pose(box_model, X_visual, p_WS, n_WS, p_WR, table),
+                        p_WS, n_WS, p_WR, table)
+    assert lifted.accepted and lifted.touch_energy_refined < lifted.touch_energy_visual - 1.0
+    bottom = lo[2] + lifted.X_WO.translation()[2]
+    assert lo[2] - 0.0025 < bottom < lo[2] + 0.001, bottom - lo[2]
+    assert lifted.exact_penetration_max_m < 0.0025
+    for off in (RefinerParams(), RefinerParams(support_plane_z_m=float(lo[2]), support_plane=False)):
+        kept = refine_pose(box_model, X_visual, p_WS, n_WS, p_WR, off)
+        assert abs(kept.X_WO.translation()[2] + 0.008) < 0.0005, kept.X_WO.translation()
+
+
+def test_the_table_is_never_taken_for_a_taxels_contact(box_model):
+    """A small pad (5 mm) on the +x face 4 mm above the table, and a visual pose 5 mm off the pad. The
+    table's points under the box lie on its bottom face, and were they part of the taxel's patch (the
+    24 points nearest the taxel) the taxel would count as touching and the box would stay 5 mm off
+    (measured). The repair pulls it back towards the pad as it does with no table known."""
+    lo, hi = box_model.mesh.bounds
+    p_WS, n_WS, p_WR = _one_side_pad(box_model, lo[2] + 0.004, radius=0.005)
+    X_visual = RigidTransform([-0.005, 0.0, 0.0])
+    result = refine_pose(box_model, X_visual, p_WS, n_WS, p_WR, RefinerParams(support_plane_z_m=float(lo[2])))
+    alone = refine_pose(box_model, X_visual, p_WS, n_WS, p_WR, RefinerParams())
+    assert result.X_WO.translation()[0] > -0.003, result.X_WO.translation()
+    assert np.allclose(result.X_WO.translation(), alone.X_WO.translation(), atol=1e-4)
+
+
+@pytest.mark.parametrize("value", [float("nan"), "table", True])
+def test_a_bad_support_height_is_named(value):
+    with pytest.raises(ValueError, match="support_plane_z_m"):
+        RefinerParams(support_plane_z_m=value).validate()

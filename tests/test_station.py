@@ -636,3 +636,20 @@ def test_a_front_end_without_a_robot_mask_is_refused_naming_the_field():
         else:
             add_estimation(builder, scenario, sim.ports, sim.object_models[0], robot_model)
             builder.Build()
+
+
+def test_the_refiner_is_told_the_simulated_tables_height_unless_the_scenario_sets_one():
+    """The sim front end offers the scene's table top; the estimator's refiner keeps its poses above it
+    (RefinerParams.support_plane_z_m). A scenario's own height wins; hardware and replay offer none."""
+    from vitadrake.front_end_ports import FrontEndPorts
+    from vitadrake.station import estimator_params
+
+    station = build_station(load_scenario(diagrams_dir() / "sim_static.yaml"), progress=False)
+    assert station.estimator.params.refiner.support_plane_z_m == station.scene.table_top_z == 0.0
+    ports = FrontEndPorts(robot_positions=None, taxel_values=None, support_plane_z_m=0.25)
+    own = load_scenario(diagrams_dir() / "sim_static.yaml", scenario_text="{estimator: {refiner: {support_plane_z_m: -0.1}}}")
+    assert estimator_params(own, ports).refiner.support_plane_z_m == -0.1
+    plain = Scenario()
+    assert estimator_params(plain, ports).refiner.support_plane_z_m == 0.25
+    assert estimator_params(plain, FrontEndPorts(None, None)).refiner.support_plane_z_m is None
+    assert plain.estimator.refiner.support_plane_z_m is None       # the scenario itself is left as it was

@@ -157,3 +157,31 @@ def test_a_correct_pose_of_a_bracket_grasped_by_its_edge_is_left_as_vision_saw_i
     visual, refined = metrics["visual"], metrics["refined"]
     assert refined["add_auc"] >= visual["add_auc"] - 0.3 and refined["add_s_auc"] >= visual["add_s_auc"] - 0.3, metrics
     assert refined["pe_mean_m"] <= visual["pe_mean_m"] + 0.0003, metrics
+
+
+def test_a_pose_held_while_the_fingers_close_on_the_table_stays_out_of_the_table(tmp_path):
+    """The stapler's out-of-view pick with the synthetic backbone at seed 2. The backbone lost the stapler behind the approaching hand; the closing fingers push it, and
+    the touch-only hold at their first contacts turned the pose 39 degrees, its lowest point 58 mm into
+    the table (measured before the refiner knew the table). With the table as a support plane the held
+    poses stay within a few millimetres of its top (measured: 3.7 mm in at most)."""
+    import json
+
+    import trimesh
+
+    from vitadrake.eval.episode import run_episode
+    from vitadrake.eval.evaluate import episode_overrides, with_shipped_object
+    from vitadrake.paths import diagrams_dir, models_dir
+    from vitadrake.scenario import load_scenario
+
+    overrides = episode_overrides("stapler", "pick_out_of_view", "synthetic", 2, "ours")
+    scenario = with_shipped_object(load_scenario(diagrams_dir() / "sim_pick_out_of_view.yaml",
+                                                 scenario_text=json.dumps(overrides)), "stapler")
+    run_episode(scenario, str(tmp_path), progress=False, record=False)
+    trajectory = np.load(tmp_path / "trajectory.npz")
+    source = np.array(trajectory["pose_source_names"])[trajectory["pose_source"]]
+    held = source == "held_by_touch"
+    assert held.sum() >= 2, source
+    vertices = np.asarray(trimesh.load(models_dir() / "objects" / "stapler" / "stapler.obj", force="mesh").vertices)
+    X = trajectory["X_refined"][held]
+    lowest = np.min(np.einsum("kij,vj->kvi", X[:, :3, :3], vertices)[..., 2] + X[:, None, :3, 3][..., 2], axis=1)
+    assert lowest.min() > -0.006, lowest

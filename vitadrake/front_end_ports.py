@@ -27,6 +27,9 @@ class FrontEndPorts:
     camera_info / X_WC: that camera's intrinsics and calibrated pose in W.
     X_WO_true: abstract RigidTransform, the ground truth (simulation only; None elsewhere).
     object_label: the object's value in label_image.
+    support_plane_z_m: the height in W of the table top the objects rest on, when the front end knows
+        it (simulation: the scene's table); the refiner keeps its poses above it unless the scenario's
+        ``estimator.refiner.support_plane_z_m`` is set (None: not known, hardware and replay).
     """
 
     robot_positions: object
@@ -40,3 +43,4 @@ class FrontEndPorts:
     X_WC: Optional[RigidTransform] = None
     X_WO_true: object = None
     object_label: int = 1
+    support_plane_z_m: Optional[float] = None

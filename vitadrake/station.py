@@ -277,6 +277,16 @@ def shipped_backbone_params(config, scenario: Optional[Scenario] = None):
     raise ValueError(f"scenario field 'backbone.name': {config.name!r} is unknown")
 
 
+def estimator_params(scenario: Scenario, ports: FrontEndPorts):
+    """The scenario's estimator parameters, with the front end's table top as the refiner's support
+    plane where the scenario sets none (``RefinerParams.support_plane_z_m``)."""
+    params = scenario.estimator
+    if params.refiner.support_plane_z_m is None and ports.support_plane_z_m is not None:
+        refiner = dataclasses.replace(params.refiner, support_plane_z_m=float(ports.support_plane_z_m))
+        params = dataclasses.replace(params, refiner=refiner)
+    return params
+
+
 def add_estimation(builder, scenario: Scenario, ports: FrontEndPorts, object_model: ObjectModel,
                    robot_model: RobotModel, meshcat=None, plant=None, object_bodies=(), robot_bodies=(),
                    penetration_period_s: Optional[float] = None) -> Estimation:
@@ -285,7 +295,8 @@ def add_estimation(builder, scenario: Scenario, ports: FrontEndPorts, object_mod
     monitor, logged every frame in the row and every ``penetration_period_s`` on its own."""
     period = scenario.estimator.period_s
     backbone = builder.AddSystem(make_backbone(scenario, object_model, ports.camera_info, ports.object_label))
-    estimator = builder.AddNamedSystem("estimator", VitaZeroEstimator(object_model, robot_model, scenario.estimator))
+    estimator = builder.AddNamedSystem("estimator", VitaZeroEstimator(object_model, robot_model,
+                                                                      estimator_params(scenario, ports)))
     names = {backbone.get_input_port(k).get_name() for k in range(backbone.num_input_ports())}
     if ports.color_image is not None:
         builder.Connect(ports.color_image, backbone.GetInputPort("color_image"))

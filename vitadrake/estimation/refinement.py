@@ -82,6 +82,8 @@ CARRY_BY = ("palm", "taxels")
 # touch_determination: a direction is constrained when a centimetre of motion along it moves the
 # taxels a millimetre off the surface (root sum of squares), the contact springs' scale.
 TOUCH_SINGULAR_VALUE_THRESHOLD = 0.1
+# The support plane's points (support_points), as far apart as the robot cloud's (RobotModel), m.
+SUPPORT_POINT_SPACING_M = 0.005
 
 
 @dataclasses.dataclass
@@ -95,6 +97,15 @@ class RefinerParams:
     # While the backbone says it has lost the object, hold the pose by touch (tactile_refiner.py);
     # off, the backbone's frozen pose is checked like any other (the backbone-alone baseline).
     hold_when_lost: bool = True
+    # The table the object rests on, as a horizontal plane at this height in W (m): a repaired or held
+    # pose may not go through it, the plane's points under the object being repulsive points like the
+    # robot's (see support_points). None: no support known; in simulation the station takes the scene's
+    # table top (vitadrake.station.estimator_params), on hardware set it to the table's height in W.
+    # ``support_plane`` False ignores it. Why: the grasp's closing fingers push an object on the table,
+    # and touch-only holds solved there turned the stapler 18-39 degrees about a horizontal axis, 13-58
+    # mm into the table (synthetic backbone, out-of-view pick, seeds 0 and 2).
+    support_plane: bool = True
+    support_plane_z_m: Optional[float] = None
     # What carries a held pose from frame to frame (tactile_refiner.carried_pose): ``palm``, the palm
     # of the hand whose taxels touch it (RobotModel.palm_poses_W: a held object moves with the palm;
     # closing fingers slide and roll over it), or ``taxels``, the active taxels' own motion.
@@ -208,6 +219,9 @@ class RefinerParams:
                 raise ValueError(f"refiner parameter {name} must be positive, got {getattr(self, name)}")
         if self.num_starts < 1:
             raise ValueError(f"refiner num_starts must be at least 1, got {self.num_starts}")
+        z = self.support_plane_z_m
+        if z is not None and not (isinstance(z, (int, float)) and not isinstance(z, bool) and np.isfinite(z)):
+            raise ValueError(f"refiner parameter support_plane_z_m must be a finite height in metres or None, got {z!r}")
         if self.carry_by not in CARRY_BY:
             raise ValueError(f"refiner carry_by {self.carry_by!r} is unknown; expected one of {CARRY_BY}")
 
@@ -464,6 +478,43 @@ def cull_robot_points(model: ObjectModel, X_WO: RigidTransform, p_WR: np.ndarray
     return p_WR[phi < distance]
 
 
+def support_height(params: RefinerParams) -> Optional[float]:
+    """The support plane's height the refiner keeps its poses above, or None (unknown, or switched off)."""
+    return params.support_plane_z_m if params.support_plane else None
+
+
+def support_points(model: ObjectModel, X_WO: RigidTransform, z: Optional[float], distance: float,
+                   spacing: float = SUPPORT_POINT_SPACING_M) -> np.ndarray:
+    """Points (K, 3) in W on the support plane at height ``z`` closer to the object's surface than
+    ``distance`` at pose ``X_WO``: a grid of spacing ``spacing`` fixed in W (so a pose's points do
+    not shift from frame to frame) over the disc where the object's bounding sphere, grown by
+    ``distance``, meets the plane. Empty when ``z`` is None or the object is farther from the plane.
+
+    Why points: the refiner's repulsive springs already push robot points out of the object; points
+    of the table top under it are repulsive points like those, so the table needs no energy term of
+    its own. Sampled 5 mm apart, a rounded bottom sags less than a millimetre between them (within
+    ``penetration_tolerance_m``)."""
+    if z is None:
+        return np.zeros((0, 3))
+    if not np.isfinite(X_WO.translation()).all():
+        return np.zeros((0, 3))
+    c_W = X_WO @ model.center_O
+    reach = model.center_radius + distance
+    height = c_W[2] - z
+    if abs(height) >= reach:
+        return np.zeros((0, 3))
+    r = np.sqrt(reach**2 - height**2)
+    i = np.arange(np.floor((c_W[0] - r) / spacing), np.ceil((c_W[0] + r) / spacing) + 1)
+    j = np.arange(np.floor((c_W[1] - r) / spacing), np.ceil((c_W[1] + r) / spacing) + 1)
+    x, y = np.meshgrid(i * spacing, j * spacing, indexing="ij")
+    inside = (x - c_W[0]) ** 2 + (y - c_W[1]) ** 2 <= r**2
+    p_WE = np.stack([x[inside], y[inside], np.full(int(inside.sum()), float(z))], axis=1)
+    if len(p_WE) == 0:
+        return p_WE
+    phi, _ = model.signed_distance(transform_points(X_WO.inverse(), p_WE))
+    return p_WE[phi < distance]
+
+
 def _voxel_subsample(points: np.ndarray, spacing: float) -> np.ndarray:
     """One point per occupied cube of side ``spacing`` (the first in input order, so deterministic)."""
     if len(points) == 0 or spacing <= 0:
@@ -586,7 +637,10 @@ def acceptance(model: ObjectModel, X_visual: RigidTransform, result: RefinementR
     if len(p_WR):
         p_WR = cull_robot_points(model, X_visual, p_WR, params.cull_distance_m)
     data = dataclasses.replace(params, regularization=False, attraction=True, repulsion=True)
-    problem = RefinementProblem(model, X_visual, p_WS, n_WS, p_WR, data, presorted=True)
+    # The table counts as in the solve (refine_pose): a repair through it explains nothing better.
+    patches = taxel_patches(p_WS, p_WR, params.taxel_patch_radius_m)
+    p_WR = np.concatenate([p_WR, support_points(model, X_visual, support_height(params), params.cull_distance_m)])
+    problem = RefinementProblem(model, X_visual, p_WS, n_WS, p_WR, data, presorted=True, patch_points_W=patches)
     R, p = problem.pivot_poses([X_visual, result.X_WO])
     e_visual, e_refined = problem.evaluate(R, p, np.zeros((2, 6)), jacobian=False)
     sigmas = uncertainty_sigmas(model, X_visual, result.X_WO, params)
@@ -651,6 +705,9 @@ def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS
         p_WR = cull_robot_points(model, X_WO, p_WR, params.cull_distance_m, params.robot_point_spacing_m)
     # The taxels' contact patches, from the robot cloud near them (fixed: only the object moves).
     patches = taxel_patches(p_WS, p_WR, params.taxel_patch_radius_m)
+    # The table under the object repels like the robot (after the patches: a taxel touches the
+    # object, never the table).
+    p_WR = np.concatenate([p_WR, support_points(model, X_WO, support_height(params), params.cull_distance_m)])
     if params.method == "icp":
         result = _refine_icp(model, X_WO, p_WS, params, extra)
     elif params.method == "paper":

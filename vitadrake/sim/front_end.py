@@ -276,7 +276,8 @@ def add_sim_front_end(builder, scenario: Scenario, robot_model, progress: bool =
     # Cameras.
     object_label = int(first.body.index())   # MultibodyPlant labels visual geometry by body index
     ports = FrontEndPorts(robot_positions=robot_q.get_output_port(), taxel_values=taxels.GetOutputPort("taxel_values"),
-                          X_WO_true=truth.GetOutputPort("X_WO_true"), object_label=object_label)
+                          X_WO_true=truth.GetOutputPort("X_WO_true"), object_label=object_label,
+                          support_plane_z_m=scene.table_top_z)
     render = None
     if scenario.cameras:
         # The cameras' own SceneGraph (vitadrake.sim.render_scene): a render engine in the plant's would
