@@ -239,7 +239,11 @@ def test_faults_are_counted_and_recovered(tmp_path):
     right = emitted.arm_idx["right"]
     # (Not frame 0: the station waits for every device's first sample before it.)
     unmeasured = [f for f in log if np.isnan(f.robot_positions[right]).all()]
-    assert len(unmeasured) > 1 and all(1.0 < f.time_s < 3.0 for f in unmeasured)
+    # Until the receiver's next attempt after the restart at 2 s: one per reconnect_interval_s (1 s) of
+    # host time, which a loaded machine stretched past 3 s of session time once in a clean-clone run.
+    interval = next(a.reconnect_interval_s for a in scenario.hardware.arms if a.robot == "right")
+    assert len(unmeasured) > 1 and all(1.0 < f.time_s < 2.0 + 2 * interval for f in unmeasured), \
+        [f.time_s for f in unmeasured[-3:]]
     assert len(unmeasured) == end["frames"]["unmeasured_arm_frames"]["right"]
     skipped = {f.index for f in unmeasured}
     for frame in log:
