@@ -11,7 +11,8 @@ def test_bench_writes_its_report(tmp_path, capsys):
     out = tmp_path / "bench" / "figures.json"
     assert main(["bench", "--cases", "3", "--starts", "4", "--output", str(out)]) == 0
     report = json.loads(out.read_text())
-    assert set(report["stages"]) == {"feasibility", "refinement", "depth_noise_320x240", "depth_tracker_320x240",
+    assert set(report["stages"]) == {"feasibility", "refinement", "refinement_on_a_table", "depth_noise_320x240",
+                                     "depth_tracker_320x240",
                                      "depth_tracker_exclude_robot_320x240", "depth_tracker_plane_kept_320x240",
                                      "depth_tracker_registration_320x240", "robot_mask_render_320x240"}
     # The robots' mask rendered from the joints: the arms and hands fill part of the image, not all of it.
@@ -25,7 +26,7 @@ def test_bench_writes_its_report(tmp_path, capsys):
     assert report["depth_tracker"]["registration_median_add_s_m"] < 0.005
     for stage in report["stages"].values():
         assert stage["median_ms"] > 0 and stage["p90_ms"] >= stage["median_ms"] and stage["n"] > 0
-    assert report["stages"]["refinement"]["n"] == 3
+    assert report["stages"]["refinement"]["n"] == report["stages"]["refinement_on_a_table"]["n"] == 3
     assert report["robustness"]["starts"] == 4 and 0.0 <= report["robustness"]["success_rate"] <= 1.0
     assert report["cases"]["object_triangles"] >= 2000 and report["cases"]["robot_points"] >= 1000
     assert all(3 <= n <= 12 for n in report["cases"]["active_taxels"])

@@ -4,7 +4,9 @@ Cases are constructed grasps (vitadrake.eval.cases) of the shipped mug (a non-co
 than 2000 triangles with a 4 mm wall and a handle): five fingers with six taxels each (30), 3 to 12
 of them active, a robot cloud of several thousand points, and a visual pose perturbed by 1 cm and 5
 degrees from the truth. Reported per stage: median and 90th percentile in milliseconds, with the
-machine. The robustness figure is the share of 200 seeded starts (1 cm, 5 degrees around the true
+machine. ``refinement_on_a_table``: the same solves, each timed beside its ``refinement``, with the mug
+standing on a table (the support plane, ``RefinerParams.support_plane_z_m``, at its lowest point at
+the true pose): the cost of the table's points at a grasp's onset. The robustness figure is the share of 200 seeded starts (1 cm, 5 degrees around the true
 pose of one grasp) that the refiner brings within 2 mm and 2 degrees of the truth.
 
 The whole estimator per camera frame (``estimator_frame``): the ``VitaZeroEstimator`` Diagram on each
@@ -36,6 +38,7 @@ image, whose render the option makes happen on every frame instead of the first 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -388,7 +391,7 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
     from vitadrake.estimation.refinement import RefinerParams, refine_pose
     from vitadrake.eval.cases import make_grasp_case, perturb_pose
     from vitadrake.geometry.object_model import load_object_model
-    from vitadrake.geometry.pose import pose_error
+    from vitadrake.geometry.pose import pose_error, transform_points
 
     if n_cases < 1 or starts < 1:
         print("vitadrake bench: --cases and --starts must be at least 1", file=sys.stderr)
@@ -408,7 +411,7 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
         _progress("building cases", k + 1, n_cases)
     params = RefinerParams()
     refine_pose(mug, cases[0][1], cases[0][0].p_WS[:3], cases[0][0].n_WS[:3], cases[0][0].p_WR, params)  # warm-up
-    feas_ms, refine_ms, improved = [], [], 0
+    feas_ms, refine_ms, table_ms, improved = [], [], [], 0
     for k, (case, X0) in enumerate(cases):
         a = case.active_indices
         start = time.perf_counter()
@@ -417,6 +420,12 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
         start = time.perf_counter()
         result = refine_pose(mug, X0, case.p_WS[a], case.n_WS[a], case.p_WR, params)
         refine_ms.append((time.perf_counter() - start) * 1e3)
+        # The same solve with the mug standing on a table (its lowest point at the true pose on the
+        # support plane), timed beside it: what the table's points cost a grasp's onset.
+        table = dataclasses.replace(params, support_plane_z_m=float(transform_points(case.X_WO_true, mug.mesh.vertices)[:, 2].min()))
+        start = time.perf_counter()
+        refine_pose(mug, X0, case.p_WS[a], case.n_WS[a], case.p_WR, table)
+        table_ms.append((time.perf_counter() - start) * 1e3)
         improved += pose_error(result.X_WO, case.X_WO_true)[0] < pose_error(X0, case.X_WO_true)[0]
         _progress("timing", k + 1, n_cases)
     frames = time_estimator_frames(mug, cases)
@@ -428,6 +437,7 @@ def run_bench(output: str | None = None, n_cases: int = 60, seed: int = 0, start
     report = {
         "machine": machine,
         "stages": {"feasibility": _stats(feas_ms), "refinement": _stats(refine_ms),
+                   "refinement_on_a_table": _stats(table_ms),
                    "depth_noise_320x240": _stats(depth_ms), "depth_tracker_320x240": _stats(tracker_ms),
                    "depth_tracker_exclude_robot_320x240": _stats(excluding_ms),
                    "depth_tracker_plane_kept_320x240": _stats(plane_kept_ms),
