@@ -723,3 +723,34 @@ def test_an_episode_recorded_before_its_shipped_scenario_changed_is_not_reused(t
     pick, grasp = [s.id for s in ev.expand_suite(suite)]
     assert pick != before[0] and grasp == before[1]                           # only the changed scenario's
 
+
+
+def test_an_episode_recorded_by_other_code_or_another_model_of_its_object_is_not_reused(tmp_path, monkeypatch):
+    """The id covers vitadrake's source and the shipped object's files: a rerun into the same folder after
+    the refiner changed (the table became a support plane), or after an object's mesh was edited, runs
+    the episodes again instead of reusing records the current code would not write."""
+    import shutil
+
+    import vitadrake.paths
+    from vitadrake.paths import models_dir
+
+    suite = ev.Suite("c", (ev.Group(("camera", "mug"), ("pick",), ("synthetic",), (0,), ("ours",)),))
+    before = [s.id for s in ev.expand_suite(suite)]
+    assert [s.id for s in ev.expand_suite(suite)] == before                  # deterministic
+    copy = tmp_path / "models"
+    shutil.copytree(models_dir(), copy)
+    monkeypatch.setattr(vitadrake.paths, "models_dir", lambda: copy)
+    assert [s.id for s in ev.expand_suite(suite)] == before                  # the same files: the same ids
+    obj = copy / "objects" / "mug" / "mug.obj"
+    obj.write_text(obj.read_text() + "\n# edited\n")
+    camera, mug = [s.id for s in ev.expand_suite(suite)]
+    assert camera == before[0] and mug != before[1]                           # only the edited object's
+    monkeypatch.setattr(ev, "source_digest", lambda: "other code")
+    assert all(a != b for a, b in zip([s.id for s in ev.expand_suite(suite)], before))
+    # The digest itself follows the source: an edited module changes it.
+    package = tmp_path / "pkg"
+    package.mkdir()
+    (package / "a.py").write_text("x = 1\n")
+    first = ev._tree_digest(package, "*.py")
+    (package / "a.py").write_text("x = 2\n")
+    assert ev._tree_digest(package, "*.py") != first

@@ -14,7 +14,8 @@ overrides. Episodes are independent and deterministic given their seed, so they 
   need vitadrake installed. The runner, the files and the tables are the same.
 
 Each finished episode is written at once to ``OUTPUT/episodes/<id>.json`` (with its per-frame
-trajectory in ``<id>.npz``), through a temporary name and a rename. A rerun with the same output
+trajectory in ``<id>.npz``), through a temporary name and a rename. The id covers the shipped scenario
+file, the overrides, the object's files and vitadrake's source (``episode_id``). A rerun with the same output
 reuses every episode that has a record (``--retry-failed`` reruns the failed ones), so an interrupted
 sweep loses nothing and a finished result is never overwritten. An episode that raises, whose worker
 dies, or that runs past ``--timeout`` is recorded as failed with its error, and the rest goes on. A
@@ -558,14 +559,41 @@ def episode_overrides(obj: str, task: str, backbone: str, seed: int, variant: st
 
 
 def episode_id(obj: str, task: str, backbone: str, seed: int, variant: str, scenario_file: str, text: str,
-               mesh_key: Optional[list] = None, scenario_key: Optional[str] = None) -> str:
+               mesh_key: Optional[list] = None, scenario_key: Optional[str] = None,
+               code_key: Optional[list] = None) -> str:
     """``mesh_key``: for a user's mesh, what tells it apart (its content hash and scale), so an edited
     mesh is a new episode. ``scenario_key``: the shipped scenario file's content hash, so an episode
     recorded before its scenario changed (sim_pick_out_of_view's return turned a quarter turn) is run
-    again, not reused."""
+    again, not reused. ``code_key``: vitadrake's source and a shipped object's files (``source_digest``,
+    ``object_digest``), so an episode recorded by other code or another model of the object is run again."""
     digest = hashlib.sha256(json.dumps([RECORD_VERSION, scenario_file, text, backbone, obj] + (mesh_key or [])
-                                       + ([scenario_key] if scenario_key else []), sort_keys=True).encode())
+                                       + ([scenario_key] if scenario_key else []) + (code_key or []),
+                                       sort_keys=True).encode())
     return f"{task}-{obj}-{backbone}-{variant}-s{seed}-{digest.hexdigest()[:8]}"
+
+
+def _tree_digest(root: Path, pattern: str) -> str:
+    """sha256 over the files under ``root`` matching ``pattern``, each by its relative path and content."""
+    h = hashlib.sha256()
+    for path in sorted(p for p in root.rglob(pattern) if p.is_file()):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def source_digest() -> str:
+    """sha256 of vitadrake's Python source (every ``.py`` file of the package): a refiner that changed
+    since an episode was recorded makes it another episode (a comment's edit, too: a rerun costs time,
+    a stale record passed off as current costs the result)."""
+    return _tree_digest(Path(__file__).resolve().parents[1], "*.py")
+
+
+def object_digest(name: str) -> str:
+    """sha256 of the shipped object ``name``'s files (``models/objects/<name>/``: its mesh, its
+    description), or "" for a name that is not one."""
+    from vitadrake.paths import models_dir
+
+    folder = models_dir() / "objects" / name
+    return _tree_digest(folder, "*") if folder.is_dir() else ""
 
 
 def expand_suite(suite: Suite, backbones: Optional[Dict[str, BackboneFactory]] = None,
@@ -581,7 +609,8 @@ def expand_suite(suite: Suite, backbones: Optional[Dict[str, BackboneFactory]] =
                                                    for j, o in enumerate(g.objects)))
               for i, g in enumerate(suite.groups)]
     _check_object_names(groups)
-    hashes, scenario_hashes = {}, {}
+    hashes, scenario_hashes, object_hashes = {}, {}, {}
+    source = source_digest()
     for group in groups:
         for entry in group.objects:
             obj = _object_label(entry)
@@ -589,6 +618,9 @@ def expand_suite(suite: Suite, backbones: Optional[Dict[str, BackboneFactory]] =
             if mesh is not None and mesh.mesh not in hashes:
                 hashes[mesh.mesh] = file_sha256(mesh.mesh)
             mesh_key = [hashes[mesh.mesh], mesh.scale] if mesh is not None else None
+            if mesh is None and obj not in object_hashes:
+                object_hashes[obj] = object_digest(obj)
+            code_key = [source] + ([object_hashes[obj]] if mesh is None else [])
             for task in group.tasks:
                 for backbone in group.backbones:
                     factory = backbones.get(backbone)
@@ -610,7 +642,7 @@ def expand_suite(suite: Suite, backbones: Optional[Dict[str, BackboneFactory]] =
                                 scenario_hashes[scenario_file] = file_sha256(diagrams_dir() / scenario_file)
                             specs.append(EpisodeSpec(
                                 episode_id(obj, task, backbone, seed, variant, scenario_file, text, mesh_key,
-                                           scenario_hashes[scenario_file]), obj,
+                                           scenario_hashes[scenario_file], code_key), obj,
                                 task, backbone, int(seed), variant, scenario_file, text,
                                 float(timeout_s or suite.timeout_s), factory,
                                 mesh.mesh if mesh else "", mesh.scale if mesh else 1.0))
