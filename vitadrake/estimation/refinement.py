@@ -239,7 +239,7 @@ class RefinementResult:
     solver: str = ""
     solver_success: bool = True
     exact_contact_max_m: float = 0.0    # max |phi| over active taxels, Drake's exact query
-    exact_penetration_max_m: float = 0.0  # deepest checked robot point, exact query (>= 0)
+    exact_penetration_max_m: float = 0.0  # deepest checked robot (or table) point, exact query (>= 0)
     time_ms: float = 0.0
     exact_check_ms: float = 0.0
     notes: List[str] = dataclasses.field(default_factory=list)
