@@ -26,7 +26,12 @@ def test_occluded_pick_the_pose_is_held_by_touch_while_the_tracker_is_lost(tmp_p
     # The camera sees the object at the start; behind the hand the DepthTracker says lost.
     start = (t > 0.1) & (t < 0.8)
     assert np.all(source[start] == "vision") and np.all(state[start] == BACKBONE_STATES.index("tracking"))
-    assert np.mean(state[carry] == BACKBONE_STATES.index("lost")) > 0.8, state[carry]
+    # Reseeded by the pose touch held while the hand closed, the tracker may follow the object into the
+    # lift for a few frames; then it loses it for the rest of the carry (measured: 35 of the 44 carry
+    # frames lost, every one from 4.63 s; 39 before the refiner knew the table, its held pose 12 mm off
+    # where it now is 0.6-4.3 mm).
+    assert np.mean(state[carry] == BACKBONE_STATES.index("lost")) > 0.75, state[carry]
+    assert np.all(state[carry & (t > 4.7)] == BACKBONE_STATES.index("lost")), state[carry]
     # A row's backbone state is the one its estimate was selected with: never lost beside vision.
     lost = state == BACKBONE_STATES.index("lost")
     assert not np.any(lost & (source == "vision")), np.flatnonzero(lost & (source == "vision"))
