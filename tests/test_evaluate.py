@@ -754,3 +754,27 @@ def test_an_episode_recorded_by_other_code_or_another_model_of_its_object_is_not
     first = ev._tree_digest(package, "*.py")
     (package / "a.py").write_text("x = 2\n")
     assert ev._tree_digest(package, "*.py") != first
+
+
+def test_the_report_says_when_its_tables_are_written_and_how_far_the_plots_are(pool_run, tmp_path, capsys):
+    """A paper suite's plots compute every episode's per-frame errors, about half a second each: minutes
+    of silence after the last episode, unless the report says where it is."""
+    import shutil
+
+    from vitadrake.eval import report
+
+    out, summary = pool_run
+    ok = next(r for r in summary["records"] if r["status"] == "ok")
+    (tmp_path / "episodes").mkdir()
+    records = []
+    for k in range(3):   # the static episode's record and trajectory, as three picks of it
+        rid = f"{ok['id']}-as-pick-{k}"
+        shutil.copy(out / "episodes" / f"{ok['id']}.npz", tmp_path / "episodes" / f"{rid}.npz")
+        records.append({**ok, "id": rid, "spec": {**ok["spec"], "id": rid, "task": "pick", "seed": k}})
+    capsys.readouterr()
+    report.write_results(records, tmp_path, suite_name="progress", progress=True)
+    err = capsys.readouterr().err
+    assert f"tables written to {tmp_path / 'tables'}" in err
+    assert "plots: per-frame errors of 3/3 episodes" in err
+    report.write_results(records, tmp_path / "quiet", suite_name="progress", plots=False)
+    assert capsys.readouterr().err == ""

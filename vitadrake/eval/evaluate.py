@@ -1010,7 +1010,7 @@ def run_suite(suite: Suite | str, output, workers: Optional[int] = None, ray_add
     if report:
         from vitadrake.eval.report import write_results
 
-        summary["results"] = write_results(records, output, suite_name=suite.name,
+        summary["results"] = write_results(records, output, suite_name=suite.name, progress=progress,
                                            run_info={"episodes": len(specs), "ran": len(todo), "reused": reused,
                                                      "wall_time_s": wall,
                                                      "runner": f"ray {ray_address}" if ray_address else

@@ -16,6 +16,7 @@ Per-frame errors are recomputed from each episode's ``trajectory.npz`` with the 
 from __future__ import annotations
 
 import functools
+import sys
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
@@ -158,8 +159,10 @@ def plot_runtime(rows: Sequence[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def write_plots(records: Sequence[dict], output, tables) -> List[dict]:
-    """Writes the plots into ``output/plots``; returns [{"title", "path"}] (paths relative to ``output``)."""
+def write_plots(records: Sequence[dict], output, tables, progress: bool = False) -> List[dict]:
+    """Writes the plots into ``output/plots``; returns [{"title", "path"}] (paths relative to ``output``).
+    ``progress``: a line on stderr as the per-frame errors are computed (about half a second an
+    episode: a paper suite's take minutes)."""
     from vitadrake.eval.tables import backbone_label, ok_records
 
     output = Path(output)
@@ -172,6 +175,15 @@ def write_plots(records: Sequence[dict], output, tables) -> List[dict]:
     for r in ok:
         s = r["spec"]
         by_key[(s["object"], s["task"], s["backbone"], s["seed"], s["variant"])] = r
+
+    # Every plotted episode's per-frame errors first (the curves and the episode plots share them).
+    plotted = [r for r in ok if r["spec"]["task"] != "static" and r["spec"]["variant"] in ("ours", "visual_only")]
+    step = max(1, len(plotted) // 10)
+    for k, r in enumerate(plotted, 1):
+        errors(r)
+        if progress and (k % step == 0 or k == len(plotted)):
+            sys.stderr.write(f"vitadrake evaluate: plots: per-frame errors of {k}/{len(plotted)} episodes\n")
+            sys.stderr.flush()
 
     # Accuracy-vs-threshold curves.
     for metric, metric_label in (("adds", "ADD-S"), ("add", "ADD")):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Optional, Sequence
@@ -24,9 +25,10 @@ def _write(path: Path, text: str) -> None:
 
 
 def write_results(records: Sequence[dict], output, suite_name: str = "", run_info: Optional[dict] = None,
-                  plots: bool = True) -> dict:
+                  plots: bool = True, progress: bool = False) -> dict:
     """Writes ``tables/<name>.md`` and ``.csv`` for every table, ``results.json``, the plots
-    (``plots/``) and ``report.md`` into ``output``; returns the results dict."""
+    (``plots/``) and ``report.md`` into ``output``; returns the results dict. ``progress``: say on
+    stderr when the tables are written and how far the plots' per-frame errors are."""
     output = Path(output)
     (output / "tables").mkdir(parents=True, exist_ok=True)
     tables = build_tables(records)
@@ -35,10 +37,12 @@ def write_results(records: Sequence[dict], output, suite_name: str = "", run_inf
         _write(output / "tables" / f"{t.name}.csv", t.to_csv())
     failures = [{"id": r["id"], "status": r["status"], "error": r.get("error")} for r in records if r.get("status") != "ok"]
     figures = []
+    if progress:
+        sys.stderr.write(f"vitadrake evaluate: tables written to {output / 'tables'}\n")
     if plots:
         from vitadrake.eval.plots import write_plots  # matplotlib only when plots are asked for
 
-        figures = write_plots(records, output, tables)
+        figures = write_plots(records, output, tables, progress=progress)
     results = {
         "suite": suite_name, "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": machine_description(),
         "run": run_info or {}, "tables": {t.name: t.to_dict() for t in tables}, "goals": goal_figures(records),
