@@ -6,8 +6,9 @@ of them active, a robot cloud of several thousand points, and a visual pose pert
 degrees from the truth. Reported per stage: median and 90th percentile in milliseconds, with the
 machine. ``refinement_on_a_table``: the same solves, each timed beside its ``refinement``, with the mug
 standing on a table (the support plane, ``RefinerParams.support_plane_z_m``, at its lowest point at
-the true pose): the cost of the table's points at a grasp's onset. The robustness figure is the share of 200 seeded starts (1 cm, 5 degrees around the true
-pose of one grasp) that the refiner brings within 2 mm and 2 degrees of the truth.
+the true pose): the cost of the table's points at a grasp's onset. The robustness figure is the
+share of 200 seeded starts (1 cm, 5 degrees around the true pose of one grasp) that the refiner brings
+within 2 mm and 2 degrees of the truth.
 
 The whole estimator per camera frame (``estimator_frame``): the ``VitaZeroEstimator`` Diagram on each
 case, with the case's fingers as a rigid robot (``write_case_robot``) and its taxel readings; a first
