@@ -509,10 +509,20 @@ def support_points(model: ObjectModel, X_WO: RigidTransform, z: Optional[float],
     x, y = np.meshgrid(i * spacing, j * spacing, indexing="ij")
     inside = (x - c_W[0]) ** 2 + (y - c_W[1]) ** 2 <= r**2
     p_WE = np.stack([x[inside], y[inside], np.full(int(inside.sum()), float(z))], axis=1)
-    if len(p_WE) == 0:
-        return p_WE
-    phi, _ = model.signed_distance(transform_points(X_WO.inverse(), p_WE))
-    return p_WE[phi < distance]
+    return cull_robot_points(model, X_WO, p_WE, distance)
+
+
+def obstacle_points(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, p_WR: np.ndarray,
+                    params: RefinerParams, spacing: float = 0.0) -> tuple:
+    """(points, patches): what may not enter the object near pose ``X_WO`` -- the robot points within
+    ``cull_distance_m`` of it (thinned to ``spacing``) and the support plane's points under it -- and
+    the active taxels' contact patches, built from the robot points alone (a taxel touches the object,
+    never the table). The solve (refine_pose) and its acceptance use the same."""
+    if len(p_WR):
+        p_WR = cull_robot_points(model, X_WO, p_WR, params.cull_distance_m, spacing)
+    patches = taxel_patches(p_WS, p_WR, params.taxel_patch_radius_m)
+    table = support_points(model, X_WO, support_height(params), params.cull_distance_m)
+    return np.concatenate([p_WR, table]), patches
 
 
 def _voxel_subsample(points: np.ndarray, spacing: float) -> np.ndarray:
@@ -634,12 +644,9 @@ def acceptance(model: ObjectModel, X_visual: RigidTransform, result: RefinementR
     the repair is taken within ``hold_max_sigma`` of it, whatever the touch gap."""
     p_WS = np.asarray(p_WS, dtype=float).reshape(-1, 3)
     p_WR = np.asarray(p_WR, dtype=float).reshape(-1, 3)
-    if len(p_WR):
-        p_WR = cull_robot_points(model, X_visual, p_WR, params.cull_distance_m)
+    # The table counts as in the solve: a repair through it explains nothing better.
+    p_WR, patches = obstacle_points(model, X_visual, p_WS, p_WR, params)
     data = dataclasses.replace(params, regularization=False, attraction=True, repulsion=True)
-    # The table counts as in the solve (refine_pose): a repair through it explains nothing better.
-    patches = taxel_patches(p_WS, p_WR, params.taxel_patch_radius_m)
-    p_WR = np.concatenate([p_WR, support_points(model, X_visual, support_height(params), params.cull_distance_m)])
     problem = RefinementProblem(model, X_visual, p_WS, n_WS, p_WR, data, presorted=True, patch_points_W=patches)
     R, p = problem.pivot_poses([X_visual, result.X_WO])
     e_visual, e_refined = problem.evaluate(R, p, np.zeros((2, 6)), jacobian=False)
@@ -699,15 +706,10 @@ def refine_pose(model: ObjectModel, X_WO: RigidTransform, p_WS: np.ndarray, n_WS
     extra_starts = [check_pose(X, f"extra_starts[{i}]") for i, X in enumerate(extra_starts)]
     start = time.perf_counter()
     extra = list(extra_starts) if params.motion_initialization else []
-    # Keep the robot points that can come near the object within the search range (thinned, if asked).
+    # Keep the robot points that can come near the object within the search range (thinned, if asked)
+    # and the table under it; the taxels' contact patches from the robot cloud (fixed: only the object moves).
     p_WR = check_points(p_WR, "p_WR (robot point cloud)")
-    if len(p_WR):
-        p_WR = cull_robot_points(model, X_WO, p_WR, params.cull_distance_m, params.robot_point_spacing_m)
-    # The taxels' contact patches, from the robot cloud near them (fixed: only the object moves).
-    patches = taxel_patches(p_WS, p_WR, params.taxel_patch_radius_m)
-    # The table under the object repels like the robot (after the patches: a taxel touches the
-    # object, never the table).
-    p_WR = np.concatenate([p_WR, support_points(model, X_WO, support_height(params), params.cull_distance_m)])
+    p_WR, patches = obstacle_points(model, X_WO, p_WS, p_WR, params, params.robot_point_spacing_m)
     if params.method == "icp":
         result = _refine_icp(model, X_WO, p_WS, params, extra)
     elif params.method == "paper":
