@@ -176,7 +176,7 @@ def write_plots(records: Sequence[dict], output, tables, progress: bool = False)
         s = r["spec"]
         by_key[(s["object"], s["task"], s["backbone"], s["seed"], s["variant"])] = r
 
-    # Every plotted episode's per-frame errors first (the curves and the episode plots share them).
+    # The curves' episodes and their per-frame errors first (the episode plots below reuse them).
     plotted = [r for r in ok if r["spec"]["task"] != "static" and r["spec"]["variant"] in ("ours", "visual_only")]
     step = max(1, len(plotted) // 10)
     for k, r in enumerate(plotted, 1):
@@ -188,10 +188,8 @@ def write_plots(records: Sequence[dict], output, tables, progress: bool = False)
     # Accuracy-vs-threshold curves.
     for metric, metric_label in (("adds", "ADD-S"), ("add", "ADD")):
         curves: Dict[str, Dict[str, np.ndarray]] = {}
-        for r in ok:
+        for r in plotted:
             s = r["spec"]
-            if s["task"] == "static" or s["variant"] not in ("ours", "visual_only"):
-                continue
             e = errors(r)
             if e is None:
                 continue
