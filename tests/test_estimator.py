@@ -203,10 +203,14 @@ def test_touch_carries_a_vision_pose_over_its_frame_of_latency():
     now = ActiveTaxels(indices=idx, p_WS=p0 + 2 * step, n_WS=np.zeros((4, 3)))
     X = RigidTransform([0.3, 0.0, 0.1])
     memory = FrameMemory(has_pose=True, X_WO=X, taxel_indices=idx, p_WS=p0 + step, previous_taxel_indices=idx,
-                         previous_p_WS=p0, pose_source="vision")
-    # A vision pose is the backbone's of the frame before the last: carried over both frames' motion.
+                         previous_p_WS=p0, pose_source="vision", pose_behind=True)
+    # A vision pose not carried to its frame is the backbone's of the frame before the last: carried
+    # over both frames' motion.
     np.testing.assert_allclose(carried_pose(memory, now).translation(), X.translation() + 2 * step, atol=1e-9)
-    # A pose touch already holds is current: one frame's motion.
+    # A vision pose the hand carried to its frame (visual_latency.py) is current: one frame's motion.
+    memory.pose_behind = False
+    np.testing.assert_allclose(carried_pose(memory, now).translation(), X.translation() + step, atol=1e-9)
+    # So is a pose touch already holds.
     memory.pose_source = "held_by_touch"
     np.testing.assert_allclose(carried_pose(memory, now).translation(), X.translation() + step, atol=1e-9)
     # A hand that turns carries the pose round with it.

@@ -190,3 +190,25 @@ def test_a_pose_held_while_the_fingers_close_on_the_table_stays_out_of_the_table
     X = trajectory["X_refined"][held]
     lowest = np.min(np.einsum("kij,vj->kvi", X[:, :3, :3], vertices)[..., 2] + X[:, None, :3, 3][..., 2], axis=1)
     assert lowest.min() > -0.006, lowest
+
+
+def test_a_vision_pose_a_frame_behind_is_carried_to_its_frame_by_the_hand_that_holds_the_object(tmp_path_factory):
+    """The pick with a perfect synthetic backbone (no noise, no drift, never lost): its pose is the truth of
+    the frame before, so while the hand carries the object it is a frame's motion behind. The estimator
+    carries it to the frame by the palm's motion (visual_latency.py): the output of those frames is
+    within a millimetre of the truth where the backbone's pose is several off."""
+    perfect = ("{backbone: {name: synthetic, parameters: {translation_sigma_m: 0.0, rotation_sigma_rad: 0.0, "
+               "drift_translation_sigma_m: 0.0, drift_rotation_sigma_rad: 0.0, loss_probability_full_occlusion: 0.0}}}")
+    metrics, trajectory, _ = run_shipped_scenario("pick", tmp_path_factory, perfect)
+    assert metrics["task_success"]["success"], metrics["task_success"]
+    t, X_true = trajectory["time"], trajectory["X_true"]
+    source = np.array(trajectory["pose_source_names"])[trajectory["pose_source"]]
+    speed = np.r_[0.0, np.linalg.norm(np.diff(X_true[:, :3, 3], axis=0), axis=1) / np.diff(t)]
+    moving = (speed > 0.05) & (source == "vision")
+    assert moving.sum() >= 20, moving.sum()
+    behind = np.linalg.norm(trajectory["X_visual"][moving, :3, 3] - X_true[moving, :3, 3], axis=1)
+    previous = np.linalg.norm(trajectory["X_visual"][moving, :3, 3] - X_true[np.flatnonzero(moving) - 1, :3, 3], axis=1)
+    output = np.linalg.norm(trajectory["X_refined"][moving, :3, 3] - X_true[moving, :3, 3], axis=1)
+    # The backbone's pose is the previous frame's truth, a frame's motion off this one's.
+    assert np.median(previous) < 1e-4 and np.median(behind) > 2e-3, (np.median(previous), np.median(behind))
+    assert np.median(output) < 1e-3 and np.median(output) < 0.2 * np.median(behind), (np.median(output), np.median(behind))

@@ -9,11 +9,13 @@
 Inputs: ``X_WO_visual`` (RigidTransform, from the backbone), ``robot_positions`` (the robot plant's
 positions), ``taxel_values`` (raw readings, hands in scenario order) and, optionally, ``visual_status``
 (the backbone's BackboneStatus: while it says "lost" the visual pose is ignored and the last pose is
-held by touch; unconnected, the backbone is taken to be tracking). Outputs (latched each frame at
+held by touch; unconnected, the backbone is taken to be tracking). The visual pose, from the last
+frame's image, is carried to this frame by the palm of the hand that holds the object before it is
+checked (VisualLatency, visual_latency.py; ``compensate_latency``). Outputs (latched each frame at
 ``period_s``): ``X_WO_refined``, ``X_WO_visual``, ``feasibility`` (FeasibilityReport of the visual
 pose), ``active_taxels_W`` (N x 3), ``frame_result`` (everything, including the refinement and the
 stage timings), ``timings_ms``, and ``reseed_pose`` (Reseed: the refined pose for the backbone to track
-from on the next frame; valid only after a refinement). The feedback from FrameMemory goes through
+from on the next frame, carried a frame ahead by the holding hand; valid only after a refinement). The feedback from FrameMemory goes through
 state, so there is no algebraic loop.
 
 With ``tactile_period_s`` set (None by default: off), a TactileRateStep (tactile_rate.py) runs every
@@ -39,6 +41,7 @@ from vitadrake.estimation.robot_cloud import RobotPointCloud
 from vitadrake.estimation.tactile_refiner import TactileRefiner
 from vitadrake.estimation.tactile_rate import TactileRateStep
 from vitadrake.estimation.tactile_sensor import TactileParams, TactileSensor
+from vitadrake.estimation.visual_latency import VisualLatency
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.robot_model import RobotModel
 
@@ -52,6 +55,9 @@ class EstimatorParams:
     # The tactile-rate pose between camera frames (tactile_rate.py), s: None (off) or a period shorter
     # than ``period_s``, e.g. 0.005-0.01.
     tactile_period_s: Optional[float] = None
+    # Make up the visual pose's frame of latency, and the reseed's, by the motion of the palm that
+    # holds the object (visual_latency.py); False checks the backbone's pose as it comes, a frame behind.
+    compensate_latency: bool = True
 
     def validate_tactile_period(self) -> None:
         """ValueError naming ``estimator.tactile_period_s`` unless it is None or a positive period
@@ -82,14 +88,22 @@ class VitaZeroEstimator(Diagram):
         refiner = builder.AddNamedSystem("tactile_refiner",
                                          TactileRefiner(object_model, params.refiner, params.feasibility))
         selector = builder.AddNamedSystem("pose_selector", PoseSelector(object_model, params.refiner))
-        memory = builder.AddNamedSystem("frame_memory", FrameMemorySystem(object_model, params.period_s))
+        memory = builder.AddNamedSystem("frame_memory", FrameMemorySystem(object_model, params.period_s,
+                                                                          reseed_ahead=params.compensate_latency))
+        latency = builder.AddNamedSystem("visual_latency", VisualLatency(params.compensate_latency))
 
         values = builder.ExportInput(tactile.GetInputPort("taxel_values"), "taxel_values")
         q = builder.ExportInput(tactile.GetInputPort("robot_positions"), "robot_positions")
         builder.ConnectInput(q, cloud.GetInputPort("robot_positions"))
-        X_visual = builder.ExportInput(checker.GetInputPort("X_WO"), "X_WO_visual")
-        builder.ConnectInput(X_visual, refiner.GetInputPort("X_WO_visual"))
+        # The checker and the refiner see the visual pose carried to this frame; the selector keeps the
+        # backbone's in the frame's result, beside it.
+        X_visual = builder.ExportInput(latency.GetInputPort("X_WO_visual"), "X_WO_visual")
         builder.ConnectInput(X_visual, selector.GetInputPort("X_WO_visual"))
+        builder.Connect(latency.GetOutputPort("X_WO"), checker.GetInputPort("X_WO"))
+        builder.Connect(latency.GetOutputPort("X_WO"), refiner.GetInputPort("X_WO_visual"))
+        builder.Connect(latency.GetOutputPort("visual_pose_now"), selector.GetInputPort("visual_pose_now"))
+        builder.Connect(tactile.GetOutputPort("active_taxels"), latency.GetInputPort("active_taxels"))
+        builder.Connect(memory.GetOutputPort("memory"), latency.GetInputPort("memory"))
         status = builder.ExportInput(refiner.GetInputPort("visual_status"), "visual_status")
         builder.ConnectInput(status, selector.GetInputPort("visual_status"))
         for system in (checker, refiner):

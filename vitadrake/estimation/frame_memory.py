@@ -16,6 +16,7 @@ from pydrake.systems.framework import LeafSystem
 
 from vitadrake.estimation.feasibility import FeasibilityReport
 from vitadrake.estimation.types import FrameMemory, FrameResult, Reseed
+from vitadrake.estimation.visual_latency import reseed_pose_ahead
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.pose import transform_points
 from vitadrake.profiling import section
@@ -24,29 +25,36 @@ from vitadrake.profiling import section
 def remember(model: ObjectModel, result: FrameResult, memory: FrameMemory) -> FrameMemory:
     taxels = result.active_taxels
     new = FrameMemory(frame=memory.frame + 1, previous_taxel_indices=memory.taxel_indices,
-                      previous_p_WS=memory.p_WS, previous_X_WH=memory.X_WH)
+                      previous_p_WS=memory.p_WS, previous_X_WH=memory.X_WH,
+                      previous_taxels_frame=memory.taxels_frame)
+    new.X_WO_backbone, new.backbone_frame = result.X_WO_visual, new.frame
     if not result.pose_valid:
         return new
     new.has_pose, new.X_WO, new.refined = True, result.X_WO_refined, result.refined and result.reseed
     new.pose_source = result.pose_source
+    new.pose_behind = result.pose_source == "vision" and not result.visual_carried
     if taxels.valid and len(taxels):
         new.taxel_indices, new.p_WS, new.X_WH = taxels.indices.copy(), taxels.p_WS.copy(), taxels.X_WH.copy()
+        new.hands, new.taxels_frame = taxels.hands.copy(), new.frame
         new.contact_indices = taxels.indices.copy()
         new.contact_points_O = model.closest_surface_points(transform_points(result.X_WO_refined.inverse(), taxels.p_WS))
     elif not (result.feasibility is not None and result.feasibility.valid):
         # An unusable frame keeps the previous contact patch rather than forgetting it.
         new.contact_indices, new.contact_points_O = memory.contact_indices, memory.contact_points_O
         new.taxel_indices, new.p_WS, new.X_WH = memory.taxel_indices, memory.p_WS, memory.X_WH
+        new.hands, new.taxels_frame = memory.hands, memory.taxels_frame
     return new
 
 
 class FrameMemorySystem(LeafSystem):
     """Input ``frame_result``; periodic update every ``period_s``; outputs ``memory``, ``frame_result``
     (latched), ``X_WO_refined``, ``X_WO_visual``, ``feasibility``, ``active_taxels_W`` (N x 3 array),
-    ``reseed_pose`` (:class:`Reseed`) and ``timings_ms`` (dict of stage times)."""
+    ``reseed_pose`` (:class:`Reseed`, carried a frame ahead by the holding hand unless ``reseed_ahead``
+    is False: visual_latency.reseed_pose_ahead) and ``timings_ms`` (dict of stage times)."""
 
-    def __init__(self, model: ObjectModel, period_s: float, offset_s: float = 0.0):
+    def __init__(self, model: ObjectModel, period_s: float, offset_s: float = 0.0, reseed_ahead: bool = True):
         super().__init__()
+        self._reseed_ahead = bool(reseed_ahead)
         if not period_s > 0:
             raise ValueError(f"estimator period_s must be positive, got {period_s}")
         self._model = model
@@ -92,4 +100,7 @@ class FrameMemorySystem(LeafSystem):
 
     def _calc_reseed(self, context, output):
         memory = self._memory(context)
-        output.set_value(Reseed(valid=memory.has_pose and memory.refined, X_WO=memory.X_WO))
+        # The backbone takes the pose on its next frame, as the object's pose then: carried a frame
+        # ahead with the hand that holds it (visual_latency.py).
+        X_WO = reseed_pose_ahead(memory) if self._reseed_ahead else memory.X_WO
+        output.set_value(Reseed(valid=memory.has_pose and memory.refined, X_WO=RigidTransform(X_WO)))

@@ -9,30 +9,36 @@ from vitadrake.estimation.feasibility import FeasibilityReport
 from vitadrake.estimation.refinement import RefinerParams, touch_determination
 from vitadrake.estimation.tactile_refiner import Refinement, vision_lost
 from vitadrake.estimation.types import ActiveTaxels, FrameMemory, FrameResult
+from vitadrake.estimation.visual_latency import VisualPoseNow
 from vitadrake.geometry.pose import is_valid_pose
 
 
 def select_pose(X_WO_visual, report: FeasibilityReport, refinement: Refinement, taxels: ActiveTaxels,
                 memory: FrameMemory, visual_status: BackboneStatus | None = None, model=None,
-                params: RefinerParams = RefinerParams()) -> FrameResult:
+                params: RefinerParams = RefinerParams(), visual_now: VisualPoseNow | None = None) -> FrameResult:
     """The visual pose when it is feasible, the refined pose when it was repaired, the pose held by
     touch when the backbone has lost the object, and the last good pose (with the problem reported)
     when the frame's inputs could not be used. ``pose_source`` says which (see ``POSE_SOURCES``);
-    with ``model`` (the ObjectModel) the result also says how well touch determines the pose."""
+    with ``model`` (the ObjectModel) the result also says how well touch determines the pose.
+    ``visual_now``: the visual pose carried to this frame (visual_latency.py), the one checked and
+    output as ``vision``; ``X_WO_visual`` (the backbone's) is kept in the result as it came."""
     result = _select(X_WO_visual, report, refinement, taxels, memory, vision_lost(visual_status, memory, params),
-                     params)
+                     params, visual_now)
     if model is not None and result.pose_valid and taxels.valid and len(taxels):
         result.constrained_directions, result.touch_singular_values = touch_determination(
             model, result.X_WO_refined, taxels.p_WS)
     return result
 
 
-def _select(X_WO_visual, report, refinement, taxels, memory, lost: bool, params: RefinerParams) -> FrameResult:
+def _select(X_WO_visual, report, refinement, taxels, memory, lost: bool, params: RefinerParams,
+            visual_now: VisualPoseNow | None) -> FrameResult:
     timings = {"tactile": taxels.time_ms, "feasibility": report.time_ms}
     # Copies: an evaluated RigidTransform port value is its cache entry, rewritten on the next frame,
     # and this result is latched in state.
-    X_WO_visual = RigidTransform(X_WO_visual) if isinstance(X_WO_visual, RigidTransform) else RigidTransform()
-    result = FrameResult(X_WO_visual=X_WO_visual,
+    X_WO_backbone = RigidTransform(X_WO_visual) if isinstance(X_WO_visual, RigidTransform) else RigidTransform()
+    carried = visual_now is not None and visual_now.carried
+    X_WO_visual = RigidTransform(visual_now.X_WO) if carried else X_WO_backbone
+    result = FrameResult(X_WO_visual=X_WO_backbone, X_WO_visual_now=X_WO_visual, visual_carried=carried,
                          feasibility=report, active_taxels=taxels, timings_ms=timings, frame=memory.frame)
     if lost:
         # The backbone's pose is a frozen guess: never output it, whatever the check says.
@@ -88,7 +94,7 @@ def _take_refinement(result: FrameResult, refinement: Refinement, timings: dict)
 class PoseSelector(LeafSystem):
     """Inputs ``X_WO_visual``, ``feasibility``, ``refinement``, ``active_taxels``, ``memory`` and,
     optionally, ``visual_status`` (the backbone's BackboneStatus; unconnected: the backbone is taken
-    to be tracking); output ``frame_result`` (:class:`FrameResult`). With ``model`` (the
+    to be tracking) and ``visual_pose_now`` (VisualLatency's; unconnected: the visual pose as it is); output ``frame_result`` (:class:`FrameResult`). With ``model`` (the
     ObjectModel) each result says how well touch determines its pose; ``params`` (RefinerParams)
     says whether a lost backbone's pose is held by touch (``hold_when_lost``)."""
 
@@ -102,10 +108,12 @@ class PoseSelector(LeafSystem):
         self.DeclareAbstractInputPort("active_taxels", AbstractValue.Make(ActiveTaxels()))
         self.DeclareAbstractInputPort("memory", AbstractValue.Make(FrameMemory()))
         self.DeclareAbstractInputPort("visual_status", AbstractValue.Make(BackboneStatus()))
+        self.DeclareAbstractInputPort("visual_pose_now", AbstractValue.Make(VisualPoseNow()))
         self.DeclareAbstractOutputPort("frame_result", lambda: AbstractValue.Make(FrameResult()), self._calc)
 
     def _calc(self, context, output):
         inputs = [self.get_input_port(i).Eval(context) for i in range(5)]
-        status = self.get_input_port(5)
+        status, now = self.get_input_port(5), self.get_input_port(6)
         output.set_value(select_pose(*inputs, status.Eval(context) if status.HasValue(context) else None,
-                                     model=self._model, params=self._params))
+                                     model=self._model, params=self._params,
+                                     visual_now=now.Eval(context) if now.HasValue(context) else None))

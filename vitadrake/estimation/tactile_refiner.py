@@ -13,6 +13,7 @@ from vitadrake.estimation.feasibility import FeasibilityParams, FeasibilityRepor
 from vitadrake.estimation.refinement import (RefinementResult, RefinerParams, acceptance, motion_initialization,
                                              refine_pose)
 from vitadrake.estimation.types import ActiveTaxels, FrameMemory, RobotCloud
+from vitadrake.estimation.visual_latency import palm_motion
 from vitadrake.geometry.object_model import ObjectModel
 from vitadrake.geometry.pose import rigid_fit
 
@@ -54,20 +55,21 @@ def carried_pose(memory: FrameMemory, taxels: ActiveTaxels, carry_by: str = "pal
     frames (most of them, when two hands do), since a held object moves with the palm while closing
     fingers slide and roll over it (a grasp's closing carried by the fingertips' motion walks the pose
     off a still object); when the hand poses are not known, or ``carry_by="taxels"``: by the taxels'
-    rigid motion when they are spread out, else their mean motion. A vision pose is the backbone's pose of the frame before it (one frame
-    of latency), so it is carried from that frame when it is remembered. None when no taxel is active
+    rigid motion when they are spread out, else their mean motion. A vision pose not carried to its
+    frame (``memory.pose_behind``, visual_latency.py) is the backbone's pose of the frame before it (one
+    frame of latency), so it is carried from that frame when it is remembered. None when no taxel is active
     in both frames (nothing shows the object is held)."""
     if not memory.has_pose or len(taxels) == 0:
         return None
     indices, p_WS, X_WH = memory.taxel_indices, memory.p_WS, memory.X_WH
-    if memory.pose_source == "vision" and len(np.intersect1d(taxels.indices, memory.previous_taxel_indices)):
+    if memory.pose_behind and len(np.intersect1d(taxels.indices, memory.previous_taxel_indices)):
         indices, p_WS, X_WH = memory.previous_taxel_indices, memory.previous_p_WS, memory.previous_X_WH
     common, now, prev = np.intersect1d(taxels.indices, indices, return_indices=True)
     if len(common) == 0:
         return None
-    if carry_by == "palm" and len(taxels.X_WH) and X_WH.shape == taxels.X_WH.shape and len(taxels.hands):
-        hand = int(np.bincount(taxels.hands[now]).argmax())
-        return RigidTransform(taxels.X_WH[hand] @ np.linalg.inv(X_WH[hand])) @ memory.X_WO
+    motion = palm_motion(X_WH, indices, taxels.X_WH, taxels.indices, taxels.hands) if carry_by == "palm" else None
+    if motion is not None:
+        return RigidTransform(motion) @ memory.X_WO
     p_now, p_prev = taxels.p_WS[now], p_WS[prev]
     spread = np.linalg.svd(p_prev - p_prev.mean(axis=0), compute_uv=False) if len(common) >= 3 else np.zeros(3)
     if spread[1] / np.sqrt(len(common)) < RIGID_FIT_MIN_SPREAD_M:

@@ -56,14 +56,26 @@ class FrameMemory:
     p_WS: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     frame: int = 0
     # Where X_WO came from (a POSE_SOURCES name), and the active taxels of the frame before the last:
-    # a vision pose is the backbone's pose of the frame before (one frame of latency, see
-    # backbones.contract), so touch carries it over two frames' motion when it takes over.
+    # a vision pose not carried to its frame by the hand (``pose_behind``) is the backbone's pose of
+    # the frame before (one frame of latency, see backbones.contract), so touch carries it over two
+    # frames' motion when it takes over.
     pose_source: str = "none"
     previous_taxel_indices: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))
     previous_p_WS: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     # The hands' palms in W (ActiveTaxels.X_WH) at the last frame and the one before, for the carry.
     X_WH: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4, 4)))
     previous_X_WH: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4, 4)))
+    # The hand of each of ``taxel_indices``, and the frames (``frame`` counts) at which ``taxel_indices``
+    # and the one before were latched (-1: never; an unusable frame keeps the last ones, so they can be
+    # older than the last frame): a palm's motion over one frame needs both ends (visual_latency.py).
+    hands: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))
+    taxels_frame: int = -1
+    previous_taxels_frame: int = -1
+    # Whether X_WO is a frame behind: a vision pose not carried to its frame (visual_latency.py).
+    pose_behind: bool = False
+    # The backbone's pose of the last frame, as it came, and the frame it was latched (-1: never).
+    X_WO_backbone: RigidTransform = dataclasses.field(default_factory=RigidTransform)
+    backbone_frame: int = -1
 
 
 @dataclasses.dataclass
@@ -110,3 +122,8 @@ class FrameResult:
     # Whether a refined pose reseeds the backbone (PoseSelector: not for a repair within the visual
     # estimate's noise, which reseeding would fold into the tracker's drift; see RefinerParams).
     reseed: bool = True
+    # The visual pose as checked: ``X_WO_visual`` (the backbone's, from the last frame's image) carried
+    # to this frame by the palm of the hand that holds the object, when ``visual_carried``
+    # (visual_latency.py); a ``vision`` output is this pose.
+    X_WO_visual_now: RigidTransform = dataclasses.field(default_factory=RigidTransform)
+    visual_carried: bool = False
