@@ -21,7 +21,7 @@ from vitadrake.scenario import load_scenario
 
 NPZ_KEYS = ("time", "X_true", "X_visual", "X_refined", "feasible", "contact_ok", "penetration_ok", "kinematic_ok",
             "refined", "pose_valid", "active_taxels", "backbone_state", "pose_source", "constrained_directions",
-            "touch_sigma_min")
+            "touch_sigma_min", "visual_carried")
 
 
 @pytest.fixture(scope="module")

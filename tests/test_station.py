@@ -56,14 +56,16 @@ def test_pick_taxels_feel_the_object_while_it_is_held(pick):
 
 def test_pick_refined_pose_is_no_worse_than_the_depth_tracker(pick):
     """No harm (issue 11): the refiner checks every frame and repairs only where the touch says the
-    visual pose is wrong; on this pick the DepthTracker's pose is repaired on a frame or two and
-    otherwise kept, so the output is within 0.3 points / 0.3 mm of the tracker, never worse."""
+    visual pose is wrong. On this pick the DepthTracker's pose, a frame behind the carried object, is
+    carried to its frame by the palm (visual_latency.py) and then needs no repair: the output is better
+    than the tracker's (measured: PE 1.57 -> 0.32 mm, ADD AUC 97.82 -> 99.01; before the carry a frame
+    or two were repaired and the output was within 0.3 of the tracker)."""
     metrics, trajectory, _ = pick
     assert metrics["backbone"] == "depth_tracker" and not metrics["backbone_synthetic"]
-    assert metrics["refined_frames"] > 0
+    assert metrics["visual_carried_frames"] > 60, metrics["visual_carried_frames"]
     assert metrics["refined"]["add_s_auc"] >= metrics["visual"]["add_s_auc"] - 0.3
     assert metrics["refined"]["add_auc"] >= metrics["visual"]["add_auc"] - 0.3
-    assert metrics["refined"]["pe_mean_m"] <= metrics["visual"]["pe_mean_m"] + 0.0003
+    assert metrics["refined"]["pe_mean_m"] < 0.5 * metrics["visual"]["pe_mean_m"], (metrics["refined"], metrics["visual"])
     assert metrics["frames"] == len(trajectory["time"]) == 239
 
 

@@ -26,24 +26,26 @@ def test_occluded_pick_the_pose_is_held_by_touch_while_the_tracker_is_lost(tmp_p
     # The camera sees the object at the start; behind the hand the DepthTracker says lost.
     start = (t > 0.1) & (t < 0.8)
     assert np.all(source[start] == "vision") and np.all(state[start] == BACKBONE_STATES.index("tracking"))
-    # Reseeded by the pose touch held while the hand closed, the tracker may follow the object into the
-    # lift for a few frames; then it loses it for the rest of the carry (measured: 35 of the 44 carry
-    # frames lost, every one from 4.63 s; 39 before the refiner knew the table, its held pose 12 mm off
-    # where it now is 0.6-4.3 mm).
-    assert np.mean(state[carry] == BACKBONE_STATES.index("lost")) > 0.75, state[carry]
-    assert np.all(state[carry & (t > 4.7)] == BACKBONE_STATES.index("lost")), state[carry]
+    # Reseeded by the poses touch holds, the tracker follows the object for some frames of the carry
+    # and loses it again behind the hand; it is lost for most of the carry (measured: 30 of the 44 carry
+    # frames; 35 before the visual pose and the reseed were carried to their frames by the palm,
+    # visual_latency.py, and 39 before the refiner knew the table).
+    assert np.mean(state[carry] == BACKBONE_STATES.index("lost")) > 0.6, state[carry]
     # A row's backbone state is the one its estimate was selected with: never lost beside vision.
     lost = state == BACKBONE_STATES.index("lost")
     assert not np.any(lost & (source == "vision")), np.flatnonzero(lost & (source == "vision"))
     # Touch holds the pose through the carry, and says how well it determines it: every frame in which
     # the tracker has said lost for two frames running is held by touch (the frames around a loss can be
-    # a repair of the tracker's last pose instead: 8 or 9 of the 44, measured).
+    # a repair of the tracker's last pose instead; measured: 26 of the 44 carry frames lost two running).
     settled = carry & (state == BACKBONE_STATES.index("lost")) & (np.roll(state, 1) == BACKBONE_STATES.index("lost"))
-    assert settled.sum() > 0.7 * carry.sum() and np.all(source[settled] == "held_by_touch"), source[carry]
-    assert np.all(trajectory["constrained_directions"][carry] >= 5)
+    assert settled.sum() > 0.5 * carry.sum() and np.all(source[settled] == "held_by_touch"), source[carry]
+    # The grasp's contacts pin at least five directions of every pose touch holds (a vision frame between
+    # losses, 11 mm off, had four at its pose, measured).
+    assert np.all(trajectory["constrained_directions"][settled] >= 5)
     pe_refined = np.linalg.norm(trajectory["X_refined"][carry, :3, 3] - trajectory["X_true"][carry, :3, 3], axis=1)
-    # The object rides 15 cm away while the camera cannot see it: the pose is kept within 2 cm.
-    assert np.mean(pe_refined) < 0.02, np.mean(pe_refined)
+    # The object rides 15 cm away while the camera cannot see it: the pose is kept within 1 cm on average
+    # (measured: 3.8 mm; 6.1 mm before the latency was made up).
+    assert np.mean(pe_refined) < 0.01, np.mean(pe_refined)
     assert metrics["pose_sources"]["held_by_touch"] == int(np.sum(source == "held_by_touch"))
     assert sum(metrics["pose_sources"].values()) == metrics["frames"]
 
@@ -212,3 +214,7 @@ def test_a_vision_pose_a_frame_behind_is_carried_to_its_frame_by_the_hand_that_h
     # The backbone's pose is the previous frame's truth, a frame's motion off this one's.
     assert np.median(previous) < 1e-4 and np.median(behind) > 2e-3, (np.median(previous), np.median(behind))
     assert np.median(output) < 1e-3 and np.median(output) < 0.2 * np.median(behind), (np.median(output), np.median(behind))
+    # Each frame says whether its visual pose was carried; before the grasp nothing holds the object.
+    carried = trajectory["visual_carried"]
+    assert carried[moving].mean() > 0.8 and not carried[trajectory["active_taxels"] == 0].any()
+    assert metrics["visual_carried_frames"] == int(carried.sum())

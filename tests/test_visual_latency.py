@@ -141,3 +141,17 @@ def test_the_system_passes_the_pose_through_when_the_carry_is_off():
         assert out.carried is enabled
         np.testing.assert_allclose(system.GetOutputPort("X_WO").Eval(context).GetAsMatrix4(), expected.GetAsMatrix4(),
                                    atol=1e-12)
+
+
+def test_frame_memory_publishes_the_reseed_a_frame_ahead_unless_told_not_to():
+    from vitadrake.estimation.frame_memory import FrameMemorySystem
+
+    memory = latched(5, held_pose(5))
+    memory.refined = True
+    for ahead, expected in ((True, held_pose(6)), (False, held_pose(5))):
+        system = FrameMemorySystem(None, 0.1, reseed_ahead=ahead)
+        context = system.CreateDefaultContext()
+        context.get_mutable_abstract_state(0).set_value(memory)   # the memory, the first abstract state
+        reseed = system.GetOutputPort("reseed_pose").Eval(context)
+        assert reseed.valid
+        np.testing.assert_allclose(reseed.X_WO.GetAsMatrix4(), expected.GetAsMatrix4(), atol=1e-12)

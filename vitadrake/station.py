@@ -102,7 +102,9 @@ class EpisodeMonitor(LeafSystem):
                  "max_penetration_m") + tuple(f"time_{s}_ms" for s in STAGES) + ("time_backbone_ms",)
               # Where the output pose came from (an index into POSE_SOURCES) and how well touch
               # determines it (constrained directions 0..6, the smallest singular value).
-              + ("pose_source", "constrained_directions", "touch_sigma_min"))
+              + ("pose_source", "constrained_directions", "touch_sigma_min")
+              # Whether the visual pose was carried to its frame by the holding palm (visual_latency.py).
+              + ("visual_carried",))
 
     def __init__(self, period_s: float, plant=None, object_bodies=(), robot_bodies=()):
         super().__init__()
@@ -158,7 +160,7 @@ class EpisodeMonitor(LeafSystem):
             [float(BACKBONE_STATES.index(status.state)), float(status.confidence), self.max_penetration(context)],
             times,
             [float(POSE_SOURCES.index(result.pose_source)), float(result.constrained_directions),
-             float(result.touch_singular_values[-1])]])
+             float(result.touch_singular_values[-1])], [float(result.visual_carried)]])
         output.SetFromVector(row)
 
 

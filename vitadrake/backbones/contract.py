@@ -30,7 +30,9 @@ update at ``period_s``, so they never form an algebraic loop with the estimator'
 
 Because both outputs are latched, a consumer updating at the same instants (the estimator's frame
 memory) sees the backbone's pose of the previous update: one frame of latency, as with a real camera
-pipeline.
+pipeline. Likewise a reseed the estimator publishes on a frame is read here on the next frame, as the
+object's pose then. The estimator makes both up for an object the hand holds
+(vitadrake.estimation.visual_latency); a backbone takes its inputs as they come.
 
 State: everything a backbone remembers lives in one abstract state value in the Context (a dataclass
 with at least the fields ``X_WO`` and ``status``, see :class:`BackboneBase`), so contexts can be cloned

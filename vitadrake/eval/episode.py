@@ -26,8 +26,10 @@ file): ``metrics.json``, ``trajectory.npz`` (per frame: ``time``, ``X_true``, ``
 ``X_refined`` as N x 4 x 4, ``feasible``, ``contact_ok``, ``penetration_ok``, ``kinematic_ok``,
 ``refined``, ``active_taxels``, ``backbone_state`` (an index into BACKBONE_STATES), ``pose_source``
 (an index into ``pose_source_names``, vitadrake.estimation.types.POSE_SOURCES), ``constrained_directions``
-(0..6) and ``touch_sigma_min``), ``recording.html`` (Meshcat's ``StaticHtml``, opening framed on the
-workspace). metrics.json also counts the frames per pose source (``pose_sources``) and sums up how
+(0..6), ``touch_sigma_min`` and ``visual_carried``, whether the visual pose was carried to its frame
+by the hand that holds the object, vitadrake.estimation.visual_latency), ``recording.html`` (Meshcat's ``StaticHtml``, opening framed on the
+workspace). metrics.json also counts the frames per pose source (``pose_sources``) and those whose
+visual pose was carried to its frame (``visual_carried_frames``), and sums up how
 well touch determined the pose (``touch``). With ``estimator.tactile_period_s`` set it also has
 ``tactile_rate`` (:func:`tactile_rate_metrics`): PE at every tactile step of the tactile-rate pose
 against holding the last camera frame's pose, the carry's speed, and the step's wall and CPU time.
@@ -478,6 +480,7 @@ def estimate_metrics(rows: np.ndarray, object_model, backbone_name: str) -> dict
         "visual": pose_metrics(points_O, visuals, truths) if has_truth else None,
         "refined": pose_metrics(points_O, refineds, truths) if has_truth else None,
         "refined_frames": int(np.sum(rows[:, FIELD["refined"]] > 0.5)),
+        "visual_carried_frames": int(np.sum(rows[:, FIELD["visual_carried"]] > 0.5)),
         "pose_sources": pose_source_counts(rows),
         "touch": touch_summary(rows),
         "first_registration": first_registration(points_O, visuals, truths) if has_truth else None,
@@ -524,7 +527,7 @@ def write_episode_files(output_dir, metrics: dict, rows: np.ndarray, times: np.n
     truths, visuals, refineds = _frame_poses(rows)
     _write_atomic(out / "metrics.json", lambda p: p.write_text(json.dumps(metrics, indent=2) + "\n"))
     flags = {name: rows[:, FIELD[name]] > 0.5 for name in
-             ("feasible", "contact_ok", "penetration_ok", "kinematic_ok", "refined", "pose_valid")}
+             ("feasible", "contact_ok", "penetration_ok", "kinematic_ok", "refined", "pose_valid", "visual_carried")}
 
     def write_npz(p):
         with open(p, "wb") as f:
