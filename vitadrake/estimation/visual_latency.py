@@ -12,7 +12,8 @@ A held object moves with the palm of the hand that holds it (``RobotModel.palm_p
 palm's pose is known at every frame from the joints. So:
 
 * ``visual_pose_now``: the visual pose carried by the palm's motion from the last frame (the image's
-  time) to this one, when that hand's taxels touch the object in both frames;
+  time) to this one, when that hand's taxels touch the object in both frames and vision itself shows
+  the object moving with the palm (``moves_with_the_palm``);
 * ``reseed_pose_ahead``: the pose for the backbone carried one frame ahead by the palm's motion over
   the last frame (constant velocity), when the hand touched it in both of the last two frames.
 
