@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import stderr_until
+from conftest import sigint_default, stderr_until
 from vitadrake.eval import evaluate as ev
 from vitadrake.eval import report
 from vitadrake.eval import tables as tb
@@ -673,9 +673,11 @@ def test_evaluate_stopped_keeps_its_finished_episodes_and_stops_its_workers(tmp_
     suite_file.write_text(json.dumps({"name": "stopped", "groups": [{**group, "seeds": [0], "duration_s": 0.3},
                                                                     {**group, "seeds": [1, 2], "duration_s": 60.0}]}))
     out = tmp_path / "out"
+    # With SIGINT's default action in it: a suite started in the background of a script runs with SIGINT
+    # ignored, which the child would inherit, and the Ctrl-C would never reach it.
     proc = subprocess.Popen([sys.executable, "-m", "vitadrake.cli", "evaluate", "--suite", str(suite_file),
                              "--output", str(out), "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=sigint_default)
     err = b""
     try:
         err = stderr_until(proc, b"1/3 episodes", 300)
