@@ -40,7 +40,7 @@ def latched(k: int, X_WO: RigidTransform, indices=IDX, X_WO_backbone=None) -> Fr
     return FrameMemory(has_pose=True, X_WO=X_WO, frame=k, taxel_indices=np.asarray(indices), hands=np.ones(len(indices), int),
                        X_WH=palms(k), taxels_frame=k, previous_taxel_indices=np.asarray(indices),
                        previous_X_WH=palms(k - 1), previous_taxels_frame=k - 1,
-                       X_WO_backbone=held_pose(k - 1) if X_WO_backbone is None else X_WO_backbone, backbone_frame=k)
+                       X_WO_backbone=held_pose(k - 1) if X_WO_backbone is None else X_WO_backbone)
 
 
 def test_the_visual_pose_of_the_last_frames_image_is_carried_to_this_frame_by_the_holding_palm():
@@ -60,8 +60,8 @@ def test_a_palm_that_moves_while_vision_sees_the_object_stand_still_does_not_car
     memory = latched(4, RigidTransform(), X_WO_backbone=X_still)
     now = visual_pose_now(X_still, taxels(5), memory)
     assert not now.carried and now.X_WO.IsExactlyEqualTo(X_still)
-    # Nor without the last frame's backbone pose to compare with.
-    memory.backbone_frame = 3
+    # Nor without the last frame's backbone pose to compare with (it had none yet).
+    memory.X_WO_backbone = RigidTransform([np.nan, np.nan, np.nan])
     assert not visual_pose_now(held_pose(4), taxels(5), memory).carried
 
 

@@ -15,8 +15,8 @@ checked (VisualLatency, visual_latency.py; ``compensate_latency``). Outputs (lat
 ``period_s``): ``X_WO_refined``, ``X_WO_visual``, ``feasibility`` (FeasibilityReport of the visual
 pose), ``active_taxels_W`` (N x 3), ``frame_result`` (everything, including the refinement and the
 stage timings), ``timings_ms``, and ``reseed_pose`` (Reseed: the refined pose for the backbone to track
-from on the next frame, carried a frame ahead by the holding hand; valid only after a refinement). The feedback from FrameMemory goes through
-state, so there is no algebraic loop.
+from on the next frame, carried a frame ahead by the holding hand; valid only after a refinement). The
+feedback from FrameMemory goes through state, so there is no algebraic loop.
 
 With ``tactile_period_s`` set (None by default: off), a TactileRateStep (tactile_rate.py) runs every
 tactile period between camera frames: it reads the tactile sensor and the robot point cloud at that

@@ -27,7 +27,7 @@ def remember(model: ObjectModel, result: FrameResult, memory: FrameMemory) -> Fr
     new = FrameMemory(frame=memory.frame + 1, previous_taxel_indices=memory.taxel_indices,
                       previous_p_WS=memory.p_WS, previous_X_WH=memory.X_WH,
                       previous_taxels_frame=memory.taxels_frame)
-    new.X_WO_backbone, new.backbone_frame = result.X_WO_visual, new.frame
+    new.X_WO_backbone = result.X_WO_visual
     if not result.pose_valid:
         return new
     new.has_pose, new.X_WO, new.refined = True, result.X_WO_refined, result.refined and result.reseed

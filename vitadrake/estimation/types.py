@@ -73,9 +73,8 @@ class FrameMemory:
     previous_taxels_frame: int = -1
     # Whether X_WO is a frame behind: a vision pose not carried to its frame (visual_latency.py).
     pose_behind: bool = False
-    # The backbone's pose of the last frame, as it came, and the frame it was latched (-1: never).
+    # The backbone's pose of the last frame, as it came (NaN when it had none); every frame latches it.
     X_WO_backbone: RigidTransform = dataclasses.field(default_factory=RigidTransform)
-    backbone_frame: int = -1
 
 
 @dataclasses.dataclass

@@ -58,19 +58,23 @@ def palm_motion(X_WH_then: np.ndarray, indices_then: np.ndarray, X_WH_now: np.nd
     return X_WH_now[hand] @ np.linalg.inv(X_WH_then[hand])
 
 
+def last_frame_palm_motion(memory: FrameMemory) -> Optional[np.ndarray]:
+    """The holding palm's motion over the last frame (``palm_motion`` from ``previous_X_WH`` to
+    ``X_WH``), or None unless the hand touched the object in both of the last two frames."""
+    if memory.taxels_frame != memory.frame or memory.previous_taxels_frame != memory.frame - 1:
+        return None
+    return palm_motion(memory.previous_X_WH, memory.previous_taxel_indices, memory.X_WH, memory.taxel_indices,
+                       memory.hands)
+
+
 def moves_with_the_palm(X_WO_visual: RigidTransform, memory: FrameMemory) -> bool:
     """Whether vision itself shows the object moving with the holding palm: its last motion (from the
     last frame's backbone pose, ``memory.X_WO_backbone``, to this one) is nearer the palm's motion over
     the same frame than to standing still. Why: a palm's motion is the object's only while it holds
     it; at the lift-off the palm rises millimetres before the fingers' grip takes the object along
     (measured: the camera object, 6 mm in two frames), and carried by it the pose rose off the table."""
-    if not (memory.backbone_frame == memory.frame and is_valid_pose(memory.X_WO_backbone)
-            and memory.taxels_frame == memory.frame and memory.previous_taxels_frame == memory.frame - 1):
-        return False
-    hands = memory.hands if len(memory.hands) == len(memory.taxel_indices) else np.zeros(0, dtype=int)
-    motion = palm_motion(memory.previous_X_WH, memory.previous_taxel_indices, memory.X_WH, memory.taxel_indices,
-                         hands)
-    if motion is None:
+    motion = last_frame_palm_motion(memory)
+    if motion is None or not is_valid_pose(memory.X_WO_backbone):
         return False
     p_then, p_now = memory.X_WO_backbone.translation(), X_WO_visual.translation()
     p_carried = motion[:3, :3] @ p_then + motion[:3, 3]
@@ -93,15 +97,10 @@ def visual_pose_now(X_WO_visual: RigidTransform, taxels: ActiveTaxels, memory: F
 
 def reseed_pose_ahead(memory: FrameMemory) -> RigidTransform:
     """The pose for the backbone to take on the next frame: ``memory.X_WO`` carried one frame ahead by
-    the holding palm's motion over the last frame (from ``previous_X_WH`` to ``X_WH``), or unchanged
-    when the hand did not touch the object in both of the last two frames."""
-    X_WO = memory.X_WO
-    if memory.taxels_frame != memory.frame or memory.previous_taxels_frame != memory.frame - 1:
-        return X_WO
-    hands = memory.hands if len(memory.hands) == len(memory.taxel_indices) else np.zeros(0, dtype=int)
-    motion = palm_motion(memory.previous_X_WH, memory.previous_taxel_indices, memory.X_WH, memory.taxel_indices,
-                         hands)
-    return X_WO if motion is None else RigidTransform(motion) @ X_WO
+    the holding palm's motion over the last frame (``last_frame_palm_motion``), or unchanged when the
+    hand did not touch the object in both of the last two frames."""
+    motion = last_frame_palm_motion(memory)
+    return memory.X_WO if motion is None else RigidTransform(motion) @ memory.X_WO
 
 
 class VisualLatency(LeafSystem):
